@@ -1,0 +1,118 @@
+"""Configuration: nested frozen dataclasses, checked on construction. Units are SI."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def _whole_steps(duration: float, dt: float, name: str) -> int:
+    steps = duration / dt
+    _require(
+        abs(steps - round(steps)) < 1e-6 and round(steps) >= 1,
+        f"{name}={duration} s is not a whole number (>= 1) of dt={dt} s steps",
+    )
+    return round(steps)
+
+
+@dataclass(frozen=True)
+class DynamicLimits:
+    """Limits every sampled ego trajectory must respect."""
+
+    max_speed: float = 30.0  # [m/s]
+    max_accel: float = 4.0  # [m/s^2] forward
+    max_decel: float = 8.0  # [m/s^2] braking, a positive number
+    max_lat_accel: float = 6.0  # [m/s^2]
+    max_curvature: float = 0.3  # [1/m]
+    max_yaw_rate: float = 1.0  # [rad/s]
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            _require(math.isfinite(value) and value > 0, f"DynamicLimits.{name} must be > 0, got {value}")
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    """The ego trajectory tree (paper §III-A).
+
+    Terminal states of each node's children come from a grid of constant accelerations x yaw rates
+    forward-simulated over the stage, plus lane terminals (on the current lane and its neighbours, at
+    `lane_offsets` along the lane normal, at the current speed plus `lane_speed_deltas`).
+    """
+
+    num_stages: int = 2
+    stage_duration: float = 1.0  # [s]
+    dt: float = 0.1  # [s]
+    accels: tuple[float, ...] = (-6.0, -3.0, -1.0, 0.0, 1.5, 3.0)  # [m/s^2]
+    yaw_rates: tuple[float, ...] = (-0.4, -0.15, 0.0, 0.15, 0.4)  # [rad/s]
+    lane_offsets: tuple[float, ...] = (-0.8, 0.0, 0.8)  # [m] left positive
+    lane_speed_deltas: tuple[float, ...] = (-3.0, 0.0, 2.0)  # [m/s] relative to the current speed
+    use_neighbour_lanes: bool = True
+    max_children: int = 10
+    selection: str = "random"  # "random" (paper) or "spread"
+    seed: int = 0
+    limits: DynamicLimits = field(default_factory=DynamicLimits)
+
+    def __post_init__(self) -> None:
+        _require(self.num_stages >= 1, f"SamplerConfig.num_stages must be >= 1, got {self.num_stages}")
+        _require(self.dt > 0, f"SamplerConfig.dt must be > 0, got {self.dt}")
+        _whole_steps(self.stage_duration, self.dt, "SamplerConfig.stage_duration")
+        _require(self.max_children >= 2, "SamplerConfig.max_children must be >= 2")
+        _require(self.selection in ("random", "spread"), f"SamplerConfig.selection must be 'random' or 'spread', got {self.selection!r}")
+        _require(len(self.accels) > 0 and len(self.yaw_rates) > 0, "SamplerConfig.accels and yaw_rates must not be empty")
+
+    @property
+    def steps_per_stage(self) -> int:
+        return _whole_steps(self.stage_duration, self.dt, "SamplerConfig.stage_duration")
+
+    @property
+    def horizon(self) -> float:
+        return self.num_stages * self.stage_duration
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights of the running cost terms; each term is integrated over a stage (sum x dt)."""
+
+    collision: float = 500.0
+    offroad: float = 100.0
+    lane_distance: float = 1.0
+    lane_heading: float = 4.0
+    progress: float = 1.0
+    speed: float = 0.5
+    accel: float = 0.05
+    jerk: float = 0.01
+    lat_accel: float = 0.1
+    yaw_rate: float = 0.5
+    collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
+    offroad_margin: float = 0.0  # [m]
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            _require(math.isfinite(value) and value >= 0, f"CostWeights.{name} must be >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """Settings shared by the scenario-tree predictors."""
+
+    is_ego_conditioned: bool = True
+    brake_decel: float = 3.0  # [m/s^2] the kinematic model's braking mode
+    keep_prob: float = 0.6  # kinematic model: probability of the keep-speed mode
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _require(self.brake_decel > 0, f"PredictorConfig.brake_decel must be > 0, got {self.brake_decel}")
+        _require(0 < self.keep_prob < 1, f"PredictorConfig.keep_prob must be in (0, 1), got {self.keep_prob}")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    cost: CostWeights = field(default_factory=CostWeights)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)

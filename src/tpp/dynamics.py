@@ -1,0 +1,51 @@
+"""The dynamically extended unicycle: state `(x, y, v, yaw)`, input `(accel, yaw_rate)`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tpp.types import State
+
+
+def rollout(initial: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
+    """Integrate the unicycle (forward Euler on position with the step's start speed and yaw).
+
+    initial: `(..., 4)` packed states; controls: `(..., num_steps, 2)` `[accel, yaw_rate]`.
+    Speed is clipped at 0 (the unicycle does not reverse). Returns `(..., num_steps + 1, 4)`.
+    """
+    initial = np.asarray(initial, dtype=float)
+    controls = np.asarray(controls, dtype=float)
+    accel, yaw_rate = controls[..., 0], controls[..., 1]
+    num_steps = controls.shape[-2]
+    speed = np.empty(accel.shape[:-1] + (num_steps + 1,))
+    speed[..., 0] = initial[..., State.V]
+    for t in range(num_steps):
+        speed[..., t + 1] = np.maximum(speed[..., t] + accel[..., t] * dt, 0.0)
+    yaw = initial[..., State.YAW, None] + np.concatenate(
+        [np.zeros(yaw_rate.shape[:-1] + (1,)), np.cumsum(yaw_rate * dt, axis=-1)], axis=-1
+    )
+    step = speed[..., :-1] * dt
+    x = initial[..., State.X, None] + np.concatenate(
+        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.cos(yaw[..., :-1]), axis=-1)], axis=-1
+    )
+    y = initial[..., State.Y, None] + np.concatenate(
+        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.sin(yaw[..., :-1]), axis=-1)], axis=-1
+    )
+    return np.stack([x, y, speed, yaw], axis=-1)
+
+
+def step(state: np.ndarray, control: np.ndarray, dt: float) -> np.ndarray:
+    """One step of `rollout`: `(..., 4)`, `(..., 2)` -> `(..., 4)`."""
+    return rollout(state, np.asarray(control)[..., None, :], dt)[..., -1, :]
+
+
+def controls_from_states(states: np.ndarray, dt: float) -> np.ndarray:
+    """The `(accel, yaw_rate)` that take each step to the next: `(..., T+1, 4)` -> `(..., T, 2)`."""
+    accel = np.diff(states[..., State.V], axis=-1) / dt
+    yaw_rate = wrap_angle(np.diff(states[..., State.YAW], axis=-1)) / dt
+    return np.stack([accel, yaw_rate], axis=-1)
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi

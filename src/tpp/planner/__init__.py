@@ -1,0 +1,1 @@
+"""Planning: stage costs, dynamic programming and the planners built on them."""

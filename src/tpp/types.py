@@ -1,0 +1,328 @@
+"""Plain data passed between the planning steps.
+
+All arrays are numpy; positions in metres in a world frame, yaw in radians (counter-clockwise from
++x), speeds in m/s, time in seconds. A last axis that packs the ego/agent state uses `State`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+
+class State(IntEnum):
+    """Columns of a packed state `(..., 4)`: the dynamically extended unicycle."""
+
+    X = 0
+    Y = 1
+    V = 2
+    YAW = 3
+
+
+class AgentType(IntEnum):
+    """What an agent is; every type counts as an obstacle."""
+
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    CYCLIST = 2
+    STATIC = 3
+
+
+@dataclass(frozen=True)
+class EgoState:
+    """The ego's current state and footprint."""
+
+    x: float  # [m]
+    y: float  # [m]
+    speed: float  # [m/s], >= 0
+    yaw: float  # [rad]
+    length: float = 4.5  # [m]
+    width: float = 2.0  # [m]
+
+    def __post_init__(self) -> None:
+        for name in ("x", "y", "speed", "yaw", "length", "width"):
+            value = getattr(self, name)
+            if not np.isfinite(value):
+                raise ValueError(f"EgoState.{name} must be finite, got {value!r}")
+        if self.speed < 0:
+            raise ValueError(f"EgoState.speed must be >= 0 (no reversing), got {self.speed}")
+        if self.length <= 0 or self.width <= 0:
+            raise ValueError(f"EgoState.length and width must be > 0, got {self.length}, {self.width}")
+
+    @property
+    def array(self) -> np.ndarray:
+        """`(4,)` packed state `[x, y, v, yaw]`."""
+        return np.array([self.x, self.y, self.speed, self.yaw], dtype=float)
+
+    @property
+    def extent(self) -> np.ndarray:
+        """`(2,)` `[length, width]`."""
+        return np.array([self.length, self.width], dtype=float)
+
+
+@dataclass(frozen=True)
+class Agents:
+    """The other road users with their recent history, sampled at the scene's `dt`.
+
+    `states`: `(num_agents, num_hist, 4)` packed `State`, the last step is the current time.
+    `valid`: `(num_agents, num_hist)` bool; invalid entries carry no meaning (may be anything).
+    `extent`: `(num_agents, 2)` `[length, width]` [m]. `kind`: `(num_agents,)` `AgentType` ints.
+    `ids`: one name per agent. An agent whose current step is invalid is ignored by the planner.
+    """
+
+    states: np.ndarray
+    valid: np.ndarray
+    extent: np.ndarray
+    kind: np.ndarray
+    ids: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        states = np.asarray(self.states, dtype=float)
+        if states.ndim != 3 or states.shape[2] != len(State):
+            raise ValueError(f"Agents.states must have shape (num_agents, num_hist, 4), got {states.shape}")
+        num_agents, num_hist = states.shape[:2]
+        valid = np.asarray(self.valid, dtype=bool)
+        if valid.shape != (num_agents, num_hist):
+            raise ValueError(f"Agents.valid must have shape {(num_agents, num_hist)}, got {valid.shape}")
+        extent = np.asarray(self.extent, dtype=float).reshape(-1, 2) if num_agents else np.zeros((0, 2))
+        if extent.shape != (num_agents, 2):
+            raise ValueError(f"Agents.extent must have shape {(num_agents, 2)}, got {extent.shape}")
+        kind = np.asarray(self.kind, dtype=int).reshape(num_agents)
+        if num_agents and num_hist == 0:
+            raise ValueError("Agents.states must hold at least the current step (num_hist >= 1)")
+        bad = valid & ~np.isfinite(states).all(axis=2)
+        if bad.any():
+            agent, step = np.argwhere(bad)[0]
+            raise ValueError(
+                f"Agents.states has a non-finite value at agent {agent} step {step} marked valid"
+            )
+        if valid.any() and (states[..., State.V][valid] < -1e-6).any():
+            raise ValueError("Agents.states speed (State.V) must be >= 0")
+        if not np.isfinite(extent).all() or (extent <= 0).any():
+            raise ValueError("Agents.extent must be finite and > 0")
+        ids = tuple(self.ids) if self.ids else tuple(str(i) for i in range(num_agents))
+        if len(ids) != num_agents:
+            raise ValueError(f"Agents.ids has {len(ids)} names for {num_agents} agents")
+        object.__setattr__(self, "states", np.where(valid[..., None], states, 0.0))
+        object.__setattr__(self, "valid", valid)
+        object.__setattr__(self, "extent", extent)
+        object.__setattr__(self, "kind", kind)
+        object.__setattr__(self, "ids", ids)
+
+    @property
+    def num_agents(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def num_hist(self) -> int:
+        return self.states.shape[1]
+
+    @property
+    def current(self) -> np.ndarray:
+        """`(num_agents, 4)` the current packed states."""
+        return self.states[:, -1]
+
+    @property
+    def is_present(self) -> np.ndarray:
+        """`(num_agents,)` whether the agent is observed now."""
+        return self.valid[:, -1]
+
+    def select(self, mask: np.ndarray) -> Agents:
+        """The agents where `mask` (bool `(num_agents,)`) is true."""
+        mask = np.asarray(mask, dtype=bool)
+        return Agents(
+            states=self.states[mask],
+            valid=self.valid[mask],
+            extent=self.extent[mask],
+            kind=self.kind[mask],
+            ids=tuple(i for i, keep in zip(self.ids, mask) if keep),
+        )
+
+    @staticmethod
+    def empty(num_hist: int = 1) -> Agents:
+        return Agents(
+            states=np.zeros((0, num_hist, 4)),
+            valid=np.zeros((0, num_hist), bool),
+            extent=np.zeros((0, 2)),
+            kind=np.zeros(0, int),
+        )
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Everything one planning call sees.
+
+    `lane_map` may be None (no map: grid terminals only, no lane or off-road cost).
+    `route`: `(num_points, 2)` polyline the ego should drive along [m], or None.
+    `goal`: `(2,)` a goal position [m], or None.
+    """
+
+    ego: EgoState
+    agents: Agents
+    lane_map: object | None = None  # tpp.maps.LaneMap; typed loosely to keep imports light
+    route: np.ndarray | None = None
+    goal: np.ndarray | None = None
+    dt: float = 0.1  # [s] history sampling step
+    name: str = "scene"
+    speed_limit: float = 15.0  # [m/s] default desired speed where the map gives none
+    metadata: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"Scene.dt must be > 0, got {self.dt}")
+        if self.route is not None:
+            route = np.asarray(self.route, dtype=float)
+            if route.ndim != 2 or route.shape[1] != 2 or len(route) < 2:
+                raise ValueError(f"Scene.route must have shape (num_points >= 2, 2), got {route.shape}")
+            if not np.isfinite(route).all():
+                raise ValueError("Scene.route has non-finite points")
+            object.__setattr__(self, "route", route)
+        if self.goal is not None:
+            goal = np.asarray(self.goal, dtype=float).reshape(-1)
+            if goal.shape != (2,) or not np.isfinite(goal).all():
+                raise ValueError(f"Scene.goal must be 2 finite numbers, got {self.goal!r}")
+            object.__setattr__(self, "goal", goal)
+
+
+@dataclass(frozen=True)
+class EgoStage:
+    """The ego tree's nodes of one stage.
+
+    `parent`: `(num_nodes,)` index of each node's parent among the previous stage's nodes.
+    `states`: `(num_nodes, num_steps + 1, 4)` from the segment's start (the parent's last row) to its end.
+    `accel`, `yaw_rate`, `curvature`, `lat_accel`, `jerk`: `(num_nodes, num_steps + 1)` derived
+    from the splines [m/s^2, rad/s, 1/m, m/s^2, m/s^3].
+    `times`: `(num_steps + 1,)` seconds from the planning time.
+    """
+
+    parent: np.ndarray
+    states: np.ndarray
+    accel: np.ndarray
+    yaw_rate: np.ndarray
+    curvature: np.ndarray
+    lat_accel: np.ndarray
+    jerk: np.ndarray
+    times: np.ndarray
+
+    @property
+    def num_nodes(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def num_steps(self) -> int:
+        return self.states.shape[1] - 1
+
+
+@dataclass(frozen=True)
+class EgoTree:
+    """The ego trajectory tree: the root state and one `EgoStage` per stage."""
+
+    root: np.ndarray  # (4,) packed state
+    stages: tuple[EgoStage, ...]
+    dt: float  # [s]
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.stages)
+
+    @property
+    def parents(self) -> list[np.ndarray]:
+        return [stage.parent for stage in self.stages]
+
+    def path_states(self, nodes: list[int]) -> np.ndarray:
+        """`(1 + sum num_steps, 4)` states along a path of one node per stage, root first."""
+        pieces = [self.stages[0].states[nodes[0]]]
+        for stage, node in zip(self.stages[1:], nodes[1:]):
+            pieces.append(stage.states[node, 1:])
+        return np.concatenate(pieces, axis=0)
+
+    def ancestors(self, stage_index: int) -> np.ndarray:
+        """`(num_nodes of that stage, stage_index + 1)` node index at stages 0..stage_index (0-based
+        stage list index) for every node of stage `stage_index`."""
+        num_nodes = self.stages[stage_index].num_nodes
+        out = np.empty((num_nodes, stage_index + 1), dtype=int)
+        out[:, stage_index] = np.arange(num_nodes)
+        for k in range(stage_index, 0, -1):
+            out[:, k - 1] = self.stages[k].parent[out[:, k]]
+        return out
+
+
+@dataclass(frozen=True)
+class ScenarioStage:
+    """The scenario tree's nodes of one stage, for every ego node of that stage.
+
+    `branching`: children per scenario node of the previous stage (B_k); `num_modes` = M_k.
+    `states`: `(num_ego, num_modes, num_agents, num_steps, 4)` agent states at the stage's steps
+    after its start (times t_{k-1}+dt .. t_k); `num_ego` is the stage's ego node count, or 1 when the
+    prediction does not depend on the ego (broadcast).
+    `prob`: `(num_ego, num_modes)` conditional probability given the parent scenario node.
+    """
+
+    branching: int
+    states: np.ndarray
+    prob: np.ndarray
+
+    @property
+    def num_modes(self) -> int:
+        return self.prob.shape[1]
+
+
+@dataclass(frozen=True)
+class ScenarioTree:
+    """Predicted joint futures of all agents, one `ScenarioStage` per ego stage.
+
+    `agent_extent`: `(num_agents, 2)`; `agent_kind`: `(num_agents,)`; only present agents are kept.
+    `is_ego_conditioned`: whether stage states and probabilities vary with the ego node.
+    """
+
+    stages: tuple[ScenarioStage, ...]
+    agent_extent: np.ndarray
+    agent_kind: np.ndarray
+    agent_ids: tuple[str, ...]
+    is_ego_conditioned: bool
+
+    @property
+    def num_agents(self) -> int:
+        return self.agent_extent.shape[0]
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.stages)
+
+    def prob_table(self, num_ego: list[int]) -> list[np.ndarray]:
+        """Probabilities per stage broadcast to `(n_k, M_k)` for the DP."""
+        return [
+            np.broadcast_to(stage.prob, (n, stage.num_modes)) for stage, n in zip(self.stages, num_ego)
+        ]
+
+
+@dataclass(frozen=True)
+class StageCosts:
+    """Stage costs `(n_k, M_k)` per stage, the weighted total and every term by name."""
+
+    total: tuple[np.ndarray, ...]
+    terms: dict[str, tuple[np.ndarray, ...]]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The result of one planning call.
+
+    `trajectory`: `(num_steps + 1, 4)` states the ego follows along `stage_nodes` (the policy's
+    choice under the most likely scenario branch), root first. `policy` is the full DP policy (None for
+    open-loop planners, whose `stage_nodes` is the fixed path). `cost_terms`: the chosen plan's
+    expected cost per term along `stage_nodes` and its most likely scenario path.
+    """
+
+    planner: str
+    trajectory: np.ndarray
+    stage_nodes: list[int]
+    scenario_nodes: list[int]
+    ego_tree: EgoTree
+    scenario_tree: ScenarioTree
+    policy: object | None
+    value: float
+    cost_terms: dict[str, float]
+    timing_ms: dict[str, float]
