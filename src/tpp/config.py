@@ -33,7 +33,9 @@ class DynamicLimits:
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
-            _require(math.isfinite(value) and value > 0, f"DynamicLimits.{name} must be > 0, got {value}")
+            _require(
+                math.isfinite(value) and value > 0, f"DynamicLimits.{name} must be > 0, got {value}"
+            )
 
 
 @dataclass(frozen=True)
@@ -59,12 +61,20 @@ class SamplerConfig:
     limits: DynamicLimits = field(default_factory=DynamicLimits)
 
     def __post_init__(self) -> None:
-        _require(self.num_stages >= 1, f"SamplerConfig.num_stages must be >= 1, got {self.num_stages}")
+        _require(
+            self.num_stages >= 1, f"SamplerConfig.num_stages must be >= 1, got {self.num_stages}"
+        )
         _require(self.dt > 0, f"SamplerConfig.dt must be > 0, got {self.dt}")
         _whole_steps(self.stage_duration, self.dt, "SamplerConfig.stage_duration")
         _require(self.max_children >= 2, "SamplerConfig.max_children must be >= 2")
-        _require(self.selection in ("random", "spread"), f"SamplerConfig.selection must be 'random' or 'spread', got {self.selection!r}")
-        _require(len(self.accels) > 0 and len(self.yaw_rates) > 0, "SamplerConfig.accels and yaw_rates must not be empty")
+        _require(
+            self.selection in ("random", "spread"),
+            f"SamplerConfig.selection must be 'random' or 'spread', got {self.selection!r}",
+        )
+        _require(
+            len(self.accels) > 0 and len(self.yaw_rates) > 0,
+            "SamplerConfig.accels and yaw_rates must not be empty",
+        )
 
     @property
     def steps_per_stage(self) -> int:
@@ -94,7 +104,9 @@ class CostWeights:
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
-            _require(math.isfinite(value) and value >= 0, f"CostWeights.{name} must be >= 0, got {value}")
+            _require(
+                math.isfinite(value) and value >= 0, f"CostWeights.{name} must be >= 0, got {value}"
+            )
 
 
 @dataclass(frozen=True)
@@ -107,8 +119,13 @@ class PredictorConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _require(self.brake_decel > 0, f"PredictorConfig.brake_decel must be > 0, got {self.brake_decel}")
-        _require(0 < self.keep_prob < 1, f"PredictorConfig.keep_prob must be in (0, 1), got {self.keep_prob}")
+        _require(
+            self.brake_decel > 0, f"PredictorConfig.brake_decel must be > 0, got {self.brake_decel}"
+        )
+        _require(
+            0 < self.keep_prob < 1,
+            f"PredictorConfig.keep_prob must be in (0, 1), got {self.keep_prob}",
+        )
 
 
 @dataclass(frozen=True)

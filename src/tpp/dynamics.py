@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from tpp.geometry import wrap_angle
 from tpp.types import State
+
+__all__ = ["controls_from_states", "rollout", "step", "wrap_angle"]
 
 
 def rollout(initial: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
@@ -26,10 +29,12 @@ def rollout(initial: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
     )
     step = speed[..., :-1] * dt
     x = initial[..., State.X, None] + np.concatenate(
-        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.cos(yaw[..., :-1]), axis=-1)], axis=-1
+        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.cos(yaw[..., :-1]), axis=-1)],
+        axis=-1,
     )
     y = initial[..., State.Y, None] + np.concatenate(
-        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.sin(yaw[..., :-1]), axis=-1)], axis=-1
+        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.sin(yaw[..., :-1]), axis=-1)],
+        axis=-1,
     )
     return np.stack([x, y, speed, yaw], axis=-1)
 
@@ -44,8 +49,3 @@ def controls_from_states(states: np.ndarray, dt: float) -> np.ndarray:
     accel = np.diff(states[..., State.V], axis=-1) / dt
     yaw_rate = wrap_angle(np.diff(states[..., State.YAW], axis=-1)) / dt
     return np.stack([accel, yaw_rate], axis=-1)
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi

@@ -49,7 +49,9 @@ class EgoState:
         if self.speed < 0:
             raise ValueError(f"EgoState.speed must be >= 0 (no reversing), got {self.speed}")
         if self.length <= 0 or self.width <= 0:
-            raise ValueError(f"EgoState.length and width must be > 0, got {self.length}, {self.width}")
+            raise ValueError(
+                f"EgoState.length and width must be > 0, got {self.length}, {self.width}"
+            )
 
     @property
     def array(self) -> np.ndarray:
@@ -81,12 +83,18 @@ class Agents:
     def __post_init__(self) -> None:
         states = np.asarray(self.states, dtype=float)
         if states.ndim != 3 or states.shape[2] != len(State):
-            raise ValueError(f"Agents.states must have shape (num_agents, num_hist, 4), got {states.shape}")
+            raise ValueError(
+                f"Agents.states must have shape (num_agents, num_hist, 4), got {states.shape}"
+            )
         num_agents, num_hist = states.shape[:2]
         valid = np.asarray(self.valid, dtype=bool)
         if valid.shape != (num_agents, num_hist):
-            raise ValueError(f"Agents.valid must have shape {(num_agents, num_hist)}, got {valid.shape}")
-        extent = np.asarray(self.extent, dtype=float).reshape(-1, 2) if num_agents else np.zeros((0, 2))
+            raise ValueError(
+                f"Agents.valid must have shape {(num_agents, num_hist)}, got {valid.shape}"
+            )
+        extent = (
+            np.asarray(self.extent, dtype=float).reshape(-1, 2) if num_agents else np.zeros((0, 2))
+        )
         if extent.shape != (num_agents, 2):
             raise ValueError(f"Agents.extent must have shape {(num_agents, 2)}, got {extent.shape}")
         kind = np.asarray(self.kind, dtype=int).reshape(num_agents)
@@ -175,7 +183,9 @@ class Scene:
         if self.route is not None:
             route = np.asarray(self.route, dtype=float)
             if route.ndim != 2 or route.shape[1] != 2 or len(route) < 2:
-                raise ValueError(f"Scene.route must have shape (num_points >= 2, 2), got {route.shape}")
+                raise ValueError(
+                    f"Scene.route must have shape (num_points >= 2, 2), got {route.shape}"
+                )
             if not np.isfinite(route).all():
                 raise ValueError("Scene.route has non-finite points")
             object.__setattr__(self, "route", route)
@@ -294,7 +304,8 @@ class ScenarioTree:
     def prob_table(self, num_ego: list[int]) -> list[np.ndarray]:
         """Probabilities per stage broadcast to `(n_k, M_k)` for the DP."""
         return [
-            np.broadcast_to(stage.prob, (n, stage.num_modes)) for stage, n in zip(self.stages, num_ego)
+            np.broadcast_to(stage.prob, (n, stage.num_modes))
+            for stage, n in zip(self.stages, num_ego)
         ]
 
 
@@ -326,3 +337,50 @@ class Plan:
     value: float
     cost_terms: dict[str, float]
     timing_ms: dict[str, float]
+
+
+@dataclass(frozen=True)
+class SceneLog:
+    """A whole recording: every track over every step, the map, and which track is the ego.
+
+    `states`: `(num_tracks, num_steps, 4)` packed `State`; `valid`: `(num_tracks, num_steps)`;
+    `extent`: `(num_tracks, 2)`; `kind`: `(num_tracks,)` `AgentType`; `ids`: one name per track.
+    `ego_index`: the logged ego's track. `goal`: `(2,)` or None (then the ego's logged end point).
+    """
+
+    states: np.ndarray
+    valid: np.ndarray
+    extent: np.ndarray
+    kind: np.ndarray
+    ids: tuple[str, ...]
+    ego_index: int
+    lane_map: object | None
+    dt: float = 0.1  # [s]
+    name: str = "log"
+    goal: np.ndarray | None = None
+    speed_limit: float = 15.0  # [m/s]
+
+    def __post_init__(self) -> None:
+        num_tracks, num_steps = self.states.shape[:2]
+        if self.states.shape != (num_tracks, num_steps, 4):
+            raise ValueError(
+                f"SceneLog.states must be (num_tracks, num_steps, 4), got {self.states.shape}"
+            )
+        if self.valid.shape != (num_tracks, num_steps):
+            raise ValueError(
+                f"SceneLog.valid must be {(num_tracks, num_steps)}, got {self.valid.shape}"
+            )
+        if not 0 <= self.ego_index < num_tracks:
+            raise ValueError(
+                f"SceneLog.ego_index {self.ego_index} is not a track (0..{num_tracks - 1})"
+            )
+        if not self.valid[self.ego_index].any():
+            raise ValueError(f"SceneLog ego track {self.ids[self.ego_index]!r} has no valid step")
+
+    @property
+    def num_tracks(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def num_steps(self) -> int:
+        return self.states.shape[1]

@@ -1,0 +1,97 @@
+"""Planar geometry on arrays: angles, oriented boxes and their overlap and clearance."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def box_corners(center: np.ndarray, yaw: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """Corners of oriented boxes, counter-clockwise from front-left.
+
+    center: `(..., 2)`; yaw: `(...)`; extent: `(..., 2)` `[length, width]` (broadcastable).
+    Returns `(..., 4, 2)`.
+    """
+    half_length = np.asarray(extent)[..., 0] / 2
+    half_width = np.asarray(extent)[..., 1] / 2
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    forward = np.stack([cos, sin], axis=-1) * half_length[..., None]
+    left = np.stack([-sin, cos], axis=-1) * half_width[..., None]
+    corners = np.stack([forward + left, -forward + left, -forward - left, forward - left], axis=-2)
+    return np.asarray(center)[..., None, :] + corners
+
+
+def boxes_overlap(
+    center_a: np.ndarray,
+    yaw_a: np.ndarray,
+    extent_a: np.ndarray,
+    center_b: np.ndarray,
+    yaw_b: np.ndarray,
+    extent_b: np.ndarray,
+) -> np.ndarray:
+    """Whether oriented boxes overlap (separating-axis test, symmetric), elementwise over `...`.
+
+    Shapes as in `box_corners`, broadcast together. Touching counts as overlap.
+    """
+    corners_a = box_corners(center_a, yaw_a, extent_a)
+    corners_b = box_corners(center_b, yaw_b, extent_b)
+    corners_a, corners_b = np.broadcast_arrays(corners_a, corners_b)
+    yaw_a, yaw_b = np.broadcast_arrays(np.asarray(yaw_a, float), np.asarray(yaw_b, float))
+    separated = np.zeros(corners_a.shape[:-2], dtype=bool)
+    for yaw in (yaw_a, yaw_a + np.pi / 2, yaw_b, yaw_b + np.pi / 2):
+        axis = np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)[..., None, :]
+        proj_a = (corners_a * axis).sum(-1)
+        proj_b = (corners_b * axis).sum(-1)
+        separated |= (proj_a.max(-1) < proj_b.min(-1)) | (proj_b.max(-1) < proj_a.min(-1))
+    return ~separated
+
+
+def covering_circles(length: np.ndarray, width: np.ndarray, num_circles: int = 3):
+    """Circles along a box's long axis that together cover it.
+
+    Returns `(offsets (..., num_circles), radius (...))`: centre offsets along the heading [m] and
+    the common radius [m].
+    """
+    length = np.asarray(length, dtype=float)
+    width = np.asarray(width, dtype=float)
+    piece = length / num_circles
+    fractions = (np.arange(num_circles) + 0.5) / num_circles - 0.5
+    offsets = length[..., None] * fractions
+    radius = np.hypot(piece / 2, width / 2)
+    return offsets, radius
+
+
+def box_clearance(
+    center_a: np.ndarray,
+    yaw_a: np.ndarray,
+    extent_a: np.ndarray,
+    center_b: np.ndarray,
+    yaw_b: np.ndarray,
+    extent_b: np.ndarray,
+    num_circles: int = 3,
+) -> np.ndarray:
+    """A conservative clearance between oriented boxes [m], negative when they overlap.
+
+    Each box is covered by `num_circles` circles along its length; the clearance is the smallest
+    circle-to-circle gap, so it never exceeds the true gap. Elementwise over broadcast `...`.
+    """
+    offsets_a, radius_a = covering_circles(
+        np.asarray(extent_a)[..., 0], np.asarray(extent_a)[..., 1], num_circles
+    )
+    offsets_b, radius_b = covering_circles(
+        np.asarray(extent_b)[..., 0], np.asarray(extent_b)[..., 1], num_circles
+    )
+    heading_a = np.stack([np.cos(yaw_a), np.sin(yaw_a)], axis=-1)
+    heading_b = np.stack([np.cos(yaw_b), np.sin(yaw_b)], axis=-1)
+    circles_a = (
+        np.asarray(center_a)[..., None, :] + offsets_a[..., :, None] * heading_a[..., None, :]
+    )
+    circles_b = (
+        np.asarray(center_b)[..., None, :] + offsets_b[..., :, None] * heading_b[..., None, :]
+    )
+    gaps = np.linalg.norm(circles_a[..., :, None, :] - circles_b[..., None, :, :], axis=-1)
+    return gaps.min(axis=(-1, -2)) - radius_a - radius_b

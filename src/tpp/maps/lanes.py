@@ -1,0 +1,439 @@
+"""A lane map: centrelines, the lane graph, neighbours, speed limits and the drivable area.
+
+Lanes are indexed `0..num_lanes-1`. Each centreline is a polyline in the travel direction,
+densified to at most `MAX_SPACING` between points. Projection onto all lanes at once runs on flat
+per-segment arrays and a KD-tree of segment midpoints, built once at construction.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from scipy.spatial import cKDTree
+
+from tpp.dynamics import wrap_angle
+from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
+
+MAX_SPACING = 2.0  # [m] the longest centreline segment kept
+DRIVABLE_GROWTH = 0.05  # [m] the default drivable area is grown by this so adjacent lanes merge
+HEADING_WEIGHT = 2.0  # [m/rad] heading error counted as distance when choosing a lane
+NUM_CANDIDATES = 24  # nearest segment midpoints checked exactly per point (with exact fallback)
+_SUCCESSOR_HEADING = math.radians(30.0)
+_NEIGHBOUR_HEADING = math.radians(20.0)
+
+
+@dataclass(frozen=True)
+class LaneProjection:
+    """Every point's closest lane. All arrays have shape `(num_points,)`.
+
+    `lane`: lane index; `s`: arc length on that lane [m], in [0, length]; `offset`: signed lateral
+    distance to the lane's centreline segment line, left positive [m]; `distance`: distance to the
+    centreline [m] (= |offset| except past a lane's end or outside a corner); `lane_heading` [rad]
+    there; `heading_error`: the given heading minus `lane_heading`, wrapped to [-pi, pi) (0 when no
+    headings were given).
+    """
+
+    lane: np.ndarray
+    s: np.ndarray
+    offset: np.ndarray
+    distance: np.ndarray
+    lane_heading: np.ndarray
+    heading_error: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class LaneMap:
+    """Lanes and the drivable area. Build it with `LaneMap.from_centerlines`.
+
+    `centerlines`: one `(num_points_i, 2)` polyline per lane [m]. `widths`: `(num_lanes,)` [m].
+    `successors` / `predecessors`: the lane graph, a tuple of lane indices per lane.
+    `left` / `right`: `(num_lanes,)` the same-direction neighbour lane, -1 for none.
+    `speed_limits`: `(num_lanes,)` [m/s], NaN where unknown. `drivable`: a shapely geometry.
+    Equality is identity (the arrays do not compare).
+    """
+
+    centerlines: tuple[np.ndarray, ...]
+    widths: np.ndarray
+    successors: tuple[tuple[int, ...], ...]
+    predecessors: tuple[tuple[int, ...], ...]
+    left: np.ndarray
+    right: np.ndarray
+    speed_limits: np.ndarray
+    drivable: object
+    # derived, flat over all segments of all lanes (segments of a lane are contiguous, in order)
+    seg_start: np.ndarray = field(init=False, repr=False, compare=False)  # (S, 2)
+    seg_end: np.ndarray = field(init=False, repr=False, compare=False)  # (S, 2)
+    seg_lane: np.ndarray = field(init=False, repr=False, compare=False)  # (S,)
+    seg_s: np.ndarray = field(init=False, repr=False, compare=False)  # (S,) s at segment start
+    seg_length: np.ndarray = field(init=False, repr=False, compare=False)  # (S,)
+    seg_heading: np.ndarray = field(init=False, repr=False, compare=False)  # (S,)
+    lane_first_seg: np.ndarray = field(init=False, repr=False, compare=False)  # (L,)
+    lane_num_segs: np.ndarray = field(init=False, repr=False, compare=False)  # (L,)
+    seg_tree: cKDTree = field(init=False, repr=False, compare=False)
+    _lengths: np.ndarray = field(init=False, repr=False, compare=False)
+    _seg_key: np.ndarray = field(init=False, repr=False, compare=False)
+    _lane_key: np.ndarray = field(init=False, repr=False, compare=False)
+    _half_seg_max: float = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        num_lanes = len(self.centerlines)
+        if num_lanes == 0:
+            raise ValueError("LaneMap needs at least one lane")
+        lines = tuple(np.asarray(c, dtype=float) for c in self.centerlines)
+        for i, line in enumerate(lines):
+            if line.ndim != 2 or line.shape[1] != 2 or len(line) < 2:
+                raise ValueError(f"lane {i}: centreline must have shape (>= 2, 2), got {line.shape}")
+        for name in ("widths", "left", "right", "speed_limits"):
+            value = np.asarray(getattr(self, name))
+            if value.shape != (num_lanes,):
+                raise ValueError(f"LaneMap.{name} must have shape ({num_lanes},), got {value.shape}")
+        if len(self.successors) != num_lanes or len(self.predecessors) != num_lanes:
+            raise ValueError("LaneMap.successors and predecessors need one entry per lane")
+        set_ = object.__setattr__
+        set_(self, "centerlines", lines)
+        set_(self, "widths", np.asarray(self.widths, dtype=float))
+        set_(self, "left", np.asarray(self.left, dtype=int))
+        set_(self, "right", np.asarray(self.right, dtype=int))
+        set_(self, "speed_limits", np.asarray(self.speed_limits, dtype=float))
+        set_(self, "successors", tuple(tuple(int(j) for j in s) for s in self.successors))
+        set_(self, "predecessors", tuple(tuple(int(j) for j in p) for p in self.predecessors))
+
+        num_segs = np.array([len(line) - 1 for line in lines])
+        s_cums = [arc_length(line) for line in lines]
+        lengths = np.array([s[-1] for s in s_cums])
+        seg_start = np.concatenate([line[:-1] for line in lines])
+        seg_end = np.concatenate([line[1:] for line in lines])
+        delta = seg_end - seg_start
+        seg_lane = np.repeat(np.arange(num_lanes), num_segs)
+        seg_s = np.concatenate([s[:-1] for s in s_cums])
+        # a sorted key over all segments: lane i's s values shifted past every earlier lane
+        lane_key = np.concatenate([[0.0], np.cumsum(lengths + 1.0)[:-1]])
+        set_(self, "seg_start", seg_start)
+        set_(self, "seg_end", seg_end)
+        set_(self, "seg_lane", seg_lane)
+        set_(self, "seg_s", seg_s)
+        set_(self, "seg_length", np.linalg.norm(delta, axis=1))
+        set_(self, "seg_heading", np.arctan2(delta[:, 1], delta[:, 0]))
+        set_(self, "lane_first_seg", np.concatenate([[0], np.cumsum(num_segs)[:-1]]))
+        set_(self, "lane_num_segs", num_segs)
+        set_(self, "seg_tree", cKDTree(0.5 * (seg_start + seg_end)))
+        set_(self, "_lengths", lengths)
+        set_(self, "_seg_key", seg_s + lane_key[seg_lane])
+        set_(self, "_lane_key", lane_key)
+        set_(self, "_half_seg_max", 0.5 * float(self.seg_length.max()))
+        shapely.prepare(self.drivable)
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_centerlines(
+        cls,
+        centerlines: Sequence[np.ndarray],
+        widths: float | Sequence[float] | np.ndarray,
+        *,
+        successors: Sequence[Sequence[int]] | None = None,
+        left: Sequence[int] | np.ndarray | None = None,
+        right: Sequence[int] | np.ndarray | None = None,
+        speed_limits: float | Sequence[float] | np.ndarray | None = None,
+        drivable: object | None = None,
+        lane_polygons: Sequence[object] | None = None,
+        connect_tol: float = 0.5,
+    ) -> LaneMap:
+        """Build a map from centrelines in the travel direction, inferring what is not given.
+
+        `widths`, `speed_limits`: one value or one per lane [m], [m/s] (speed limits default NaN).
+        `successors` default: lane j follows lane i when i's end is within `connect_tol` [m] of j's
+        start and their headings there agree within 30 deg. `predecessors` always come from
+        `successors`. `left` / `right` default: the lane whose centreline lies about one width to
+        that side at the lane's midpoint (within half a width), heading within 20 deg.
+        `drivable` default: the union of `lane_polygons` if given, else of every centreline buffered
+        by half its width (flat caps, filled at lane joints) and grown by `DRIVABLE_GROWTH`.
+        """
+        num_lanes = len(centerlines)
+        if num_lanes == 0:
+            raise ValueError("LaneMap needs at least one lane")
+        lines = []
+        for i, line in enumerate(centerlines):
+            line = np.asarray(line, dtype=float)
+            if line.ndim != 2 or line.shape[1] != 2:
+                raise ValueError(f"lane {i}: centreline must have shape (num_points, 2), got {line.shape}")
+            if not np.isfinite(line).all():
+                raise ValueError(f"lane {i}: centreline has non-finite points")
+            line = dedupe(line)
+            if len(line) < 2:
+                raise ValueError(f"lane {i}: centreline needs at least 2 distinct points")
+            lines.append(densify(line, MAX_SPACING))
+        widths_arr = np.broadcast_to(np.asarray(widths, dtype=float), (num_lanes,)).copy()
+        if not (np.isfinite(widths_arr) & (widths_arr > 0)).all():
+            bad = int(np.flatnonzero(~(np.isfinite(widths_arr) & (widths_arr > 0)))[0])
+            raise ValueError(f"lane {bad}: width must be finite and > 0, got {widths_arr[bad]}")
+        if speed_limits is None:
+            limits = np.full(num_lanes, np.nan)
+        else:
+            limits = np.broadcast_to(np.asarray(speed_limits, dtype=float), (num_lanes,)).copy()
+
+        if successors is None:
+            succ = _infer_successors(lines, connect_tol)
+        else:
+            if len(successors) != num_lanes:
+                raise ValueError(f"successors needs {num_lanes} entries, got {len(successors)}")
+            succ = tuple(tuple(int(j) for j in s) for s in successors)
+            for i, s in enumerate(succ):
+                if any(not 0 <= j < num_lanes for j in s):
+                    raise ValueError(f"lane {i}: successor index out of range in {s}")
+        pred_lists: list[list[int]] = [[] for _ in range(num_lanes)]
+        for i, s in enumerate(succ):
+            for j in s:
+                pred_lists[j].append(i)
+        pred = tuple(tuple(p) for p in pred_lists)
+
+        if left is None or right is None:
+            inferred_left, inferred_right = _infer_neighbours(lines, widths_arr)
+            left = inferred_left if left is None else left
+            right = inferred_right if right is None else right
+        left_arr = np.asarray(left, dtype=int).reshape(num_lanes)
+        right_arr = np.asarray(right, dtype=int).reshape(num_lanes)
+
+        if drivable is None:
+            if lane_polygons is not None:
+                drivable = shapely.union_all(list(lane_polygons))
+            else:
+                drivable = _default_drivable(lines, widths_arr, succ, pred)
+        return cls(
+            centerlines=tuple(lines),
+            widths=widths_arr,
+            successors=succ,
+            predecessors=pred,
+            left=left_arr,
+            right=right_arr,
+            speed_limits=limits,
+            drivable=drivable,
+        )
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def num_lanes(self) -> int:
+        return len(self.centerlines)
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """`(num_lanes,)` centreline lengths [m]."""
+        return self._lengths
+
+    def project(
+        self,
+        points: np.ndarray,
+        headings: np.ndarray | None = None,
+        num_candidates: int = NUM_CANDIDATES,
+    ) -> LaneProjection:
+        """The closest lane of every point `(N, 2)`.
+
+        With `headings (N,)` [rad] the lane minimising `distance + 2.0 * |heading_error|` is chosen
+        (an ego on a two-way road picks its own direction), else the closest. Candidates are the
+        segments with the `num_candidates` nearest midpoints; a point whose candidates cannot
+        prove the optimum falls back to all segments, so the answer is exact.
+        """
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        num_points = len(points)
+        if headings is not None:
+            headings = np.broadcast_to(np.asarray(headings, dtype=float), (num_points,))
+        if num_points == 0:
+            empty = np.zeros(0)
+            return LaneProjection(np.zeros(0, int), empty, empty, empty, empty, empty)
+        k = min(num_candidates, len(self.seg_lane))
+        mid_dist, cand = self.seg_tree.query(points, k=k)
+        mid_dist, cand = mid_dist.reshape(num_points, k), cand.reshape(num_points, k)
+        best_seg, best_cost = self._best_segments(points, headings, cand)
+        # any segment beating best_cost has its midpoint within best_cost + half its length
+        unsure = (mid_dist[:, -1] < best_cost + self._half_seg_max) & (k < len(self.seg_lane))
+        if unsure.any():
+            rows = np.flatnonzero(unsure)
+            all_segs = np.arange(len(self.seg_lane))
+            for chunk in np.array_split(rows, max(1, len(rows) * len(all_segs) // 2_000_000 + 1)):
+                sub_head = None if headings is None else headings[chunk]
+                seg, cost = self._best_segments(
+                    points[chunk], sub_head, np.broadcast_to(all_segs, (len(chunk), len(all_segs)))
+                )
+                best_seg[chunk], best_cost[chunk] = seg, cost
+        return self._projection_on(points, headings, best_seg)
+
+    def _best_segments(
+        self, points: np.ndarray, headings: np.ndarray | None, cand: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The best of candidate segments `cand (N, k)` per point, and its cost."""
+        _, distance, _ = segment_projection(
+            points[:, None, :], self.seg_start[cand], self.seg_end[cand]
+        )
+        cost = distance
+        if headings is not None:
+            err = wrap_angle(headings[:, None] - self.seg_heading[cand])
+            cost = distance + HEADING_WEIGHT * np.abs(err)
+        pick = np.argmin(cost, axis=1)
+        rows = np.arange(len(points))
+        return cand[rows, pick].copy(), cost[rows, pick].copy()
+
+    def _projection_on(
+        self, points: np.ndarray, headings: np.ndarray | None, seg: np.ndarray
+    ) -> LaneProjection:
+        t, distance, lateral = segment_projection(points, self.seg_start[seg], self.seg_end[seg])
+        lane_heading = self.seg_heading[seg]
+        if headings is None:
+            heading_error = np.zeros(len(points))
+        else:
+            heading_error = wrap_angle(headings - lane_heading)
+        return LaneProjection(
+            lane=self.seg_lane[seg].copy(),
+            s=self.seg_s[seg] + t * self.seg_length[seg],
+            offset=lateral,
+            distance=distance,
+            lane_heading=lane_heading,
+            heading_error=heading_error,
+        )
+
+    def pose_at(
+        self, lane: np.ndarray, s: np.ndarray, offset: np.ndarray | float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Position `(N, 2)` and lane heading `(N,)` at arc length `s` [m] on `lane`, moved `offset`
+        [m] along the lane's left normal. Past either end of a lane the centreline is extrapolated
+        straight along its first / last segment."""
+        lane = np.asarray(lane, dtype=int).reshape(-1)
+        s = np.asarray(s, dtype=float).reshape(-1)
+        lane, s = np.broadcast_arrays(lane, s)
+        offset = np.broadcast_to(np.asarray(offset, dtype=float), lane.shape)
+        if lane.size and (lane.min() < 0 or lane.max() >= self.num_lanes):
+            raise IndexError(f"lane index out of range [0, {self.num_lanes})")
+        first = self.lane_first_seg[lane]
+        last = first + self.lane_num_segs[lane] - 1
+        key = self._lane_key[lane] + np.clip(s, 0.0, self._lengths[lane])
+        seg = np.clip(np.searchsorted(self._seg_key, key, side="right") - 1, first, last)
+        t = (s - self.seg_s[seg]) / np.maximum(self.seg_length[seg], 1e-9)
+        heading = self.seg_heading[seg]
+        xy = self.seg_start[seg] + t[:, None] * (self.seg_end[seg] - self.seg_start[seg])
+        normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+        return xy + offset[:, None] * normal, heading
+
+    def is_drivable(self, points: np.ndarray) -> np.ndarray:
+        """`(N,)` whether each point `(N, 2)` lies inside the drivable area."""
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        return shapely.contains_xy(self.drivable, points[:, 0], points[:, 1])
+
+    def path_from(self, lane: int, s: float, length: float, choose: int = 0) -> np.ndarray:
+        """`(num_points, 2)` the centreline from `(lane, s)` on through successors (successor
+        `choose % count` at each junction, stopping at a dead end or a loop back to the start lane
+        after 1000 lanes), at least `length` [m] long when the lane graph allows."""
+        lane = int(lane)
+        line = self.centerlines[lane]
+        s_cum = arc_length(line)
+        s = float(np.clip(s, 0.0, self._lengths[lane]))
+        start, _ = self.pose_at(np.array([lane]), np.array([s]))
+        pieces = [start, line[s_cum > s + 1e-6]]
+        covered = self._lengths[lane] - s
+        for _ in range(1000):
+            if covered >= length or not self.successors[lane]:
+                break
+            nexts = self.successors[lane]
+            lane = nexts[choose % len(nexts)]
+            pieces.append(self.centerlines[lane][1:])
+            covered += self._lengths[lane]
+        path = dedupe(np.concatenate(pieces, axis=0))
+        if len(path) < 2:  # s at the very end of a dead-end lane: step back along its last segment
+            path = np.concatenate([self.centerlines[lane][-2:-1], path])
+        return path
+
+    def speed_limit_at(self, lane: np.ndarray) -> np.ndarray:
+        """`(N,)` speed limit [m/s] of each lane index, NaN where unknown."""
+        return self.speed_limits[np.asarray(lane, dtype=int)]
+
+
+# ---------------------------------------------------------------------- inference helpers
+
+
+def _end_headings(lines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    start = np.array([np.arctan2(*(line[1] - line[0])[::-1]) for line in lines])
+    end = np.array([np.arctan2(*(line[-1] - line[-2])[::-1]) for line in lines])
+    return start, end
+
+
+def _infer_successors(lines: list[np.ndarray], tol: float) -> tuple[tuple[int, ...], ...]:
+    starts = np.array([line[0] for line in lines])
+    ends = np.array([line[-1] for line in lines])
+    start_heading, end_heading = _end_headings(lines)
+    gap = np.linalg.norm(ends[:, None, :] - starts[None, :, :], axis=2)  # (L, L) end i -> start j
+    turn = np.abs(wrap_angle(start_heading[None, :] - end_heading[:, None]))
+    ok = (gap <= tol) & (turn < _SUCCESSOR_HEADING)
+    np.fill_diagonal(ok, False)
+    out = []
+    for i in range(len(lines)):
+        js = np.flatnonzero(ok[i])
+        out.append(tuple(int(j) for j in js[np.argsort(gap[i, js], kind="stable")]))
+    return tuple(out)
+
+
+def _infer_neighbours(lines: list[np.ndarray], widths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    num_lanes = len(lines)
+    left = np.full(num_lanes, -1)
+    right = np.full(num_lanes, -1)
+    seg_start = np.concatenate([line[:-1] for line in lines])
+    seg_end = np.concatenate([line[1:] for line in lines])
+    seg_lane = np.repeat(np.arange(num_lanes), [len(line) - 1 for line in lines])
+    delta = seg_end - seg_start
+    seg_heading = np.arctan2(delta[:, 1], delta[:, 0])
+    tree = cKDTree(0.5 * (seg_start + seg_end))
+    reach = 2.0 * float(widths.max()) + MAX_SPACING
+    for i, line in enumerate(lines):
+        s_cum = arc_length(line)
+        k = int(np.clip(np.searchsorted(s_cum, 0.5 * s_cum[-1]) - 1, 0, len(line) - 2))
+        frac = (0.5 * s_cum[-1] - s_cum[k]) / max(s_cum[k + 1] - s_cum[k], 1e-9)
+        mid = line[k] + frac * (line[k + 1] - line[k])
+        heading = np.arctan2(*(line[k + 1] - line[k])[::-1])
+        tangent = np.array([np.cos(heading), np.sin(heading)])
+        normal = np.array([-tangent[1], tangent[0]])
+        segs = np.array(tree.query_ball_point(mid, reach), dtype=int)
+        segs = segs[(seg_lane[segs] != i)]
+        if len(segs) == 0:
+            continue
+        t, distance, _ = segment_projection(mid, seg_start[segs], seg_end[segs])
+        # the closest segment of each other lane
+        order = np.lexsort((distance, seg_lane[segs]))
+        lanes_sorted = seg_lane[segs][order]
+        keep = order[np.concatenate([[True], lanes_sorted[1:] != lanes_sorted[:-1]])]
+        closest = seg_start[segs][keep] + t[keep, None] * delta[segs][keep]
+        rel = closest - mid
+        lateral = rel @ normal
+        along = rel @ tangent
+        other = seg_lane[segs][keep]
+        width = 0.5 * (widths[i] + widths[other])
+        aligned = np.abs(wrap_angle(seg_heading[segs][keep] - heading)) < _NEIGHBOUR_HEADING
+        abeam = np.abs(along) < 0.5 * width
+        for side, out in ((1.0, left), (-1.0, right)):
+            miss = np.abs(side * lateral - width)
+            ok = aligned & abeam & (miss < 0.5 * width)
+            if ok.any():
+                out[i] = int(other[ok][np.argmin(miss[ok])])
+    return left, right
+
+
+def _default_drivable(
+    lines: list[np.ndarray],
+    widths: np.ndarray,
+    successors: tuple[tuple[int, ...], ...],
+    predecessors: tuple[tuple[int, ...], ...],
+) -> object:
+    pieces = [
+        shapely.LineString(line).buffer(0.5 * w + DRIVABLE_GROWTH, cap_style="flat")
+        for line, w in zip(lines, widths)
+    ]
+    # discs at lane joints fill the wedge that flat caps leave where a lane bends into the next
+    joints = [line[-1] for line, succ in zip(lines, successors) if succ]
+    joints += [line[0] for line, pred in zip(lines, predecessors) if pred]
+    joint_width = [w for w, succ in zip(widths, successors) if succ]
+    joint_width += [w for w, pred in zip(widths, predecessors) if pred]
+    if joints:
+        discs = shapely.buffer(shapely.points(np.array(joints)), 0.5 * np.array(joint_width))
+        pieces.extend(discs.tolist())
+    return shapely.union_all(pieces)

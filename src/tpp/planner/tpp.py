@@ -1,0 +1,148 @@
+"""Planners behind one interface: TPP (the policy) and the non-contingent baselines NCE/NCR/NCG.
+
+All share the sampler, the predictor and the cost terms, so comparisons are fair; they differ only
+in how the stage costs are solved.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from tpp.config import PlannerConfig
+from tpp.planner.cost import stage_costs
+from tpp.planner.dp import solve, solve_open_loop
+from tpp.sampler.tree import sample_scene_tree
+from tpp.types import Plan, Scene
+
+OPEN_LOOP_MODES = {"nce": "expected", "ncr": "robust", "ncg": "greedy"}
+PLANNER_NAMES = ("tpp", *OPEN_LOOP_MODES)
+
+
+class Planner(Protocol):
+    name: str
+
+    def plan(self, scene: Scene) -> Plan: ...
+
+
+@dataclass
+class TreePlanner:
+    """Sample an ego tree, predict a scenario tree, cost it, solve it.
+
+    `name` is "tpp" (dynamic programming for the policy) or one of `OPEN_LOOP_MODES`.
+    `predictor` is any `tpp.prediction.Predictor`.
+    """
+
+    name: str
+    predictor: object
+    config: PlannerConfig = field(default_factory=PlannerConfig)
+
+    def __post_init__(self) -> None:
+        if self.name not in PLANNER_NAMES:
+            raise ValueError(
+                f"unknown planner {self.name!r}; choose from {', '.join(PLANNER_NAMES)}"
+            )
+
+    def plan(self, scene: Scene) -> Plan:
+        timing: dict[str, float] = {}
+        clock = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            timing[name] = (now - clock) * 1e3
+            clock = now
+
+        ego_tree = sample_scene_tree(scene, self.config.sampler)  # 1. sample the ego tree
+        lap("sample")
+        scenario_tree = self.predictor.predict(scene, ego_tree)  # 2. predict the scenario tree
+        lap("predict")
+        costs = stage_costs(scene, ego_tree, scenario_tree, self.config.cost)  # 3. stage costs
+        lap("cost")
+        parents = ego_tree.parents
+        prob = scenario_tree.prob_table([stage.num_nodes for stage in ego_tree.stages])
+        if self.name == "tpp":  # 4. solve
+            policy = solve(parents, prob, list(costs.total))
+            stage_nodes, scenario_nodes = policy.most_likely_path(prob)
+            value = policy.root_value
+            choice = policy.choice
+        else:
+            policy = None
+            open_loop = solve_open_loop(
+                parents, prob, list(costs.total), OPEN_LOOP_MODES[self.name]
+            )
+            stage_nodes = list(open_loop.path)
+            scenario_nodes = most_likely_scenarios(prob, stage_nodes)
+            value = open_loop.value
+            choice = fixed_path_choice(prob, stage_nodes)
+        lap("solve")
+        first = stage_nodes[0]
+        terms = {
+            name: expected_cost(prob, list(term), first, choice)
+            for name, term in costs.terms.items()
+        }
+        trajectory = ego_tree.path_states(stage_nodes)  # 5. extract the plan
+        timing["total"] = sum(timing.values())
+        return Plan(
+            planner=self.name,
+            trajectory=trajectory,
+            stage_nodes=[int(n) for n in stage_nodes],
+            scenario_nodes=[int(m) for m in scenario_nodes],
+            ego_tree=ego_tree,
+            scenario_tree=scenario_tree,
+            policy=policy,
+            value=float(value),
+            cost_terms=terms,
+            timing_ms=timing,
+        )
+
+
+def make_planner(
+    name: str, predictor: str | object = "kinematic", config: PlannerConfig | None = None
+):
+    """A planner by name ("tpp", "nce", "ncr", "ncg") with a predictor by name or instance."""
+    from tpp.prediction.base import make_predictor
+
+    config = config or PlannerConfig()
+    if isinstance(predictor, str):
+        predictor = make_predictor(predictor, config.predictor)
+    return TreePlanner(name=name, predictor=predictor, config=config)
+
+
+def expected_cost(
+    prob: list[np.ndarray], cost: list[np.ndarray], first: int, choice: list[np.ndarray]
+) -> float:
+    """Expected total of `cost` when the ego starts with stage-1 node `first` and then follows
+    `choice` (per stage `(n_k, M_k)` the stage-k+1 node taken at (r, m)); vectorised policy
+    evaluation by backward recursion."""
+    value = np.asarray(cost[-1], dtype=float)
+    for k in range(len(cost) - 2, -1, -1):
+        num_modes = cost[k].shape[1]
+        branching = cost[k + 1].shape[1] // num_modes
+        rows = choice[k]  # (n_k, M_k)
+        columns = np.arange(num_modes)[:, None] * branching + np.arange(branching)  # (M_k, B)
+        child_value = (prob[k + 1][rows[..., None], columns] * value[rows[..., None], columns]).sum(
+            -1
+        )
+        value = cost[k] + child_value
+    return float((prob[0][first] * value[first]).sum())
+
+
+def fixed_path_choice(prob: list[np.ndarray], path: list[int]) -> list[np.ndarray]:
+    """The `choice` arrays of an open-loop plan: whatever is observed, take the next path node."""
+    return [np.full(prob[k].shape, path[k + 1], dtype=int) for k in range(len(path) - 1)]
+
+
+def most_likely_scenarios(prob: list[np.ndarray], path: list[int]) -> list[int]:
+    """The most likely scenario node per stage along a fixed ego path (ties: lowest index)."""
+    nodes: list[int] = []
+    parent = 0
+    for k, node in enumerate(path):
+        branching = prob[k].shape[1] // (prob[k - 1].shape[1] if k else 1)
+        siblings = prob[k][node, parent * branching : (parent + 1) * branching]
+        parent = parent * branching + int(np.argmax(siblings))
+        nodes.append(parent)
+    return nodes

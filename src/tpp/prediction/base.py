@@ -1,0 +1,129 @@
+"""The predictor protocol, the registry and helpers shared by the scenario-tree predictors.
+
+Layout (DESIGN section 2): stage `k` has branching `B_k` and `M_k = B_1···B_k` scenario nodes,
+row-major, so the children of scenario node `m` of stage `k-1` are `m·B_k + j`. A stage's
+`states` are `(num_ego, M_k, num_agents, T_k, 4)` and its `prob` `(num_ego, M_k)`, where
+`num_ego` is the stage's ego node count (ego-conditioned) or 1 (broadcast).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+from typing import Protocol
+
+import numpy as np
+
+from tpp.config import PredictorConfig
+from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene
+
+
+class Predictor(Protocol):
+    """Maps a scene and an ego trajectory tree to a scenario tree with one stage per ego stage."""
+
+    name: str
+
+    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree: ...
+
+
+PREDICTORS: dict[str, Callable[..., Predictor]] = {}
+"""Predictor factories by name; each takes `config: PredictorConfig` as a keyword."""
+
+LEARNED_MODULE = "tpp.prediction.learned"
+
+
+def _learned_module() -> ModuleType | None:
+    """The learned-model module when it exists (it registers itself on import), else None."""
+    try:
+        return importlib.import_module(LEARNED_MODULE)
+    except ModuleNotFoundError as error:
+        if error.name not in (LEARNED_MODULE, "torch"):
+            raise
+        return None
+
+
+def make_predictor(name: str, config: PredictorConfig | None = None) -> Predictor:
+    """The predictor registered under `name`, or a learned model loaded from a checkpoint path.
+
+    Raises ValueError for an unknown name, listing the known ones.
+    """
+    importlib.import_module("tpp.prediction")  # registers the built-in predictors
+    config = PredictorConfig() if config is None else config
+    if name in PREDICTORS:
+        return PREDICTORS[name](config=config)
+    learned = _learned_module()
+    if Path(name).is_file():
+        loader = getattr(learned, "from_checkpoint", None)
+        if loader is None:
+            raise ValueError(
+                f"predictor {name!r} is a file: checkpoints need the learned model "
+                f"({LEARNED_MODULE}), which is not yet available"
+            )
+        return loader(name, config=config)
+    if name in PREDICTORS:
+        return PREDICTORS[name](config=config)
+    raise ValueError(
+        f"unknown predictor {name!r}; known: {', '.join(sorted(PREDICTORS))} or a checkpoint path"
+    )
+
+
+def present_agents(scene: Scene) -> Agents:
+    """The scene's agents that are observed now (the only ones predicted)."""
+    agents = scene.agents
+    if agents.is_present.all():
+        return agents
+    return agents.select(agents.is_present)
+
+
+def stage_start(
+    prev_end: np.ndarray | None,
+    current: np.ndarray,
+    ego_parent: np.ndarray,
+    branching: int,
+    num_ego: int,
+) -> np.ndarray:
+    """Every stage-`k` (ego node, scenario node)'s start value: its parents' stage-`k-1` end value.
+
+    `prev_end`: `(num_ego_prev, M_{k-1}, ...)` end values of stage `k-1`, or None at stage 1 where
+    `current` `(...)` (the agents' current values) is the start of the single root node.
+    `ego_parent`: `(n_k,)` parent ego node of each stage-`k` ego node (used when `num_ego > 1` and
+    the previous stage was ego-conditioned; a broadcast previous stage is read at row 0).
+    Returns `(num_ego, M_{k-1} * branching, ...)`: entry `(r, m)` is `prev_end[p(r), m // branching]`.
+    """
+    if prev_end is None:
+        prev_end = np.asarray(current)[None, None]
+    num_prev = prev_end.shape[1]
+    if prev_end.shape[0] == 1:
+        ego_index = np.zeros(num_ego, dtype=int)
+    else:
+        ego_index = np.asarray(ego_parent, dtype=int)
+        if len(ego_index) != num_ego:
+            raise ValueError(
+                f"an ego-conditioned stage cannot be followed by one with num_ego={num_ego} "
+                f"for {len(ego_index)} ego nodes"
+            )
+    mode_index = np.arange(num_prev * branching) // branching
+    return prev_end[ego_index[:, None], mode_index[None, :]]
+
+
+def tile_mode_prob(mode_prob: np.ndarray, num_prev: int) -> np.ndarray:
+    """`(num_ego, num_prev * B)` from a per-mode probability `(B,)` shared by every parent node,
+    or from `(num_ego, num_prev, B)` per parent node."""
+    mode_prob = np.asarray(mode_prob, dtype=float)
+    if mode_prob.ndim == 1:
+        return np.tile(mode_prob, num_prev)[None]
+    return mode_prob.reshape(mode_prob.shape[0], -1)
+
+
+def make_tree(
+    stages: list[ScenarioStage], agents: Agents, is_ego_conditioned: bool
+) -> ScenarioTree:
+    return ScenarioTree(
+        stages=tuple(stages),
+        agent_extent=agents.extent.copy(),
+        agent_kind=agents.kind.copy(),
+        agent_ids=agents.ids,
+        is_ego_conditioned=is_ego_conditioned,
+    )

@@ -1,0 +1,74 @@
+"""Kinematic scenario trees, not ego-conditioned: every agent drives straight along its heading.
+
+`ConstantVelocityPredictor` ("cv"): one mode per stage, everyone keeps speed.
+`KinematicPredictor` ("kinematic", the paper's 2-mode model): per stage, joint mode 0 everyone
+keeps speed (probability `keep_prob`), joint mode 1 everyone brakes at `brake_decel` to a stop.
+Each stage continues from its parent scenario node's end state, through the unicycle with zero yaw
+rate (`tpp.dynamics.rollout`, so speed never goes below zero).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tpp.config import PredictorConfig
+from tpp.dynamics import rollout
+from tpp.prediction.base import PREDICTORS, make_tree, present_agents, stage_start, tile_mode_prob
+from tpp.types import EgoTree, ScenarioStage, ScenarioTree, Scene
+
+
+class _ConstantAccelPredictor:
+    """Joint modes of constant longitudinal acceleration for all agents, zero yaw rate.
+
+    `mode_accels`: `(B,)` [m/s^2] per joint mode; `mode_prob`: `(B,)`, sums to 1.
+    """
+
+    name = "constant_accel"
+
+    def __init__(self, mode_accels: np.ndarray, mode_prob: np.ndarray) -> None:
+        self.mode_accels = np.asarray(mode_accels, dtype=float)
+        self.mode_prob = np.asarray(mode_prob, dtype=float)
+
+    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+        agents = present_agents(scene)
+        current = agents.current  # (A, 4)
+        num_modes = len(self.mode_accels)
+        stages = []
+        end = None
+        for stage in ego_tree.stages:
+            start = stage_start(end, current, stage.parent, num_modes, 1)  # (1, M, A, 4)
+            num_scen = start.shape[1]
+            accel = self.mode_accels[np.arange(num_scen) % num_modes]  # (M,)
+            controls = np.zeros((*start.shape[:3], stage.num_steps, 2))
+            controls[..., 0] = accel[None, :, None, None]
+            states = rollout(start, controls, ego_tree.dt)[..., 1:, :]  # (1, M, A, T, 4)
+            end = states[..., -1, :]
+            prob = tile_mode_prob(self.mode_prob, num_scen // num_modes)
+            stages.append(ScenarioStage(branching=num_modes, states=states, prob=prob))
+        return make_tree(stages, agents, is_ego_conditioned=False)
+
+
+class ConstantVelocityPredictor(_ConstantAccelPredictor):
+    """One mode: every agent keeps its speed and heading."""
+
+    name = "cv"
+
+    def __init__(self, config: PredictorConfig | None = None) -> None:
+        super().__init__(mode_accels=np.zeros(1), mode_prob=np.ones(1))
+
+
+class KinematicPredictor(_ConstantAccelPredictor):
+    """Two joint modes per stage: keep speed (`config.keep_prob`) or brake at `config.brake_decel`."""
+
+    name = "kinematic"
+
+    def __init__(self, config: PredictorConfig | None = None) -> None:
+        config = PredictorConfig() if config is None else config
+        super().__init__(
+            mode_accels=np.array([0.0, -config.brake_decel]),
+            mode_prob=np.array([config.keep_prob, 1.0 - config.keep_prob]),
+        )
+
+
+PREDICTORS["cv"] = ConstantVelocityPredictor
+PREDICTORS["kinematic"] = KinematicPredictor

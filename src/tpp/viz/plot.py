@@ -1,0 +1,154 @@
+"""Pictures of a planning call: map, agents, ego tree, scenario branches and the chosen policy."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tpp.geometry import box_corners
+from tpp.types import Plan, Scene, State
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def draw_map(ax, scene: Scene) -> None:
+    lane_map = scene.lane_map
+    if lane_map is None:
+        return
+    import shapely
+
+    for polygon in getattr(lane_map.drivable, "geoms", [lane_map.drivable]):
+        if isinstance(polygon, shapely.Polygon):
+            x, y = polygon.exterior.xy
+            ax.fill(x, y, color="0.92", zorder=0, linewidth=0)
+            for ring in polygon.interiors:
+                x, y = ring.xy
+                ax.fill(x, y, color="white", zorder=0, linewidth=0)
+    for line in lane_map.centerlines:
+        ax.plot(line[:, 0], line[:, 1], color="0.75", linewidth=0.6, linestyle="--", zorder=1)
+
+
+def draw_box(ax, center, yaw, extent, **style) -> None:
+    corners = box_corners(np.asarray(center), np.asarray(yaw), np.asarray(extent))
+    ax.fill(corners[:, 0], corners[:, 1], **style)
+
+
+def draw_plan(ax, scene: Scene, plan: Plan) -> None:
+    """Everything on one axis: see `save_plan_png`."""
+    draw_map(ax, scene)
+    agents = scene.agents
+    for i in range(agents.num_agents):
+        history = agents.states[i][agents.valid[i]]
+        if len(history):
+            ax.plot(
+                history[:, 0], history[:, 1], color="tab:blue", linewidth=1, alpha=0.6, zorder=3
+            )
+        if agents.is_present[i]:
+            state = agents.current[i]
+            draw_box(
+                ax,
+                state[:2],
+                state[State.YAW],
+                agents.extent[i],
+                color="tab:blue",
+                alpha=0.8,
+                zorder=4,
+            )
+    tree = plan.ego_tree
+    for stage in tree.stages:
+        xy = stage.states[..., :2]
+        ax.plot(xy[..., 0].T, xy[..., 1].T, color="0.55", linewidth=0.4, alpha=0.6, zorder=2)
+    _draw_scenarios(ax, plan)
+    _draw_policy(ax, plan)
+    ego = scene.ego
+    draw_box(ax, [ego.x, ego.y], ego.yaw, ego.extent, color="tab:red", zorder=6)
+    trajectory = plan.trajectory
+    ax.plot(
+        trajectory[:, 0], trajectory[:, 1], color="tab:red", linewidth=2.2, zorder=7, label="plan"
+    )
+
+
+def _draw_scenarios(ax, plan: Plan) -> None:
+    """Predicted agent motion per scenario node along the chosen ego path, alpha ~ probability."""
+    scenario = plan.scenario_tree
+    path_prob = np.ones(1)
+    for k, stage in enumerate(scenario.stages):
+        node = plan.stage_nodes[k] if stage.states.shape[0] > 1 else 0
+        conditional = stage.prob[node]
+        path_prob = np.repeat(path_prob, stage.branching) * conditional
+        states = stage.states[node]  # (M, A, T, 4)
+        for m in range(states.shape[0]):
+            if path_prob[m] < 1e-3:
+                continue
+            alpha = float(np.clip(0.15 + 0.85 * path_prob[m], 0, 1))
+            ax.plot(
+                states[m, :, :, 0].T,
+                states[m, :, :, 1].T,
+                color="tab:green",
+                alpha=alpha,
+                linewidth=1.2,
+                zorder=3,
+            )
+
+
+def _draw_policy(ax, plan: Plan) -> None:
+    """The policy's stage-2.. choices under every scenario branch of the chosen first node."""
+    policy = plan.policy
+    if policy is None or plan.ego_tree.num_stages < 2:
+        return
+    first = plan.stage_nodes[0]
+    stage1 = plan.ego_tree.stages[0]
+    ax.plot(
+        stage1.states[first, :, 0],
+        stage1.states[first, :, 1],
+        color="tab:orange",
+        linewidth=1.6,
+        zorder=5,
+    )
+    chosen = np.unique(policy.choice[0][first])
+    stage2 = plan.ego_tree.stages[1]
+    for node in chosen:
+        ax.plot(
+            stage2.states[node, :, 0],
+            stage2.states[node, :, 1],
+            color="tab:orange",
+            linewidth=1.6,
+            zorder=5,
+        )
+
+
+def save_plan_png(scene: Scene, plan: Plan, path: str, title: str | None = None) -> None:
+    """Lanes and drivable area, agents with their history, the whole ego tree (grey), predicted
+    scenario branches along the plan (green, shaded by probability), the policy's contingent
+    branches (orange) and the most likely plan (red)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 6), dpi=110)
+    draw_plan(ax, scene, plan)
+    ego = scene.ego
+    reach = max(
+        30.0,
+        ego.speed
+        * plan.ego_tree.num_stages
+        * plan.ego_tree.stages[0].num_steps
+        * plan.ego_tree.dt
+        * 1.4,
+    )
+    center = plan.trajectory[len(plan.trajectory) // 2, :2]
+    ax.set_xlim(center[0] - reach, center[0] + reach)
+    ax.set_ylim(center[1] - reach * 0.6, center[1] + reach * 0.6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or f"{scene.name}: {plan.planner} plan, value {plan.value:.1f}")
+    fig.tight_layout()
+    from tpp.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)

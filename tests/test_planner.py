@@ -1,0 +1,193 @@
+import json
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from tpp.data.synthetic import make_scene
+
+from tpp.cli import main
+from tpp.config import DynamicLimits, PlannerConfig, SamplerConfig
+from tpp.planner.cost import TERM_NAMES, collision_penalty, stage_costs
+from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice, make_planner
+from tpp.prediction.base import make_predictor
+from tpp.sampler.tree import sample_scene_tree
+from tpp.types import Agents, EgoState, Scene, State
+
+
+def _assert_feasible(plan, limits: DynamicLimits) -> None:
+    trajectory = plan.trajectory
+    assert np.isfinite(trajectory).all()
+    assert len(trajectory) == 1 + sum(stage.num_steps for stage in plan.ego_tree.stages)
+    assert (trajectory[:, State.V] >= -1e-9).all()
+    assert (trajectory[:, State.V] <= limits.max_speed + 1e-6).all()
+    for stage, node in zip(plan.ego_tree.stages, plan.stage_nodes):
+        assert (stage.accel[node] <= limits.max_accel + 1e-6).all()
+        assert (stage.accel[node] >= -limits.max_decel - 1e-6).all()
+        assert (np.abs(stage.lat_accel[node]) <= limits.max_lat_accel + 1e-6).all()
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    name=st.sampled_from(["highway", "merge", "intersection"]),
+    seed=st.integers(0, 10_000),
+    planner=st.sampled_from(PLANNER_NAMES),
+    predictor=st.sampled_from(["cv", "kinematic", "reactive"]),
+)
+def test_random_synthetic_scenes_give_feasible_plans(name, seed, planner, predictor):
+    scene = make_scene(name, seed=seed)
+    config = PlannerConfig()
+    plan = make_planner(planner, predictor, config).plan(scene)
+    _assert_feasible(plan, config.sampler.limits)
+    assert set(plan.cost_terms) == set(TERM_NAMES)
+    assert np.isfinite(plan.value)
+    assert set(plan.timing_ms) == {"sample", "predict", "cost", "solve", "total"}
+
+
+def test_cost_terms_add_up_to_the_value():
+    scene = make_scene("highway", seed=3)
+    config = PlannerConfig()
+    for name in PLANNER_NAMES:
+        plan = make_planner(name, "kinematic", config).plan(scene)
+        weighted = sum(
+            getattr(config.cost, term) * value for term, value in plan.cost_terms.items()
+        )
+        if name in ("tpp", "nce"):  # both objectives are the expected cost
+            assert weighted == pytest.approx(plan.value, rel=1e-9, abs=1e-6)
+
+
+def test_tpp_expected_cost_is_no_worse_than_open_loop():
+    scene = make_scene("merge", seed=1)
+    config = PlannerConfig()
+    predictor = make_predictor("reactive", config.predictor)
+    tree = sample_scene_tree(scene, config.sampler)
+    scenarios = predictor.predict(scene, tree)
+    costs = stage_costs(scene, tree, scenarios, config.cost)
+    prob = scenarios.prob_table([s.num_nodes for s in tree.stages])
+    tpp = make_planner("tpp", predictor, config).plan(scene)
+    for name in ("nce", "ncr", "ncg"):
+        plan = make_planner(name, predictor, config).plan(scene)
+        open_loop = expected_cost(
+            prob, list(costs.total), plan.stage_nodes[0], fixed_path_choice(prob, plan.stage_nodes)
+        )
+        assert tpp.value <= open_loop + 1e-6
+
+
+def test_collision_penalty_is_zero_far_and_grows_with_overlap():
+    ego = np.zeros((1, 3, 4))
+    ego[..., State.V] = 10.0
+    extent = np.array([[4.5, 2.0]])
+    distances = np.array([20.0, 6.0, 3.0, 0.0])
+    agents = np.zeros((1, len(distances), 1, 3, 4))
+    agents[:, :, 0, :, State.X] = distances[:, None]
+    penalty = collision_penalty(ego, np.array([4.5, 2.0]), agents, extent, margin=1.0)[0, :, 0]
+    assert penalty[0] == 0
+    assert np.all(np.diff(penalty) > 0)
+
+
+def test_planner_avoids_a_stopped_car_ahead():
+    scene = make_scene("highway", seed=0)
+    ego = scene.ego
+    states = np.zeros((1, 10, 4))
+    ahead = np.array([ego.x + 25 * np.cos(ego.yaw), ego.y + 25 * np.sin(ego.yaw)])
+    states[0, :, :2] = ahead
+    states[0, :, State.YAW] = ego.yaw
+    blocker = Agents(
+        states=states, valid=np.ones((1, 10), bool), extent=np.array([[4.5, 2.0]]), kind=np.zeros(1)
+    )
+    blocked = Scene(
+        ego=ego,
+        agents=blocker,
+        lane_map=scene.lane_map,
+        route=scene.route,
+        speed_limit=scene.speed_limit,
+    )
+    plan = make_planner("tpp", "cv").plan(blocked)
+    assert plan.cost_terms["collision"] < 0.5
+    end = plan.trajectory[-1]
+    lateral = np.hypot(*(end[:2] - ahead))
+    assert end[State.V] < ego.speed - 3 or lateral > 2.5
+
+
+@pytest.mark.parametrize(
+    "scene",
+    [
+        pytest.param(
+            lambda s: Scene(ego=EgoState(0, 0, 0.0, 0), agents=Agents.empty(), lane_map=None),
+            id="standstill-no-map-no-agents",
+        ),
+        pytest.param(
+            lambda s: Scene(
+                ego=EgoState(s.ego.x, s.ego.y + 80, 10.0, 0.3),
+                agents=s.agents,
+                lane_map=s.lane_map,
+                route=s.route,
+            ),
+            id="ego-off-the-map",
+        ),
+        pytest.param(
+            lambda s: Scene(
+                ego=EgoState(*s.agents.current[0][:2], 12.0, s.agents.current[0][3]),
+                agents=s.agents,
+                lane_map=s.lane_map,
+                route=s.route,
+            ),
+            id="agent-overlapping-ego",
+        ),
+    ],
+)
+def test_legitimate_odd_situations_still_give_a_valid_plan(scene):
+    base = make_scene("highway", seed=2)
+    plan = make_planner("tpp", "reactive").plan(scene(base))
+    _assert_feasible(plan, DynamicLimits())
+
+
+def test_bad_input_names_the_field():
+    with pytest.raises(ValueError, match="speed"):
+        EgoState(0, 0, -1.0, 0)
+    with pytest.raises(ValueError, match="x"):
+        EgoState(float("nan"), 0, 1.0, 0)
+    states = np.zeros((1, 2, 4))
+    states[0, 1, 0] = np.inf
+    with pytest.raises(ValueError, match="non-finite"):
+        Agents(states=states, valid=np.ones((1, 2), bool), extent=np.ones((1, 2)), kind=np.zeros(1))
+    with pytest.raises(ValueError, match="stage_duration"):
+        SamplerConfig(stage_duration=1.05, dt=0.1)
+    with pytest.raises(ValueError, match="max_decel"):
+        DynamicLimits(max_decel=-1.0)
+    with pytest.raises(ValueError, match="planner"):
+        make_planner("nope")
+
+
+def test_cli_plan_writes_json_and_png(tmp_path):
+    out_json, out_png = tmp_path / "plan.json", tmp_path / "plan.png"
+    code = main(
+        [
+            "plan",
+            "--scene",
+            "synthetic:intersection?seed=4",
+            "--json",
+            str(out_json),
+            "--png",
+            str(out_png),
+        ]
+    )
+    assert code == 0
+    data = json.loads(out_json.read_text())
+    stages = data["ego_tree"]["stages"]
+    assert len(stages) == 2
+    first = np.array(stages[0]["states"])
+    second = np.array(stages[1]["states"])
+    parent = np.array(stages[1]["parent"])
+    np.testing.assert_allclose(second[:, 0], first[parent, -1], atol=1e-3)
+    trajectory = np.array(data["plan"]["trajectory"])
+    assert trajectory.shape == (21, 4)
+    assert set(data["timing_ms"]) == {"sample", "predict", "cost", "solve", "total"}
+    assert set(data["plan"]["cost_terms"]) == set(TERM_NAMES)
+    assert len(data["scenario_tree"]["stages"]) == 2
+    assert out_png.stat().st_size > 10_000
+
+
+def test_cli_reports_a_bad_source(capsys):
+    assert main(["plan", "--scene", "nowhere.txt"]) == 2
+    assert "nowhere.txt" in capsys.readouterr().err
