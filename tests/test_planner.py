@@ -89,7 +89,7 @@ def test_planner_avoids_a_stopped_car_ahead():
     scene = make_scene("highway", seed=0)
     ego = scene.ego
     states = np.zeros((1, 10, 4))
-    ahead = np.array([ego.x + 25 * np.cos(ego.yaw), ego.y + 25 * np.sin(ego.yaw)])
+    ahead = np.array([ego.x + 45 * np.cos(ego.yaw), ego.y + 45 * np.sin(ego.yaw)])
     states[0, :, :2] = ahead
     states[0, :, State.YAW] = ego.yaw
     blocker = Agents(

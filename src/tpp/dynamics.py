@@ -20,20 +20,20 @@ def rollout(initial: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
     controls = np.asarray(controls, dtype=float)
     accel, yaw_rate = controls[..., 0], controls[..., 1]
     num_steps = controls.shape[-2]
-    speed = np.empty(accel.shape[:-1] + (num_steps + 1,))
+    speed = np.empty((*accel.shape[:-1], num_steps + 1))
     speed[..., 0] = initial[..., State.V]
     for t in range(num_steps):
         speed[..., t + 1] = np.maximum(speed[..., t] + accel[..., t] * dt, 0.0)
     yaw = initial[..., State.YAW, None] + np.concatenate(
-        [np.zeros(yaw_rate.shape[:-1] + (1,)), np.cumsum(yaw_rate * dt, axis=-1)], axis=-1
+        [np.zeros((*yaw_rate.shape[:-1], 1)), np.cumsum(yaw_rate * dt, axis=-1)], axis=-1
     )
     step = speed[..., :-1] * dt
     x = initial[..., State.X, None] + np.concatenate(
-        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.cos(yaw[..., :-1]), axis=-1)],
+        [np.zeros((*step.shape[:-1], 1)), np.cumsum(step * np.cos(yaw[..., :-1]), axis=-1)],
         axis=-1,
     )
     y = initial[..., State.Y, None] + np.concatenate(
-        [np.zeros(step.shape[:-1] + (1,)), np.cumsum(step * np.sin(yaw[..., :-1]), axis=-1)],
+        [np.zeros((*step.shape[:-1], 1)), np.cumsum(step * np.sin(yaw[..., :-1]), axis=-1)],
         axis=-1,
     )
     return np.stack([x, y, speed, yaw], axis=-1)

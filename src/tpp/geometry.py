@@ -65,6 +65,35 @@ def covering_circles(length: np.ndarray, width: np.ndarray, num_circles: int = 3
     return offsets, radius
 
 
+def circle_gaps(
+    center_a: np.ndarray,
+    yaw_a: np.ndarray,
+    extent_a: np.ndarray,
+    center_b: np.ndarray,
+    yaw_b: np.ndarray,
+    extent_b: np.ndarray,
+    num_circles: int = 3,
+) -> np.ndarray:
+    """Gaps between the covering circles of two boxes [m], negative where circles overlap.
+
+    Each box is covered by `num_circles` circles along its length. Elementwise over broadcast
+    `...`; returns `(..., num_circles, num_circles)`.
+    """
+    extent_a, extent_b = np.asarray(extent_a), np.asarray(extent_b)
+    offsets_a, radius_a = covering_circles(extent_a[..., 0], extent_a[..., 1], num_circles)
+    offsets_b, radius_b = covering_circles(extent_b[..., 0], extent_b[..., 1], num_circles)
+    heading_a = np.stack([np.cos(yaw_a), np.sin(yaw_a)], axis=-1)
+    heading_b = np.stack([np.cos(yaw_b), np.sin(yaw_b)], axis=-1)
+    circles_a = (
+        np.asarray(center_a)[..., None, :] + offsets_a[..., :, None] * heading_a[..., None, :]
+    )
+    circles_b = (
+        np.asarray(center_b)[..., None, :] + offsets_b[..., :, None] * heading_b[..., None, :]
+    )
+    distance = np.linalg.norm(circles_a[..., :, None, :] - circles_b[..., None, :, :], axis=-1)
+    return distance - (radius_a + radius_b)[..., None, None]
+
+
 def box_clearance(
     center_a: np.ndarray,
     yaw_a: np.ndarray,
@@ -74,24 +103,14 @@ def box_clearance(
     extent_b: np.ndarray,
     num_circles: int = 3,
 ) -> np.ndarray:
-    """A conservative clearance between oriented boxes [m], negative when they overlap.
+    """A conservative clearance between oriented boxes [m], negative when they overlap: the
+    smallest gap between their covering circles, so it never exceeds the true gap."""
+    gaps = circle_gaps(center_a, yaw_a, extent_a, center_b, yaw_b, extent_b, num_circles)
+    return gaps.min(axis=(-1, -2))
 
-    Each box is covered by `num_circles` circles along its length; the clearance is the smallest
-    circle-to-circle gap, so it never exceeds the true gap. Elementwise over broadcast `...`.
-    """
-    offsets_a, radius_a = covering_circles(
-        np.asarray(extent_a)[..., 0], np.asarray(extent_a)[..., 1], num_circles
-    )
-    offsets_b, radius_b = covering_circles(
-        np.asarray(extent_b)[..., 0], np.asarray(extent_b)[..., 1], num_circles
-    )
-    heading_a = np.stack([np.cos(yaw_a), np.sin(yaw_a)], axis=-1)
-    heading_b = np.stack([np.cos(yaw_b), np.sin(yaw_b)], axis=-1)
-    circles_a = (
-        np.asarray(center_a)[..., None, :] + offsets_a[..., :, None] * heading_a[..., None, :]
-    )
-    circles_b = (
-        np.asarray(center_b)[..., None, :] + offsets_b[..., :, None] * heading_b[..., None, :]
-    )
-    gaps = np.linalg.norm(circles_a[..., :, None, :] - circles_b[..., None, :, :], axis=-1)
-    return gaps.min(axis=(-1, -2)) - radius_a - radius_b
+
+def circle_reach(extent: np.ndarray, num_circles: int = 3) -> np.ndarray:
+    """How far from a box's centre its covering circles reach [m]: `(..., 2)` -> `(...)`."""
+    extent = np.asarray(extent)
+    offsets, radius = covering_circles(extent[..., 0], extent[..., 1], num_circles)
+    return np.abs(offsets).max(-1) + radius

@@ -359,6 +359,7 @@ class SceneLog:
     name: str = "log"
     goal: np.ndarray | None = None
     speed_limit: float = 15.0  # [m/s]
+    route: np.ndarray | None = None  # (P, 2) the ego's intended path; None: its logged path
 
     def __post_init__(self) -> None:
         num_tracks, num_steps = self.states.shape[:2]
@@ -384,3 +385,35 @@ class SceneLog:
     @property
     def num_steps(self) -> int:
         return self.states.shape[1]
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One closed-loop episode with a leading time axis over `num_steps + 1` simulated steps.
+
+    `ego`: `(num_steps + 1, 4)`; `ego_extent`: `(2,)`; `agents`: `(num_steps + 1, num_agents, 4)`;
+    `agent_valid`: `(num_steps + 1, num_agents)`; `agent_extent`: `(num_agents, 2)`;
+    `agent_kind`: `(num_agents,)`. `ego_accel`, `ego_yaw_rate`: `(num_steps,)` the inputs applied.
+    `plan_ms`: planning time of each replan; `plans`: what was planned at each replan (time index
+    and `Plan`), kept only when asked for (for animations). `route`: `(P, 2)` or None.
+    """
+
+    ego: np.ndarray
+    ego_extent: np.ndarray
+    ego_accel: np.ndarray
+    ego_yaw_rate: np.ndarray
+    agents: np.ndarray
+    agent_valid: np.ndarray
+    agent_extent: np.ndarray
+    agent_kind: np.ndarray
+    dt: float
+    lane_map: object | None
+    route: np.ndarray | None
+    plan_ms: np.ndarray
+    name: str = "episode"
+    planner: str = ""
+    plans: tuple = ()
+
+    @property
+    def num_steps(self) -> int:
+        return self.ego.shape[0] - 1

@@ -21,7 +21,7 @@ from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
 MAX_SPACING = 2.0  # [m] the longest centreline segment kept
 DRIVABLE_GROWTH = 0.05  # [m] the default drivable area is grown by this so adjacent lanes merge
 HEADING_WEIGHT = 2.0  # [m/rad] heading error counted as distance when choosing a lane
-NUM_CANDIDATES = 24  # nearest segment midpoints checked exactly per point (with exact fallback)
+NUM_CANDIDATES = 16  # nearest segment midpoints checked first per point (then 4x more, until exact)
 _SUCCESSOR_HEADING = math.radians(30.0)
 _NEIGHBOUR_HEADING = math.radians(20.0)
 
@@ -78,6 +78,10 @@ class LaneMap:
     _seg_key: np.ndarray = field(init=False, repr=False, compare=False)
     _lane_key: np.ndarray = field(init=False, repr=False, compare=False)
     _half_seg_max: float = field(init=False, repr=False, compare=False)
+    _seg_x: np.ndarray = field(init=False, repr=False, compare=False)
+    _seg_y: np.ndarray = field(init=False, repr=False, compare=False)
+    _dir_x: np.ndarray = field(init=False, repr=False, compare=False)
+    _dir_y: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         num_lanes = len(self.centerlines)
@@ -86,11 +90,15 @@ class LaneMap:
         lines = tuple(np.asarray(c, dtype=float) for c in self.centerlines)
         for i, line in enumerate(lines):
             if line.ndim != 2 or line.shape[1] != 2 or len(line) < 2:
-                raise ValueError(f"lane {i}: centreline must have shape (>= 2, 2), got {line.shape}")
+                raise ValueError(
+                    f"lane {i}: centreline must have shape (>= 2, 2), got {line.shape}"
+                )
         for name in ("widths", "left", "right", "speed_limits"):
             value = np.asarray(getattr(self, name))
             if value.shape != (num_lanes,):
-                raise ValueError(f"LaneMap.{name} must have shape ({num_lanes},), got {value.shape}")
+                raise ValueError(
+                    f"LaneMap.{name} must have shape ({num_lanes},), got {value.shape}"
+                )
         if len(self.successors) != num_lanes or len(self.predecessors) != num_lanes:
             raise ValueError("LaneMap.successors and predecessors need one entry per lane")
         set_ = object.__setattr__
@@ -121,6 +129,11 @@ class LaneMap:
         set_(self, "lane_first_seg", np.concatenate([[0], np.cumsum(num_segs)[:-1]]))
         set_(self, "lane_num_segs", num_segs)
         set_(self, "seg_tree", cKDTree(0.5 * (seg_start + seg_end)))
+        unit = delta / np.maximum(self.seg_length, 1e-9)[:, None]
+        set_(self, "_seg_x", seg_start[:, 0].copy())
+        set_(self, "_seg_y", seg_start[:, 1].copy())
+        set_(self, "_dir_x", unit[:, 0].copy())
+        set_(self, "_dir_y", unit[:, 1].copy())
         set_(self, "_lengths", lengths)
         set_(self, "_seg_key", seg_s + lane_key[seg_lane])
         set_(self, "_lane_key", lane_key)
@@ -160,7 +173,9 @@ class LaneMap:
         for i, line in enumerate(centerlines):
             line = np.asarray(line, dtype=float)
             if line.ndim != 2 or line.shape[1] != 2:
-                raise ValueError(f"lane {i}: centreline must have shape (num_points, 2), got {line.shape}")
+                raise ValueError(
+                    f"lane {i}: centreline must have shape (num_points, 2), got {line.shape}"
+                )
             if not np.isfinite(line).all():
                 raise ValueError(f"lane {i}: centreline has non-finite points")
             line = dedupe(line)
@@ -236,7 +251,7 @@ class LaneMap:
         With `headings (N,)` [rad] the lane minimising `distance + 2.0 * |heading_error|` is chosen
         (an ego on a two-way road picks its own direction), else the closest. Candidates are the
         segments with the `num_candidates` nearest midpoints; a point whose candidates cannot
-        prove the optimum falls back to all segments, so the answer is exact.
+        prove the optimum is retried with 4x as many (at last all segments), so the answer is exact.
         """
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         num_points = len(points)
@@ -245,37 +260,45 @@ class LaneMap:
         if num_points == 0:
             empty = np.zeros(0)
             return LaneProjection(np.zeros(0, int), empty, empty, empty, empty, empty)
-        k = min(num_candidates, len(self.seg_lane))
-        mid_dist, cand = self.seg_tree.query(points, k=k)
-        mid_dist, cand = mid_dist.reshape(num_points, k), cand.reshape(num_points, k)
-        best_seg, best_cost = self._best_segments(points, headings, cand)
-        # any segment beating best_cost has its midpoint within best_cost + half its length
-        unsure = (mid_dist[:, -1] < best_cost + self._half_seg_max) & (k < len(self.seg_lane))
-        if unsure.any():
-            rows = np.flatnonzero(unsure)
-            all_segs = np.arange(len(self.seg_lane))
-            for chunk in np.array_split(rows, max(1, len(rows) * len(all_segs) // 2_000_000 + 1)):
-                sub_head = None if headings is None else headings[chunk]
-                seg, cost = self._best_segments(
-                    points[chunk], sub_head, np.broadcast_to(all_segs, (len(chunk), len(all_segs)))
-                )
-                best_seg[chunk], best_cost[chunk] = seg, cost
+        num_segs = len(self.seg_lane)
+        best_seg = np.zeros(num_points, dtype=int)
+        best_cost = np.zeros(num_points)
+        rows = np.arange(num_points)
+        k = num_candidates
+        while len(rows):
+            k = min(k, num_segs)
+            sub_head = None if headings is None else headings[rows]
+            if k == num_segs:  # exhaustive, in chunks to bound memory
+                for chunk in np.array_split(np.arange(len(rows)), len(rows) * k // 1_000_000 + 1):
+                    cand = np.broadcast_to(np.arange(num_segs), (len(chunk), num_segs))
+                    head = None if sub_head is None else sub_head[chunk]
+                    seg, cost = self._best_segments(points[rows[chunk]], head, cand)
+                    best_seg[rows[chunk]], best_cost[rows[chunk]] = seg, cost
+                break
+            mid_dist, cand = self.seg_tree.query(points[rows], k=k)
+            mid_dist, cand = mid_dist.reshape(len(rows), k), cand.reshape(len(rows), k)
+            seg, cost = self._best_segments(points[rows], sub_head, cand)
+            best_seg[rows], best_cost[rows] = seg, cost
+            # a segment beating `cost` has its midpoint within `cost` + half its length
+            rows = rows[mid_dist[:, -1] < cost + self._half_seg_max]
+            k *= 4
         return self._projection_on(points, headings, best_seg)
 
     def _best_segments(
         self, points: np.ndarray, headings: np.ndarray | None, cand: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """The best of candidate segments `cand (N, k)` per point, and its cost."""
-        _, distance, _ = segment_projection(
-            points[:, None, :], self.seg_start[cand], self.seg_end[cand]
-        )
-        cost = distance
+        rel_x = points[:, 0, None] - self._seg_x[cand]  # (N, k)
+        rel_y = points[:, 1, None] - self._seg_y[cand]
+        dir_x, dir_y = self._dir_x[cand], self._dir_y[cand]
+        along = np.clip(rel_x * dir_x + rel_y * dir_y, 0.0, self.seg_length[cand])
+        cost = np.hypot(rel_x - along * dir_x, rel_y - along * dir_y)
         if headings is not None:
-            err = wrap_angle(headings[:, None] - self.seg_heading[cand])
-            cost = distance + HEADING_WEIGHT * np.abs(err)
+            err = np.abs((headings[:, None] - self.seg_heading[cand] + np.pi) % (2 * np.pi) - np.pi)
+            cost += HEADING_WEIGHT * err
         pick = np.argmin(cost, axis=1)
         rows = np.arange(len(points))
-        return cand[rows, pick].copy(), cost[rows, pick].copy()
+        return cand[rows, pick], cost[rows, pick]
 
     def _projection_on(
         self, points: np.ndarray, headings: np.ndarray | None, seg: np.ndarray

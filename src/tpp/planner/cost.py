@@ -2,7 +2,8 @@
 
 Each running-cost term is evaluated at the steps of a stage after its start (times
 t_{k-1}+dt .. t_k), summed times dt, and reported by name; the total is their weighted sum. Only
-collision depends on the scenario node; the other terms are per ego node, broadcast over modes.
+collision depends on the scenario node; the other terms are per ego node, computed for all stages
+at once and broadcast over modes.
 """
 
 from __future__ import annotations
@@ -10,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import box_clearance
-from tpp.types import EgoStage, EgoTree, ScenarioStage, ScenarioTree, Scene, StageCosts, State
+from tpp.geometry import circle_gaps, circle_reach
+from tpp.types import EgoTree, ScenarioTree, Scene, StageCosts, State
 
 TERM_NAMES = (
     "collision",
@@ -35,54 +36,53 @@ def stage_costs(
         raise ValueError(
             f"scenario tree has {scenario_tree.num_stages} stages, ego tree {ego_tree.num_stages}"
         )
+    per_node = _node_terms(scene, ego_tree)  # name -> per stage (n_k,)
     totals, terms = [], {name: [] for name in TERM_NAMES}
-    for ego_stage, scenario_stage in zip(ego_tree.stages, scenario_tree.stages):
-        stage_terms = _stage_terms(
-            scene, ego_stage, scenario_stage, scenario_tree, weights, ego_tree.dt
-        )
-        total = sum(getattr(weights, name) * value for name, value in stage_terms.items())
-        totals.append(total)
-        for name, value in stage_terms.items():
-            terms[name].append(value)
-    return StageCosts(total=tuple(totals), terms={k: tuple(v) for k, v in terms.items()})
-
-
-def _stage_terms(
-    scene: Scene,
-    ego_stage: EgoStage,
-    scenario_stage: ScenarioStage,
-    scenario_tree: ScenarioTree,
-    weights: CostWeights,
-    dt: float,
-) -> dict[str, np.ndarray]:
-    num_nodes, num_modes = ego_stage.num_nodes, scenario_stage.num_modes
-    if scenario_stage.states.shape[3] != ego_stage.num_steps:
-        raise ValueError(
-            f"scenario stage has {scenario_stage.states.shape[3]} steps, ego stage {ego_stage.num_steps}"
-        )
-    shape = (num_nodes, num_modes)
-    ego = ego_stage.states[:, 1:]  # (n, T, 4), the stage's steps after its start
-    per_node = {
-        **_map_terms(scene, ego, dt),
-        "progress": -_progress(scene, ego_stage.states),
-        "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
-        "accel": (ego_stage.accel[:, 1:] ** 2).sum(-1) * dt,
-        "jerk": (ego_stage.jerk[:, 1:] ** 2).sum(-1) * dt,
-        "lat_accel": (ego_stage.lat_accel[:, 1:] ** 2).sum(-1) * dt,
-        "yaw_rate": (ego_stage.yaw_rate[:, 1:] ** 2).sum(-1) * dt,
-    }
-    out = {name: np.broadcast_to(value[:, None], shape) for name, value in per_node.items()}
-    out["collision"] = (
-        collision_penalty(
-            ego,
+    for k, (ego_stage, scenario_stage) in enumerate(zip(ego_tree.stages, scenario_tree.stages)):
+        if scenario_stage.states.shape[3] != ego_stage.num_steps:
+            raise ValueError(
+                f"scenario stage {k + 1} has {scenario_stage.states.shape[3]} steps, "
+                f"ego stage {ego_stage.num_steps}"
+            )
+        shape = (ego_stage.num_nodes, scenario_stage.num_modes)
+        stage_terms = {
+            name: np.broadcast_to(value[k][:, None], shape) for name, value in per_node.items()
+        }
+        collision = collision_penalty(
+            ego_stage.states[:, 1:],
             scene.ego.extent,
             scenario_stage.states,
             scenario_tree.agent_extent,
             weights.collision_margin,
-        ).sum(-1)
-        * dt
-    )
-    return out
+        )
+        stage_terms["collision"] = collision.sum(-1) * ego_tree.dt
+        totals.append(sum(getattr(weights, name) * stage_terms[name] for name in TERM_NAMES))
+        for name in TERM_NAMES:
+            terms[name].append(stage_terms[name])
+    return StageCosts(total=tuple(totals), terms={k: tuple(v) for k, v in terms.items()})
+
+
+def _node_terms(scene: Scene, ego_tree: EgoTree) -> dict[str, list[np.ndarray]]:
+    """The terms that depend on the ego node only, all stages at once: name -> `(n_k,)` per stage."""
+    dt = ego_tree.dt
+    stages = ego_tree.stages
+    ego = np.concatenate([stage.states[:, 1:] for stage in stages])  # (sum n_k, T, 4)
+
+    def integral(name: str) -> np.ndarray:
+        values = np.concatenate([getattr(stage, name)[:, 1:] for stage in stages])
+        return (values**2).sum(-1) * dt
+
+    flat = {
+        **_map_terms(scene, ego, dt),
+        "progress": -_progress(scene, ego_tree),
+        "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
+        "accel": integral("accel"),
+        "jerk": integral("jerk"),
+        "lat_accel": integral("lat_accel"),
+        "yaw_rate": integral("yaw_rate"),
+    }
+    bounds = np.cumsum([stage.num_nodes for stage in stages])[:-1]
+    return {name: np.split(value, bounds) for name, value in flat.items()}
 
 
 def collision_penalty(
@@ -92,28 +92,28 @@ def collision_penalty(
     agent_extent: np.ndarray,
     margin: float,
 ) -> np.ndarray:
-    """Smooth penalty on the oriented-box clearance, summed over agents, per step.
+    """Smooth penalty on the clearance between the ego's and each agent's box, per step.
 
-    ego: `(n, T, 4)`; agents: `(n or 1, M, A, T, 4)`; agent_extent: `(A, 2)`.
-    Penalty per pair `(1 - clearance / margin)^2` for clearance below `margin` (growing further as
-    the boxes overlap), else 0. Returns `(n, M, T)`.
+    ego: `(n, T, 4)`; agents: `(n or 1, M, A, T, 4)`; agent_extent: `(A, 2)`. Both boxes are covered
+    by circles; each circle pair closer than `margin` adds `(1 - gap / margin)^2`, averaged over the
+    circles, so the penalty starts at `margin` clearance and keeps growing as the boxes overlap
+    more deeply. Summed over agents; returns `(n, M, T)`.
     """
     num_nodes, num_steps = ego.shape[0], ego.shape[1]
     num_modes, num_agents = agents.shape[1], agents.shape[2]
     out = np.zeros((num_nodes, num_modes, num_steps))
     if num_agents == 0:
         return out
-    ego_b = ego[:, None, None]  # (n, 1, 1, T, 4)
-    delta = agents[..., :2] - ego_b[..., :2]  # (n, M, A, T, 2)
+    delta = agents[..., :2] - ego[:, None, None, :, :2]  # (n, M, A, T, 2)
     center_distance = np.hypot(delta[..., 0], delta[..., 1])
-    reach = (np.hypot(*ego_extent) + np.hypot(agent_extent[:, 0], agent_extent[:, 1])) / 2 + margin
-    node, mode, agent, step = np.nonzero(center_distance < reach[None, None, :, None])
+    reach = circle_reach(ego_extent) + circle_reach(agent_extent) + margin  # (A,)
+    node, mode, agent, step = np.nonzero(center_distance < reach[:, None])
     if node.size == 0:
         return out
     agent_node = node if agents.shape[0] > 1 else np.zeros_like(node)
     ego_state = ego[node, step]
     agent_state = agents[agent_node, mode, agent, step]
-    clearance = box_clearance(
+    gaps = circle_gaps(
         ego_state[:, :2],
         ego_state[:, State.YAW],
         ego_extent,
@@ -121,8 +121,8 @@ def collision_penalty(
         agent_state[:, State.YAW],
         agent_extent[agent],
     )
-    penalty = np.square(np.maximum(0.0, 1.0 - clearance / max(margin, 1e-6)))
-    np.add.at(out, (node, mode, step), penalty)
+    penalty = np.square(np.maximum(0.0, 1.0 - gaps / max(margin, 1e-6))).sum((-1, -2))
+    np.add.at(out, (node, mode, step), penalty / gaps.shape[-1])
     return out
 
 
@@ -162,17 +162,36 @@ def _map_terms(scene: Scene, ego: np.ndarray, dt: float) -> dict[str, np.ndarray
     }
 
 
-def _progress(scene: Scene, states: np.ndarray) -> np.ndarray:
-    """Distance gained over the stage [m]: along the route, toward the goal, or travelled."""
-    start, end = states[:, 0, :2], states[:, -1, :2]
-    if scene.goal is not None:
-        return np.linalg.norm(start - scene.goal, axis=-1) - np.linalg.norm(
-            end - scene.goal, axis=-1
+def _progress(scene: Scene, ego_tree: EgoTree) -> np.ndarray:
+    """Distance gained over each node's stage [m], stages concatenated: along the route, else
+    toward the goal, else travelled."""
+    stages = ego_tree.stages
+    if scene.route is None and scene.goal is None:
+        return np.concatenate(
+            [np.linalg.norm(np.diff(s.states[..., :2], axis=1), axis=-1).sum(-1) for s in stages]
         )
+    ends = np.concatenate([ego_tree.root[None, :2]] + [s.states[:, -1, :2] for s in stages])
     if scene.route is not None:
         from tpp.maps.polyline import project
 
-        s_start, _, _ = project(start, scene.route)
-        s_end, _, _ = project(end, scene.route)
-        return s_end - s_start
-    return np.linalg.norm(np.diff(states[..., :2], axis=1), axis=-1).sum(-1)
+        along, _, _ = project(ends, _route_near(scene.route, ends))
+    else:
+        along = -np.linalg.norm(ends - scene.goal, axis=-1)
+    first = np.cumsum([0, 1] + [s.num_nodes for s in stages])  # where each stage starts in `ends`
+    return np.concatenate(
+        [
+            along[first[k + 1] :][: s.num_nodes] - along[first[k] + s.parent]
+            for k, s in enumerate(stages)
+        ]
+    )
+
+
+def _route_near(route: np.ndarray, points: np.ndarray, margin: float = 20.0) -> np.ndarray:
+    """The stretch of `route` within reach of `points` (progress only takes differences of arc
+    length, so where the stretch starts does not matter); keeps projection cheap on long routes."""
+    low, high = points.min(0) - margin, points.max(0) + margin
+    near = np.flatnonzero(((route >= low) & (route <= high)).all(1))
+    if len(near) == 0:
+        return route
+    first, last = max(near[0] - 1, 0), min(near[-1] + 2, len(route))
+    return route[first:last] if last - first >= 2 else route

@@ -1,0 +1,238 @@
+"""Recorded logs: load a file, pick ego tracks, cut the planning `Scene` at one time step."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State
+
+LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
+FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
+MIN_ROUTE_STEP = 0.1  # [m] route points closer than this to the previous one are dropped
+
+
+def load_log(path: str | Path, **kwargs) -> SceneLog:
+    """A `SceneLog` from a ScenarioNet `.pkl` or a CommonRoad `.xml` / `.xml.gz` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no such log file: {path}")
+    name = path.name.lower()
+    if name.endswith(".pkl"):
+        from tpp.data.scenarionet import load_scenarionet
+
+        return load_scenarionet(path, **kwargs)
+    if name.endswith((".xml", ".xml.gz")):
+        from tpp.data.commonroad import load_commonroad
+
+        return load_commonroad(path, **kwargs)
+    raise ValueError(f"cannot read {path}: expected a {', '.join(LOG_SUFFIXES)} file")
+
+
+def iter_sources(src: str | Path) -> list[str]:
+    """The log files a source names: the file itself, or a directory's log files (sorted)."""
+    path = Path(src)
+    if path.is_dir():
+        files = [p for p in path.iterdir() if p.is_file() and p.name.lower().endswith(LOG_SUFFIXES)]
+        return sorted(str(p) for p in files)
+    if path.is_file():
+        return [str(path)]
+    raise ValueError(f"scene source {str(src)!r} does not exist")
+
+
+def scene_at(
+    log: SceneLog, step: int, ego_index: int | None = None, num_hist: int = 10
+) -> Scene:
+    """The planning `Scene` at time index `step` with track `ego_index` (default the logged ego).
+
+    Agents are the other tracks with `num_hist` steps of history ending at `step` (tracks invalid
+    over all of them are dropped). The route is the ego's logged path from `step` on; without one,
+    a straight line of `FALLBACK_ROUTE_LENGTH` toward `log.goal` or along the ego's heading.
+    """
+    ego_index = log.ego_index if ego_index is None else int(ego_index)
+    if not 0 <= ego_index < log.num_tracks:
+        raise ValueError(f"ego_index {ego_index} is not a track (0..{log.num_tracks - 1})")
+    if not 0 <= step < log.num_steps:
+        raise ValueError(f"step {step} is outside the log (0..{log.num_steps - 1})")
+    if num_hist < 1:
+        raise ValueError(f"num_hist must be >= 1, got {num_hist}")
+    if not log.valid[ego_index, step]:
+        raise ValueError(f"track {log.ids[ego_index]!r} is not valid at step {step}")
+    current = log.states[ego_index, step]
+    length, width = log.extent[ego_index]
+    ego = EgoState(
+        x=float(current[State.X]),
+        y=float(current[State.Y]),
+        speed=max(float(current[State.V]), 0.0),
+        yaw=float(current[State.YAW]),
+        length=float(length),
+        width=float(width),
+    )
+
+    first = step - num_hist + 1
+    lo = max(first, 0)
+    states = np.zeros((log.num_tracks, num_hist, 4))
+    valid = np.zeros((log.num_tracks, num_hist), dtype=bool)
+    states[:, lo - first :] = log.states[:, lo : step + 1]
+    valid[:, lo - first :] = log.valid[:, lo : step + 1]
+    keep = valid.any(axis=1)
+    keep[ego_index] = False
+    agents = Agents(
+        states=states[keep],
+        valid=valid[keep],
+        extent=log.extent[keep],
+        kind=log.kind[keep],
+        ids=tuple(i for i, k in zip(log.ids, keep) if k),
+    )
+    goal = None if log.goal is None else np.asarray(log.goal, dtype=float)
+    return Scene(
+        ego=ego,
+        agents=agents,
+        lane_map=log.lane_map,
+        route=_route(log, ego_index, step, goal),
+        goal=goal,
+        dt=log.dt,
+        name=log.name,
+        speed_limit=log.speed_limit,
+        metadata={"step": step, "ego_id": log.ids[ego_index]},
+    )
+
+
+def _route(log: SceneLog, ego_index: int, step: int, goal: np.ndarray | None) -> np.ndarray:
+    if ego_index == log.ego_index and log.route is not None:
+        return np.asarray(log.route, dtype=float)
+    future = log.states[ego_index, step:, :2][log.valid[ego_index, step:]]
+    route = _dedupe(future)
+    if len(route) >= 2:
+        return route
+    start = log.states[ego_index, step, :2]
+    direction = None
+    if goal is not None and np.linalg.norm(goal - start) > 1.0:
+        direction = (goal - start) / np.linalg.norm(goal - start)
+    if direction is None:
+        yaw = log.states[ego_index, step, State.YAW]
+        direction = np.array([np.cos(yaw), np.sin(yaw)])
+    return np.stack([start, start + FALLBACK_ROUTE_LENGTH * direction])
+
+
+def lane_route(
+    lane_map: object, start: np.ndarray, yaw: float, goal: np.ndarray, extra: float = 30.0
+) -> np.ndarray | None:
+    """`(num_points, 2)` the lane centrelines from `start` (heading `yaw` [rad]) through the lane
+    graph to the lane closest to `goal`, ending `extra` [m] past the goal's projection (or at that
+    lane's end); None when the goal's lane cannot be reached along successors."""
+    from collections import deque
+
+    from tpp.maps.polyline import dedupe
+
+    begin = lane_map.project(np.asarray(start, dtype=float)[None], np.array([yaw]))
+    target = lane_map.project(np.asarray(goal, dtype=float)[None])
+    first, last = int(begin.lane[0]), int(target.lane[0])
+    parent = {first: -1}
+    queue = deque([first])
+    while queue and last not in parent:
+        lane = queue.popleft()
+        for nxt in lane_map.successors[lane]:
+            if nxt not in parent:
+                parent[nxt] = lane
+                queue.append(nxt)
+    if last not in parent:
+        return None
+    chain = [last]
+    while parent[chain[-1]] != -1:
+        chain.append(parent[chain[-1]])
+    chain.reverse()
+    if len(chain) == 1 and target.s[0] < begin.s[0]:
+        return None
+    end_s = min(float(target.s[0]) + extra, float(lane_map.lengths[last]))
+    pieces = []
+    for k, lane in enumerate(chain):
+        line = lane_map.centerlines[lane]
+        s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+        lo = float(begin.s[0]) if k == 0 else 0.0
+        hi = end_s if k == len(chain) - 1 else float(s_cum[-1])
+        inner = line[(s_cum > lo) & (s_cum < hi)]
+        ends = lane_map.pose_at(np.array([lane, lane]), np.array([lo, hi]))[0]
+        pieces.append(np.concatenate([ends[:1], inner, ends[1:]]))
+    route = dedupe(np.concatenate(pieces))
+    return route if len(route) >= 2 else None
+
+
+def _dedupe(points: np.ndarray) -> np.ndarray:
+    """Points at least `MIN_ROUTE_STEP` from the previously kept one."""
+    if len(points) == 0:
+        return points
+    kept = [points[0]]
+    for point in points[1:]:
+        if np.linalg.norm(point - kept[-1]) >= MIN_ROUTE_STEP:
+            kept.append(point)
+    return np.array(kept)
+
+
+def candidate_egos(log: SceneLog, min_length_s: float = 8.0, min_speed: float = 2.0) -> list[int]:
+    """Vehicle tracks fit to be the ego, the logged ego first when it qualifies.
+
+    A candidate is valid without a gap from step 0 for at least `min_length_s` [s] and moves at a
+    mean speed of at least `min_speed` [m/s] over that stretch."""
+    min_steps = max(1, round(min_length_s / log.dt))
+    out = []
+    for i in range(log.num_tracks):
+        if log.kind[i] != AgentType.VEHICLE:
+            continue
+        run = _leading_run(log.valid[i])
+        if run < min_steps or run == 0:
+            continue
+        if log.states[i, :run, State.V].mean() < min_speed:
+            continue
+        out.append(i)
+    if log.ego_index in out:
+        out.remove(log.ego_index)
+        out.insert(0, log.ego_index)
+    return out
+
+
+def _leading_run(valid: np.ndarray) -> int:
+    """The number of valid steps from step 0 before the first invalid one."""
+    gaps = np.flatnonzero(~valid)
+    return int(gaps[0]) if len(gaps) else len(valid)
+
+
+def smooth_tracks(
+    states: np.ndarray, valid: np.ndarray, window: int = 9, min_speed: float = 0.5
+) -> np.ndarray:
+    """Tracks `(num_tracks, num_steps, 4)` with their jitter smoothed out.
+
+    Over each contiguous valid stretch of at least `window` steps (odd), x, y and speed are
+    Savitzky–Golay filtered (quadratic, `window` steps); the heading becomes the direction of the
+    smoothed motion wherever the recorded speed is at least `min_speed` [m/s] (a standing vehicle
+    keeps its recorded heading). Shorter stretches and invalid entries are returned unchanged.
+    """
+    from scipy.signal import savgol_filter
+
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd number >= 3, got {window}")
+    states = np.asarray(states, dtype=float)
+    valid = np.asarray(valid, dtype=bool)
+    out = states.copy()
+    for i in range(states.shape[0]):
+        for start, stop in _runs(valid[i]):
+            if stop - start < window:
+                continue
+            piece = states[i, start:stop]
+            xy = savgol_filter(piece[:, :2], window, 2, axis=0, mode="interp")
+            velocity = savgol_filter(piece[:, :2], window, 2, deriv=1, axis=0, mode="interp")
+            speed = savgol_filter(piece[:, State.V], window, 2, mode="interp")
+            moving = (piece[:, State.V] >= min_speed) & (np.linalg.norm(velocity, axis=1) > 1e-6)
+            heading = np.arctan2(velocity[:, 1], velocity[:, 0])
+            out[i, start:stop, :2] = xy
+            out[i, start:stop, State.V] = np.maximum(speed, 0.0)
+            out[i, start:stop, State.YAW] = np.where(moving, heading, piece[:, State.YAW])
+    return out
+
+
+def _runs(valid: np.ndarray) -> list[tuple[int, int]]:
+    """`(start, stop)` of each contiguous stretch of true values."""
+    padded = np.concatenate([[False], valid, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(int)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))

@@ -1,0 +1,86 @@
+"""Metrics of one episode, every simulated step (not every replan)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tpp.geometry import box_corners, boxes_overlap
+from tpp.types import Rollout, State
+
+
+def collision_steps(rollout: Rollout) -> np.ndarray:
+    """`(num_steps + 1,)` bool: the ego's box overlaps any valid agent's box (symmetric SAT test)."""
+    if rollout.agents.shape[1] == 0:
+        return np.zeros(rollout.num_steps + 1, dtype=bool)
+    ego = rollout.ego[:, None]  # (T+1, 1, 4)
+    overlap = boxes_overlap(
+        ego[..., :2],
+        ego[..., State.YAW],
+        rollout.ego_extent,
+        rollout.agents[..., :2],
+        rollout.agents[..., State.YAW],
+        rollout.agent_extent[None],
+    )
+    return (overlap & rollout.agent_valid).any(axis=1)
+
+
+def offroad_steps(rollout: Rollout) -> np.ndarray:
+    """`(num_steps + 1,)` bool: part of the ego's footprint (a corner) is outside the drivable area."""
+    if rollout.lane_map is None:
+        return np.zeros(rollout.num_steps + 1, dtype=bool)
+    corners = box_corners(rollout.ego[:, :2], rollout.ego[:, State.YAW], rollout.ego_extent)
+    inside = rollout.lane_map.is_drivable(corners.reshape(-1, 2)).reshape(-1, 4)
+    return ~inside.all(axis=1)
+
+
+def coverage(
+    positions: np.ndarray, cell: float = 2.0, sigma: float = 1.0, threshold: float = 0.1
+) -> int:
+    """Grid cells (`cell` metres square) whose Gaussian-kernel density of visited positions exceeds
+    `threshold`, as BITS measures coverage. positions: `(num_steps, 2)` [m]."""
+    positions = np.asarray(positions, dtype=float)
+    low = np.floor((positions.min(0) - 3 * sigma) / cell) * cell
+    high = positions.max(0) + 3 * sigma
+    xs = np.arange(low[0], high[0] + cell, cell) + cell / 2
+    ys = np.arange(low[1], high[1] + cell, cell) + cell / 2
+    grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    density = np.zeros(len(grid))
+    for chunk in np.array_split(positions, max(1, len(positions) // 256)):
+        squared = ((grid[:, None] - chunk[None]) ** 2).sum(-1)
+        density += np.exp(-squared / (2 * sigma**2)).sum(1)
+    return int((density > threshold).sum())
+
+
+def route_progress(rollout: Rollout) -> float:
+    """Metres gained along the route (or the distance driven when there is none)."""
+    if rollout.route is None:
+        return float(np.linalg.norm(np.diff(rollout.ego[:, :2], axis=0), axis=1).sum())
+    from tpp.maps.polyline import project
+
+    s, _, _ = project(rollout.ego[[0, -1], :2], rollout.route)
+    return float(s[1] - s[0])
+
+
+def episode_metrics(rollout: Rollout) -> dict[str, float]:
+    """Named metrics of one episode. Rates are percent of simulated steps."""
+    collided = collision_steps(rollout)
+    offroad = offroad_steps(rollout)
+    dt = rollout.dt
+    speed = rollout.ego[:, State.V]
+    jerk = np.diff(rollout.ego_accel) / dt if len(rollout.ego_accel) > 1 else np.zeros(1)
+    lat_accel = speed[:-1] * rollout.ego_yaw_rate
+    plan_ms = rollout.plan_ms if len(rollout.plan_ms) else np.zeros(1)
+    return {
+        "steps": int(rollout.num_steps + 1),
+        "collision_rate": float(collided.mean() * 100),
+        "offroad_rate": float(offroad.mean() * 100),
+        "has_collision": bool(collided.any()),
+        "has_offroad": bool(offroad.any()),
+        "coverage": coverage(rollout.ego[:, :2]),
+        "progress_m": route_progress(rollout),
+        "mean_speed": float(speed.mean()),
+        "jerk_rms": float(np.sqrt(np.mean(jerk**2))),
+        "lat_accel_rms": float(np.sqrt(np.mean(lat_accel**2))),
+        "plan_ms_p50": float(np.percentile(plan_ms, 50)),
+        "plan_ms_p99": float(np.percentile(plan_ms, 99)),
+    }

@@ -1,0 +1,486 @@
+"""An ego-conditioned scenario tree without learning: agents follow their lanes under IDM.
+
+Each agent gets one reference path per `predict` call: its lane from its current position on through
+successors (`LaneMap.path_from`), or a straight line along its heading where there is no map or no
+lane fits. The path is blended from the agent's exact position into the lane centreline and resampled
+at a uniform spacing, so positions along paths are a vectorised lookup. Longitudinal motion is the
+Intelligent Driver Model, integrated at the ego tree's `dt` for all (ego node, scenario node,
+agent) at once. Leaders: the nearest other agent ahead on the path (chosen once from the current
+positions, assumed to keep to the same path) and, in the yield mode, the ego.
+
+Joint modes per stage (the first `num_modes` of these, all agents at once):
+  0 `YIELD`: IDM with the ego as a leader when the ego's node is on the agent's path ahead of it, or
+     will enter it later in the same stage (then the entry point is the leader).
+  1 `NO_YIELD`: IDM ignoring the ego.
+  2 `DEVIATE`: ignoring the ego, every vehicle drifts laterally toward a neighbour lane (left if there
+     is one, else right; without a map, 3.5 m to the left), at most 1 m/s and a quarter of its speed;
+     later stages keep drifting toward that target whatever their mode. Vehicles on a lane without
+     neighbours stay in lane (the mode is then `NO_YIELD` for them).
+  3 `HURRY`: ignoring the ego, IDM with 20 % higher desired speed and a 30 % shorter headway.
+Probabilities are ego-dependent: with `tau` the smallest time gap [s] over the stage's rows from an agent
+(kept at its start speed) to the ego node where it is on the agent's path ahead of it, `P(yield | yield or not) = 0.5 + 0.45 exp(-tau / 2 s)`
+(0.5 without interaction); `DEVIATE` and `HURRY` get 0.1 each. Causal consistency holds by
+construction: stage `k` reads only the ego node's own stage-`k` states and its parent scenario
+node's end state, itself computed from the ancestors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from tpp.config import PredictorConfig
+from tpp.prediction.base import PREDICTORS, make_tree, present_agents, stage_start, tile_mode_prob
+from tpp.types import (
+    Agents,
+    AgentType,
+    EgoState,
+    EgoTree,
+    ScenarioStage,
+    ScenarioTree,
+    Scene,
+    State,
+)
+
+
+class Mode(IntEnum):
+    YIELD = 0
+    NO_YIELD = 1
+    DEVIATE = 2
+    HURRY = 3
+
+
+class Carry(IntEnum):
+    """Columns of the per-(ego node, scenario node, agent) state carried between stages."""
+
+    S = 0  # [m] arc length along the agent's path since the prediction time
+    V = 1  # [m/s] speed
+    D = 2  # [m] lateral offset from the path, left positive
+    D_TARGET = 3  # [m] lateral offset the agent drifts toward
+
+
+@dataclass(frozen=True)
+class IdmParams:
+    """Intelligent Driver Model parameters."""
+
+    max_accel: float = 1.5  # [m/s^2]
+    comfort_decel: float = 2.0  # [m/s^2]
+    time_headway: float = 1.2  # [s]
+    min_gap: float = 2.0  # [m]
+    delta: float = 4.0
+    max_decel: float = 8.0  # [m/s^2] physical braking limit the IDM output is clipped to
+
+
+PATH_SPACING = 1.0  # [m] resampled path vertex spacing
+COARSE_STRIDE = 4  # vertices per coarse projection candidate
+AGENT_LATERAL_TOL = 1.5  # [m] another agent within this of a path is on it
+EGO_LATERAL_MARGIN = 0.5  # [m] ego on a path: |lateral| < half widths + this
+LANE_MATCH_DISTANCE = 1.5  # [m] beyond half the lane width an agent is off its lane
+LANE_MATCH_HEADING = np.pi / 3  # [rad]
+DEFAULT_LANE_WIDTH = 3.5  # [m]
+LATERAL_GAIN = 0.8  # [1/s] of the drift toward the lateral target
+MAX_LATERAL_SPEED = 1.0  # [m/s]
+LATERAL_SPEED_RATIO = 0.25  # lateral speed at most this fraction of the speed
+DEVIATE_PROB = 0.1
+HURRY_PROB = 0.1
+HURRY_SPEED_SCALE = 1.2
+HURRY_HEADWAY_SCALE = 0.7
+YIELD_TAU_SCALE = 2.0  # [s]
+
+
+@dataclass(frozen=True)
+class AgentPaths:
+    """Reference paths resampled every `spacing` [m] from each agent's current position.
+
+    `xy`: `(num_agents, num_points, 2)`; `heading`: `(num_agents, num_points)` tangent heading,
+    unwrapped along each path. Past a path's own end the padding continues straight.
+    """
+
+    xy: np.ndarray
+    heading: np.ndarray
+    spacing: float
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position `(..., A, 2)` and heading `(..., A)` at arc length `s` `(..., A)` [m] on each
+        agent's path (linear in between vertices, straight past the last one)."""
+        num_agents, num_points = self.heading.shape
+        u = s / self.spacing
+        i = np.clip(np.floor(u).astype(int), 0, num_points - 2)
+        f = u - i
+        idx = np.arange(num_agents) * num_points + i
+        flat_xy = self.xy.reshape(-1, 2)
+        flat_heading = self.heading.reshape(-1)
+        p0, p1 = flat_xy[idx], flat_xy[idx + 1]
+        h0, h1 = flat_heading[idx], flat_heading[idx + 1]
+        return p0 + f[..., None] * (p1 - p0), h0 + np.minimum(f, 1.0) * (h1 - h0)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length and signed lateral offset (left positive) of `points` `(N, 2)` on every path:
+        two `(N, A)` arrays. Nearest vertex (coarse then fine), then the tangent there."""
+        num_agents, num_points = self.heading.shape
+        num = len(points)
+        coarse = self.xy[:, ::COARSE_STRIDE]  # (A, Pc, 2)
+        num_coarse = coarse.shape[1]
+        score = (coarse**2).sum(-1).reshape(1, -1) - 2.0 * points @ coarse.reshape(-1, 2).T
+        best = score.reshape(num, num_agents, num_coarse).argmin(-1) * COARSE_STRIDE  # (N, A)
+        window = np.arange(-COARSE_STRIDE, COARSE_STRIDE + 1)
+        cand = np.clip(best[..., None] + window, 0, num_points - 1)  # (N, A, W)
+        base = np.arange(num_agents)[None, :, None] * num_points
+        flat_xy = self.xy.reshape(-1, 2)
+        diff = points[:, None, None, :] - flat_xy[base + cand]  # (N, A, W, 2)
+        pick = np.einsum("nawc,nawc->naw", diff, diff).argmin(-1)  # (N, A)
+        j = np.take_along_axis(cand, pick[..., None], -1)[..., 0]
+        flat = np.arange(num_agents)[None, :] * num_points + j
+        heading = self.heading.reshape(-1)[flat]
+        delta = points[:, None, :] - flat_xy[flat]  # (N, A, 2)
+        c, s = np.cos(heading), np.sin(heading)
+        along = delta[..., 0] * c + delta[..., 1] * s
+        lateral = c * delta[..., 1] - s * delta[..., 0]
+        return j * self.spacing + along, lateral
+
+
+@dataclass(frozen=True)
+class _Context:
+    """Everything per agent `(A,)` that one `predict` call computes once."""
+
+    paths: AgentPaths
+    desired_speed: np.ndarray  # [m/s]
+    max_accel: np.ndarray  # [m/s^2], 0 for agents that do not move by themselves
+    leader: np.ndarray  # index of the agent ahead on the path, -1 for none
+    leader_s: np.ndarray  # [m] its arc length on this agent's path now
+    leader_cos: np.ndarray  # cos of its heading relative to this agent's path
+    leader_length: np.ndarray  # [m] half the two lengths
+    lateral_target: np.ndarray  # [m] the DEVIATE mode's lateral offset
+    ego_lateral_tol: np.ndarray  # [m]
+    ego_length: np.ndarray  # [m] half the ego's and this agent's lengths
+
+
+@dataclass(frozen=True)
+class _EgoOnPaths:
+    """Where the ego node is on each agent's path, at or after each of its stage rows.
+
+    All arrays `(num_ego, A, T + 1)`: `is_on_path` whether the ego is on the path at that row and
+    `row_s` its arc length there [m]; `is_entering` whether it is on the path at that row or later
+    in the stage; `s` its arc length [m] and `v` its speed along the path [m/s] at that row (or at
+    the row it first enters the path).
+    """
+
+    is_on_path: np.ndarray
+    row_s: np.ndarray
+    is_entering: np.ndarray
+    s: np.ndarray
+    v: np.ndarray
+
+
+def _polyline_to_grid(
+    poly: np.ndarray, start: np.ndarray, num_points: int, spacing: float, blend: float
+) -> np.ndarray:
+    """`(num_points, 2)` uniform resampling of `poly`, extended straight past its end, shifted so it
+    starts at `start` with the shift fading out (raised cosine) over `blend` [m]."""
+    seg = np.diff(poly, axis=0)
+    seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    keep = np.concatenate([[True], seg_len > 1e-9])
+    poly = poly[keep]
+    seg, seg_len = seg[keep[1:]], seg_len[keep[1:]]
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    need = (num_points - 1) * spacing
+    direction = seg[-1] / seg_len[-1]
+    poly = np.vstack([poly, poly[-1] + direction * (need - cum[-1] + spacing)])
+    cum = np.append(cum, need + spacing)
+    grid = np.arange(num_points) * spacing
+    xy = np.stack([np.interp(grid, cum, poly[:, 0]), np.interp(grid, cum, poly[:, 1])], axis=1)
+    weight = 0.5 * (1.0 + np.cos(np.pi * np.clip(grid / blend, 0.0, 1.0)))
+    return xy + (start - poly[0]) * weight[:, None]
+
+
+def _build_context(
+    scene: Scene, agents: Agents, ego: EgoState, horizon: float, idm: IdmParams
+) -> _Context:
+    current = agents.current
+    num_agents = agents.num_agents
+    xy, speed, yaw = current[:, :2], current[:, State.V], current[:, State.YAW]
+    is_road_user = np.isin(agents.kind, (AgentType.VEHICLE, AgentType.CYCLIST))
+    lane = np.full(num_agents, -1)
+    limit = np.full(num_agents, np.nan)
+    lateral_target = np.where(agents.kind == AgentType.VEHICLE, DEFAULT_LANE_WIDTH, 0.0)
+    lane_map = scene.lane_map
+    if lane_map is not None:
+        proj = lane_map.project(xy, yaw)
+        widths = np.asarray(getattr(lane_map, "widths", np.full(lane_map.num_lanes, 3.5)))
+        width = widths[proj.lane]
+        on_lane = (
+            is_road_user
+            & (proj.distance < 0.5 * width + LANE_MATCH_DISTANCE)
+            & (np.abs(proj.heading_error) < LANE_MATCH_HEADING)
+        )
+        lane = np.where(on_lane, proj.lane, -1)
+        limit = np.where(on_lane, lane_map.speed_limit_at(proj.lane), np.nan)
+        has_left = np.asarray(lane_map.left)[proj.lane] >= 0
+        has_right = np.asarray(lane_map.right)[proj.lane] >= 0
+        lane_target = np.where(has_left, width, np.where(has_right, -width, 0.0))
+        lateral_target = np.where(is_road_user, lane_target, 0.0)
+    limit = np.where(np.isfinite(limit), limit, scene.speed_limit)
+    desired_speed = np.where(is_road_user, np.maximum(limit, speed), np.maximum(speed, 0.1))
+    max_accel = np.where(agents.kind == AgentType.STATIC, 0.0, idm.max_accel)
+
+    reach = HURRY_SPEED_SCALE * desired_speed * horizon + 0.5 * idm.max_accel * horizon**2 + 10.0
+    num_points = int(np.ceil(reach.max() / PATH_SPACING)) + 2
+    xy_grid = np.empty((num_agents, num_points, 2))
+    for a in range(num_agents):
+        direction = np.array([np.cos(yaw[a]), np.sin(yaw[a])])
+        if lane[a] >= 0:
+            poly = lane_map.path_from(int(lane[a]), float(proj.s[a]), float(reach[a]))
+        else:
+            poly = np.stack([xy[a], xy[a] + direction * reach[a]])
+        blend = max(15.0, 3.0 * speed[a])
+        xy_grid[a] = _polyline_to_grid(poly, xy[a], num_points, PATH_SPACING, blend)
+    grad = np.gradient(xy_grid, axis=1)
+    heading = np.unwrap(np.arctan2(grad[..., 1], grad[..., 0]), axis=1)
+    paths = AgentPaths(xy=xy_grid, heading=heading, spacing=PATH_SPACING)
+
+    # leaders: other agents now on my path ahead of me, heading my way; the nearest one
+    s_on, lat_on = paths.project(xy)  # (A other, A path)
+    _, path_heading = paths.pose(np.maximum(s_on, 0.0))
+    cos_rel = np.cos(yaw[:, None] - path_heading)
+    is_leader = (
+        ~np.eye(num_agents, dtype=bool)
+        & (np.abs(lat_on) < AGENT_LATERAL_TOL)
+        & (s_on > 0.0)
+        & (cos_rel > 0.0)
+    )
+    s_masked = np.where(is_leader, s_on, np.inf)
+    leader = s_masked.argmin(axis=0)
+    has_leader = np.isfinite(s_masked.min(axis=0))
+    cols = np.arange(num_agents)
+    length = agents.extent[:, 0]
+    return _Context(
+        paths=paths,
+        desired_speed=np.maximum(desired_speed, 0.1),
+        max_accel=max_accel,
+        leader=np.where(has_leader, leader, -1),
+        leader_s=np.where(has_leader, s_on[leader, cols], np.inf),
+        leader_cos=np.where(has_leader, cos_rel[leader, cols], 0.0),
+        leader_length=0.5 * (length + length[leader]),
+        lateral_target=lateral_target,
+        ego_lateral_tol=0.5 * (ego.width + agents.extent[:, 1]) + EGO_LATERAL_MARGIN,
+        ego_length=0.5 * (ego.length + length),
+    )
+
+
+def _ego_on_paths(ctx: _Context, ego_states: np.ndarray) -> _EgoOnPaths:
+    """The ego nodes' stage states `(num_ego, T + 1, 4)` against every agent path."""
+    num_ego, num_rows = ego_states.shape[:2]
+    s, lateral = ctx.paths.project(ego_states[..., :2].reshape(-1, 2))
+    s = s.reshape(num_ego, num_rows, -1)  # (E, T+1, A)
+    lateral = lateral.reshape(s.shape)
+    _, path_heading = ctx.paths.pose(np.maximum(s, 0.0))
+    cos_rel = np.cos(ego_states[..., State.YAW, None] - path_heading)
+    v = np.maximum(ego_states[..., State.V, None] * cos_rel, 0.0)
+    on_path = (np.abs(lateral) < ctx.ego_lateral_tol) & (s > -ctx.ego_length)
+    s, v, on_path = (np.moveaxis(x, 1, 2) for x in (s, v, on_path))  # (E, A, T+1)
+    entry = np.where(on_path, np.arange(num_rows), num_rows)
+    entry = np.minimum.accumulate(entry[..., ::-1], axis=-1)[..., ::-1]  # first on-path row >= t
+    is_entering = entry < num_rows
+    entry = np.minimum(entry, num_rows - 1)
+    return _EgoOnPaths(
+        is_on_path=on_path,
+        row_s=s,
+        is_entering=is_entering,
+        s=np.take_along_axis(s, entry, -1),
+        v=np.take_along_axis(v, entry, -1),
+    )
+
+
+def _unique_rows(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First index of each distinct row of `key` `(N, K)` and every row's distinct-row index."""
+    key = np.ascontiguousarray(key, dtype=float)
+    rows = key.view(np.dtype((np.void, key.itemsize * key.shape[1]))).ravel()
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1)
+
+
+class ReactivePredictor:
+    """IDM agents along their lanes that may yield to the ego's hypothesised motion."""
+
+    name = "reactive"
+
+    def __init__(
+        self,
+        config: PredictorConfig | None = None,
+        num_modes: int = 3,
+        idm: IdmParams | None = None,
+    ) -> None:
+        if num_modes not in (1, 2, 3, 4):
+            raise ValueError(f"ReactivePredictor.num_modes must be 1, 2, 3 or 4, got {num_modes}")
+        self.config = PredictorConfig() if config is None else config
+        self.num_modes = num_modes
+        self.idm = IdmParams() if idm is None else idm
+
+    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+        agents = present_agents(scene)
+        num_agents = agents.num_agents
+        is_conditioned = self.config.is_ego_conditioned
+        num_modes = self.num_modes
+        dt = ego_tree.dt
+        horizon = sum(stage.num_steps for stage in ego_tree.stages) * dt
+        ctx = _build_context(scene, agents, scene.ego, horizon, self.idm) if num_agents else None
+        initial = np.zeros((num_agents, len(Carry)))
+        initial[:, Carry.V] = agents.current[:, State.V]
+        stages = []
+        end = None
+        for stage in ego_tree.stages:
+            num_ego = stage.num_nodes if is_conditioned else 1
+            start = stage_start(end, initial, stage.parent, num_modes, num_ego)  # (E, M, A, 4)
+            num_scen = start.shape[1]
+            mode = np.arange(num_scen) % num_modes
+            if ctx is None:
+                states = np.zeros((num_ego, num_scen, 0, stage.num_steps, len(State)))
+                prob = self._stage_prob(None, start[:, ::num_modes], None, dt)
+                stages.append(ScenarioStage(num_modes, states, prob))
+                end = start
+                continue
+            ego = _ego_on_paths(ctx, stage.states) if is_conditioned else None
+            start[..., Carry.D_TARGET] = np.where(
+                (mode == Mode.DEVIATE)[None, :, None],
+                ctx.lateral_target,
+                start[..., Carry.D_TARGET],
+            )
+            prob = self._stage_prob(ctx, start[:, ::num_modes], ego, dt)
+            # one job per distinct (start state, parameters, ego node it reacts to); many
+            # (ego node, scenario node) pairs share one: a mode that ignores the ego, or an ego
+            # node that is on no agent's path, does not depend on the ego node
+            is_hurry = np.broadcast_to(mode == Mode.HURRY, (num_ego, num_scen))
+            ego_index = np.full((num_ego, num_scen), -1)
+            if ego is not None:
+                reacts = ego.is_entering.any(axis=(1, 2))[:, None] & (mode == Mode.YIELD)
+                ego_index = np.where(reacts, np.arange(num_ego)[:, None], -1)
+            key = np.concatenate(
+                [
+                    start.reshape(num_ego * num_scen, -1),
+                    is_hurry.reshape(-1, 1),
+                    ego_index.reshape(-1, 1),
+                ],
+                axis=1,
+            )
+            job, inverse = _unique_rows(key)
+            carry, yaw_offset = self._integrate(
+                ctx,
+                start.reshape(num_ego * num_scen, num_agents, -1)[job],
+                is_hurry.reshape(-1)[job],
+                ego_index.reshape(-1)[job],
+                ego,
+                stage.num_steps,
+                dt,
+            )
+            states = self._states(ctx, carry, yaw_offset)[inverse]
+            shape = (num_ego, num_scen, num_agents, stage.num_steps)
+            stages.append(ScenarioStage(num_modes, states.reshape(*shape, len(State)), prob))
+            end = carry[inverse, :, -1, :].reshape(num_ego, num_scen, num_agents, len(Carry))
+        return make_tree(stages, agents, is_ego_conditioned=is_conditioned)
+
+    def _mode_prob(self, p_yield: np.ndarray) -> np.ndarray:
+        """`(..., B)` joint mode probabilities from `P(yield | yield or not)` `(...)`."""
+        extra = {1: 0.0, 2: 0.0, 3: DEVIATE_PROB, 4: DEVIATE_PROB + HURRY_PROB}[self.num_modes]
+        weights = [(1.0 - extra) * p_yield, (1.0 - extra) * (1.0 - p_yield)]
+        weights += [np.full_like(p_yield, DEVIATE_PROB), np.full_like(p_yield, HURRY_PROB)]
+        if self.num_modes == 1:
+            return np.ones((*p_yield.shape, 1))
+        return np.stack(weights[: self.num_modes], axis=-1)
+
+    def _stage_prob(
+        self,
+        ctx: _Context | None,
+        parent_start: np.ndarray,
+        ego: _EgoOnPaths | None,
+        dt: float,
+    ) -> np.ndarray:
+        """`(num_ego, M_k)` from the parents' end states `(num_ego, M_{k-1}, A, 4)`."""
+        if ego is None or ctx is None:
+            p_yield = np.full(parent_start.shape[:2], 0.5)
+        else:
+            s0, v0 = parent_start[..., Carry.S, None], parent_start[..., Carry.V, None]
+            times = np.arange(ego.row_s.shape[-1]) * dt  # (T+1,)
+            ego_s = ego.row_s[:, None]  # (E, 1, A, T+1)
+            is_ahead = ego.is_on_path[:, None] & (ego_s > s0) & (ctx.max_accel[:, None] > 0)
+            # the gap at each ego row if the agent kept its speed, in seconds at that speed
+            gap = np.maximum(ego_s - s0 - v0 * times - ctx.ego_length[:, None], 0.0)
+            tau = np.where(is_ahead, gap / np.maximum(v0, 1.0), np.inf).min(axis=(-2, -1))
+            p_yield = np.where(
+                np.isfinite(tau), 0.5 + 0.45 * np.exp(-np.minimum(tau, 1e6) / YIELD_TAU_SCALE), 0.5
+            )
+        return tile_mode_prob(self._mode_prob(p_yield), parent_start.shape[1])
+
+    def _integrate(
+        self,
+        ctx: _Context,
+        start: np.ndarray,
+        is_hurry: np.ndarray,
+        ego_index: np.ndarray,
+        ego: _EgoOnPaths | None,
+        num_steps: int,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """IDM and lateral drift over one stage for `J` jobs.
+
+        `start`: `(J, A, 4)` carry at the stage start; `is_hurry`: `(J,)` the `HURRY` parameters;
+        `ego_index`: `(J,)` the ego node a job reacts to, -1 for none. Returns the carry
+        `(J, A, T, 4)` and the heading offset `(J, A, T)` of the lateral motion.
+        """
+        idm = self.idm
+        s, v, d = (start[..., c].copy() for c in (Carry.S, Carry.V, Carry.D))
+        d_target = start[..., Carry.D_TARGET]
+        desired = ctx.desired_speed * np.where(is_hurry, HURRY_SPEED_SCALE, 1.0)[:, None]
+        headway = idm.time_headway * np.where(is_hurry, HURRY_HEADWAY_SCALE, 1.0)[:, None]
+        has_leader = ctx.leader >= 0
+        leader = np.where(has_leader, ctx.leader, np.arange(len(ctx.leader)))
+        sqrt_ab = 2.0 * np.sqrt(idm.max_accel * idm.comfort_decel)
+        reacts = ego is not None and bool((ego_index >= 0).any())
+        if reacts:
+            rows = np.maximum(ego_index, 0)
+            ego_entering = ego.is_entering[rows] & (ego_index >= 0)[:, None, None]  # (J, A, T+1)
+            ego_s, ego_v = ego.s[rows], ego.v[rows]
+        out = np.empty((*s.shape, num_steps, len(Carry)))
+        yaw_offset = np.empty((*s.shape, num_steps))
+        out[..., Carry.D_TARGET] = d_target[..., None]
+        for t in range(num_steps):
+            gap = np.where(has_leader, ctx.leader_s + s[:, leader] - s - ctx.leader_length, np.inf)
+            lead_v = v[:, leader] * ctx.leader_cos
+            if reacts:
+                ego_gap = ego_s[..., t] - s - ctx.ego_length
+                use = ego_entering[..., t] & (ego_s[..., t] > s) & (ego_gap < gap)
+                gap = np.where(use, ego_gap, gap)
+                lead_v = np.where(use, ego_v[..., t], lead_v)
+            s_star = idm.min_gap + np.maximum(v * headway + v * (v - lead_v) / sqrt_ab, 0.0)
+            accel = ctx.max_accel * (
+                1.0 - (v / desired) ** idm.delta - (s_star / np.maximum(gap, 0.1)) ** 2
+            )
+            accel = np.clip(accel, -idm.max_decel, ctx.max_accel)
+            v_next = np.maximum(v + accel * dt, 0.0)
+            s = s + 0.5 * (v + v_next) * dt
+            lat_limit = np.minimum(MAX_LATERAL_SPEED, LATERAL_SPEED_RATIO * v)
+            d_rate = np.clip(LATERAL_GAIN * (d_target - d), -lat_limit, lat_limit)
+            d = d + d_rate * dt
+            yaw_offset[..., t] = np.arctan2(d_rate, np.maximum(v, 0.1))
+            v = v_next
+            out[..., t, Carry.S] = s
+            out[..., t, Carry.V] = v
+            out[..., t, Carry.D] = d
+        return out, yaw_offset
+
+    def _states(self, ctx: _Context, carry: np.ndarray, yaw_offset: np.ndarray) -> np.ndarray:
+        """Packed agent states `(..., A, T, 4)` from the carry `(..., A, T, 4)`."""
+        s = np.moveaxis(carry[..., Carry.S], -2, -1)  # (E, M, T, A)
+        xy, heading = ctx.paths.pose(s)
+        xy, heading = np.moveaxis(xy, -3, -2), np.moveaxis(heading, -2, -1)  # agents before time
+        d = carry[..., Carry.D]
+        states = np.empty((*carry.shape[:-1], len(State)))
+        states[..., State.X] = xy[..., 0] - d * np.sin(heading)
+        states[..., State.Y] = xy[..., 1] + d * np.cos(heading)
+        states[..., State.V] = carry[..., Carry.V]
+        states[..., State.YAW] = heading + yaw_offset
+        return states
+
+
+PREDICTORS["reactive"] = ReactivePredictor

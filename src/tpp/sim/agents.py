@@ -1,0 +1,143 @@
+"""Other road users in closed loop: log replay, and IDM-reactive agents along their logged paths.
+
+IDM-reactive agents keep the geometry of their logged path (extended straight past its end, or
+their lane continued when there is no logged future) and choose their speed with the Intelligent
+Driver Model toward the nearest leader on that path, the ego included: they brake for the ego.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tpp.maps.polyline import dedupe, resample
+from tpp.types import SceneLog, State
+
+PATH_SPACING = 1.0  # [m] agent paths are resampled to this
+LOOK_AHEAD = 60  # path points (metres) searched ahead for a leader
+PATH_EXTENSION = 250.0  # [m] straight extension past the end of a logged path
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """Intelligent Driver Model parameters (Treiber et al. 2000)."""
+
+    max_accel: float = 1.5  # [m/s^2]
+    comfort_decel: float = 2.0  # [m/s^2]
+    time_headway: float = 1.2  # [s]
+    min_gap: float = 2.0  # [m]
+    exponent: float = 4.0
+    max_decel: float = 8.0  # [m/s^2] the hardest braking applied
+
+
+def idm_accel(speed, desired_speed, gap, closing_speed, params: IDMParams) -> np.ndarray:
+    """IDM acceleration [m/s^2], elementwise; `gap` = inf for no leader."""
+    desired_speed = np.maximum(desired_speed, 0.1)
+    free = 1 - (speed / desired_speed) ** params.exponent
+    desired_gap = params.min_gap + np.maximum(
+        0.0,
+        speed * params.time_headway
+        + speed * closing_speed / (2 * np.sqrt(params.max_accel * params.comfort_decel)),
+    )
+    interaction = (desired_gap / np.maximum(gap, 0.1)) ** 2
+    accel = params.max_accel * (free - np.where(np.isfinite(gap), interaction, 0.0))
+    return np.clip(accel, -params.max_decel, params.max_accel)
+
+
+@dataclass(frozen=True)
+class AgentPaths:
+    """Padded paths, one per agent. `points`: `(num_agents, num_points, 2)` at `PATH_SPACING`;
+    `heading`: `(num_agents, num_points)`; `length`: `(num_agents,)` [m] (points past it repeat)."""
+
+    points: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions `(A, 2)` and headings `(A,)` at arc lengths `s` `(A,)` (linear between points)."""
+        s = np.clip(s, 0.0, self.length)
+        index = np.minimum((s / PATH_SPACING).astype(int), self.points.shape[1] - 2)
+        fraction = (s / PATH_SPACING - index)[:, None]
+        rows = np.arange(len(s))
+        xy = self.points[rows, index] * (1 - fraction) + self.points[rows, index + 1] * fraction
+        return xy, self.heading[rows, index]
+
+    def leaders(
+        self,
+        s: np.ndarray,
+        others_xy: np.ndarray,
+        others_half_width: np.ndarray,
+        half_width: np.ndarray,
+        is_self: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """For each agent, the nearest other body on its path ahead within `LOOK_AHEAD` metres.
+
+        s: `(A,)`; others_xy: `(O, 2)`; others_half_width: `(O,)`; half_width: `(A,)`;
+        is_self: `(A, O)` masks an agent out of its own search. Returns `(gap (A,), leader (A,))`:
+        the distance along the path to the leader's projection [m] (inf for none), and its index.
+        """
+        num_agents = len(s)
+        start = (s / PATH_SPACING).astype(int)
+        window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), self.points.shape[1] - 1)
+        path = self.points[np.arange(num_agents)[:, None], window]  # (A, W, 2)
+        squared = ((path[:, None] - others_xy[None, :, None]) ** 2).sum(-1)  # (A, O, W)
+        nearest = squared.argmin(-1)  # (A, O)
+        lateral = np.sqrt(np.take_along_axis(squared, nearest[..., None], -1)[..., 0])
+        ahead = nearest * PATH_SPACING - (s - start * PATH_SPACING)[:, None]
+        is_on_path = (
+            (lateral < half_width[:, None] + others_half_width[None] + 0.3)
+            & (ahead > 0)
+            & (nearest < LOOK_AHEAD - 1)
+            & ~is_self
+        )
+        distance = np.where(is_on_path, ahead, np.inf)
+        leader = distance.argmin(-1)
+        return distance[np.arange(num_agents), leader], leader
+
+
+def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> AgentPaths:
+    """Each track's logged path from its step `start[i]` on, extended straight past its end (or its
+    lane continued when the log has no future and a map is given)."""
+    lines = []
+    for track, first in zip(tracks, start):
+        valid = log.valid[track, first:]
+        xy = dedupe(log.states[track, first:][valid, :2], tol=0.05)
+        yaw = log.states[track, first:][valid, State.YAW]
+        if len(xy) < 2 or np.linalg.norm(xy[-1] - xy[0]) < 1.0:
+            xy = _lane_or_straight(log, xy[0], yaw[0])
+        else:
+            direction = xy[-1] - xy[-2]
+            direction = direction / np.linalg.norm(direction)
+            xy = np.vstack([xy, xy[-1] + direction * PATH_EXTENSION])
+        lines.append(resample(xy, PATH_SPACING))
+    return _pad(lines)
+
+
+def _lane_or_straight(log: SceneLog, xy: np.ndarray, yaw: float) -> np.ndarray:
+    lane_map = log.lane_map
+    if lane_map is not None:
+        projection = lane_map.project(xy[None], np.array([yaw]))
+        if projection.distance[0] < 2.0 and abs(projection.heading_error[0]) < 0.6:
+            path = lane_map.path_from(int(projection.lane[0]), float(projection.s[0]), 300.0)
+            if len(path) >= 2:
+                return np.vstack([xy, path[1:]]) if np.linalg.norm(path[0] - xy) > 0.05 else path
+    direction = np.array([np.cos(yaw), np.sin(yaw)])
+    return np.stack([xy, xy + direction * 300.0])
+
+
+def _pad(lines: list[np.ndarray]) -> AgentPaths:
+    num_points = max((len(line) for line in lines), default=2) + LOOK_AHEAD
+    points = np.zeros((len(lines), num_points, 2))
+    heading = np.zeros((len(lines), num_points))
+    length = np.zeros(len(lines))
+    for i, line in enumerate(lines):
+        n = len(line)
+        points[i, :n] = line
+        points[i, n:] = line[-1]
+        delta = np.diff(line, axis=0)
+        line_heading = np.arctan2(delta[:, 1], delta[:, 0])
+        heading[i, : n - 1] = line_heading
+        heading[i, n - 1 :] = line_heading[-1]
+        length[i] = (n - 1) * PATH_SPACING
+    return AgentPaths(points=points, heading=heading, length=length)

@@ -1,0 +1,372 @@
+"""Closed-loop simulation at the log's rate (10 Hz): stateless `reset` / `step`, and `rollout`.
+
+The ego follows its latest plan through the unicycle (the plan's own acceleration and yaw rate at
+each step). Replanning happens every `replan_interval`; when a stage boundary of the plan comes
+before the next replan, the ego's next segment is chosen by the **policy** from the scenario branch
+that was observed (the predicted scenario node closest to what the agents did).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from tpp.dynamics import controls_from_states
+from tpp.dynamics import step as unicycle_step
+from tpp.sim.agents import AgentPaths, IDMParams, idm_accel, paths_from_log
+from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
+
+AGENT_MODELS = ("log", "reactive")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Closed-loop settings. Times in seconds."""
+
+    duration: float = 8.0  # [s] simulated after the start
+    replan_interval: float = 0.2  # [s]
+    agents: str = "reactive"  # "log" replay or IDM-"reactive"
+    follow_policy: bool = True  # at a stage boundary before a replan, let the policy choose
+    num_hist: int = 10  # steps of history the planner sees
+    start_step: int | None = None  # log index to start at; None: num_hist - 1 (or 0)
+    keep_plans: bool = False  # keep every plan in the rollout (for animations)
+    idm: IDMParams = field(default_factory=IDMParams)
+
+    def __post_init__(self) -> None:
+        if self.agents not in AGENT_MODELS:
+            raise ValueError(f"SimConfig.agents must be one of {AGENT_MODELS}, got {self.agents!r}")
+        if not (self.duration > 0 and self.replan_interval > 0):
+            raise ValueError("SimConfig.duration and replan_interval must be > 0")
+
+
+@dataclass(frozen=True)
+class SimState:
+    """Everything the simulation carries from one step to the next.
+
+    `step`: index into the log; `ego`: `(4,)`; `agents`: `(A, 4)` now; `agent_valid`: `(A,)`;
+    `agent_s`: `(A,)` arc length along each reactive agent's path; `history` / `history_valid`:
+    `(A, num_hist, 4)` / `(A, num_hist)` recent agent states, oldest first, and the ego's
+    `(num_hist, 4)`. `reference`: `(R, 4)` the states the ego is following, `reference_step` the
+    index into it; `plan` the plan that made it, `plan_step` steps since that plan.
+    """
+
+    step: int
+    ego: np.ndarray
+    agents: np.ndarray
+    agent_valid: np.ndarray
+    agent_s: np.ndarray
+    history: np.ndarray
+    history_valid: np.ndarray
+    plan: Plan | None = None
+    plan_step: int = 0
+    reference: np.ndarray | None = None
+    reference_step: int = 0
+    stage_nodes: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """A log and how to simulate it. Build with `Simulation.create`."""
+
+    log: SceneLog
+    config: SimConfig
+    tracks: np.ndarray  # (A,) log track indices of the other agents
+    first_step: np.ndarray  # (A,) first valid log step at or after the start
+    paths: AgentPaths
+    desired_speed: np.ndarray  # (A,)
+    route: np.ndarray | None
+    start: int
+    num_steps: int
+
+    @staticmethod
+    def create(log: SceneLog, config: SimConfig) -> Simulation:
+        start = (
+            config.start_step
+            if config.start_step is not None
+            else min(config.num_hist - 1, log.num_steps - 1)
+        )
+        if not 0 <= start < log.num_steps:
+            raise ValueError(
+                f"SimConfig.start_step {start} is outside the log (0..{log.num_steps - 1})"
+            )
+        if not log.valid[log.ego_index, start]:
+            raise ValueError(
+                f"the ego track {log.ids[log.ego_index]!r} is not valid at step {start}"
+            )
+        num_steps = round(config.duration / log.dt)
+        if config.agents == "log":
+            num_steps = min(num_steps, log.num_steps - 1 - start)
+        tracks = np.array([i for i in range(log.num_tracks) if i != log.ego_index], dtype=int)
+        valid_after = log.valid[tracks, start:]
+        present = valid_after.any(axis=1) if len(tracks) else np.zeros(0, bool)
+        tracks = tracks[present]
+        first_step = (
+            start + log.valid[tracks, start:].argmax(axis=1) if len(tracks) else np.zeros(0, int)
+        )
+        paths = paths_from_log(log, tracks, first_step)
+        speeds = np.where(log.valid[tracks], log.states[tracks, :, State.V], 0.0)
+        desired_speed = speeds.max(axis=1) if len(tracks) else np.zeros(0)
+        route = log.route if log.route is not None else _logged_route(log, start)
+        return Simulation(
+            log, config, tracks, first_step, paths, desired_speed, route, start, num_steps
+        )
+
+    def reset(self) -> SimState:
+        log, start, hist = self.log, self.start, self.config.num_hist
+        window = np.arange(start - hist + 1, start + 1)
+        in_log = window >= 0
+        history = np.zeros((len(self.tracks), hist, 4))
+        history_valid = np.zeros((len(self.tracks), hist), bool)
+        history[:, in_log] = log.states[self.tracks][:, window[in_log]]
+        history_valid[:, in_log] = log.valid[self.tracks][:, window[in_log]]
+        ego = log.states[log.ego_index, start].copy()
+        ego[State.V] = max(ego[State.V], 0.0)
+        return SimState(
+            step=start,
+            ego=ego,
+            agents=log.states[self.tracks, start].copy(),
+            agent_valid=log.valid[self.tracks, start].copy(),
+            agent_s=np.zeros(len(self.tracks)),
+            history=history,
+            history_valid=history_valid,
+        )
+
+    def observe(self, state: SimState) -> Scene:
+        """The planner's view at this step."""
+        log = self.log
+        length, width = log.extent[log.ego_index]
+        ego = EgoState(*[float(v) for v in state.ego], length=float(length), width=float(width))
+        keep = state.agent_valid
+        agents = Agents(
+            states=state.history[keep],
+            valid=state.history_valid[keep],
+            extent=log.extent[self.tracks[keep]],
+            kind=log.kind[self.tracks[keep]],
+            ids=tuple(log.ids[i] for i in self.tracks[keep]),
+        )
+        return Scene(
+            ego=ego,
+            agents=agents,
+            lane_map=log.lane_map,
+            route=self.route,
+            goal=log.goal,
+            dt=log.dt,
+            name=log.name,
+            speed_limit=log.speed_limit,
+        )
+
+    def needs_plan(self, state: SimState) -> bool:
+        every = max(1, round(self.config.replan_interval / self.log.dt))
+        return state.plan is None or state.plan_step >= every
+
+    def with_plan(self, state: SimState, plan: Plan) -> SimState:
+        first = plan.ego_tree.stages[0]
+        reference = first.states[plan.stage_nodes[0]]
+        if not self.config.follow_policy:
+            reference = plan.trajectory
+        return replace(
+            state,
+            plan=plan,
+            plan_step=0,
+            reference=reference,
+            reference_step=0,
+            stage_nodes=(plan.stage_nodes[0],),
+        )
+
+    def step(self, state: SimState) -> SimState:
+        """Advance by one log step: the ego along its reference, the agents by their model."""
+        if state.reference is None:
+            raise ValueError("Simulation.step needs a plan: call with_plan first")
+        state = self._extend_reference(state)
+        controls = controls_from_states(
+            state.reference[state.reference_step : state.reference_step + 2], self.log.dt
+        )
+        ego = unicycle_step(state.ego, controls[0], self.log.dt)
+        agents, valid, agent_s = self._step_agents(state)
+        history = np.concatenate([state.history[:, 1:], agents[:, None]], axis=1)
+        history_valid = np.concatenate([state.history_valid[:, 1:], valid[:, None]], axis=1)
+        return replace(
+            state,
+            step=state.step + 1,
+            ego=ego,
+            agents=agents,
+            agent_valid=valid,
+            agent_s=agent_s,
+            history=history,
+            history_valid=history_valid,
+            plan_step=state.plan_step + 1,
+            reference_step=state.reference_step + 1,
+        )
+
+    def _extend_reference(self, state: SimState) -> SimState:
+        """At the end of the followed segment, append the next stage's node: the policy's choice
+        under the observed scenario branch (TPP), or the fixed path (open loop)."""
+        if state.reference_step + 1 < len(state.reference):
+            return state
+        plan = state.plan
+        stage = len(state.stage_nodes)  # stages already followed
+        if stage >= plan.ego_tree.num_stages:  # past the horizon: keep speed and heading
+            hold = state.reference[-1].copy()
+            hold[:2] += (
+                self.log.dt
+                * hold[State.V]
+                * np.array([np.cos(hold[State.YAW]), np.sin(hold[State.YAW])])
+            )
+            return replace(state, reference=np.vstack([state.reference, hold]))
+        if plan.policy is not None:
+            observed = self._observed_scenario(state, stage)
+            node = int(plan.policy.choice[stage - 1][state.stage_nodes[-1], observed])
+        else:
+            node = plan.stage_nodes[stage]
+        segment = plan.ego_tree.stages[stage].states[node]
+        return replace(
+            state,
+            reference=np.vstack([state.reference, segment[1:]]),
+            stage_nodes=(*state.stage_nodes, node),
+        )
+
+    def _observed_scenario(self, state: SimState, stage: int) -> int:
+        """The scenario node of stage `stage` (1-based count of finished stages) closest to what the
+        agents did, among the children of the branch observed so far."""
+        plan = state.plan
+        scenario = plan.scenario_tree
+        ids = {name: i for i, name in enumerate(self.log.ids[t] for t in self.tracks)}
+        rows = np.array([ids.get(name, -1) for name in scenario.agent_ids], dtype=int)
+        parent = 0
+        for k in range(stage):
+            scenario_stage = scenario.stages[k]
+            ego_row = state.stage_nodes[k] if scenario_stage.states.shape[0] > 1 else 0
+            children = parent * scenario_stage.branching + np.arange(scenario_stage.branching)
+            if k < stage - 1 or len(rows) == 0 or (rows < 0).all():
+                observed = children[np.argmax(scenario_stage.prob[ego_row, children])]
+            else:
+                known = rows >= 0
+                predicted = scenario_stage.states[ego_row][children][:, known, -1, :2]  # (B, A, 2)
+                actual = state.agents[rows[known], :2]
+                error = ((predicted - actual[None]) ** 2).sum(-1).sum(-1)
+                observed = children[int(np.argmin(error))]
+            parent = int(observed)
+        return parent
+
+    def _step_agents(self, state: SimState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        log, next_step = self.log, state.step + 1
+        if self.config.agents == "log" or len(self.tracks) == 0:
+            in_log = next_step < log.num_steps
+            agents = log.states[self.tracks, next_step] if in_log else state.agents
+            valid = (
+                log.valid[self.tracks, next_step] if in_log else np.zeros(len(self.tracks), bool)
+            )
+            return agents.copy(), valid.copy(), state.agent_s
+        dt = log.dt
+        active = state.agent_valid | (self.first_step <= state.step)
+        speed = state.agents[:, State.V]
+        extent = log.extent[self.tracks]
+        ego_extent = log.extent[log.ego_index]
+        others_xy = np.vstack([state.agents[:, :2], state.ego[None, :2]])
+        others_half_width = np.concatenate([extent[:, 1], ego_extent[1:2]]) / 2
+        others_half_length = np.concatenate([extent[:, 0], ego_extent[:1]]) / 2
+        others_speed = np.concatenate([speed, state.ego[None, State.V]])
+        is_self = np.zeros((len(self.tracks), len(self.tracks) + 1), bool)
+        is_self[np.arange(len(self.tracks)), np.arange(len(self.tracks))] = True
+        is_self[:, : len(self.tracks)] |= ~state.agent_valid[None]
+        gap, leader = self.paths.leaders(
+            state.agent_s, others_xy, others_half_width, extent[:, 1] / 2, is_self
+        )
+        gap = gap - extent[:, 0] / 2 - others_half_length[leader]
+        closing = speed - others_speed[leader]
+        accel = idm_accel(speed, self.desired_speed, gap, closing, self.config.idm)
+        new_speed = np.maximum(speed + accel * dt, 0.0)
+        agent_s = np.where(state.agent_valid, state.agent_s + (speed + new_speed) / 2 * dt, 0.0)
+        xy, heading = self.paths.pose(agent_s)
+        agents = np.concatenate([xy, new_speed[:, None], heading[:, None]], axis=1)
+        appearing = ~state.agent_valid & (self.first_step == next_step)
+        if next_step < log.num_steps:
+            agents[appearing] = log.states[self.tracks[appearing], next_step]
+        agents[~active & ~appearing] = state.agents[~active & ~appearing]
+        valid = state.agent_valid | appearing
+        return agents, valid, agent_s
+
+
+def _logged_route(log: SceneLog, start: int) -> np.ndarray | None:
+    ego = log.states[log.ego_index, start:][log.valid[log.ego_index, start:], :2]
+    from tpp.maps.polyline import dedupe
+
+    ego = dedupe(ego, tol=0.1)
+    if len(ego) >= 2 and np.linalg.norm(ego[-1] - ego[0]) > 5.0:
+        direction = (ego[-1] - ego[-2]) / np.linalg.norm(ego[-1] - ego[-2])
+        return np.vstack([ego, ego[-1] + direction * 100.0])
+    yaw = log.states[log.ego_index, start, State.YAW]
+    origin = log.states[log.ego_index, start, :2]
+    return np.stack([origin, origin + 200.0 * np.array([math.cos(yaw), math.sin(yaw)])])
+
+
+def log_from_scene(scene: Scene) -> SceneLog:
+    """A `SceneLog` holding a scene's history only (the ego at its current state), so a synthetic
+    scene can be simulated with reactive agents."""
+    agents = scene.agents
+    num_hist = max(agents.num_hist, 1)
+    ego_states = np.zeros((1, num_hist, 4))
+    ego_states[0, -1] = scene.ego.array
+    ego_valid = np.zeros((1, num_hist), bool)
+    ego_valid[0, -1] = True
+    return SceneLog(
+        states=np.concatenate([ego_states, agents.states.reshape(-1, num_hist, 4)]),
+        valid=np.concatenate([ego_valid, agents.valid.reshape(-1, num_hist)]),
+        extent=np.concatenate([scene.ego.extent[None], agents.extent]),
+        kind=np.concatenate([[0], agents.kind]).astype(int),
+        ids=("ego", *agents.ids),
+        ego_index=0,
+        lane_map=scene.lane_map,
+        dt=scene.dt,
+        name=scene.name,
+        goal=scene.goal,
+        speed_limit=scene.speed_limit,
+        route=scene.route,
+    )
+
+
+def rollout(simulation: Simulation, planner, progress=None) -> Rollout:
+    """Run one episode: replan on schedule, step, record. `planner.plan(scene) -> Plan`."""
+    state = simulation.reset()
+    ego = [state.ego]
+    agents, valid = [state.agents], [state.agent_valid]
+    accel, yaw_rate, plan_ms, plans = [], [], [], []
+    for _ in range(simulation.num_steps):
+        if simulation.needs_plan(state):
+            plan = planner.plan(simulation.observe(state))
+            plan_ms.append(plan.timing_ms["total"])
+            if simulation.config.keep_plans:
+                plans.append((state.step - simulation.start, plan))
+            state = simulation.with_plan(state, plan)
+        before = state.ego
+        state = simulation.step(state)
+        accel.append((state.ego[State.V] - before[State.V]) / simulation.log.dt)
+        yaw_rate.append(
+            ((state.ego[State.YAW] - before[State.YAW] + np.pi) % (2 * np.pi) - np.pi)
+            / simulation.log.dt
+        )
+        ego.append(state.ego)
+        agents.append(state.agents)
+        valid.append(state.agent_valid)
+        if progress is not None:
+            progress()
+    log = simulation.log
+    return Rollout(
+        ego=np.array(ego),
+        ego_extent=log.extent[log.ego_index].astype(float),
+        ego_accel=np.array(accel),
+        ego_yaw_rate=np.array(yaw_rate),
+        agents=np.array(agents).reshape(len(ego), len(simulation.tracks), 4),
+        agent_valid=np.array(valid).reshape(len(ego), len(simulation.tracks)),
+        agent_extent=log.extent[simulation.tracks].astype(float),
+        agent_kind=log.kind[simulation.tracks],
+        dt=log.dt,
+        lane_map=log.lane_map,
+        route=simulation.route,
+        plan_ms=np.array(plan_ms),
+        name=log.name,
+        planner=getattr(planner, "name", ""),
+        plans=tuple(plans),
+    )

@@ -1,0 +1,386 @@
+"""Scenario-tree predictors: layout, probabilities, causal consistency and behaviour."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tpp.config import PredictorConfig
+from tpp.dynamics import rollout
+from tpp.prediction import (
+    PREDICTORS,
+    ConstantVelocityPredictor,
+    KinematicPredictor,
+    ReactivePredictor,
+    make_predictor,
+)
+from tpp.prediction.base import stage_start
+from tpp.types import Agents, AgentType, EgoStage, EgoState, EgoTree, ScenarioTree, Scene, State
+
+DT = 0.1
+STEPS = 10
+
+
+def make_stage(parent: np.ndarray, states: np.ndarray) -> EgoStage:
+    num_nodes, num_rows = states.shape[:2]
+    zeros = np.zeros((num_nodes, num_rows))
+    return EgoStage(
+        parent=np.asarray(parent, dtype=int),
+        states=states,
+        accel=zeros,
+        yaw_rate=zeros,
+        curvature=zeros,
+        lat_accel=zeros,
+        jerk=zeros,
+        times=np.arange(num_rows) * DT,
+    )
+
+
+def grow_stage(
+    rng: np.random.Generator, parent_end: np.ndarray, parent: np.ndarray, steps: int = STEPS
+) -> np.ndarray:
+    """Smooth random unicycle segments `(n, steps + 1, 4)` from the parents' end states."""
+    num = len(parent)
+    accel = rng.uniform(-5.0, 2.0, num)
+    yaw_rate = rng.uniform(-0.3, 0.3, num)
+    controls = np.broadcast_to(np.stack([accel, yaw_rate], -1)[:, None], (num, steps, 2))
+    return rollout(parent_end[parent], controls, DT)
+
+
+def random_parents(rng: np.random.Generator, num_prev: int, num: int) -> np.ndarray:
+    """Every previous node gets at least one child; sorted like the sampler's."""
+    extra = rng.integers(0, num_prev, max(num - num_prev, 0))
+    return np.sort(np.concatenate([np.arange(num_prev), extra]))
+
+
+def random_tree(
+    seed: int, sizes: tuple[int, ...] = (3, 7), root: np.ndarray | None = None
+) -> EgoTree:
+    rng = np.random.default_rng(seed)
+    root = np.array([0.0, 0.0, 10.0, 0.0]) if root is None else root
+    end = root[None]
+    stages = []
+    num_prev = 1
+    for num in sizes:
+        parent = random_parents(rng, num_prev, num)
+        states = grow_stage(rng, end, parent)
+        stages.append(make_stage(parent, states))
+        end, num_prev = states[:, -1], num
+    return EgoTree(root=root, stages=tuple(stages), dt=DT)
+
+
+def make_agents(states: np.ndarray, present: np.ndarray | None = None) -> Agents:
+    """Agents with a 3-step history ending at `states` `(A, 4)`."""
+    states = np.asarray(states, dtype=float).reshape(-1, 4)
+    num = len(states)
+    hist = np.repeat(states[:, None], 3, axis=1)
+    valid = np.ones((num, 3), bool)
+    if present is not None:
+        valid[:, -1] = present
+    return Agents(
+        states=hist,
+        valid=valid,
+        extent=np.tile([4.5, 2.0], (num, 1)),
+        kind=np.full(num, AgentType.VEHICLE),
+    )
+
+
+def make_scene_(agent_states: np.ndarray, lane_map: object | None = None, **kw) -> Scene:
+    ego = EgoState(x=0.0, y=0.0, speed=10.0, yaw=0.0)
+    return Scene(ego=ego, agents=make_agents(agent_states, **kw), lane_map=lane_map)
+
+
+def traffic_scene(seed: int, num_agents: int = 6) -> Scene:
+    rng = np.random.default_rng(seed)
+    states = np.stack(
+        [
+            rng.uniform(-40, 60, num_agents),
+            rng.choice([-3.5, 0.0, 3.5], num_agents) + rng.normal(0, 0.3, num_agents),
+            rng.uniform(0, 15, num_agents),
+            rng.normal(0, 0.05, num_agents),
+        ],
+        axis=1,
+    )
+    return make_scene_(states)
+
+
+def lane_map_or_none():
+    try:
+        from tpp.maps import LaneMap
+    except ImportError:
+        return None
+    xs = np.linspace(-100.0, 300.0, 81)
+    lines = [np.stack([xs, np.full_like(xs, y)], 1) for y in (-3.5, 0.0, 3.5)]
+    return LaneMap.from_centerlines(lines, 3.5, speed_limits=15.0)
+
+
+ALL = ["cv", "kinematic", "reactive"]
+
+
+def predictors() -> list:
+    return [
+        ConstantVelocityPredictor(),
+        KinematicPredictor(),
+        ReactivePredictor(num_modes=1),
+        ReactivePredictor(num_modes=2),
+        ReactivePredictor(),
+        ReactivePredictor(num_modes=4),
+        ReactivePredictor(PredictorConfig(is_ego_conditioned=False)),
+    ]
+
+
+def check_layout(tree: ScenarioTree, ego_tree: EgoTree, num_agents: int) -> None:
+    assert tree.num_stages == ego_tree.num_stages
+    assert tree.num_agents == num_agents
+    num_prev = 1
+    for scen, ego in zip(tree.stages, ego_tree.stages):
+        num_ego = ego.num_nodes if tree.is_ego_conditioned else 1
+        num_modes = num_prev * scen.branching
+        assert scen.states.shape == (num_ego, num_modes, num_agents, ego.num_steps, 4)
+        assert scen.prob.shape == (num_ego, num_modes)
+        assert np.isfinite(scen.states).all()
+        assert (scen.states[..., State.V] >= 0).all()
+        assert (scen.prob > 0).all()
+        groups = scen.prob.reshape(num_ego, num_prev, scen.branching).sum(-1)
+        np.testing.assert_allclose(groups, 1.0, atol=1e-12)
+        num_prev = num_modes
+
+
+@pytest.mark.parametrize("predictor", predictors(), ids=lambda p: p.name)
+@pytest.mark.parametrize("with_map", [False, True])
+def test_layout_and_probabilities(predictor, with_map):
+    lane_map = lane_map_or_none() if with_map else None
+    if with_map and lane_map is None:
+        pytest.skip("tpp.maps not available")
+    scene = dataclasses.replace(traffic_scene(0), lane_map=lane_map)
+    ego_tree = random_tree(1, (4, 9))
+    tree = predictor.predict(scene, ego_tree)
+    check_layout(tree, ego_tree, 6)
+    assert tree.agent_ids == scene.agents.ids
+    again = predictor.predict(scene, ego_tree)
+    for a, b in zip(tree.stages, again.stages):
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.prob, b.prob)
+
+
+def test_registry_and_errors(tmp_path):
+    assert set(ALL) <= set(PREDICTORS)
+    for name in ALL:
+        assert make_predictor(name).name == name
+    config = PredictorConfig(keep_prob=0.7)
+    assert make_predictor("kinematic", config).mode_prob[0] == 0.7
+    with pytest.raises(ValueError, match="cv"):
+        make_predictor("nonsense")
+    checkpoint = tmp_path / "model.pt"
+    checkpoint.write_bytes(b"")
+    try:
+        import tpp.prediction.learned  # noqa: F401
+    except ImportError:
+        with pytest.raises(ValueError, match="checkpoint"):
+            make_predictor(str(checkpoint))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    sizes=st.sampled_from([(1, 2), (2, 5), (3, 3, 6), (4, 8)]),
+    predictor_index=st.integers(0, len(predictors()) - 1),
+)
+def test_causal_consistency(seed, sizes, predictor_index):
+    """Two ego trees equal in stages 1..k and different afterwards get equal scenarios up to k."""
+    predictor = predictors()[predictor_index]
+    rng = np.random.default_rng(seed)
+    scene = traffic_scene(seed, num_agents=int(rng.integers(1, 7)))
+    scene = dataclasses.replace(
+        scene,
+        ego=EgoState(x=0.0, y=float(rng.choice([-3.5, 0.0])), speed=10.0, yaw=0.0),
+    )
+    tree_a = random_tree(seed, sizes, root=scene.ego.array)
+    k = int(rng.integers(1, len(sizes)))  # stages 1..k shared
+    other = random_tree(seed + 1, sizes, root=scene.ego.array)
+    stages = list(tree_a.stages[:k])
+    end = stages[-1].states[:, -1]
+    for stage in other.stages[k:]:
+        parent = random_parents(rng, len(end), stage.num_nodes)
+        states = grow_stage(rng, end, parent)
+        stages.append(make_stage(parent, states))
+        end = states[:, -1]
+    tree_b = EgoTree(root=tree_a.root, stages=tuple(stages), dt=DT)
+    pred_a = predictor.predict(scene, tree_a)
+    pred_b = predictor.predict(scene, tree_b)
+    for j in range(k):
+        np.testing.assert_array_equal(pred_a.stages[j].states, pred_b.stages[j].states)
+        np.testing.assert_array_equal(pred_a.stages[j].prob, pred_b.stages[j].prob)
+
+    # siblings: ego nodes of the last stage with the same parent share the parent's scenarios
+    last = len(sizes) - 1
+    if pred_a.is_ego_conditioned and last >= 1:
+        prev = pred_a.stages[last - 1]
+        parent = tree_a.stages[last].parent
+        num_modes = pred_a.stages[last].branching
+        start = stage_start(
+            prev.states[..., -1, :], scene.agents.current, parent, num_modes, len(parent)
+        )
+        assert start.shape[0] == len(parent)
+
+
+def test_ancestry_only_stage_two_depends_on_own_segment():
+    """Changing one stage-2 node changes only that node's stage-2 predictions."""
+    scene = dataclasses.replace(
+        make_scene_(np.array([[-15.0, 0.0, 12.0, 0.0], [-20.0, 3.5, 12.0, 0.0]])),
+    )
+    tree = random_tree(3, (2, 4))
+    states = tree.stages[1].states.copy()
+    states[2, 1:, State.V] *= 0.5
+    changed = EgoTree(
+        root=tree.root,
+        stages=(tree.stages[0], dataclasses.replace(tree.stages[1], states=states)),
+        dt=DT,
+    )
+    pred = ReactivePredictor().predict(scene, tree)
+    pred_c = ReactivePredictor().predict(scene, changed)
+    keep = np.arange(4) != 2
+    np.testing.assert_array_equal(pred.stages[0].states, pred_c.stages[0].states)
+    np.testing.assert_array_equal(pred.stages[1].states[keep], pred_c.stages[1].states[keep])
+    np.testing.assert_array_equal(pred.stages[1].prob[keep], pred_c.stages[1].prob[keep])
+
+
+def test_cv_is_straight_constant_speed():
+    agent = np.array([[5.0, 2.0, 8.0, 0.3]])
+    tree = ConstantVelocityPredictor().predict(make_scene_(agent), random_tree(0, (2, 3)))
+    path = np.concatenate([s.states[0, 0, 0] for s in tree.stages])  # (20, 4)
+    t = np.arange(1, 21) * DT
+    np.testing.assert_allclose(path[:, State.X], 5.0 + 8.0 * t * np.cos(0.3), atol=1e-9)
+    np.testing.assert_allclose(path[:, State.Y], 2.0 + 8.0 * t * np.sin(0.3), atol=1e-9)
+    np.testing.assert_allclose(path[:, State.V], 8.0)
+    np.testing.assert_allclose(path[:, State.YAW], 0.3)
+
+
+def test_kinematic_braking_stops_and_never_reverses():
+    agent = np.array([[0.0, 0.0, 2.0, 0.0]])
+    tree = KinematicPredictor().predict(make_scene_(agent), random_tree(0, (2, 3, 3)))
+    assert [s.branching for s in tree.stages] == [2, 2, 2]
+    brake = np.concatenate([s.states[0, m, 0] for s, m in zip(tree.stages, (1, 3, 7))])
+    keep = np.concatenate([s.states[0, 0, 0] for s in tree.stages])
+    assert brake[-1, State.V] == 0.0
+    assert (np.diff(brake[:, State.X]) >= 0).all()
+    assert (np.diff(brake[:, State.V]) <= 0).all()
+    np.testing.assert_allclose(keep[:, State.V], 2.0)
+    np.testing.assert_allclose(tree.stages[0].prob, [[0.6, 0.4]])
+    np.testing.assert_allclose(tree.stages[1].prob, [[0.6, 0.4, 0.6, 0.4]])
+
+
+def braking_ego_tree(start_x: float, speed: float, accels: list[float]) -> EgoTree:
+    root = np.array([start_x, 0.0, speed, 0.0])
+    num = len(accels)
+    controls = np.zeros((num, STEPS, 2))
+    controls[..., 0] = np.asarray(accels)[:, None]
+    s1 = rollout(np.tile(root, (num, 1)), controls, DT)
+    s2 = rollout(s1[:, -1], controls, DT)
+    return EgoTree(
+        root=root,
+        stages=(make_stage(np.zeros(num), s1), make_stage(np.arange(num), s2)),
+        dt=DT,
+    )
+
+
+@pytest.mark.parametrize("with_map", [False, True])
+def test_reactive_agent_behind_yields_to_braking_ego(with_map):
+    lane_map = lane_map_or_none() if with_map else None
+    if with_map and lane_map is None:
+        pytest.skip("tpp.maps not available")
+    agent = np.array([[-20.0, 0.2, 12.0, 0.0]])  # 20 m behind the ego, same lane
+    scene = make_scene_(agent, lane_map=lane_map)
+    ego_tree = braking_ego_tree(0.0, 12.0, [-6.0, 0.0])  # node 0 brakes hard, node 1 cruises
+    tree = ReactivePredictor().predict(scene, ego_tree)
+    for stage in tree.stages:
+        v = stage.states[..., 0, :, State.V]  # (E, M, T)
+        yield_, no_yield = v[0, Mode_YIELD], v[0, Mode_NO_YIELD]
+        assert (yield_ <= no_yield + 1e-9).all()
+    v2 = tree.stages[1].states[0, :, 0, -1, State.V]
+    assert v2[0] < v2[4] - 1.0  # yield then yield vs. no-yield then no-yield
+    # the agent is not rear-ending the braking ego in the yield branch
+    ego_x = ego_tree.stages[1].states[0, 1:, State.X]
+    agent_x = tree.stages[1].states[0, 0, 0, :, State.X]
+    assert (ego_x - agent_x > 4.5).all()
+    # the probability of yielding is higher when the ego is close and slow ahead
+    assert tree.stages[1].prob[0, 0] > tree.stages[1].prob[1, 0]
+
+
+Mode_YIELD, Mode_NO_YIELD = 0, 1
+
+
+def test_reactive_yields_to_ego_merging_in():
+    agent = np.array([[-12.0, 0.0, 12.0, 0.0]])
+    scene = make_scene_(agent)
+    root = np.array([0.0, 3.5, 8.0, 0.0])
+    rows = np.arange(STEPS + 1) * DT
+    merging = np.stack(
+        [8.0 * rows, 3.5 - 3.0 * rows, np.full_like(rows, 8.0), np.full_like(rows, -0.3)], -1
+    )
+    staying = np.stack([8.0 * rows, np.full_like(rows, 3.5), np.full_like(rows, 8.0), 0 * rows], -1)
+    stage1 = make_stage(np.zeros(2), np.stack([merging, staying]))
+    tree = ReactivePredictor(num_modes=2).predict(
+        scene, EgoTree(root=root, stages=(stage1,), dt=DT)
+    )
+    v = tree.stages[0].states[:, :, 0, -1, State.V]
+    assert v[0, 0] < v[0, 1]  # merging ego: the yielding agent is slower
+    assert v[1, 0] == v[1, 1]  # ego keeps its lane: no difference
+    assert tree.stages[0].prob[0, 0] > tree.stages[0].prob[1, 0] == 0.5
+
+
+def test_reactive_unconditioned_ignores_ego():
+    scene = traffic_scene(4)
+    predictor = ReactivePredictor(PredictorConfig(is_ego_conditioned=False))
+    a = predictor.predict(scene, random_tree(0, (3, 6)))
+    b = predictor.predict(scene, random_tree(99, (5, 12)))
+    assert not a.is_ego_conditioned
+    for sa, sb in zip(a.stages, b.stages):
+        assert sa.states.shape[0] == 1
+        np.testing.assert_array_equal(sa.states, sb.states)
+        np.testing.assert_array_equal(sa.prob, sb.prob)
+
+
+def test_reactive_follows_lane_and_leader():
+    lane_map = lane_map_or_none()
+    if lane_map is None:
+        pytest.skip("tpp.maps not available")
+    # a follower 15 m behind a stopped car, 1 m off its lane centre
+    agents = np.array([[40.0, 1.0, 10.0, 0.0], [60.0, 0.0, 0.0, 0.0]])
+    scene = make_scene_(agents, lane_map=lane_map)
+    ego_tree = braking_ego_tree(0.0, 10.0, [0.0])
+    tree = ReactivePredictor(num_modes=2).predict(scene, ego_tree)
+    follower = np.concatenate([s.states[0, 0, 0] for s in tree.stages])
+    assert follower[-1, State.V] < 10.0 - 2.0  # brakes for the stopped leader
+    assert abs(follower[-1, State.Y]) < 1.0  # drifts toward the lane centre
+    assert follower[-1, State.X] < 60.0 - 4.5
+
+
+def test_reactive_deviate_mode_changes_lane():
+    agent = np.array([[-30.0, 0.0, 12.0, 0.0]])
+    tree = ReactivePredictor(num_modes=3).predict(make_scene_(agent), random_tree(0, (2, 4)))
+    y = tree.stages[1].states[0, :, 0, -1, State.Y]
+    assert y[8] > 0.5  # deviate, deviate: drifts left
+    assert abs(y[4]) < 1e-9  # no-yield, no-yield: stays
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_zero_agents(name):
+    scene = Scene(ego=EgoState(x=0.0, y=0.0, speed=10.0, yaw=0.0), agents=Agents.empty(3))
+    ego_tree = random_tree(0, (3, 5))
+    tree = make_predictor(name).predict(scene, ego_tree)
+    check_layout(tree, ego_tree, 0)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_absent_agents_are_dropped(name):
+    states = np.array([[10.0, 0.0, 5.0, 0.0], [20.0, 3.5, 5.0, 0.0], [30.0, 0.0, 5.0, 0.0]])
+    scene = make_scene_(states, present=np.array([True, False, True]))
+    tree = make_predictor(name).predict(scene, random_tree(0, (2, 3)))
+    assert tree.agent_ids == ("0", "2")
+    assert tree.stages[0].states.shape[2] == 2
+    np.testing.assert_allclose(tree.stages[0].states[0, 0, :, 0, State.Y], [0.0, 0.0], atol=1e-9)
