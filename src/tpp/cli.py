@@ -49,6 +49,119 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sim_config(args: argparse.Namespace, keep_plans: bool = False):
+    from tpp.sim.closed_loop import SimConfig
+
+    return SimConfig(
+        duration=args.duration,
+        replan_interval=args.replan,
+        agents=args.agents,
+        follow_policy=not args.no_policy,
+        keep_plans=keep_plans,
+    )
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from tpp.config import PlannerConfig
+    from tpp.evaluation import load_episode_log
+    from tpp.metrics.rollout import episode_metrics
+    from tpp.planner.tpp import make_planner
+    from tpp.sim.closed_loop import Simulation, rollout
+
+    simulation = Simulation.create(
+        load_episode_log(args.scene, args.ego), _sim_config(args, bool(args.gif))
+    )
+    planner = make_planner(args.planner, args.predictor, PlannerConfig())
+    result = rollout(simulation, planner)
+    metrics = episode_metrics(result)
+    if args.gif:
+        from tpp.viz.animate import save_rollout_gif
+
+        save_rollout_gif(result, args.gif)
+    if args.json:
+        from tpp.io import write_json
+
+        write_json(args.json, metrics)
+    print(json.dumps(metrics, indent=1))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from tpp.evaluation import EvalConfig, evaluate, expand_sources, markdown_table
+
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    from tpp.planner.tpp import PLANNER_NAMES
+
+    unknown = [p for p in planners if p not in PLANNER_NAMES]
+    if unknown:
+        raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}")
+    config = EvalConfig(sim=_sim_config(args), all_egos=args.ego == "all")
+    total = len(expand_sources(args.scenes)) * len(planners)
+    with tqdm(total=total if args.ego != "all" else None, desc="episodes", unit="ep") as bar:
+        summary = evaluate(
+            args.scenes,
+            planners,
+            args.predictor,
+            args.out,
+            config,
+            workers=args.workers,
+            ray_address=args.ray,
+            on_result=lambda record: bar.update(1),
+        )
+    print(markdown_table(summary), end="")
+    print(f"wrote {args.out}/summary.json, episodes.jsonl, summary.md, metrics.png")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from tpp.config import PlannerConfig
+    from tpp.evaluation import load_episode_log, markdown_table, summarize
+    from tpp.metrics.rollout import episode_metrics
+    from tpp.planner.tpp import make_planner
+    from tpp.sim.closed_loop import SimConfig, Simulation, rollout
+    from tpp.viz.animate import save_rollout_gif
+
+    out = Path(args.out)
+    records = []
+    for name in ("tpp", "ncr", "ncg"):
+        simulation = Simulation.create(
+            load_episode_log(args.scene),
+            SimConfig(duration=args.duration, keep_plans=name == "tpp"),
+        )
+        result = rollout(simulation, make_planner(name, args.predictor, PlannerConfig()))
+        metrics = episode_metrics(result)
+        records.append({"planner": name, **metrics, "plan_ms": result.plan_ms.tolist()})
+        if name == "tpp":
+            save_rollout_gif(result, str(out / "demo.gif"))
+    table = markdown_table(summarize(records))
+    from tpp.io import atomic_path
+
+    with atomic_path(out / "demo.md") as tmp:
+        Path(tmp).write_text(f"{args.scene}, predictor {args.predictor}\n\n" + table)
+    print(table, end="")
+    print(f"wrote {out / 'demo.gif'} and {out / 'demo.md'}")
+    return 0
+
+
+def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--predictor", default="reactive", help="cv, kinematic, reactive")
+    parser.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
+    parser.add_argument("--replan", type=float, default=0.2, help="replanning interval [s]")
+    parser.add_argument("--agents", default="reactive", choices=["reactive", "log"])
+    parser.add_argument(
+        "--ego", default="", help="track id to drive (default: the logged ego); eval: 'all'"
+    )
+    parser.add_argument(
+        "--no-policy",
+        action="store_true",
+        help="follow the most likely branch past a stage boundary",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tpp", description="Tree Policy Planning for autonomous vehicles"
@@ -63,6 +176,36 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--json", help="write the plan as JSON here")
     plan.add_argument("--png", help="draw the plan here")
     plan.set_defaults(run=_plan)
+
+    sim = commands.add_parser("sim", help="one closed-loop episode, animated")
+    sim.add_argument("--scene", default="synthetic:merge?seed=0", help="scene source (SRC)")
+    sim.add_argument("--planner", default="tpp", choices=["tpp", "nce", "ncr", "ncg"])
+    sim.add_argument("--gif", help="write an animation here")
+    sim.add_argument("--json", help="write the metrics here")
+    _add_sim_arguments(sim)
+    sim.set_defaults(run=_sim)
+
+    evaluation = commands.add_parser("eval", help="closed-loop evaluation of planners on scenes")
+    evaluation.add_argument("--scenes", nargs="+", required=True, help="scene sources (SRC...)")
+    evaluation.add_argument("--planners", default="tpp,nce,ncr,ncg")
+    evaluation.add_argument("--out", required=True, help="output directory")
+    evaluation.add_argument(
+        "--workers", type=int, default=1, help="parallel episodes on this machine"
+    )
+    evaluation.add_argument(
+        "--ray", help="run episodes on a Ray cluster at this address ('auto', 'local')"
+    )
+    _add_sim_arguments(evaluation)
+    evaluation.set_defaults(run=_eval)
+
+    demo = commands.add_parser(
+        "demo", help="the main job: a closed-loop drive on a synthetic scene"
+    )
+    demo.add_argument("--scene", default="synthetic:merge?seed=0")
+    demo.add_argument("--predictor", default="reactive")
+    demo.add_argument("--duration", type=float, default=8.0)
+    demo.add_argument("--out", default="out")
+    demo.set_defaults(run=_demo)
 
     bench = commands.add_parser("bench", help="median timings at the standard size")
     bench.add_argument("--out", help="write the JSON here")

@@ -41,9 +41,7 @@ def iter_sources(src: str | Path) -> list[str]:
     raise ValueError(f"scene source {str(src)!r} does not exist")
 
 
-def scene_at(
-    log: SceneLog, step: int, ego_index: int | None = None, num_hist: int = 10
-) -> Scene:
+def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: int = 10) -> Scene:
     """The planning `Scene` at time index `step` with track `ego_index` (default the logged ego).
 
     Agents are the other tracks with `num_hist` steps of history ending at `step` (tracks invalid
@@ -119,9 +117,12 @@ def _route(log: SceneLog, ego_index: int, step: int, goal: np.ndarray | None) ->
 def lane_route(
     lane_map: object, start: np.ndarray, yaw: float, goal: np.ndarray, extra: float = 30.0
 ) -> np.ndarray | None:
-    """`(num_points, 2)` the lane centrelines from `start` (heading `yaw` [rad]) through the lane
-    graph to the lane closest to `goal`, ending `extra` [m] past the goal's projection (or at that
-    lane's end); None when the goal's lane cannot be reached along successors."""
+    """`(num_points, 2)` a path along lane centrelines from `start` (heading `yaw` [rad]) to the
+    lane closest to `goal`, ending `extra` [m] past the goal's projection (or at that lane's end).
+
+    The fewest lanes are used, following successors and same-direction neighbours (a lane change
+    moves over halfway along the remaining lane). None when the goal's lane cannot be reached.
+    """
     from collections import deque
 
     from tpp.maps.polyline import dedupe
@@ -129,34 +130,66 @@ def lane_route(
     begin = lane_map.project(np.asarray(start, dtype=float)[None], np.array([yaw]))
     target = lane_map.project(np.asarray(goal, dtype=float)[None])
     first, last = int(begin.lane[0]), int(target.lane[0])
-    parent = {first: -1}
+    parent: dict[int, tuple[int, bool]] = {first: (-1, False)}
     queue = deque([first])
     while queue and last not in parent:
         lane = queue.popleft()
-        for nxt in lane_map.successors[lane]:
+        moves = [(j, False) for j in lane_map.successors[lane]]
+        moves += [(int(j), True) for j in (lane_map.left[lane], lane_map.right[lane]) if j >= 0]
+        for nxt, is_change in moves:
             if nxt not in parent:
-                parent[nxt] = lane
+                parent[nxt] = (lane, is_change)
                 queue.append(nxt)
     if last not in parent:
         return None
-    chain = [last]
-    while parent[chain[-1]] != -1:
-        chain.append(parent[chain[-1]])
-    chain.reverse()
-    if len(chain) == 1 and target.s[0] < begin.s[0]:
-        return None
-    end_s = min(float(target.s[0]) + extra, float(lane_map.lengths[last]))
+    chain = [(last, False)]
+    while parent[chain[-1][0]][0] != -1:
+        lane, _ = chain[-1]
+        chain.append(parent[lane])
+        chain[-2] = (lane, parent[lane][1])
+    chain.reverse()  # (lane, whether it is entered by a lane change)
+
     pieces = []
-    for k, lane in enumerate(chain):
-        line = lane_map.centerlines[lane]
-        s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
-        lo = float(begin.s[0]) if k == 0 else 0.0
-        hi = end_s if k == len(chain) - 1 else float(s_cum[-1])
-        inner = line[(s_cum > lo) & (s_cum < hi)]
-        ends = lane_map.pose_at(np.array([lane, lane]), np.array([lo, hi]))[0]
-        pieces.append(np.concatenate([ends[:1], inner, ends[1:]]))
+    s_from = float(begin.s[0])
+    for k, (lane, _) in enumerate(chain):
+        length = float(lane_map.lengths[lane])
+        if k == len(chain) - 1:
+            s_to = max(min(float(target.s[0]) + extra, length), s_from)
+        elif chain[k + 1][1]:
+            s_to = 0.5 * (s_from + length)
+        else:
+            s_to = length
+        pieces.append(_lane_piece(lane_map, lane, s_from, s_to))
+        if k + 1 < len(chain):
+            nxt, is_change = chain[k + 1]
+            if is_change:
+                s_from = float(_s_on_lane(lane_map, nxt, pieces[-1][-1]))
+            else:
+                s_from = 0.0
     route = dedupe(np.concatenate(pieces))
     return route if len(route) >= 2 else None
+
+
+def _lane_piece(lane_map: object, lane: int, s_from: float, s_to: float) -> np.ndarray:
+    """`(num_points, 2)` lane `lane`'s centreline between arc lengths `s_from` and `s_to` [m]."""
+    line = lane_map.centerlines[lane]
+    s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    inner = line[(s_cum > s_from) & (s_cum < s_to)]
+    ends = lane_map.pose_at(np.array([lane, lane]), np.array([s_from, s_to]))[0]
+    return np.concatenate([ends[:1], inner, ends[1:]])
+
+
+def _s_on_lane(lane_map: object, lane: int, point: np.ndarray) -> float:
+    """The arc length [m] on `lane` closest to `point`."""
+    line = lane_map.centerlines[lane]
+    s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    seg = line[1:] - line[:-1]
+    t = np.clip(
+        np.einsum("ij,ij->i", point - line[:-1], seg) / np.einsum("ij,ij->i", seg, seg), 0, 1
+    )
+    distance = np.linalg.norm(line[:-1] + t[:, None] * seg - point, axis=1)
+    k = int(np.argmin(distance))
+    return float(s_cum[k] + t[k] * np.linalg.norm(seg[k]))
 
 
 def _dedupe(points: np.ndarray) -> np.ndarray:

@@ -72,6 +72,7 @@ _SAFE_GLOBALS = frozenset(
         ("numpy._core.numeric", "_frombuffer"),
         ("collections", "OrderedDict"),
         ("collections", "defaultdict"),
+        ("_codecs", "encode"),  # protocol 2 writes bytes (array data) as _codecs.encode(str)
     }
 )
 
@@ -84,11 +85,15 @@ class RestrictedUnpickler(pickle.Unpickler):
     """An unpickler that builds only numpy arrays, numpy scalars and builtin containers."""
 
     def find_class(self, module: str, name: str) -> Any:
+        if module == "__builtin__":  # protocol < 3 pickles name Python 2's module
+            module = "builtins"
         if (module == "builtins" and name in _SAFE_BUILTINS) or (module, name) in _SAFE_GLOBALS:
             return super().find_class(module, name)
         if module.startswith(("numpy.dtypes", "numpy._core.dtypes")) and name.endswith("DType"):
             return super().find_class(module, name)
-        raise UnsafePickleError(f"refusing to unpickle {module}.{name}: not a numpy array or builtin")
+        raise UnsafePickleError(
+            f"refusing to unpickle {module}.{name}: not a numpy array or builtin"
+        )
 
 
 def restricted_load(path: str | Path) -> Any:
@@ -107,7 +112,9 @@ def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> S
     path = Path(path)
     data = restricted_load(path)
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: not a ScenarioNet scenario (a {type(data).__name__}, not a dict)")
+        raise ValueError(
+            f"{path}: not a ScenarioNet scenario (a {type(data).__name__}, not a dict)"
+        )
     for key in ("metadata", "tracks", "map_features"):
         if key not in data:
             raise ValueError(f"{path}: not a ScenarioNet scenario (missing key {key!r})")

@@ -104,8 +104,10 @@ def collision_penalty(
     out = np.zeros((num_nodes, num_modes, num_steps))
     if num_agents == 0:
         return out
-    delta = agents[..., :2] - ego[:, None, None, :, :2]  # (n, M, A, T, 2)
-    center_distance = np.hypot(delta[..., 0], delta[..., 1])
+    # positions as complex numbers x + iy: one strided read per array instead of two
+    agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
+    ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
+    center_distance = np.abs(agent_xy - ego_xy)  # (n, M, A, T)
     reach = circle_reach(ego_extent) + circle_reach(agent_extent) + margin  # (A,)
     node, mode, agent, step = np.nonzero(center_distance < reach[:, None])
     if node.size == 0:

@@ -75,6 +75,8 @@ class IdmParams:
 
 PATH_SPACING = 1.0  # [m] resampled path vertex spacing
 COARSE_STRIDE = 4  # vertices per coarse projection candidate
+NEWTON_STEPS = 2  # projection refinements along the tangent
+PROJECTION_TOL = 1.0  # [m] a projection that moves more than this has not converged
 AGENT_LATERAL_TOL = 1.5  # [m] another agent within this of a path is on it
 EGO_LATERAL_MARGIN = 0.5  # [m] ego on a path: |lateral| < half widths + this
 LANE_MATCH_DISTANCE = 1.5  # [m] beyond half the lane width an agent is off its lane
@@ -94,51 +96,87 @@ YIELD_TAU_SCALE = 2.0  # [s]
 class AgentPaths:
     """Reference paths resampled every `spacing` [m] from each agent's current position.
 
-    `xy`: `(num_agents, num_points, 2)`; `heading`: `(num_agents, num_points)` tangent heading,
-    unwrapped along each path. Past a path's own end the padding continues straight.
+    `x`, `y`: `(num_agents, num_points)` vertices [m]; `heading`: tangent heading, unwrapped along
+    each path [rad]; `tx`, `ty`: the unit tangent. Past a path's own end the padding continues
+    straight. Lookups interpolate linearly between vertices (the last segment is extrapolated).
     """
 
-    xy: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
     heading: np.ndarray
+    tx: np.ndarray
+    ty: np.ndarray
     spacing: float
 
-    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Position `(..., A, 2)` and heading `(..., A)` at arc length `s` `(..., A)` [m] on each
-        agent's path (linear in between vertices, straight past the last one)."""
-        num_agents, num_points = self.heading.shape
-        u = s / self.spacing
-        i = np.clip(np.floor(u).astype(int), 0, num_points - 2)
-        f = u - i
-        idx = np.arange(num_agents) * num_points + i
-        flat_xy = self.xy.reshape(-1, 2)
-        flat_heading = self.heading.reshape(-1)
-        p0, p1 = flat_xy[idx], flat_xy[idx + 1]
-        h0, h1 = flat_heading[idx], flat_heading[idx + 1]
-        return p0 + f[..., None] * (p1 - p0), h0 + np.minimum(f, 1.0) * (h1 - h0)
+    @staticmethod
+    def from_vertices(xy: np.ndarray, spacing: float) -> AgentPaths:
+        """From vertices `(num_agents, num_points >= 2, 2)` spaced `spacing` [m] along each path."""
+        grad = np.gradient(xy, axis=1)
+        heading = np.unwrap(np.arctan2(grad[..., 1], grad[..., 0]), axis=1)
+        return AgentPaths(
+            x=np.ascontiguousarray(xy[..., 0]),
+            y=np.ascontiguousarray(xy[..., 1]),
+            heading=heading,
+            tx=np.cos(heading),
+            ty=np.sin(heading),
+            spacing=spacing,
+        )
 
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Arc length and signed lateral offset (left positive) of `points` `(N, 2)` on every path:
-        two `(N, A)` arrays. Nearest vertex (coarse then fine), then the tangent there."""
-        num_agents, num_points = self.heading.shape
-        num = len(points)
-        coarse = self.xy[:, ::COARSE_STRIDE]  # (A, Pc, 2)
-        num_coarse = coarse.shape[1]
-        score = (coarse**2).sum(-1).reshape(1, -1) - 2.0 * points @ coarse.reshape(-1, 2).T
-        best = score.reshape(num, num_agents, num_coarse).argmin(-1) * COARSE_STRIDE  # (N, A)
-        window = np.arange(-COARSE_STRIDE, COARSE_STRIDE + 1)
-        cand = np.clip(best[..., None] + window, 0, num_points - 1)  # (N, A, W)
-        base = np.arange(num_agents)[None, :, None] * num_points
-        flat_xy = self.xy.reshape(-1, 2)
-        diff = points[:, None, None, :] - flat_xy[base + cand]  # (N, A, W, 2)
-        pick = np.einsum("nawc,nawc->naw", diff, diff).argmin(-1)  # (N, A)
-        j = np.take_along_axis(cand, pick[..., None], -1)[..., 0]
-        flat = np.arange(num_agents)[None, :] * num_points + j
-        heading = self.heading.reshape(-1)[flat]
-        delta = points[:, None, :] - flat_xy[flat]  # (N, A, 2)
-        c, s = np.cos(heading), np.sin(heading)
-        along = delta[..., 0] * c + delta[..., 1] * s
-        lateral = c * delta[..., 1] - s * delta[..., 0]
-        return j * self.spacing + along, lateral
+    def _locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat index of the segment start and the fraction along it for `s` `(..., A)`."""
+        num_agents, num_points = self.x.shape
+        u = s * (1.0 / self.spacing)
+        i = np.floor(u).astype(np.intp)
+        np.clip(i, 0, num_points - 2, out=i)
+        f = u - i
+        i += np.arange(num_agents) * num_points
+        return i, f
+
+    def _lerp(self, values: np.ndarray, i: np.ndarray, f: np.ndarray) -> np.ndarray:
+        flat = values.reshape(-1)
+        v0 = flat.take(i)
+        return v0 + f * (flat.take(i + 1) - v0)
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`x`, `y` [m] and heading [rad] at arc length `s` `(..., A)` [m] on each agent's path."""
+        i, f = self._locate(s)
+        heading = self._lerp(self.heading, i, np.minimum(f, 1.0))
+        return self._lerp(self.x, i, f), self._lerp(self.y, i, f), heading
+
+    def frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`x`, `y` [m] and the (nearly unit) tangent `tx`, `ty` at `s` `(..., A)` [m]."""
+        i, f = self._locate(s)
+        g = np.minimum(f, 1.0)
+        return (
+            self._lerp(self.x, i, f),
+            self._lerp(self.y, i, f),
+            self._lerp(self.tx, i, g),
+            self._lerp(self.ty, i, g),
+        )
+
+    def project(
+        self, points: np.ndarray, s_init: np.ndarray | None = None, num_steps: int = NEWTON_STEPS
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Arc length, signed lateral offset (left positive) and remaining along-path offset of
+        `points` `(N, 2)` on every path: three `(N, A)` arrays [m]. Newton steps along the tangent
+        from `s_init` `(N, A)`, by default from the nearest of every `COARSE_STRIDE`-th vertex.
+        A converged point has a remaining along-path offset of about zero."""
+        num_agents = self.x.shape[0]
+        px, py = points[:, 0, None], points[:, 1, None]
+        if s_init is None:
+            cx = self.x[:, ::COARSE_STRIDE].reshape(-1)  # (A * Pc,)
+            cy = self.y[:, ::COARSE_STRIDE].reshape(-1)
+            score = (cx**2 + cy**2) - 2.0 * (px * cx + py * cy)  # squared distance - |p|^2
+            best = score.reshape(len(points), num_agents, -1).argmin(-1)  # (N, A)
+            s_init = best * (COARSE_STRIDE * self.spacing)
+        s = s_init
+        for _ in range(num_steps + 1):
+            x, y, tx, ty = self.frame(s)
+            dx, dy = px - x, py - y
+            along = dx * tx + dy * ty
+            s = s + along
+        lateral = tx * dy - ty * dx
+        return s - along, lateral, along
 
 
 @dataclass(frozen=True)
@@ -236,17 +274,16 @@ def _build_context(
             poly = np.stack([xy[a], xy[a] + direction * reach[a]])
         blend = max(15.0, 3.0 * speed[a])
         xy_grid[a] = _polyline_to_grid(poly, xy[a], num_points, PATH_SPACING, blend)
-    grad = np.gradient(xy_grid, axis=1)
-    heading = np.unwrap(np.arctan2(grad[..., 1], grad[..., 0]), axis=1)
-    paths = AgentPaths(xy=xy_grid, heading=heading, spacing=PATH_SPACING)
+    paths = AgentPaths.from_vertices(xy_grid, PATH_SPACING)
 
     # leaders: other agents now on my path ahead of me, heading my way; the nearest one
-    s_on, lat_on = paths.project(xy)  # (A other, A path)
-    _, path_heading = paths.pose(np.maximum(s_on, 0.0))
-    cos_rel = np.cos(yaw[:, None] - path_heading)
+    s_on, lat_on, along_on = paths.project(xy)  # (A other, A path)
+    _, _, tx, ty = paths.frame(np.maximum(s_on, 0.0))
+    cos_rel = np.cos(yaw)[:, None] * tx + np.sin(yaw)[:, None] * ty
     is_leader = (
         ~np.eye(num_agents, dtype=bool)
         & (np.abs(lat_on) < AGENT_LATERAL_TOL)
+        & (np.abs(along_on) < PROJECTION_TOL)
         & (s_on > 0.0)
         & (cos_rel > 0.0)
     )
@@ -272,13 +309,21 @@ def _build_context(
 def _ego_on_paths(ctx: _Context, ego_states: np.ndarray) -> _EgoOnPaths:
     """The ego nodes' stage states `(num_ego, T + 1, 4)` against every agent path."""
     num_ego, num_rows = ego_states.shape[:2]
-    s, lateral = ctx.paths.project(ego_states[..., :2].reshape(-1, 2))
+    s_first, _, _ = ctx.paths.project(ego_states[:, 0, :2])  # (E, A)
+    s, lateral, along = ctx.paths.project(
+        ego_states[..., :2].reshape(-1, 2), np.repeat(s_first, num_rows, axis=0)
+    )
     s = s.reshape(num_ego, num_rows, -1)  # (E, T+1, A)
-    lateral = lateral.reshape(s.shape)
-    _, path_heading = ctx.paths.pose(np.maximum(s, 0.0))
-    cos_rel = np.cos(ego_states[..., State.YAW, None] - path_heading)
+    lateral, along = lateral.reshape(s.shape), along.reshape(s.shape)
+    _, _, tx, ty = ctx.paths.frame(np.maximum(s, 0.0))
+    yaw = ego_states[..., State.YAW, None]
+    cos_rel = np.cos(yaw) * tx + np.sin(yaw) * ty
     v = np.maximum(ego_states[..., State.V, None] * cos_rel, 0.0)
-    on_path = (np.abs(lateral) < ctx.ego_lateral_tol) & (s > -ctx.ego_length)
+    on_path = (
+        (np.abs(lateral) < ctx.ego_lateral_tol)
+        & (np.abs(along) < PROJECTION_TOL)
+        & (s > -ctx.ego_length)
+    )
     s, v, on_path = (np.moveaxis(x, 1, 2) for x in (s, v, on_path))  # (E, A, T+1)
     entry = np.where(on_path, np.arange(num_rows), num_rows)
     entry = np.minimum.accumulate(entry[..., ::-1], axis=-1)[..., ::-1]  # first on-path row >= t
@@ -462,7 +507,7 @@ class ReactivePredictor:
             lat_limit = np.minimum(MAX_LATERAL_SPEED, LATERAL_SPEED_RATIO * v)
             d_rate = np.clip(LATERAL_GAIN * (d_target - d), -lat_limit, lat_limit)
             d = d + d_rate * dt
-            yaw_offset[..., t] = np.arctan2(d_rate, np.maximum(v, 0.1))
+            yaw_offset[..., t] = d_rate / np.maximum(v, 0.1)  # small: atan(x) ~ x
             v = v_next
             out[..., t, Carry.S] = s
             out[..., t, Carry.V] = v
@@ -471,15 +516,20 @@ class ReactivePredictor:
 
     def _states(self, ctx: _Context, carry: np.ndarray, yaw_offset: np.ndarray) -> np.ndarray:
         """Packed agent states `(..., A, T, 4)` from the carry `(..., A, T, 4)`."""
-        s = np.moveaxis(carry[..., Carry.S], -2, -1)  # (E, M, T, A)
-        xy, heading = ctx.paths.pose(s)
-        xy, heading = np.moveaxis(xy, -3, -2), np.moveaxis(heading, -2, -1)  # agents before time
+        s = np.moveaxis(carry[..., Carry.S], -2, -1)  # (J, T, A)
+        x, y, heading = (np.moveaxis(v, -1, -2) for v in ctx.paths.pose(s))  # (J, A, T)
         d = carry[..., Carry.D]
         states = np.empty((*carry.shape[:-1], len(State)))
-        states[..., State.X] = xy[..., 0] - d * np.sin(heading)
-        states[..., State.Y] = xy[..., 1] + d * np.cos(heading)
+        states[..., State.X] = x
+        states[..., State.Y] = y
+        states[..., State.YAW] = heading
+        lateral = np.flatnonzero((d != 0.0).any(axis=(1, 2)))  # jobs off their paths
+        if len(lateral):
+            h, dl = heading[lateral], d[lateral]
+            states[lateral, ..., State.X] -= dl * np.sin(h)
+            states[lateral, ..., State.Y] += dl * np.cos(h)
+            states[lateral, ..., State.YAW] += yaw_offset[lateral]
         states[..., State.V] = carry[..., Carry.V]
-        states[..., State.YAW] = heading + yaw_offset
         return states
 
 

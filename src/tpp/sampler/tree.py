@@ -81,7 +81,7 @@ class _Tables:
     dt: float  # [s]
     duration: float  # [s]
     t: np.ndarray  # (K,) times within a stage
-    basis: np.ndarray  # (3, 3K): response of position|velocity|accel to [p1 - p0, v0, v1]
+    basis: np.ndarray  # (3K, 3): response of position|velocity|accel to [p1 - p0, v0, v1]
     grid_accel: np.ndarray  # (G,) grid acceleration of each grid terminal
     grid_yaw_rate: np.ndarray  # (G,)
     step_speed_gain: np.ndarray  # (A, n): accel * i * dt, i = 0..n-1 (start speed of each step)
@@ -101,7 +101,7 @@ def _tables(config: SamplerConfig) -> _Tables:
     t = np.arange(num_steps + 1) * dt
     hermite = hermite_basis(duration, t)  # (3, 4, K) over [p0, v0, p1, v1]
     # position = p0 + (p1 - p0) h01 + v0 h10 + v1 h11, since h00 + h01 = 1
-    basis = np.concatenate(list(hermite[:, [2, 1, 3], :]), axis=-1)
+    basis = np.concatenate(list(hermite[:, [2, 1, 3], :]), axis=-1).T.copy()
     accels = np.asarray(config.accels, dtype=float)
     yaw_rates = np.asarray(config.yaw_rates, dtype=float)
     steps = np.arange(num_steps) * dt
@@ -154,8 +154,8 @@ def _sample_stage(
         lane_terminals, is_lane_candidate = _lane_terminals(parents, config, tables, lane_map)
         terminals = np.concatenate([terminals, lane_terminals], axis=1)
         is_candidate = np.concatenate([is_candidate, is_lane_candidate], axis=1)
-    # the spline ends exactly at its terminal: screen terminals before fitting
-    straight_end = straight.states[:, :, -1, :3]  # (P, 2, 3)
+    # a spline ends exactly at its terminal: screen the terminals before fitting
+    straight_end = straight.end.reshape(num_parents, NUM_STRAIGHT, 3)
     gap = np.abs(terminals[:, :, None, :3] - straight_end[:, None]).max(axis=-1)  # (P, C, 2)
     is_candidate = (
         is_candidate
@@ -172,23 +172,34 @@ def _sample_stage(
     if config.selection == "spread":
         end = np.zeros((num_parents, num_candidates, 3))
         end[:, :NUM_STRAIGHT] = straight_end
-        end[owner, NUM_STRAIGHT + which] = spline.states[:, -1, :3]
+        end[owner, NUM_STRAIGHT + which] = spline.end
         keep = _select_spread(end, is_feasible, config.max_children)
     else:
         keep = _select_random(is_feasible, config.max_children, rng)
 
-    # rows of the stacked [straight (P * 2), spline (N)] arrays for each (parent, candidate)
-    row = np.zeros((num_parents, num_candidates), dtype=np.intp)
-    row[:, :NUM_STRAIGHT] = np.arange(num_parents * NUM_STRAIGHT).reshape(-1, NUM_STRAIGHT)
-    row[owner, NUM_STRAIGHT + which] = num_parents * NUM_STRAIGHT + np.arange(len(owner))
+    # column of the stacked [straight (P * 2), spline (N)] arrays of each (parent, candidate)
+    column = np.empty((num_parents, num_candidates), dtype=np.intp)
+    column[:, :NUM_STRAIGHT] = np.arange(num_parents * NUM_STRAIGHT).reshape(-1, NUM_STRAIGHT)
+    column[owner, NUM_STRAIGHT + which] = num_parents * NUM_STRAIGHT + np.arange(len(owner))
     parent, candidate = np.nonzero(keep)
-    rows = row[parent, candidate]
-    fields = {}
-    for name in ("states", "accel", "yaw_rate", "curvature", "lat_accel", "jerk"):
-        a, b = getattr(straight, name), getattr(spline, name)
-        fields[name] = np.concatenate([a.reshape(-1, *b.shape[1:]), b])[rows]
-    fields["states"][:, 0] = parents[parent]
-    return EgoStage(parent=parent, times=stage_index * tables.duration + tables.t, **fields)
+    columns = column[parent, candidate]
+
+    def pick(name: str) -> np.ndarray:  # (K, M) time-major -> (num_nodes, K)
+        both = np.concatenate([getattr(straight, name), getattr(spline, name)], axis=1)
+        return both[:, columns].T
+
+    states = np.stack([pick("x"), pick("y"), pick("speed"), pick("heading")], axis=-1)
+    states[:, 0] = parents[parent]
+    return EgoStage(
+        parent=parent,
+        states=states,
+        accel=pick("accel"),
+        yaw_rate=pick("yaw_rate"),
+        curvature=pick("curvature"),
+        lat_accel=pick("lat_accel"),
+        jerk=pick("jerk"),
+        times=stage_index * tables.duration + tables.t,
+    )
 
 
 def grid_terminals(parents: np.ndarray, tables: _Tables) -> tuple[np.ndarray, np.ndarray]:
@@ -278,15 +289,23 @@ def _follow_successors(
 
 @dataclass(frozen=True)
 class _Children:
-    """Candidate children, arrays `(..., K)`, `states` `(..., K, 4)`, `is_feasible` `(...)`."""
+    """Candidate children, time-major: arrays `(K, M)` for M candidates, `is_feasible` `(M,)`."""
 
-    states: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    speed: np.ndarray
+    heading: np.ndarray
     accel: np.ndarray
     yaw_rate: np.ndarray
     curvature: np.ndarray
     lat_accel: np.ndarray
     jerk: np.ndarray
     is_feasible: np.ndarray
+
+    @property
+    def end(self) -> np.ndarray:
+        """`(M, 3)` the last `[x, y, speed]`."""
+        return np.stack([self.x[-1], self.y[-1], self.speed[-1]], axis=-1)
 
 
 def _splines(
@@ -297,22 +316,20 @@ def _splines(
     tables: _Tables,
 ) -> _Children:
     """Cubic X(t), Y(t) from parent `owner` `(N,)` to each terminal `(N, 4)`: states, derived
-    quantities `(N, K)` and feasibility `(N,)`."""
+    quantities `(K, N)` and feasibility `(N,)`."""
     limits = config.limits
     num, num_t = len(owner), len(tables.t)
     start = parents[owner]
-    yaw0 = start[:, State.YAW, None]
+    yaw0 = start[:, State.YAW]
     cos0, sin0 = np.cos(yaw0), np.sin(yaw0)
     v1, yaw1 = terminals[:, State.V], terminals[:, State.YAW]
-    boundary = np.empty((num, 2, 3))  # (N, [x, y], [p1 - p0, v0, v1])
-    boundary[:, :, 0] = terminals[:, :2] - start[:, :2]
-    boundary[:, 0, 1] = start[:, State.V] * cos0[:, 0]
-    boundary[:, 1, 1] = start[:, State.V] * sin0[:, 0]
-    boundary[:, 0, 2] = v1 * np.cos(yaw1)
-    boundary[:, 1, 2] = v1 * np.sin(yaw1)
-    out = boundary @ tables.basis  # (N, 2, 3K)
-    vx, ax = out[:, 0, num_t : 2 * num_t], out[:, 0, 2 * num_t :]
-    vy, ay = out[:, 1, num_t : 2 * num_t], out[:, 1, 2 * num_t :]
+    boundary = np.empty((3, 2, num))  # ([p1 - p0, v0, v1], [x, y], N)
+    boundary[0] = (terminals[:, :2] - start[:, :2]).T
+    boundary[1, 0], boundary[1, 1] = start[:, State.V] * cos0, start[:, State.V] * sin0
+    boundary[2, 0], boundary[2, 1] = v1 * np.cos(yaw1), v1 * np.sin(yaw1)
+    out = tables.basis @ boundary.reshape(3, 2 * num)  # (3K, 2N)
+    vx, vy = out[num_t : 2 * num_t, :num], out[num_t : 2 * num_t, num:]
+    ax, ay = out[2 * num_t :, :num], out[2 * num_t :, num:]
 
     speed = np.sqrt(vx * vx + vy * vy)
     is_slow = speed < MOVING_SPEED
@@ -320,13 +337,15 @@ def _splines(
     # unit heading: the direction of motion where moving, else held from the last moving sample
     # (or the start heading)
     ux, uy = vx * inv_speed, vy * inv_speed
-    ux[:, 0], uy[:, 0] = cos0[:, 0], sin0[:, 0]
-    any_slow = is_slow.any()
+    ux[0], uy[0] = cos0, sin0
+    any_slow = bool(is_slow.any())
     if any_slow:
-        held = np.where(is_slow, 0, np.arange(num_t))
-        np.maximum.accumulate(held, axis=1, out=held)
-        flat = held + (np.arange(num) * num_t)[:, None]
-        ux, uy = ux.ravel()[flat], uy.ravel()[flat]
+        cols = np.flatnonzero(is_slow[1:].any(axis=0))
+        sub_x, sub_y, sub_slow = ux[:, cols], uy[:, cols], is_slow[:, cols]
+        for k in range(1, num_t):
+            np.copyto(sub_x[k], sub_x[k - 1], where=sub_slow[k])
+            np.copyto(sub_y[k], sub_y[k - 1], where=sub_slow[k])
+        ux[:, cols], uy[:, cols] = sub_x, sub_y
     heading = yaw0 + np.arctan2(cos0 * uy - sin0 * ux, cos0 * ux + sin0 * uy)
 
     accel = ux * ax + uy * ay
@@ -335,64 +354,74 @@ def _splines(
         lat_accel[is_slow] = 0.0
     yaw_rate = lat_accel * inv_speed
     curvature = yaw_rate * inv_speed
-    is_low = speed < CURVATURE_SPEED
-    curvature[is_low] = 0.0
+    curvature[speed < CURVATURE_SPEED] = 0.0
     jerk = _time_derivative(accel, tables.dt)
 
     is_feasible = (
-        (speed.max(axis=1) <= limits.max_speed)
-        & (accel.max(axis=1) <= limits.max_accel)
-        & (accel.min(axis=1) >= -limits.max_decel)
-        & (np.abs(lat_accel).max(axis=1) <= limits.max_lat_accel)
-        & (np.abs(yaw_rate).max(axis=1) <= limits.max_yaw_rate)
-        & (np.abs(np.diff(heading, axis=1)).max(axis=1)
+        (speed.max(axis=0) <= limits.max_speed)
+        & (accel.max(axis=0) <= limits.max_accel)
+        & (accel.min(axis=0) >= -limits.max_decel)
+        & (np.abs(lat_accel).max(axis=0) <= limits.max_lat_accel)
+        & (np.abs(yaw_rate).max(axis=0) <= limits.max_yaw_rate)
+        & (np.abs(heading[1:] - heading[:-1]).max(axis=0)
            <= limits.max_yaw_rate * tables.dt + HEADING_TOLERANCE)
     )  # fmt: skip
     if (speed <= CURVATURE_CHECK_SPEED).any():
         fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, np.abs(curvature), 0.0)
-        is_feasible &= fast_curvature.max(axis=1) <= limits.max_curvature
+        is_feasible &= fast_curvature.max(axis=0) <= limits.max_curvature
     else:
-        is_feasible &= np.abs(curvature).max(axis=1) <= limits.max_curvature
+        is_feasible &= np.abs(curvature).max(axis=0) <= limits.max_curvature
     if any_slow:
-        is_feasible &= (vx * ux + vy * uy).min(axis=1) >= -REVERSE_TOLERANCE
+        is_feasible &= (vx * ux + vy * uy).min(axis=0) >= -REVERSE_TOLERANCE
 
-    states = np.empty((num, num_t, 4))
-    states[..., State.X] = out[:, 0, :num_t] + start[:, State.X, None]
-    states[..., State.Y] = out[:, 1, :num_t] + start[:, State.Y, None]
-    states[..., State.V] = speed
-    states[..., State.YAW] = heading
-    return _Children(states, accel, yaw_rate, curvature, lat_accel, jerk, is_feasible)
+    return _Children(
+        x=out[:num_t, :num] + start[:, State.X],
+        y=out[:num_t, num:] + start[:, State.Y],
+        speed=speed,
+        heading=heading,
+        accel=accel,
+        yaw_rate=yaw_rate,
+        curvature=curvature,
+        lat_accel=lat_accel,
+        jerk=jerk,
+        is_feasible=is_feasible,
+    )
 
 
 def _straight(parents: np.ndarray, tables: _Tables, max_decel: float) -> _Children:
     """Candidates 0 (constant velocity) and 1 (brake at `max_decel` to a stop, then stand),
-    straight along each parent's heading, in closed form: arrays `(P, 2, K)`."""
-    v0 = parents[:, State.V, None]
-    t = tables.t
-    stop_time = v0 / max_decel  # (P, 1)
-    tt = np.minimum(t, stop_time)  # (P, K)
-    num_parents, num_t = tt.shape
-    states = np.empty((num_parents, NUM_STRAIGHT, num_t, 4))
-    distance = np.stack([v0 * t, v0 * tt - 0.5 * max_decel * tt**2], axis=1)  # (P, 2, K)
-    yaw0 = parents[:, State.YAW, None, None]
-    states[..., State.X] = parents[:, State.X, None, None] + distance * np.cos(yaw0)
-    states[..., State.Y] = parents[:, State.Y, None, None] + distance * np.sin(yaw0)
-    states[:, 0, :, State.V] = v0
-    states[:, 1, :, State.V] = np.maximum(v0 - max_decel * tt, 0.0)
-    states[..., State.YAW] = yaw0
-    accel = np.zeros((num_parents, NUM_STRAIGHT, num_t))
-    accel[:, 1] = np.where(t < stop_time, -max_decel, 0.0)
-    zeros = np.zeros_like(accel)
-    jerk = _time_derivative(accel, tables.dt)
-    return _Children(states, accel, zeros, zeros, zeros, jerk, np.ones(accel.shape[:2], bool))
+    straight along each parent's heading, in closed form: arrays `(K, P * 2)`, parent-major."""
+    x0, y0, v0, yaw0 = (column[:, None] for column in parents.T)  # (P, 1)
+    decel = np.array([0.0, max_decel])
+    stop_time = np.full((len(parents), 2), np.inf)
+    stop_time[:, 1] = v0[:, 0] / max_decel
+    t = tables.t[:, None, None]
+    tt = np.minimum(t, stop_time)  # (K, P, 2)
+    distance = (v0 - 0.5 * decel * tt) * tt
+    shape = (len(tables.t), 2 * len(parents))
+    accel = np.where(t < stop_time, -decel, 0.0).reshape(shape)
+    zeros = np.zeros(shape)
+    return _Children(
+        x=(x0 + distance * np.cos(yaw0)).reshape(shape),
+        y=(y0 + distance * np.sin(yaw0)).reshape(shape),
+        speed=np.maximum(v0 - decel * tt, 0.0).reshape(shape),
+        heading=np.broadcast_to(yaw0, tt.shape).reshape(shape),
+        accel=accel,
+        yaw_rate=zeros,
+        curvature=zeros,
+        lat_accel=zeros,
+        jerk=_time_derivative(accel, tables.dt),
+        is_feasible=np.ones(shape[1], bool),
+    )
 
 
 def _time_derivative(values: np.ndarray, dt: float) -> np.ndarray:
-    """Finite-difference derivative along the last axis: central inside, one-sided at the ends."""
+    """Finite-difference derivative along the first (time) axis: central inside, one-sided at
+    the ends."""
     out = np.empty_like(values)
-    out[..., 1:-1] = (values[..., 2:] - values[..., :-2]) / (2.0 * dt)
-    out[..., 0] = (values[..., 1] - values[..., 0]) / dt
-    out[..., -1] = (values[..., -1] - values[..., -2]) / dt
+    out[1:-1] = (values[2:] - values[:-2]) / (2.0 * dt)
+    out[0] = (values[1] - values[0]) / dt
+    out[-1] = (values[-1] - values[-2]) / dt
     return out
 
 

@@ -1,0 +1,90 @@
+"""Median timings at the standard size (DESIGN section 7), for `tpp bench` and `benchmarks/`.
+
+Standard size: 2 stages x 1 s at 0.1 s, <= 10 children per ego node (<= 100 leaves), 4 joint modes
+per stage (16 scenario leaves), 12 agents, on the synthetic highway. Run it pinned to one core
+(`taskset -c 0 tpp bench`) to compare with the one-core targets.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+STANDARD_SCENE = "synthetic:highway?seed=0&num_agents=12"
+TARGETS_MS = {
+    "sample_ms": 1.0,
+    "cost_ms": 5.0,
+    "solve_ms": 0.2,
+    "plan_kinematic_ms": 10.0,
+    "predict_learned_ms": 60.0,
+    "plan_learned_ms": 80.0,
+}
+
+
+def median_ms(function: Callable[[], object], repeats: int) -> float:
+    function()  # warm caches
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1e3)
+
+
+def standard_inputs():
+    from tpp.config import PlannerConfig
+    from tpp.data.synthetic import parse_source
+    from tpp.prediction.reactive import ReactivePredictor
+    from tpp.sampler.tree import sample_scene_tree
+
+    scene = parse_source(STANDARD_SCENE)
+    config = PlannerConfig()
+    tree = sample_scene_tree(scene, config.sampler)
+    scenarios = ReactivePredictor(config.predictor, num_modes=4).predict(scene, tree)
+    return scene, config, tree, scenarios
+
+
+def sim_realtime_factor(duration: float = 8.0) -> float:
+    """Simulated seconds per wall second, TPP with the kinematic predictor, replanning at 0.2 s."""
+    from tpp.config import PlannerConfig
+    from tpp.data.synthetic import parse_source
+    from tpp.planner.tpp import make_planner
+    from tpp.sim.closed_loop import SimConfig, Simulation, log_from_scene, rollout
+
+    simulation = Simulation.create(
+        log_from_scene(parse_source(STANDARD_SCENE)), SimConfig(duration=duration)
+    )
+    planner = make_planner("tpp", "kinematic", PlannerConfig())
+    start = time.perf_counter()
+    rollout(simulation, planner)
+    return duration / (time.perf_counter() - start)
+
+
+def run_benchmarks(repeats: int = 50) -> dict[str, float]:
+    """The keys of DESIGN section 4 that exist so far, in milliseconds (medians)."""
+    from tpp.planner.cost import stage_costs
+    from tpp.planner.dp import solve
+    from tpp.planner.tpp import make_planner
+    from tpp.sampler.tree import sample_scene_tree
+
+    scene, config, tree, scenarios = standard_inputs()
+    costs = stage_costs(scene, tree, scenarios, config.cost)
+    parents = tree.parents
+    prob = scenarios.prob_table([stage.num_nodes for stage in tree.stages])
+    total = list(costs.total)
+    kinematic = make_planner("tpp", "kinematic", config)
+    reactive = make_planner("tpp", "reactive", config)
+    results = {
+        "sample_ms": median_ms(lambda: sample_scene_tree(scene, config.sampler), repeats),
+        "cost_ms": median_ms(lambda: stage_costs(scene, tree, scenarios, config.cost), repeats),
+        "solve_ms": median_ms(lambda: solve(parents, prob, total), repeats * 4),
+        "plan_kinematic_ms": median_ms(lambda: kinematic.plan(scene), repeats),
+        "plan_reactive_ms": median_ms(lambda: reactive.plan(scene), max(5, repeats // 5)),
+        "sim_realtime_factor": sim_realtime_factor(),
+        "ego_nodes": int(sum(stage.num_nodes for stage in tree.stages)),
+        "scenario_leaves": int(scenarios.stages[-1].num_modes),
+        "agents": int(scenarios.num_agents),
+    }
+    return results

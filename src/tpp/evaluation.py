@@ -1,0 +1,302 @@
+"""Closed-loop evaluation: planners x scenes x egos, appended as they finish, resumable.
+
+Every finished episode is one line of `episodes.jsonl` (written and flushed at once); a rerun
+skips the episodes already there and retries those that failed. `summary.json` aggregates per
+planner: collision and off-road rates in percent of simulated steps, mean coverage and progress,
+planning time percentiles.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tpp.config import PlannerConfig
+from tpp.sim.closed_loop import SimConfig
+
+log = logging.getLogger(__name__)
+
+SUMMARY_KEYS = (
+    "collision_rate",
+    "offroad_rate",
+    "coverage",
+    "progress_m",
+    "episodes",
+    "plan_ms_p50",
+    "plan_ms_p99",
+)
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode to run: a scene source, which track is the ego ("" = the logged ego), a planner."""
+
+    source: str
+    ego: str
+    planner: str
+    predictor: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.source}|{self.ego}|{self.planner}|{self.predictor}"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    sim: SimConfig = field(default_factory=SimConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    all_egos: bool = False  # also run every other long, moving vehicle track as the ego
+
+
+def expand_sources(sources: Iterable[str]) -> list[str]:
+    """Directories become their scene files; synthetic specs pass through."""
+    out: list[str] = []
+    for source in sources:
+        if source.startswith("synthetic:"):
+            out.append(source)
+            continue
+        from tpp.data.logs import iter_sources
+
+        out.extend(iter_sources(source))
+    return out
+
+
+def load_episode_log(source: str, ego: str = ""):
+    """The `SceneLog` of a source with the requested ego track."""
+    from dataclasses import replace
+
+    from tpp.sim.closed_loop import log_from_scene
+
+    if source.startswith("synthetic:"):
+        from tpp.data.synthetic import parse_source
+
+        scene_log = log_from_scene(parse_source(source))
+    else:
+        from tpp.data.logs import load_log
+
+        scene_log = load_log(source)
+    if ego:
+        if ego not in scene_log.ids:
+            raise ValueError(f"{source}: no track {ego!r} to use as the ego")
+        scene_log = replace(scene_log, ego_index=scene_log.ids.index(ego), goal=None, route=None)
+    return scene_log
+
+
+def plan_episodes(
+    sources: list[str], planners: list[str], predictor: str, all_egos: bool
+) -> list[Episode]:
+    episodes = []
+    for source in sources:
+        egos = [""]
+        if all_egos and not source.startswith("synthetic:"):
+            from tpp.data.logs import candidate_egos
+
+            scene_log = load_episode_log(source)
+            egos += [
+                scene_log.ids[i] for i in candidate_egos(scene_log) if i != scene_log.ego_index
+            ]
+        episodes += [
+            Episode(source, ego, planner, predictor) for ego in egos for planner in planners
+        ]
+    return episodes
+
+
+def run_episode(episode: Episode, config: EvalConfig) -> dict:
+    """Simulate one episode; returns its JSON record (metrics, or the error that stopped it)."""
+    from tpp.metrics.rollout import episode_metrics
+    from tpp.planner.tpp import make_planner
+    from tpp.sim.closed_loop import Simulation, rollout
+
+    record = {"key": episode.key, **asdict(episode)}
+    try:
+        scene_log = load_episode_log(episode.source, episode.ego)
+        simulation = Simulation.create(scene_log, config.sim)
+        planner = make_planner(episode.planner, episode.predictor, config.planner)
+        result = rollout(simulation, planner)
+        record.update(episode_metrics(result))
+        record["plan_ms"] = np.round(result.plan_ms, 3).tolist()
+    except Exception as error:  # one bad scene must not stop the evaluation
+        log.warning("episode %s failed: %s", episode.key, error)
+        record["error"] = f"{type(error).__name__}: {error}"
+    return record
+
+
+def read_records(path: Path) -> list[dict]:
+    """The finished episodes in a `episodes.jsonl`, skipping a torn last line after a crash."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            log.warning("skipping an unreadable line in %s", path)
+    return records
+
+
+def summarize(records: list[dict]) -> dict[str, dict]:
+    """Per planner: the summary keys of DESIGN section 4, over the episodes without errors."""
+    by_planner: dict[str, list[dict]] = {}
+    for record in records:
+        if "error" not in record:
+            by_planner.setdefault(record["planner"], []).append(record)
+    summary = {}
+    for planner, rows in by_planner.items():
+        steps = np.array([r["steps"] for r in rows], dtype=float)
+        plan_ms = np.concatenate(
+            [np.asarray(r["plan_ms"], dtype=float) for r in rows] or [np.zeros(1)]
+        )
+        summary[planner] = {
+            "collision_rate": float(np.average([r["collision_rate"] for r in rows], weights=steps)),
+            "offroad_rate": float(np.average([r["offroad_rate"] for r in rows], weights=steps)),
+            "coverage": float(np.mean([r["coverage"] for r in rows])),
+            "progress_m": float(np.mean([r["progress_m"] for r in rows])),
+            "episodes": len(rows),
+            "episodes_with_collision": int(sum(r["has_collision"] for r in rows)),
+            "episodes_with_offroad": int(sum(r["has_offroad"] for r in rows)),
+            "mean_speed": float(np.mean([r["mean_speed"] for r in rows])),
+            "jerk_rms": float(np.mean([r["jerk_rms"] for r in rows])),
+            "lat_accel_rms": float(np.mean([r["lat_accel_rms"] for r in rows])),
+            "plan_ms_p50": float(np.percentile(plan_ms, 50)),
+            "plan_ms_p99": float(np.percentile(plan_ms, 99)),
+        }
+    return summary
+
+
+def markdown_table(summary: dict[str, dict]) -> str:
+    columns = (
+        "collision_rate",
+        "offroad_rate",
+        "coverage",
+        "progress_m",
+        "episodes",
+        "plan_ms_p50",
+        "plan_ms_p99",
+    )
+    lines = [
+        "| planner | collision % | off-road % | coverage | progress [m] | episodes | plan p50 [ms] | plan p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for planner, row in summary.items():
+        cells = [f"{row[c]:.0f}" if c == "episodes" else f"{row[c]:.2f}" for c in columns]
+        lines.append(f"| {planner} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _results(
+    todo: list[Episode], config: EvalConfig, workers: int, ray_address: str | None
+) -> Iterator[dict]:
+    if ray_address:
+        yield from _ray_results(todo, config, ray_address)
+    elif workers > 1:
+        import multiprocessing
+
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(workers) as pool:
+            yield from pool.imap_unordered(_run_packed, [(e, config) for e in todo])
+    else:
+        for episode in todo:
+            yield run_episode(episode, config)
+
+
+def _run_packed(args: tuple[Episode, EvalConfig]) -> dict:
+    return run_episode(*args)
+
+
+def _ray_results(todo: list[Episode], config: EvalConfig, address: str) -> Iterator[dict]:
+    try:
+        import ray
+    except ImportError as error:
+        raise ImportError("--ray needs Ray: pip install 'tpp[ray]'") from error
+    ray.init(
+        address=None if address == "local" else address,
+        ignore_reinit_error=True,
+        log_to_driver=False,
+    )
+    remote = ray.remote(run_episode)
+    pending = [remote.remote(episode, config) for episode in todo]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+
+
+def evaluate(
+    sources: list[str],
+    planners: list[str],
+    predictor: str,
+    out_dir: str | os.PathLike,
+    config: EvalConfig | None = None,
+    workers: int = 1,
+    ray_address: str | None = None,
+    on_result: Callable[[dict], None] | None = None,
+) -> dict[str, dict]:
+    """Run every episode not yet in `out_dir/episodes.jsonl`, append each as it finishes, then
+    write `summary.json`, `summary.md` and a bar chart per metric. Returns the summary."""
+    from tpp.io import write_json
+
+    config = config or EvalConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    episodes_path = out / "episodes.jsonl"
+    done = {r["key"] for r in read_records(episodes_path) if "error" not in r}
+    episodes = plan_episodes(expand_sources(sources), planners, predictor, config.all_egos)
+    todo = [e for e in episodes if e.key not in done]
+    log.info("%d episodes, %d already done", len(episodes), len(episodes) - len(todo))
+    with open(episodes_path, "a") as handle:
+        for record in _results(todo, config, workers, ray_address):
+            handle.write(json.dumps(record) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+            if on_result is not None:
+                on_result(record)
+    wanted = {e.key for e in episodes}
+    records = [r for r in _latest(read_records(episodes_path)) if r["key"] in wanted]
+    summary = summarize(records)
+    failures = [{"key": r["key"], "error": r["error"]} for r in records if "error" in r]
+    write_json(
+        out / "summary.json", {"planners": summary, "predictor": predictor, "failures": failures}
+    )
+    from tpp.io import atomic_path
+
+    with atomic_path(out / "summary.md") as tmp:
+        Path(tmp).write_text(markdown_table(summary))
+    if summary:
+        save_bar_charts(summary, out)
+    return summary
+
+
+def _latest(records: list[dict]) -> list[dict]:
+    """One record per episode: a success beats an error, a later line beats an earlier one."""
+    best: dict[str, dict] = {}
+    for record in records:
+        previous = best.get(record["key"])
+        if previous is None or "error" in previous or "error" not in record:
+            best[record["key"]] = record
+    return list(best.values())
+
+
+def save_bar_charts(summary: dict[str, dict], out: Path) -> None:
+    from tpp.io import atomic_path
+    from tpp.viz.plot import _pyplot
+
+    plt = _pyplot()
+    metrics = ("collision_rate", "offroad_rate", "coverage", "progress_m", "plan_ms_p50")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3), dpi=100)
+    planners = list(summary)
+    for ax, metric in zip(axes, metrics):
+        ax.bar(
+            planners,
+            [summary[p][metric] for p in planners],
+            color=["tab:red", "tab:blue", "tab:green", "tab:orange"][: len(planners)],
+        )
+        ax.set_title(metric)
+    fig.tight_layout()
+    with atomic_path(out / "metrics.png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
