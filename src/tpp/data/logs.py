@@ -214,7 +214,7 @@ def candidate_egos(log: SceneLog, min_length_s: float = 8.0, min_speed: float = 
         if log.kind[i] != AgentType.VEHICLE:
             continue
         run = _leading_run(log.valid[i])
-        if run < min_steps or run == 0:
+        if run < min_steps:
             continue
         if log.states[i, :run, State.V].mean() < min_speed:
             continue

@@ -1,0 +1,213 @@
+import json
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tpp.cli import main
+from tpp.data.synthetic import make_scene
+from tpp.evaluation import EvalConfig, evaluate, read_records, summarize
+from tpp.metrics.rollout import collision_steps, coverage, episode_metrics, offroad_steps
+from tpp.planner.tpp import make_planner
+from tpp.sim.agents import IDMParams, idm_accel
+from tpp.sim.closed_loop import SimConfig, Simulation, log_from_scene, rollout
+from tpp.types import Rollout, State
+
+
+def _short_sim(name="highway", seed=0, **config):
+    scene = make_scene(name, seed=seed)
+    return Simulation.create(log_from_scene(scene), SimConfig(duration=2.0, **config))
+
+
+def test_rollout_shapes_and_ego_follows_its_dynamics():
+    simulation = _short_sim()
+    result = rollout(simulation, make_planner("tpp", "kinematic"))
+    assert result.ego.shape == (21, 4)
+    assert result.agents.shape[:2] == (21, len(simulation.tracks))
+    assert len(result.plan_ms) == 10  # replans every 0.2 s over 2 s
+    speed = result.ego[:, State.V]
+    np.testing.assert_allclose(np.diff(speed) / result.dt, result.ego_accel, atol=1e-9)
+    assert (speed >= 0).all()
+
+
+def test_reset_and_step_are_stateless():
+    simulation = _short_sim()
+    state = simulation.reset()
+    plan = make_planner("tpp", "kinematic").plan(simulation.observe(state))
+    planned = simulation.with_plan(state, plan)
+    first = simulation.step(planned)
+    second = simulation.step(planned)
+    np.testing.assert_array_equal(first.ego, second.ego)
+    np.testing.assert_array_equal(first.agents, second.agents)
+    assert state.plan is None
+
+
+def test_idm_agent_stops_behind_a_stopped_leader():
+    params = IDMParams()
+    speed, gap = 15.0, 60.0
+    for _ in range(300):
+        accel = idm_accel(np.array(speed), np.array(15.0), np.array(gap), np.array(speed), params)
+        new_speed = max(speed + float(accel) * 0.1, 0.0)
+        gap -= (speed + new_speed) / 2 * 0.1
+        speed = new_speed
+    assert speed < 0.1
+    assert 0 < gap < 10
+
+
+def test_reactive_agents_brake_for_the_ego():
+    scene = make_scene("highway", seed=0)
+    simulation = Simulation.create(log_from_scene(scene), SimConfig(duration=4.0))
+    behind = simulation.paths.points[:, 0]
+    ego_xy = np.array([scene.ego.x, scene.ego.y])
+    # the agent right behind the ego in its lane
+    in_lane = np.abs(behind[:, 1] - ego_xy[1]) < 1.0
+    gaps = np.where(in_lane & (behind[:, 0] < ego_xy[0]), ego_xy[0] - behind[:, 0], np.inf)
+    follower = int(np.argmin(gaps))
+    assert np.isfinite(gaps[follower])
+
+    class Stop:
+        name = "stop"
+
+        def plan(self, scene):
+            return make_planner("tpp", "cv").plan(replace(scene, speed_limit=0.0))
+
+    braking = rollout(simulation, Stop())
+    cruising = rollout(simulation, make_planner("tpp", "cv"))
+    assert braking.agents[-1, follower, State.V] < cruising.agents[-1, follower, State.V] - 1.0
+
+
+def test_policy_picks_the_branch_that_was_observed():
+    simulation = _short_sim("merge", seed=2, replan_interval=2.0)
+    result = rollout(simulation, make_planner("tpp", "kinematic"))
+    assert len(result.plan_ms) == 1 and result.num_steps == 20
+    assert np.isfinite(result.ego).all()
+
+
+def test_metrics_detect_a_collision_and_offroad():
+    ego = np.zeros((3, 4))
+    ego[:, State.X] = [50.0, 55.0, 60.0]
+    ego[:, State.Y] = [0.0, -20.0, 0.0]  # the middle step is far off the road
+    agents = np.zeros((3, 1, 4))
+    agents[:, 0, State.X] = [80.0, 70.0, 61.0]
+    rollout_ = Rollout(
+        ego=ego,
+        ego_extent=np.array([4.5, 2.0]),
+        ego_accel=np.zeros(2),
+        ego_yaw_rate=np.zeros(2),
+        agents=agents,
+        agent_valid=np.ones((3, 1), bool),
+        agent_extent=np.array([[4.5, 2.0]]),
+        agent_kind=np.zeros(1, int),
+        dt=0.1,
+        lane_map=make_scene("highway").lane_map,
+        route=None,
+        plan_ms=np.array([1.0]),
+    )
+    np.testing.assert_array_equal(collision_steps(rollout_), [False, False, True])
+    np.testing.assert_array_equal(offroad_steps(rollout_), [False, True, False])
+    metrics = episode_metrics(rollout_)
+    assert metrics["collision_rate"] == pytest.approx(100 / 3)
+
+
+def test_coverage_grows_with_the_area_visited():
+    still = np.zeros((50, 2))
+    line = np.stack([np.linspace(0, 100, 50), np.zeros(50)], axis=1)
+    assert coverage(still) < coverage(line)
+
+
+def test_eval_appends_resumes_and_summarizes(tmp_path):
+    config = EvalConfig(sim=SimConfig(duration=1.0))
+    sources = ["synthetic:highway?seed=1", "synthetic:merge?seed=1"]
+    summary = evaluate(sources, ["tpp", "ncg"], "kinematic", tmp_path, config)
+    records = read_records(tmp_path / "episodes.jsonl")
+    assert len(records) == 4 and set(summary) == {"tpp", "ncg"}
+    data = json.loads((tmp_path / "summary.json").read_text())
+    for key in (
+        "collision_rate",
+        "offroad_rate",
+        "coverage",
+        "progress_m",
+        "episodes",
+        "plan_ms_p50",
+        "plan_ms_p99",
+    ):
+        assert key in data["planners"]["tpp"]
+    assert (tmp_path / "metrics.png").exists() and (tmp_path / "summary.md").exists()
+    evaluate(sources, ["tpp", "ncg"], "kinematic", tmp_path, config)  # nothing left to do
+    assert len(read_records(tmp_path / "episodes.jsonl")) == 4
+
+
+def test_eval_reports_a_bad_scene_and_goes_on(tmp_path):
+    bad = tmp_path / "broken.pkl"
+    bad.write_bytes(b"not a pickle")
+    config = EvalConfig(sim=SimConfig(duration=0.5))
+    summary = evaluate(
+        [str(bad), "synthetic:highway?seed=2"], ["tpp"], "cv", tmp_path / "out", config
+    )
+    assert summary["tpp"]["episodes"] == 1
+    failures = json.loads((tmp_path / "out" / "summary.json").read_text())["failures"]
+    assert len(failures) == 1 and "broken.pkl" in failures[0]["key"]
+
+
+def test_eval_killed_midway_resumes_without_losing_or_repeating(tmp_path):
+    out = tmp_path / "out"
+    scenes = [f"synthetic:highway?seed={s}" for s in range(10)]
+    command = [
+        sys.executable,
+        "-m",
+        "tpp.cli",
+        "eval",
+        "--scenes",
+        *scenes,
+        "--planners",
+        "tpp",
+        "--predictor",
+        "cv",
+        "--duration",
+        "2.0",
+        "--out",
+        str(out),
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    episodes = out / "episodes.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not episodes.exists() or len(read_records(episodes)) < 2):
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    done_before = len(read_records(episodes))
+    assert 2 <= done_before < 10  # killed in the middle
+    assert main(command[3:]) == 0
+    keys = [r["key"] for r in read_records(episodes)]
+    assert len(keys) == len(set(keys)) == 10
+    assert summarize(read_records(episodes))["tpp"]["episodes"] == 10
+
+
+def test_cli_sim_writes_a_gif(tmp_path):
+    gif = tmp_path / "episode.gif"
+    code = main(
+        [
+            "sim",
+            "--scene",
+            "synthetic:intersection?seed=1",
+            "--planner",
+            "tpp",
+            "--predictor",
+            "kinematic",
+            "--duration",
+            "1.0",
+            "--gif",
+            str(gif),
+        ]
+    )
+    assert code == 0 and gif.stat().st_size > 10_000
+
+
+def test_cli_demo(tmp_path):
+    assert main(["demo", "--out", str(tmp_path), "--duration", "1.0"]) == 0
+    assert (tmp_path / "demo.gif").exists()
+    assert "tpp" in (tmp_path / "demo.md").read_text()
