@@ -18,7 +18,7 @@ from tpp.prediction import (
     ReactivePredictor,
     make_predictor,
 )
-from tpp.prediction.base import stage_start
+from tpp.prediction.reactive import Mode
 from tpp.types import Agents, AgentType, EgoStage, EgoState, EgoTree, ScenarioTree, Scene, State
 
 DT = 0.1
@@ -184,7 +184,7 @@ def test_registry_and_errors(tmp_path):
             make_predictor(str(checkpoint))
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 10_000),
     sizes=st.sampled_from([(1, 2), (2, 5), (3, 3, 6), (4, 8)]),
@@ -215,17 +215,6 @@ def test_causal_consistency(seed, sizes, predictor_index):
     for j in range(k):
         np.testing.assert_array_equal(pred_a.stages[j].states, pred_b.stages[j].states)
         np.testing.assert_array_equal(pred_a.stages[j].prob, pred_b.stages[j].prob)
-
-    # siblings: ego nodes of the last stage with the same parent share the parent's scenarios
-    last = len(sizes) - 1
-    if pred_a.is_ego_conditioned and last >= 1:
-        prev = pred_a.stages[last - 1]
-        parent = tree_a.stages[last].parent
-        num_modes = pred_a.stages[last].branching
-        start = stage_start(
-            prev.states[..., -1, :], scene.agents.current, parent, num_modes, len(parent)
-        )
-        assert start.shape[0] == len(parent)
 
 
 def test_ancestry_only_stage_two_depends_on_own_segment():
@@ -299,7 +288,7 @@ def test_reactive_agent_behind_yields_to_braking_ego(with_map):
     tree = ReactivePredictor().predict(scene, ego_tree)
     for stage in tree.stages:
         v = stage.states[..., 0, :, State.V]  # (E, M, T)
-        yield_, no_yield = v[0, Mode_YIELD], v[0, Mode_NO_YIELD]
+        yield_, no_yield = v[0, Mode.YIELD], v[0, Mode.NO_YIELD]
         assert (yield_ <= no_yield + 1e-9).all()
     v2 = tree.stages[1].states[0, :, 0, -1, State.V]
     assert v2[0] < v2[4] - 1.0  # yield then yield vs. no-yield then no-yield
@@ -309,9 +298,6 @@ def test_reactive_agent_behind_yields_to_braking_ego(with_map):
     assert (ego_x - agent_x > 4.5).all()
     # the probability of yielding is higher when the ego is close and slow ahead
     assert tree.stages[1].prob[0, 0] > tree.stages[1].prob[1, 0]
-
-
-Mode_YIELD, Mode_NO_YIELD = 0, 1
 
 
 def test_reactive_yields_to_ego_merging_in():
@@ -384,3 +370,22 @@ def test_absent_agents_are_dropped(name):
     assert tree.agent_ids == ("0", "2")
     assert tree.stages[0].states.shape[2] == 2
     np.testing.assert_allclose(tree.stages[0].states[0, 0, :, 0, State.Y], [0.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("scene_name", ["highway", "merge", "intersection"])
+@pytest.mark.parametrize("name", ALL)
+def test_synthetic_scenes_with_sampled_trees(scene_name, name):
+    synthetic = pytest.importorskip("tpp.data.synthetic")
+    tree_module = pytest.importorskip("tpp.sampler.tree")
+    from tpp.config import SamplerConfig
+
+    scene = synthetic.make_scene(scene_name, 0)
+    ego_tree = tree_module.sample_tree(scene, SamplerConfig())
+    predictor = make_predictor(name, num_modes=4) if name == "reactive" else make_predictor(name)
+    tree = predictor.predict(scene, ego_tree)
+    check_layout(tree, ego_tree, int(scene.agents.is_present.sum()))
+    if name == "reactive":
+        # yield / no-yield branches follow the lanes: positions stay on the lane centres
+        st_ = tree.stages[-1].states[:, [0, 1]]
+        dist = scene.lane_map.project(st_[..., :2].reshape(-1, 2)).distance
+        assert dist.max() < 0.5

@@ -44,16 +44,18 @@ def _learned_module() -> ModuleType | None:
         return None
 
 
-def make_predictor(name: str, config: PredictorConfig | None = None) -> Predictor:
-    """The predictor registered under `name`, or a learned model loaded from a checkpoint path.
+def make_predictor(name: str, config: PredictorConfig | None = None, **options) -> Predictor:
+    """The predictor registered under `name` (built with `config` and `options`, e.g.
+    `num_modes=4` for "reactive"), or a learned model loaded from a checkpoint path: a name that
+    is an existing file goes to `tpp.prediction.learned.from_checkpoint(path, config=...)`.
 
     Raises ValueError for an unknown name, listing the known ones.
     """
     importlib.import_module("tpp.prediction")  # registers the built-in predictors
     config = PredictorConfig() if config is None else config
     if name in PREDICTORS:
-        return PREDICTORS[name](config=config)
-    learned = _learned_module()
+        return PREDICTORS[name](config=config, **options)
+    learned = _learned_module()  # registers "learned" where it exists
     if Path(name).is_file():
         loader = getattr(learned, "from_checkpoint", None)
         if loader is None:
@@ -61,9 +63,11 @@ def make_predictor(name: str, config: PredictorConfig | None = None) -> Predicto
                 f"predictor {name!r} is a file: checkpoints need the learned model "
                 f"({LEARNED_MODULE}), which is not yet available"
             )
-        return loader(name, config=config)
+        return loader(name, config=config, **options)
     if name in PREDICTORS:
-        return PREDICTORS[name](config=config)
+        return PREDICTORS[name](config=config, **options)
+    if name == "learned":
+        raise ValueError(f"predictor 'learned' needs {LEARNED_MODULE}, which is not yet available")
     raise ValueError(
         f"unknown predictor {name!r}; known: {', '.join(sorted(PREDICTORS))} or a checkpoint path"
     )

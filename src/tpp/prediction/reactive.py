@@ -1,27 +1,29 @@
 """An ego-conditioned scenario tree without learning: agents follow their lanes under IDM.
 
-Each agent gets one reference path per `predict` call: its lane from its current position on through
-successors (`LaneMap.path_from`), or a straight line along its heading where there is no map or no
-lane fits. The path is blended from the agent's exact position into the lane centreline and resampled
-at a uniform spacing, so positions along paths are a vectorised lookup. Longitudinal motion is the
-Intelligent Driver Model, integrated at the ego tree's `dt` for all (ego node, scenario node,
-agent) at once. Leaders: the nearest other agent ahead on the path (chosen once from the current
-positions, assumed to keep to the same path) and, in the yield mode, the ego.
+Each agent gets one reference path per `predict` call: its lane from its current position on
+through successors (`LaneMap.path_from`, first successor at a fork), or a straight line along its
+heading where there is no map or no lane fits (pedestrians and static objects always). The path is
+blended from the agent's exact position into the lane centreline and resampled at a uniform
+spacing, so positions along paths are a vectorised lookup. Longitudinal motion is the Intelligent
+Driver Model, integrated at the ego tree's `dt` for all (ego node, scenario node, agent) at once.
+Leaders: the nearest other agent ahead on the path (chosen once from the current positions and
+assumed to keep to the same path) and, in the yield mode, the ego.
 
 Joint modes per stage (the first `num_modes` of these, all agents at once):
-  0 `YIELD`: IDM with the ego as a leader when the ego's node is on the agent's path ahead of it, or
+  0 `YIELD`: IDM with the ego as a leader when the ego node is on the agent's path ahead of it, or
      will enter it later in the same stage (then the entry point is the leader).
   1 `NO_YIELD`: IDM ignoring the ego.
-  2 `DEVIATE`: ignoring the ego, every vehicle drifts laterally toward a neighbour lane (left if there
-     is one, else right; without a map, 3.5 m to the left), at most 1 m/s and a quarter of its speed;
-     later stages keep drifting toward that target whatever their mode. Vehicles on a lane without
-     neighbours stay in lane (the mode is then `NO_YIELD` for them).
-  3 `HURRY`: ignoring the ego, IDM with 20 % higher desired speed and a 30 % shorter headway.
-Probabilities are ego-dependent: with `tau` the smallest time gap [s] over the stage's rows from an agent
-(kept at its start speed) to the ego node where it is on the agent's path ahead of it, `P(yield | yield or not) = 0.5 + 0.45 exp(-tau / 2 s)`
-(0.5 without interaction); `DEVIATE` and `HURRY` get 0.1 each. Causal consistency holds by
-construction: stage `k` reads only the ego node's own stage-`k` states and its parent scenario
-node's end state, itself computed from the ancestors.
+  2 `DEVIATE`: ignoring the ego, every vehicle drifts laterally toward a neighbour lane (left if
+     there is one, else right; without a map or lane, 3.5 m to the left), at most 0.1 m per metre
+     travelled and 1 m/s; later stages keep drifting toward that target whatever their mode.
+     Vehicles on a lane without neighbours stay in lane (the mode is then `NO_YIELD` for them).
+  3 `HURRY`: ignoring the ego, IDM with a 20 % higher desired speed and a 30 % shorter headway.
+Probabilities depend on the ego node: with `tau` the smallest time gap [s], over the stage's rows,
+from an agent (kept at its start speed) to the ego node where the ego is on the agent's path ahead
+of it, `P(yield | yield or not) = 0.5 + 0.45 exp(-tau / 2 s)` (0.5 without interaction);
+`DEVIATE` and `HURRY` get 0.1 each. Causal consistency holds by construction: stage `k` reads only
+the ego node's own stage-`k` states and its parent scenario node's end state, itself computed from
+the ancestors.
 """
 
 from __future__ import annotations
@@ -82,9 +84,8 @@ EGO_LATERAL_MARGIN = 0.5  # [m] ego on a path: |lateral| < half widths + this
 LANE_MATCH_DISTANCE = 1.5  # [m] beyond half the lane width an agent is off its lane
 LANE_MATCH_HEADING = np.pi / 3  # [rad]
 DEFAULT_LANE_WIDTH = 3.5  # [m]
-LATERAL_GAIN = 0.8  # [1/s] of the drift toward the lateral target
-MAX_LATERAL_SPEED = 1.0  # [m/s]
-LATERAL_SPEED_RATIO = 0.25  # lateral speed at most this fraction of the speed
+LATERAL_SLOPE = 0.1  # [m/m] lateral drift per metre travelled at most
+MAX_LATERAL_SPEED = 1.0  # [m/s] at the stage's start speed
 DEVIATE_PROB = 0.1
 HURRY_PROB = 0.1
 HURRY_SPEED_SCALE = 1.2
@@ -156,11 +157,9 @@ class AgentPaths:
 
     def project(
         self, points: np.ndarray, s_init: np.ndarray | None = None, num_steps: int = NEWTON_STEPS
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Arc length, signed lateral offset (left positive) and remaining along-path offset of
-        `points` `(N, 2)` on every path: three `(N, A)` arrays [m]. Newton steps along the tangent
-        from `s_init` `(N, A)`, by default from the nearest of every `COARSE_STRIDE`-th vertex.
-        A converged point has a remaining along-path offset of about zero."""
+    ) -> PathProjection:
+        """`points` `(N, 2)` on every path, `(N, A)` arrays. Newton steps along the tangent from
+        `s_init` `(N, A)` [m], by default from the nearest of every `COARSE_STRIDE`-th vertex."""
         num_agents = self.x.shape[0]
         px, py = points[:, 0, None], points[:, 1, None]
         if s_init is None:
@@ -170,13 +169,31 @@ class AgentPaths:
             best = score.reshape(len(points), num_agents, -1).argmin(-1)  # (N, A)
             s_init = best * (COARSE_STRIDE * self.spacing)
         s = s_init
-        for _ in range(num_steps + 1):
+        x, y, tx, ty = self.frame(s)
+        dx, dy = px - x, py - y
+        along = dx * tx + dy * ty
+        for _ in range(num_steps):
+            s = s + along
             x, y, tx, ty = self.frame(s)
             dx, dy = px - x, py - y
             along = dx * tx + dy * ty
-            s = s + along
-        lateral = tx * dy - ty * dx
-        return s - along, lateral, along
+        return PathProjection(s=s, lateral=tx * dy - ty * dx, along=along, tx=tx, ty=ty)
+
+
+@dataclass(frozen=True)
+class PathProjection:
+    """Points against every agent path; all arrays `(N, A)`.
+
+    `s`: arc length of the path point found [m]; `lateral`: signed offset from it along the left
+    normal [m]; `along`: the offset along the tangent that is left (about 0 once converged) [m];
+    `tx`, `ty`: the path's unit tangent there.
+    """
+
+    s: np.ndarray
+    lateral: np.ndarray
+    along: np.ndarray
+    tx: np.ndarray
+    ty: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -213,24 +230,37 @@ class _EgoOnPaths:
 
 
 def _polyline_to_grid(
-    poly: np.ndarray, start: np.ndarray, num_points: int, spacing: float, blend: float
+    poly: np.ndarray,
+    s_start: float,
+    start: np.ndarray,
+    direction: np.ndarray,
+    num_points: int,
+    spacing: float,
+    blend: float,
 ) -> np.ndarray:
-    """`(num_points, 2)` uniform resampling of `poly`, extended straight past its end, shifted so it
-    starts at `start` with the shift fading out (raised cosine) over `blend` [m]."""
+    """`(num_points, 2)` uniform resampling of `poly` from its arc length `s_start` [m] on,
+    extended straight past its end, shifted so it starts at `start` with the shift fading out
+    (raised cosine) over `blend` [m]. A degenerate `poly` (no length) becomes the straight line
+    from `start` along the unit `direction`."""
     seg = np.diff(poly, axis=0)
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    if not (seg_len > 1e-9).any():
+        poly, s_start = np.stack([start, start + direction]), 0.0
+        seg, seg_len = direction[None], np.ones(1)
     keep = np.concatenate([[True], seg_len > 1e-9])
     poly = poly[keep]
     seg, seg_len = seg[keep[1:]], seg_len[keep[1:]]
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    need = (num_points - 1) * spacing
-    direction = seg[-1] / seg_len[-1]
-    poly = np.vstack([poly, poly[-1] + direction * (need - cum[-1] + spacing)])
-    cum = np.append(cum, need + spacing)
+    need = s_start + (num_points - 1) * spacing
+    end_direction = seg[-1] / seg_len[-1]
+    far = max(need - cum[-1], 0.0) + spacing
+    poly = np.vstack([poly, poly[-1] + end_direction * far])
+    cum = np.append(cum, cum[-1] + far)
     grid = np.arange(num_points) * spacing
-    xy = np.stack([np.interp(grid, cum, poly[:, 0]), np.interp(grid, cum, poly[:, 1])], axis=1)
+    at = s_start + grid
+    xy = np.stack([np.interp(at, cum, poly[:, 0]), np.interp(at, cum, poly[:, 1])], axis=1)
     weight = 0.5 * (1.0 + np.cos(np.pi * np.clip(grid / blend, 0.0, 1.0)))
-    return xy + (start - poly[0]) * weight[:, None]
+    return xy + (start - xy[0]) * weight[:, None]
 
 
 def _build_context(
@@ -260,26 +290,34 @@ def _build_context(
         lane_target = np.where(has_left, width, np.where(has_right, -width, 0.0))
         lateral_target = np.where(is_road_user, lane_target, 0.0)
     limit = np.where(np.isfinite(limit), limit, scene.speed_limit)
-    desired_speed = np.where(is_road_user, np.maximum(limit, speed), np.maximum(speed, 0.1))
+    is_vehicle = agents.kind == AgentType.VEHICLE
+    desired_speed = np.where(is_vehicle, np.maximum(limit, speed), np.maximum(speed, 0.1))
     max_accel = np.where(agents.kind == AgentType.STATIC, 0.0, idm.max_accel)
 
     reach = HURRY_SPEED_SCALE * desired_speed * horizon + 0.5 * idm.max_accel * horizon**2 + 10.0
     num_points = int(np.ceil(reach.max() / PATH_SPACING)) + 2
     xy_grid = np.empty((num_agents, num_points, 2))
+    lane_paths = {}  # one centreline path per lane, from the lane's start, for all its agents
+    for lane_index in np.unique(lane[lane >= 0]):
+        users = lane == lane_index
+        length = float((proj.s[users] + reach[users]).max())
+        lane_paths[lane_index] = lane_map.path_from(int(lane_index), 0.0, length)
     for a in range(num_agents):
         direction = np.array([np.cos(yaw[a]), np.sin(yaw[a])])
         if lane[a] >= 0:
-            poly = lane_map.path_from(int(lane[a]), float(proj.s[a]), float(reach[a]))
+            poly, s_start = lane_paths[lane[a]], float(proj.s[a])
         else:
-            poly = np.stack([xy[a], xy[a] + direction * reach[a]])
+            poly, s_start = np.stack([xy[a], xy[a] + direction * reach[a]]), 0.0
         blend = max(15.0, 3.0 * speed[a])
-        xy_grid[a] = _polyline_to_grid(poly, xy[a], num_points, PATH_SPACING, blend)
+        xy_grid[a] = _polyline_to_grid(
+            poly, s_start, xy[a], direction, num_points, PATH_SPACING, blend
+        )
     paths = AgentPaths.from_vertices(xy_grid, PATH_SPACING)
 
     # leaders: other agents now on my path ahead of me, heading my way; the nearest one
-    s_on, lat_on, along_on = paths.project(xy)  # (A other, A path)
-    _, _, tx, ty = paths.frame(np.maximum(s_on, 0.0))
-    cos_rel = np.cos(yaw)[:, None] * tx + np.sin(yaw)[:, None] * ty
+    proj_on = paths.project(xy)  # (A other, A path)
+    s_on, lat_on, along_on = proj_on.s, proj_on.lateral, proj_on.along
+    cos_rel = np.cos(yaw)[:, None] * proj_on.tx + np.sin(yaw)[:, None] * proj_on.ty
     is_leader = (
         ~np.eye(num_agents, dtype=bool)
         & (np.abs(lat_on) < AGENT_LATERAL_TOL)
@@ -309,15 +347,18 @@ def _build_context(
 def _ego_on_paths(ctx: _Context, ego_states: np.ndarray) -> _EgoOnPaths:
     """The ego nodes' stage states `(num_ego, T + 1, 4)` against every agent path."""
     num_ego, num_rows = ego_states.shape[:2]
-    s_first, _, _ = ctx.paths.project(ego_states[:, 0, :2])  # (E, A)
-    s, lateral, along = ctx.paths.project(
-        ego_states[..., :2].reshape(-1, 2), np.repeat(s_first, num_rows, axis=0)
+    xy = ego_states[..., :2]
+    first = ctx.paths.project(xy[:, 0])  # (E, A)
+    # warm start: the row-0 solution moved by the ego's displacement along the tangent there
+    shift = xy - xy[:, :1]  # (E, T+1, 2)
+    s_init = first.s[:, None] + shift[..., 0, None] * first.tx[:, None]
+    s_init += shift[..., 1, None] * first.ty[:, None]  # (E, T+1, A)
+    proj = ctx.paths.project(xy.reshape(-1, 2), s_init.reshape(num_ego * num_rows, -1), 1)
+    s, lateral, along = (
+        v.reshape(num_ego, num_rows, -1) for v in (proj.s, proj.lateral, proj.along)
     )
-    s = s.reshape(num_ego, num_rows, -1)  # (E, T+1, A)
-    lateral, along = lateral.reshape(s.shape), along.reshape(s.shape)
-    _, _, tx, ty = ctx.paths.frame(np.maximum(s, 0.0))
     yaw = ego_states[..., State.YAW, None]
-    cos_rel = np.cos(yaw) * tx + np.sin(yaw) * ty
+    cos_rel = np.cos(yaw) * proj.tx.reshape(s.shape) + np.sin(yaw) * proj.ty.reshape(s.shape)
     v = np.maximum(ego_states[..., State.V, None] * cos_rel, 0.0)
     on_path = (
         (np.abs(lateral) < ctx.ego_lateral_tol)
@@ -399,7 +440,10 @@ class ReactivePredictor:
             is_hurry = np.broadcast_to(mode == Mode.HURRY, (num_ego, num_scen))
             ego_index = np.full((num_ego, num_scen), -1)
             if ego is not None:
-                reacts = ego.is_entering.any(axis=(1, 2))[:, None] & (mode == Mode.YIELD)
+                # the ego is a leader only where it is on an agent's path ahead of the agent
+                ego_front = np.where(ego.is_on_path, ego.row_s, -np.inf).max(axis=-1)  # (E, A)
+                reacts = (ego_front[:, None, :] > start[..., Carry.S]).any(axis=-1)  # (E, M)
+                reacts &= mode == Mode.YIELD
                 ego_index = np.where(reacts, np.arange(num_ego)[:, None], -1)
             key = np.concatenate(
                 [
@@ -418,11 +462,11 @@ class ReactivePredictor:
                 ego,
                 stage.num_steps,
                 dt,
-            )
-            states = self._states(ctx, carry, yaw_offset)[inverse]
-            shape = (num_ego, num_scen, num_agents, stage.num_steps)
-            stages.append(ScenarioStage(num_modes, states.reshape(*shape, len(State)), prob))
-            end = carry[inverse, :, -1, :].reshape(num_ego, num_scen, num_agents, len(Carry))
+            )  # (T, J, A, 4), (T, J, A)
+            states = self._states(ctx, carry, yaw_offset)[inverse]  # (E * M, A, T, 4)
+            shape = (num_ego, num_scen, num_agents, stage.num_steps, len(State))
+            stages.append(ScenarioStage(num_modes, states.reshape(shape), prob))
+            end = carry[-1, inverse].reshape(num_ego, num_scen, num_agents, len(Carry))
         return make_tree(stages, agents, is_ego_conditioned=is_conditioned)
 
     def _mode_prob(self, p_yield: np.ndarray) -> np.ndarray:
@@ -467,70 +511,85 @@ class ReactivePredictor:
         num_steps: int,
         dt: float,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """IDM and lateral drift over one stage for `J` jobs.
+        """IDM along the path and lateral drift over one stage for `J` jobs.
 
         `start`: `(J, A, 4)` carry at the stage start; `is_hurry`: `(J,)` the `HURRY` parameters;
         `ego_index`: `(J,)` the ego node a job reacts to, -1 for none. Returns the carry
-        `(J, A, T, 4)` and the heading offset `(J, A, T)` of the lateral motion.
+        `(T, J, A, 4)` (time first) and the heading offset `(T, J, A)` of the lateral motion.
         """
         idm = self.idm
-        s, v, d = (start[..., c].copy() for c in (Carry.S, Carry.V, Carry.D))
-        d_target = start[..., Carry.D_TARGET]
-        desired = ctx.desired_speed * np.where(is_hurry, HURRY_SPEED_SCALE, 1.0)[:, None]
+        s0, v0, d0, d_target = (start[..., c] for c in Carry)
+        s, v = s0.copy(), v0.copy()
+        inv_desired = 1.0 / (
+            ctx.desired_speed * np.where(is_hurry, HURRY_SPEED_SCALE, 1.0)[:, None]
+        )
         headway = idm.time_headway * np.where(is_hurry, HURRY_HEADWAY_SCALE, 1.0)[:, None]
-        has_leader = ctx.leader >= 0
-        leader = np.where(has_leader, ctx.leader, np.arange(len(ctx.leader)))
-        sqrt_ab = 2.0 * np.sqrt(idm.max_accel * idm.comfort_decel)
+        inv_sqrt_ab = 1.0 / (2.0 * np.sqrt(idm.max_accel * idm.comfort_decel))
+        leader = np.where(ctx.leader >= 0, ctx.leader, np.arange(len(ctx.leader)))
+        leader_offset = ctx.leader_s - ctx.leader_length  # inf without a leader
         reacts = ego is not None and bool((ego_index >= 0).any())
         if reacts:
             rows = np.maximum(ego_index, 0)
-            ego_entering = ego.is_entering[rows] & (ego_index >= 0)[:, None, None]  # (J, A, T+1)
-            ego_s, ego_v = ego.s[rows], ego.v[rows]
-        out = np.empty((*s.shape, num_steps, len(Carry)))
-        yaw_offset = np.empty((*s.shape, num_steps))
-        out[..., Carry.D_TARGET] = d_target[..., None]
+            ego_entering = ego.is_entering[rows] & (ego_index >= 0)[:, None, None]
+            ego_entering = np.moveaxis(ego_entering, -1, 0).copy()  # (T+1, J, A)
+            ego_s = np.moveaxis(ego.s[rows], -1, 0).copy()
+            ego_v = np.moveaxis(ego.v[rows], -1, 0).copy()
+            ego_length = ctx.ego_length
+        carry = np.empty((num_steps, *s.shape, len(Carry)))
         for t in range(num_steps):
-            gap = np.where(has_leader, ctx.leader_s + s[:, leader] - s - ctx.leader_length, np.inf)
-            lead_v = v[:, leader] * ctx.leader_cos
+            gap = leader_offset + s.take(leader, axis=1) - s
+            lead_v = v.take(leader, axis=1) * ctx.leader_cos
             if reacts:
-                ego_gap = ego_s[..., t] - s - ctx.ego_length
-                use = ego_entering[..., t] & (ego_s[..., t] > s) & (ego_gap < gap)
+                ego_gap = ego_s[t] - s - ego_length
+                use = ego_entering[t] & (ego_s[t] > s) & (ego_gap < gap)
                 gap = np.where(use, ego_gap, gap)
-                lead_v = np.where(use, ego_v[..., t], lead_v)
-            s_star = idm.min_gap + np.maximum(v * headway + v * (v - lead_v) / sqrt_ab, 0.0)
-            accel = ctx.max_accel * (
-                1.0 - (v / desired) ** idm.delta - (s_star / np.maximum(gap, 0.1)) ** 2
-            )
-            accel = np.clip(accel, -idm.max_decel, ctx.max_accel)
-            v_next = np.maximum(v + accel * dt, 0.0)
-            s = s + 0.5 * (v + v_next) * dt
-            lat_limit = np.minimum(MAX_LATERAL_SPEED, LATERAL_SPEED_RATIO * v)
-            d_rate = np.clip(LATERAL_GAIN * (d_target - d), -lat_limit, lat_limit)
-            d = d + d_rate * dt
-            yaw_offset[..., t] = d_rate / np.maximum(v, 0.1)  # small: atan(x) ~ x
+                lead_v = np.where(use, ego_v[t], lead_v)
+            s_star = v * (headway + (v - lead_v) * inv_sqrt_ab)
+            np.maximum(s_star, 0.0, out=s_star)
+            s_star += idm.min_gap
+            interaction = s_star / np.maximum(gap, 0.1)
+            free = v * inv_desired
+            if idm.delta == 4.0:
+                free *= free
+                free *= free
+            else:
+                free **= idm.delta
+            accel = ctx.max_accel * (1.0 - free - interaction * interaction)
+            np.maximum(accel, -idm.max_decel, out=accel)
+            v_next = v + accel * dt
+            np.maximum(v_next, 0.0, out=v_next)
+            s = s + (v + v_next) * (0.5 * dt)
             v = v_next
-            out[..., t, Carry.S] = s
-            out[..., t, Carry.V] = v
-            out[..., t, Carry.D] = d
-        return out, yaw_offset
+            carry[t, ..., Carry.S] = s
+            carry[t, ..., Carry.V] = v
+        # lateral drift toward the target: at most `LATERAL_SLOPE` metres per metre travelled
+        # and `MAX_LATERAL_SPEED` at the stage's start speed, so a stopped agent stays put
+        slope = np.minimum(LATERAL_SLOPE, MAX_LATERAL_SPEED / np.maximum(v0, 0.1))
+        reach = slope * (carry[..., Carry.S] - s0)  # (T, J, A)
+        d = d0 + np.clip(d_target - d0, -reach, reach)
+        carry[..., Carry.D] = d
+        carry[..., Carry.D_TARGET] = d_target
+        step = np.diff(carry[..., Carry.S], axis=0, prepend=s0[None])
+        d_step = np.diff(d, axis=0, prepend=d0[None])
+        yaw_offset = d_step / np.maximum(step, 1e-6)  # atan(x) ~ x for these small slopes
+        return carry, yaw_offset
 
     def _states(self, ctx: _Context, carry: np.ndarray, yaw_offset: np.ndarray) -> np.ndarray:
-        """Packed agent states `(..., A, T, 4)` from the carry `(..., A, T, 4)`."""
-        s = np.moveaxis(carry[..., Carry.S], -2, -1)  # (J, T, A)
-        x, y, heading = (np.moveaxis(v, -1, -2) for v in ctx.paths.pose(s))  # (J, A, T)
+        """Packed agent states `(J, A, T, 4)` from the carry `(T, J, A, 4)` and the heading
+        offset `(T, J, A)`."""
+        i, f = ctx.paths._locate(carry[..., Carry.S])
+        g = np.minimum(f, 1.0)
+        paths = ctx.paths
+        x, y = paths._lerp(paths.x, i, f), paths._lerp(paths.y, i, f)
+        tx, ty = paths._lerp(paths.tx, i, g), paths._lerp(paths.ty, i, g)
+        heading = paths._lerp(paths.heading, i, g)
         d = carry[..., Carry.D]
-        states = np.empty((*carry.shape[:-1], len(State)))
-        states[..., State.X] = x
-        states[..., State.Y] = y
-        states[..., State.YAW] = heading
-        lateral = np.flatnonzero((d != 0.0).any(axis=(1, 2)))  # jobs off their paths
-        if len(lateral):
-            h, dl = heading[lateral], d[lateral]
-            states[lateral, ..., State.X] -= dl * np.sin(h)
-            states[lateral, ..., State.Y] += dl * np.cos(h)
-            states[lateral, ..., State.YAW] += yaw_offset[lateral]
+        states = np.empty((*carry.shape[:-1], len(State)))  # (T, J, A, 4)
+        states[..., State.X] = x - d * ty
+        states[..., State.Y] = y + d * tx
         states[..., State.V] = carry[..., Carry.V]
-        return states
+        states[..., State.YAW] = heading + yaw_offset
+        return np.ascontiguousarray(states.transpose(1, 2, 0, 3))
 
 
 PREDICTORS["reactive"] = ReactivePredictor

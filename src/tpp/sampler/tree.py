@@ -142,28 +142,46 @@ def _sample_stage(
     lane_map,
     rng: np.random.Generator,
 ) -> EgoStage:
-    """Children of all `parents` `(P, 4)` at once."""
+    """Children of all `parents` `(P, 4)` at once.
+
+    Candidates are handled in each parent's frame (origin at its position, x along its heading):
+    `along`, `side` positions, heading relative to the parent's.
+    """
     limits = config.limits
     num_parents = len(parents)
+    x0, y0, v0, yaw0 = parents.T
+    cos0, sin0 = np.cos(yaw0), np.sin(yaw0)
     straight = _straight(parents, tables, limits.max_decel)
-    speed0 = parents[:, State.V]
-    is_straight_kept = np.stack([speed0 <= limits.max_speed, speed0 > 0.0], axis=1)
+    is_straight_kept = np.stack([v0 <= limits.max_speed, v0 > 0.0], axis=1)
 
     terminals, is_candidate = grid_terminals(parents, tables)
     if lane_map is not None:
         lane_terminals, is_lane_candidate = _lane_terminals(parents, config, tables, lane_map)
         terminals = np.concatenate([terminals, lane_terminals], axis=1)
         is_candidate = np.concatenate([is_candidate, is_lane_candidate], axis=1)
+    dx, dy = terminals[..., State.X] - x0[:, None], terminals[..., State.Y] - y0[:, None]
+    along = cos0[:, None] * dx + sin0[:, None] * dy  # (P, C)
+    side = cos0[:, None] * dy - sin0[:, None] * dx
+    v1 = terminals[..., State.V]
     # a spline ends exactly at its terminal: screen the terminals before fitting
-    straight_end = straight.end.reshape(num_parents, NUM_STRAIGHT, 3)
-    gap = np.abs(terminals[:, :, None, :3] - straight_end[:, None]).max(axis=-1)  # (P, C, 2)
-    is_candidate = (
-        is_candidate
-        & (gap >= DUPLICATE_DISTANCE).all(axis=-1)
-        & (terminals[..., State.V] <= limits.max_speed)
-    )
+    straight_end = straight.end.reshape(num_parents, NUM_STRAIGHT, 3)  # local [along, side, v]
+    is_candidate = is_candidate & (v1 <= limits.max_speed)
+    for j in range(NUM_STRAIGHT):
+        is_candidate = is_candidate & (
+            (np.abs(along - straight_end[:, j, None, 0]) >= DUPLICATE_DISTANCE)
+            | (np.abs(side) >= DUPLICATE_DISTANCE)
+            | (np.abs(v1 - straight_end[:, j, None, 2]) >= DUPLICATE_DISTANCE)
+        )
     owner, which = np.nonzero(is_candidate)
-    spline = _splines(parents, owner, terminals[owner, which], config, tables)
+    spline = _splines(
+        v0[owner],
+        yaw0[owner],
+        np.stack([along[owner, which], side[owner, which]]),
+        v1[owner, which],
+        terminals[owner, which, State.YAW] - yaw0[owner],
+        config,
+        tables,
+    )
 
     num_candidates = NUM_STRAIGHT + terminals.shape[1]
     is_feasible = np.zeros((num_parents, num_candidates), bool)
@@ -188,16 +206,23 @@ def _sample_stage(
         both = np.concatenate([getattr(straight, name), getattr(spline, name)], axis=1)
         return both[:, columns].T
 
-    states = np.stack([pick("x"), pick("y"), pick("speed"), pick("heading")], axis=-1)
+    local_x, local_y = pick("along"), pick("side")
+    cos_p, sin_p = cos0[parent, None], sin0[parent, None]
+    states = np.empty((len(parent), len(tables.t), 4))
+    states[..., State.X] = x0[parent, None] + cos_p * local_x - sin_p * local_y
+    states[..., State.Y] = y0[parent, None] + sin_p * local_x + cos_p * local_y
+    states[..., State.V] = pick("speed")
+    states[..., State.YAW] = pick("heading")
     states[:, 0] = parents[parent]
+    accel = pick("accel")
     return EgoStage(
         parent=parent,
         states=states,
-        accel=pick("accel"),
+        accel=accel,
         yaw_rate=pick("yaw_rate"),
         curvature=pick("curvature"),
         lat_accel=pick("lat_accel"),
-        jerk=pick("jerk"),
+        jerk=_time_derivative(accel.T, tables.dt).T,
         times=stage_index * tables.duration + tables.t,
     )
 
@@ -289,44 +314,46 @@ def _follow_successors(
 
 @dataclass(frozen=True)
 class _Children:
-    """Candidate children, time-major: arrays `(K, M)` for M candidates, `is_feasible` `(M,)`."""
+    """Candidate children, time-major: arrays `(K, M)` for M candidates, `is_feasible` `(M,)`.
 
-    x: np.ndarray
-    y: np.ndarray
+    `along`, `side`: position in the parent's frame [m]; `heading`: absolute [rad].
+    """
+
+    along: np.ndarray
+    side: np.ndarray
     speed: np.ndarray
     heading: np.ndarray
     accel: np.ndarray
     yaw_rate: np.ndarray
     curvature: np.ndarray
     lat_accel: np.ndarray
-    jerk: np.ndarray
     is_feasible: np.ndarray
 
     @property
     def end(self) -> np.ndarray:
-        """`(M, 3)` the last `[x, y, speed]`."""
-        return np.stack([self.x[-1], self.y[-1], self.speed[-1]], axis=-1)
+        """`(M, 3)` the last `[along, side, speed]`."""
+        return np.stack([self.along[-1], self.side[-1], self.speed[-1]], axis=-1)
 
 
 def _splines(
-    parents: np.ndarray,
-    owner: np.ndarray,
-    terminals: np.ndarray,
+    v0: np.ndarray,
+    yaw0: np.ndarray,
+    end: np.ndarray,
+    v1: np.ndarray,
+    delta_yaw: np.ndarray,
     config: SamplerConfig,
     tables: _Tables,
 ) -> _Children:
-    """Cubic X(t), Y(t) from parent `owner` `(N,)` to each terminal `(N, 4)`: states, derived
-    quantities `(K, N)` and feasibility `(N,)`."""
+    """Cubic X(t), Y(t) in each parent's frame, from the origin at speed `v0` `(N,)` along x to
+    `end` `(2, N)` at speed `v1` and heading `delta_yaw` `(N,)` relative to the start; `yaw0`
+    `(N,)` is the parent's heading. Returns states and derived quantities `(K, N)` and
+    feasibility `(N,)`."""
     limits = config.limits
-    num, num_t = len(owner), len(tables.t)
-    start = parents[owner]
-    yaw0 = start[:, State.YAW]
-    cos0, sin0 = np.cos(yaw0), np.sin(yaw0)
-    v1, yaw1 = terminals[:, State.V], terminals[:, State.YAW]
-    boundary = np.empty((3, 2, num))  # ([p1 - p0, v0, v1], [x, y], N)
-    boundary[0] = (terminals[:, :2] - start[:, :2]).T
-    boundary[1, 0], boundary[1, 1] = start[:, State.V] * cos0, start[:, State.V] * sin0
-    boundary[2, 0], boundary[2, 1] = v1 * np.cos(yaw1), v1 * np.sin(yaw1)
+    num, num_t = len(v0), len(tables.t)
+    boundary = np.zeros((3, 2, num))  # ([p1 - p0, v0, v1], [x, y], N)
+    boundary[0] = end
+    boundary[1, 0] = v0
+    boundary[2, 0], boundary[2, 1] = v1 * np.cos(delta_yaw), v1 * np.sin(delta_yaw)
     out = tables.basis @ boundary.reshape(3, 2 * num)  # (3K, 2N)
     vx, vy = out[num_t : 2 * num_t, :num], out[num_t : 2 * num_t, num:]
     ax, ay = out[2 * num_t :, :num], out[2 * num_t :, num:]
@@ -337,7 +364,7 @@ def _splines(
     # unit heading: the direction of motion where moving, else held from the last moving sample
     # (or the start heading)
     ux, uy = vx * inv_speed, vy * inv_speed
-    ux[0], uy[0] = cos0, sin0
+    ux[0], uy[0] = 1.0, 0.0
     any_slow = bool(is_slow.any())
     if any_slow:
         cols = np.flatnonzero(is_slow[1:].any(axis=0))
@@ -346,7 +373,8 @@ def _splines(
             np.copyto(sub_x[k], sub_x[k - 1], where=sub_slow[k])
             np.copyto(sub_y[k], sub_y[k - 1], where=sub_slow[k])
         ux[:, cols], uy[:, cols] = sub_x, sub_y
-    heading = yaw0 + np.arctan2(cos0 * uy - sin0 * ux, cos0 * ux + sin0 * uy)
+    heading = np.arctan2(uy, ux)
+    heading += yaw0
 
     accel = ux * ax + uy * ay
     lat_accel = (vx * ay - vy * ax) * inv_speed
@@ -355,8 +383,6 @@ def _splines(
     yaw_rate = lat_accel * inv_speed
     curvature = yaw_rate * inv_speed
     curvature[speed < CURVATURE_SPEED] = 0.0
-    jerk = _time_derivative(accel, tables.dt)
-
     is_feasible = (
         (speed.max(axis=0) <= limits.max_speed)
         & (accel.max(axis=0) <= limits.max_accel)
@@ -372,18 +398,18 @@ def _splines(
     else:
         is_feasible &= np.abs(curvature).max(axis=0) <= limits.max_curvature
     if any_slow:
-        is_feasible &= (vx * ux + vy * uy).min(axis=0) >= -REVERSE_TOLERANCE
+        along_heading = vx[:, cols] * ux[:, cols] + vy[:, cols] * uy[:, cols]
+        is_feasible[cols] &= along_heading.min(axis=0) >= -REVERSE_TOLERANCE
 
     return _Children(
-        x=out[:num_t, :num] + start[:, State.X],
-        y=out[:num_t, num:] + start[:, State.Y],
+        along=out[:num_t, :num],
+        side=out[:num_t, num:],
         speed=speed,
         heading=heading,
         accel=accel,
         yaw_rate=yaw_rate,
         curvature=curvature,
         lat_accel=lat_accel,
-        jerk=jerk,
         is_feasible=is_feasible,
     )
 
@@ -391,26 +417,24 @@ def _splines(
 def _straight(parents: np.ndarray, tables: _Tables, max_decel: float) -> _Children:
     """Candidates 0 (constant velocity) and 1 (brake at `max_decel` to a stop, then stand),
     straight along each parent's heading, in closed form: arrays `(K, P * 2)`, parent-major."""
-    x0, y0, v0, yaw0 = (column[:, None] for column in parents.T)  # (P, 1)
+    v0, yaw0 = parents[:, State.V, None], parents[:, State.YAW, None]  # (P, 1)
     decel = np.array([0.0, max_decel])
     stop_time = np.full((len(parents), 2), np.inf)
     stop_time[:, 1] = v0[:, 0] / max_decel
     t = tables.t[:, None, None]
     tt = np.minimum(t, stop_time)  # (K, P, 2)
-    distance = (v0 - 0.5 * decel * tt) * tt
     shape = (len(tables.t), 2 * len(parents))
     accel = np.where(t < stop_time, -decel, 0.0).reshape(shape)
     zeros = np.zeros(shape)
     return _Children(
-        x=(x0 + distance * np.cos(yaw0)).reshape(shape),
-        y=(y0 + distance * np.sin(yaw0)).reshape(shape),
+        along=((v0 - 0.5 * decel * tt) * tt).reshape(shape),
+        side=zeros,
         speed=np.maximum(v0 - decel * tt, 0.0).reshape(shape),
         heading=np.broadcast_to(yaw0, tt.shape).reshape(shape),
         accel=accel,
         yaw_rate=zeros,
         curvature=zeros,
         lat_accel=zeros,
-        jerk=_time_derivative(accel, tables.dt),
         is_feasible=np.ones(shape[1], bool),
     )
 
@@ -434,8 +458,9 @@ def _select_random(
     keys[~is_feasible] = 2.0
     count = min(max_children, keys.shape[1])
     order = np.argpartition(keys, count - 1, axis=1)[:, :count]
+    rows = np.arange(len(keys))[:, None]
     keep = np.zeros(is_feasible.shape, bool)
-    np.put_along_axis(keep, order, np.take_along_axis(keys, order, axis=1) < 1.5, axis=1)
+    keep[rows, order] = keys[rows, order] < 1.5
     return keep
 
 

@@ -70,30 +70,52 @@ class AgentPaths:
         others_half_width: np.ndarray,
         half_width: np.ndarray,
         is_self: np.ndarray,
+        is_searching: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """For each agent, the nearest other body on its path ahead within `LOOK_AHEAD` metres.
 
         s: `(A,)`; others_xy: `(O, 2)`; others_half_width: `(O,)`; half_width: `(A,)`;
-        is_self: `(A, O)` masks an agent out of its own search. Returns `(gap (A,), leader (A,))`:
+        is_self: `(A, O)` masks an agent out of its own search; is_searching: `(A,)` which agents
+        need a leader at all (a parked car does not). Returns `(gap (A,), leader (A,))`:
         the distance along the path to the leader's projection [m] (inf for none), and its index.
         """
         num_agents = len(s)
-        start = (s / PATH_SPACING).astype(int)
+        gap = np.full(num_agents, np.inf)
+        leader = np.zeros(num_agents, dtype=int)
+        here, heading = self.pose(s)
+        offset = others_xy[None] - here[:, None]  # (A, O, 2)
+        along = (
+            offset[..., 0] * np.cos(heading)[:, None] + offset[..., 1] * np.sin(heading)[:, None]
+        )
+        is_candidate = (
+            (np.hypot(offset[..., 0], offset[..., 1]) < LOOK_AHEAD * PATH_SPACING + 5)
+            & (along > -5.0)
+            & ~is_self
+            & is_searching[:, None]
+        )
+        agent, other = np.nonzero(is_candidate)  # candidate pairs only: cheap on big logs
+        if agent.size == 0:
+            return gap, leader
+        start = (s[agent] / PATH_SPACING).astype(int)
         window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), self.points.shape[1] - 1)
-        path = self.points[np.arange(num_agents)[:, None], window]  # (A, W, 2)
-        squared = ((path[:, None] - others_xy[None, :, None]) ** 2).sum(-1)  # (A, O, W)
-        nearest = squared.argmin(-1)  # (A, O)
-        lateral = np.sqrt(np.take_along_axis(squared, nearest[..., None], -1)[..., 0])
-        ahead = nearest * PATH_SPACING - (s - start * PATH_SPACING)[:, None]
+        path = self.points[agent[:, None], window]  # (pairs, W, 2)
+        squared = ((path - others_xy[other][:, None]) ** 2).sum(-1)  # (pairs, W)
+        nearest = squared.argmin(-1)
+        lateral = np.sqrt(squared[np.arange(agent.size), nearest])
+        ahead = nearest * PATH_SPACING - (s[agent] - start * PATH_SPACING)
         is_on_path = (
-            (lateral < half_width[:, None] + others_half_width[None] + 0.3)
+            (lateral < half_width[agent] + others_half_width[other] + 0.3)
             & (ahead > 0)
             & (nearest < LOOK_AHEAD - 1)
-            & ~is_self
         )
         distance = np.where(is_on_path, ahead, np.inf)
-        leader = distance.argmin(-1)
-        return distance[np.arange(num_agents), leader], leader
+        order = np.lexsort((distance, agent))  # per agent, nearest first
+        first = np.ones(order.size, dtype=bool)
+        first[1:] = agent[order][1:] != agent[order][:-1]
+        chosen = order[first]
+        gap[agent[chosen]] = distance[chosen]
+        leader[agent[chosen]] = other[chosen]
+        return gap, leader
 
 
 def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> AgentPaths:

@@ -271,8 +271,9 @@ class Simulation:
         is_self = np.zeros((len(self.tracks), len(self.tracks) + 1), bool)
         is_self[np.arange(len(self.tracks)), np.arange(len(self.tracks))] = True
         is_self[:, : len(self.tracks)] |= ~state.agent_valid[None]
+        is_searching = state.agent_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
         gap, leader = self.paths.leaders(
-            state.agent_s, others_xy, others_half_width, extent[:, 1] / 2, is_self
+            state.agent_s, others_xy, others_half_width, extent[:, 1] / 2, is_self, is_searching
         )
         gap = gap - extent[:, 0] / 2 - others_half_length[leader]
         closing = speed - others_speed[leader]

@@ -17,21 +17,32 @@ def _pyplot():
     return plt
 
 
-def draw_map(ax, scene: Scene) -> None:
-    lane_map = scene.lane_map
+def draw_map(ax, lane_map) -> None:
+    """The drivable area (grey) and lane centrelines (dashed), as two collections (fast on big maps)."""
     if lane_map is None:
         return
     import shapely
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path
 
-    for polygon in getattr(lane_map.drivable, "geoms", [lane_map.drivable]):
-        if isinstance(polygon, shapely.Polygon):
-            x, y = polygon.exterior.xy
-            ax.fill(x, y, color="0.92", zorder=0, linewidth=0)
-            for ring in polygon.interiors:
-                x, y = ring.xy
-                ax.fill(x, y, color="white", zorder=0, linewidth=0)
-    for line in lane_map.centerlines:
-        ax.plot(line[:, 0], line[:, 1], color="0.75", linewidth=0.6, linestyle="--", zorder=1)
+    patches = []
+    for polygon in shapely.get_parts(lane_map.drivable):
+        if not isinstance(polygon, shapely.Polygon) or polygon.is_empty:
+            continue
+        rings = [np.asarray(polygon.exterior.coords)] + [
+            np.asarray(r.coords) for r in polygon.interiors
+        ]
+        codes = [
+            np.r_[Path.MOVETO, np.full(len(r) - 2, Path.LINETO), Path.CLOSEPOLY] for r in rings
+        ]
+        patches.append(PathPatch(Path(np.concatenate(rings), np.concatenate(codes))))
+    ax.add_collection(PatchCollection(patches, facecolor="0.92", edgecolor="none", zorder=0))
+    ax.add_collection(
+        LineCollection(
+            list(lane_map.centerlines), colors="0.75", linewidths=0.6, linestyles="--", zorder=1
+        )
+    )
 
 
 def draw_box(ax, center, yaw, extent, **style) -> None:
@@ -41,7 +52,7 @@ def draw_box(ax, center, yaw, extent, **style) -> None:
 
 def draw_plan(ax, scene: Scene, plan: Plan) -> None:
     """Everything on one axis: see `save_plan_png`."""
-    draw_map(ax, scene)
+    draw_map(ax, scene.lane_map)
     agents = scene.agents
     for i in range(agents.num_agents):
         history = agents.states[i][agents.valid[i]]
