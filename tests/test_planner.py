@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from tpp.data.synthetic import make_scene
 
 from tpp.cli import main
 from tpp.config import DynamicLimits, PlannerConfig, SamplerConfig
+from tpp.data.synthetic import make_scene
 from tpp.planner.cost import TERM_NAMES, collision_penalty, stage_costs
 from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice, make_planner
 from tpp.prediction.base import make_predictor

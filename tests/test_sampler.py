@@ -44,7 +44,9 @@ def check_tree(tree: EgoTree, config: SamplerConfig) -> None:
         for name in ("accel", "yaw_rate", "curvature", "lat_accel", "jerk"):
             assert getattr(stage, name).shape == (n, num_t), name
         assert np.isfinite(stage.states).all()
-        np.testing.assert_allclose(stage.times, k * config.stage_duration + np.arange(num_t) * config.dt)
+        np.testing.assert_allclose(
+            stage.times, k * config.stage_duration + np.arange(num_t) * config.dt
+        )
         # parents: valid, every previous node has 1..max_children children, rows join exactly
         assert stage.parent.min() >= 0 and stage.parent.max() < len(previous_end)
         counts = np.bincount(stage.parent, minlength=len(previous_end))
@@ -95,9 +97,15 @@ def test_cubic_derivatives_match_finite_differences():
     t = np.linspace(0.0, 2.0, 2001)
     position, velocity, acceleration, jerk = evaluate(coeffs, t)
     assert position.shape == velocity.shape == acceleration.shape == jerk.shape == (2, 2001)
-    np.testing.assert_allclose(np.gradient(position, t, axis=-1)[:, 1:-1], velocity[:, 1:-1], atol=1e-5)
-    np.testing.assert_allclose(np.gradient(velocity, t, axis=-1)[:, 1:-1], acceleration[:, 1:-1], atol=1e-5)
-    np.testing.assert_allclose(np.gradient(acceleration, t, axis=-1)[:, 1:-1], jerk[:, 1:-1], atol=1e-5)
+    np.testing.assert_allclose(
+        np.gradient(position, t, axis=-1)[:, 1:-1], velocity[:, 1:-1], atol=1e-5
+    )
+    np.testing.assert_allclose(
+        np.gradient(velocity, t, axis=-1)[:, 1:-1], acceleration[:, 1:-1], atol=1e-5
+    )
+    np.testing.assert_allclose(
+        np.gradient(acceleration, t, axis=-1)[:, 1:-1], jerk[:, 1:-1], atol=1e-5
+    )
 
 
 def test_cubic_rejects_non_positive_duration():
@@ -224,7 +232,11 @@ def test_spread_selection_spreads_the_terminals():
         return gap[~np.eye(len(end), dtype=bool)].min()
 
     random_gaps = [
-        min_gap(sample_tree(root, dataclasses.replace(spread_config, selection="random", seed=s), LANE_MAP))
+        min_gap(
+            sample_tree(
+                root, dataclasses.replace(spread_config, selection="random", seed=s), LANE_MAP
+            )
+        )
         for s in range(10)
     ]
     assert min_gap(spread) >= np.median(random_gaps)

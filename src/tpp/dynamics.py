@@ -1,13 +1,17 @@
-"""The dynamically extended unicycle: state `(x, y, v, yaw)`, input `(accel, yaw_rate)`."""
+"""Motion models: the dynamically extended unicycle (state `(x, y, v, yaw)`, input
+`(accel, yaw_rate)`) for the ego and predictions, and the Intelligent Driver Model for the speed of
+agents that follow a path."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from tpp.geometry import wrap_angle
 from tpp.types import State
 
-__all__ = ["controls_from_states", "rollout", "step", "wrap_angle"]
+__all__ = ["IDMParams", "controls_from_states", "idm_accel", "rollout", "step", "wrap_angle"]
 
 
 def rollout(initial: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
@@ -49,3 +53,29 @@ def controls_from_states(states: np.ndarray, dt: float) -> np.ndarray:
     accel = np.diff(states[..., State.V], axis=-1) / dt
     yaw_rate = wrap_angle(np.diff(states[..., State.YAW], axis=-1)) / dt
     return np.stack([accel, yaw_rate], axis=-1)
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """Intelligent Driver Model parameters (Treiber et al. 2000)."""
+
+    max_accel: float = 1.5  # [m/s^2]
+    comfort_decel: float = 2.0  # [m/s^2]
+    time_headway: float = 1.2  # [s]
+    min_gap: float = 2.0  # [m]
+    exponent: float = 4.0
+    max_decel: float = 8.0  # [m/s^2] the hardest braking applied
+
+
+def idm_accel(speed, desired_speed, gap, closing_speed, params: IDMParams) -> np.ndarray:
+    """IDM acceleration [m/s^2], elementwise; `gap` = inf for no leader."""
+    desired_speed = np.maximum(desired_speed, 0.1)
+    free = 1 - (speed / desired_speed) ** params.exponent
+    desired_gap = params.min_gap + np.maximum(
+        0.0,
+        speed * params.time_headway
+        + speed * closing_speed / (2 * np.sqrt(params.max_accel * params.comfort_decel)),
+    )
+    interaction = (desired_gap / np.maximum(gap, 0.1)) ** 2
+    accel = params.max_accel * (free - np.where(np.isfinite(gap), interaction, 0.0))
+    return np.clip(accel, -params.max_decel, params.max_accel)

@@ -34,6 +34,7 @@ from enum import IntEnum
 import numpy as np
 
 from tpp.config import PredictorConfig
+from tpp.dynamics import IDMParams
 from tpp.prediction.base import PREDICTORS, make_tree, present_agents, stage_start, tile_mode_prob
 from tpp.types import (
     Agents,
@@ -61,18 +62,6 @@ class Carry(IntEnum):
     V = 1  # [m/s] speed
     D = 2  # [m] lateral offset from the path, left positive
     D_TARGET = 3  # [m] lateral offset the agent drifts toward
-
-
-@dataclass(frozen=True)
-class IdmParams:
-    """Intelligent Driver Model parameters."""
-
-    max_accel: float = 1.5  # [m/s^2]
-    comfort_decel: float = 2.0  # [m/s^2]
-    time_headway: float = 1.2  # [s]
-    min_gap: float = 2.0  # [m]
-    delta: float = 4.0
-    max_decel: float = 8.0  # [m/s^2] physical braking limit the IDM output is clipped to
 
 
 PATH_SPACING = 1.0  # [m] resampled path vertex spacing
@@ -264,7 +253,7 @@ def _polyline_to_grid(
 
 
 def _build_context(
-    scene: Scene, agents: Agents, ego: EgoState, horizon: float, idm: IdmParams
+    scene: Scene, agents: Agents, ego: EgoState, horizon: float, idm: IDMParams
 ) -> _Context:
     current = agents.current
     num_agents = agents.num_agents
@@ -396,13 +385,13 @@ class ReactivePredictor:
         self,
         config: PredictorConfig | None = None,
         num_modes: int = 3,
-        idm: IdmParams | None = None,
+        idm: IDMParams | None = None,
     ) -> None:
         if num_modes not in (1, 2, 3, 4):
             raise ValueError(f"ReactivePredictor.num_modes must be 1, 2, 3 or 4, got {num_modes}")
         self.config = PredictorConfig() if config is None else config
         self.num_modes = num_modes
-        self.idm = IdmParams() if idm is None else idm
+        self.idm = IDMParams() if idm is None else idm
 
     def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
         agents = present_agents(scene)
@@ -549,11 +538,11 @@ class ReactivePredictor:
             s_star += idm.min_gap
             interaction = s_star / np.maximum(gap, 0.1)
             free = v * inv_desired
-            if idm.delta == 4.0:
+            if idm.exponent == 4.0:
                 free *= free
                 free *= free
             else:
-                free **= idm.delta
+                free **= idm.exponent
             accel = ctx.max_accel * (1.0 - free - interaction * interaction)
             np.maximum(accel, -idm.max_decel, out=accel)
             v_next = v + accel * dt

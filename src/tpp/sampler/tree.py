@@ -152,7 +152,9 @@ def _sample_stage(
     x0, y0, v0, yaw0 = parents.T
     cos0, sin0 = np.cos(yaw0), np.sin(yaw0)
     straight = _straight(parents, tables, limits.max_decel)
-    is_straight_kept = np.stack([v0 <= limits.max_speed, v0 > 0.0], axis=1)
+    is_straight_kept = np.empty((num_parents, NUM_STRAIGHT), bool)
+    is_straight_kept[:, 0] = v0 <= limits.max_speed
+    is_straight_kept[:, 1] = v0 > 0.0
 
     terminals, is_candidate = grid_terminals(parents, tables)
     if lane_map is not None:
@@ -173,10 +175,12 @@ def _sample_stage(
             | (np.abs(v1 - straight_end[:, j, None, 2]) >= DUPLICATE_DISTANCE)
         )
     owner, which = np.nonzero(is_candidate)
+    end = np.empty((2, len(owner)))
+    end[0], end[1] = along[owner, which], side[owner, which]
     spline = _splines(
         v0[owner],
         yaw0[owner],
-        np.stack([along[owner, which], side[owner, which]]),
+        end,
         v1[owner, which],
         terminals[owner, which, State.YAW] - yaw0[owner],
         config,
@@ -251,7 +255,7 @@ def grid_terminals(parents: np.ndarray, tables: _Tables) -> tuple[np.ndarray, np
     terminals[..., State.Y] = y0[:, None] + sin0 * along + cos0 * side
     terminals[..., State.V] = v1
     terminals[..., State.YAW] = yaw0[:, None] + delta_yaw
-    return terminals, np.broadcast_to(tables.is_grid_candidate, terminals.shape[:2])
+    return terminals, np.zeros(terminals.shape[:2], bool) | tables.is_grid_candidate
 
 
 def _lane_terminals(
@@ -272,7 +276,12 @@ def _lane_terminals(
     )
     lane = np.where(is_near, lane, 0)
     left, right = np.asarray(lane_map.left), np.asarray(lane_map.right)
-    choices = np.stack([lane, left[lane], right[lane]], axis=1)  # (P, 3)
+    choices = np.empty((len(lane), 3), np.intp)
+    choices[:, _LANE_OWN], choices[:, _LANE_LEFT], choices[:, _LANE_RIGHT] = (
+        lane,
+        left[lane],
+        right[lane],
+    )
     lanes = choices[:, tables.lane_kind]  # (P, L)
     is_valid = is_near[:, None] & (lanes >= 0)
     lanes = np.where(is_valid, lanes, lane[:, None])
@@ -280,7 +289,7 @@ def _lane_terminals(
     target = np.minimum(np.maximum(speed0 + tables.lane_delta, 0.0), config.limits.max_speed)
     arc = np.asarray(proj.s)[:, None] + 0.5 * (speed0 + target) * tables.duration
     lanes, arc = _follow_successors(lane_map, lanes, arc)
-    offsets = np.broadcast_to(tables.lane_offset, lanes.shape)
+    offsets = np.zeros(lanes.shape) + tables.lane_offset
     xy, heading = lane_map.pose_at(lanes.ravel(), arc.ravel(), offsets.ravel())
     terminals = np.empty((*lanes.shape, 4))
     terminals[..., :2] = np.asarray(xy).reshape(*lanes.shape, 2)
@@ -332,7 +341,9 @@ class _Children:
     @property
     def end(self) -> np.ndarray:
         """`(M, 3)` the last `[along, side, speed]`."""
-        return np.stack([self.along[-1], self.side[-1], self.speed[-1]], axis=-1)
+        out = np.empty((self.along.shape[1], 3))
+        out[:, 0], out[:, 1], out[:, 2] = self.along[-1], self.side[-1], self.speed[-1]
+        return out
 
 
 def _splines(
@@ -384,22 +395,22 @@ def _splines(
     curvature = yaw_rate * inv_speed
     curvature[speed < CURVATURE_SPEED] = 0.0
     is_feasible = (
-        (speed.max(axis=0) <= limits.max_speed)
-        & (accel.max(axis=0) <= limits.max_accel)
-        & (accel.min(axis=0) >= -limits.max_decel)
-        & (np.abs(lat_accel).max(axis=0) <= limits.max_lat_accel)
-        & (np.abs(yaw_rate).max(axis=0) <= limits.max_yaw_rate)
-        & (np.abs(heading[1:] - heading[:-1]).max(axis=0)
+        (_max0(speed) <= limits.max_speed)
+        & (_max0(accel) <= limits.max_accel)
+        & (np.minimum.reduce(accel, axis=0) >= -limits.max_decel)
+        & (_max0(np.abs(lat_accel)) <= limits.max_lat_accel)
+        & (_max0(np.abs(yaw_rate)) <= limits.max_yaw_rate)
+        & (_max0(np.abs(heading[1:] - heading[:-1]))
            <= limits.max_yaw_rate * tables.dt + HEADING_TOLERANCE)
     )  # fmt: skip
     if (speed <= CURVATURE_CHECK_SPEED).any():
         fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, np.abs(curvature), 0.0)
-        is_feasible &= fast_curvature.max(axis=0) <= limits.max_curvature
+        is_feasible &= _max0(fast_curvature) <= limits.max_curvature
     else:
-        is_feasible &= np.abs(curvature).max(axis=0) <= limits.max_curvature
+        is_feasible &= _max0(np.abs(curvature)) <= limits.max_curvature
     if any_slow:
         along_heading = vx[:, cols] * ux[:, cols] + vy[:, cols] * uy[:, cols]
-        is_feasible[cols] &= along_heading.min(axis=0) >= -REVERSE_TOLERANCE
+        is_feasible[cols] &= np.minimum.reduce(along_heading, axis=0) >= -REVERSE_TOLERANCE
 
     return _Children(
         along=out[:num_t, :num],
@@ -430,13 +441,18 @@ def _straight(parents: np.ndarray, tables: _Tables, max_decel: float) -> _Childr
         along=((v0 - 0.5 * decel * tt) * tt).reshape(shape),
         side=zeros,
         speed=np.maximum(v0 - decel * tt, 0.0).reshape(shape),
-        heading=np.broadcast_to(yaw0, tt.shape).reshape(shape),
+        heading=(np.zeros(tt.shape) + yaw0).reshape(shape),
         accel=accel,
         yaw_rate=zeros,
         curvature=zeros,
         lat_accel=zeros,
         is_feasible=np.ones(shape[1], bool),
     )
+
+
+def _max0(values: np.ndarray) -> np.ndarray:
+    """Maximum over the first (time) axis (the ufunc directly: less call overhead)."""
+    return np.maximum.reduce(values, axis=0)
 
 
 def _time_derivative(values: np.ndarray, dt: float) -> np.ndarray:

@@ -20,32 +20,6 @@ PATH_EXTENSION = 250.0  # [m] straight extension past the end of a logged path
 
 
 @dataclass(frozen=True)
-class IDMParams:
-    """Intelligent Driver Model parameters (Treiber et al. 2000)."""
-
-    max_accel: float = 1.5  # [m/s^2]
-    comfort_decel: float = 2.0  # [m/s^2]
-    time_headway: float = 1.2  # [s]
-    min_gap: float = 2.0  # [m]
-    exponent: float = 4.0
-    max_decel: float = 8.0  # [m/s^2] the hardest braking applied
-
-
-def idm_accel(speed, desired_speed, gap, closing_speed, params: IDMParams) -> np.ndarray:
-    """IDM acceleration [m/s^2], elementwise; `gap` = inf for no leader."""
-    desired_speed = np.maximum(desired_speed, 0.1)
-    free = 1 - (speed / desired_speed) ** params.exponent
-    desired_gap = params.min_gap + np.maximum(
-        0.0,
-        speed * params.time_headway
-        + speed * closing_speed / (2 * np.sqrt(params.max_accel * params.comfort_decel)),
-    )
-    interaction = (desired_gap / np.maximum(gap, 0.1)) ** 2
-    accel = params.max_accel * (free - np.where(np.isfinite(gap), interaction, 0.0))
-    return np.clip(accel, -params.max_decel, params.max_accel)
-
-
-@dataclass(frozen=True)
 class AgentPaths:
     """Padded paths, one per agent. `points`: `(num_agents, num_points, 2)` at `PATH_SPACING`;
     `heading`: `(num_agents, num_points)`; `length`: `(num_agents,)` [m] (points past it repeat)."""

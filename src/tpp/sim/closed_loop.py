@@ -13,9 +13,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tpp.dynamics import controls_from_states
+from tpp.dynamics import IDMParams, controls_from_states, idm_accel
 from tpp.dynamics import step as unicycle_step
-from tpp.sim.agents import AgentPaths, IDMParams, idm_accel, paths_from_log
+from tpp.sim.agents import AgentPaths, paths_from_log
 from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
 
 AGENT_MODELS = ("log", "reactive")
