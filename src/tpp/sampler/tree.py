@@ -483,14 +483,20 @@ def _select_random(
 def _select_spread(end: np.ndarray, is_feasible: np.ndarray, max_children: int) -> np.ndarray:
     """`(P, C)` mask: the feasible straight candidates plus a greedy farthest-point choice of
     feasible others on terminal `(x, y, v)`; `end`: `(P, C, 3)` terminal `[x, y, v]`."""
-    features = end * np.array([1.0, 1.0, SPREAD_SPEED_WEIGHT])
+    fx, fy = end[..., 0], end[..., 1]
+    fv = SPREAD_SPEED_WEIGHT * end[..., 2]
+    rows = np.arange(len(end))
+
+    def squared_distance(pick: np.ndarray) -> np.ndarray:  # (P,) -> (P, C)
+        px, py, pv = fx[rows, pick, None], fy[rows, pick, None], fv[rows, pick, None]
+        return (fx - px) ** 2 + (fy - py) ** 2 + (fv - pv) ** 2
+
     keep = np.zeros(is_feasible.shape, bool)
     keep[:, :NUM_STRAIGHT] = is_feasible[:, :NUM_STRAIGHT]
     dist = np.full(is_feasible.shape, np.inf)
     for j in range(NUM_STRAIGHT):
-        d = np.linalg.norm(features - features[:, j, None], axis=-1)
+        d = squared_distance(np.full(len(end), j))
         dist = np.where(keep[:, j, None], np.minimum(dist, d), dist)
-    rows = np.arange(len(end))
     for _ in range(max_children - NUM_STRAIGHT):
         score = np.where(is_feasible & ~keep, dist, -1.0)
         pick = np.argmax(score, axis=1)
@@ -498,6 +504,5 @@ def _select_spread(end: np.ndarray, is_feasible: np.ndarray, max_children: int) 
         if not has_pick.any():
             break
         keep[rows[has_pick], pick[has_pick]] = True
-        d = np.linalg.norm(features - features[rows, pick][:, None], axis=-1)
-        dist = np.where(has_pick[:, None], np.minimum(dist, d), dist)
+        dist = np.where(has_pick[:, None], np.minimum(dist, squared_distance(pick)), dist)
     return keep

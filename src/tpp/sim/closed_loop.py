@@ -175,15 +175,16 @@ class Simulation:
             stage_nodes=(plan.stage_nodes[0],),
         )
 
-    def step(self, state: SimState) -> SimState:
-        """Advance by one log step: the ego along its reference, the agents by their model."""
-        if state.reference is None:
-            raise ValueError("Simulation.step needs a plan: call with_plan first")
-        state = self._extend_reference(state)
-        controls = controls_from_states(
-            state.reference[state.reference_step : state.reference_step + 2], self.log.dt
-        )
-        ego = unicycle_step(state.ego, controls[0], self.log.dt)
+    def step(self, state: SimState, control: np.ndarray | None = None) -> SimState:
+        """Advance by one log step: the ego along its reference (or by `control`, `(2,)`
+        `[accel, yaw_rate]`, when given: no plan needed), the agents by their model."""
+        if control is None:
+            if state.reference is None:
+                raise ValueError("Simulation.step needs a plan (call with_plan) or a control")
+            state = self._extend_reference(state)
+            reference = state.reference[state.reference_step : state.reference_step + 2]
+            control = controls_from_states(reference, self.log.dt)[0]
+        ego = unicycle_step(state.ego, np.asarray(control, dtype=float), self.log.dt)
         agents, valid, agent_s = self._step_agents(state)
         history = np.concatenate([state.history[:, 1:], agents[:, None]], axis=1)
         history_valid = np.concatenate([state.history_valid[:, 1:], valid[:, None]], axis=1)
