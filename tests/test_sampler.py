@@ -13,7 +13,7 @@ from tpp.config import DynamicLimits, SamplerConfig
 from tpp.dynamics import rollout
 from tpp.maps import LaneMap
 from tpp.sampler import cubic_coefficients, evaluate, sample_scene_tree, sample_tree
-from tpp.sampler.tree import _tables, grid_terminals
+from tpp.sampler.tree import REVERSE_TOLERANCE, _tables, grid_terminals
 from tpp.types import Agents, EgoState, EgoTree, Scene, State
 
 TOL = 1e-9
@@ -68,10 +68,11 @@ def check_tree(tree: EgoTree, config: SamplerConfig) -> None:
         # the heading is continuous: no flips, no wrapped jumps
         step = np.abs(np.diff(heading, axis=1))
         assert (step <= limits.max_yaw_rate * config.dt + 1e-6).all()
-        # no reversing: positions advance along the heading
+        # no reversing: positions advance along the heading (the sampler tolerates a creep
+        # backwards below REVERSE_TOLERANCE at the samples, a little more between them)
         motion = np.diff(stage.states[..., :2], axis=1)
         along = motion[..., 0] * np.cos(heading[:, :-1]) + motion[..., 1] * np.sin(heading[:, :-1])
-        assert (along >= -0.05 * config.dt).all()
+        assert (along >= -2.0 * REVERSE_TOLERANCE * config.dt).all()
         # speed is consistent with the positions (midpoint rule, loose)
         mean_speed = 0.5 * (speed[:, 1:] + speed[:, :-1])
         assert (np.linalg.norm(motion, axis=-1) <= mean_speed * config.dt + 0.05).all()

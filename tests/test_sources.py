@@ -149,7 +149,8 @@ def test_scene_at_history_and_route() -> None:
     assert scene.agents.num_agents == 1
     assert scene.agents.valid[0].tolist() == [False] * 4 + [True] * 6
     np.testing.assert_allclose(scene.route[0], [5.0, 0.0])
-    np.testing.assert_allclose(scene.route[-1], [29.0, 0.0])
+    np.testing.assert_allclose(scene.route[-2], [29.0, 0.0])  # the logged end,
+    np.testing.assert_allclose(scene.route[-1], [129.0, 0.0])  # then straight on
     np.testing.assert_allclose(scene.goal, [50.0, 0.0])
     # the last step: no future, so a straight route toward the goal
     scene = scene_at(log, 29)

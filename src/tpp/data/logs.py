@@ -10,6 +10,7 @@ from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State
 
 LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
 FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
+MIN_ROUTE_TRAVEL = 5.0  # [m] a logged future shorter than this does not make a route
 MIN_ROUTE_STEP = 0.1  # [m] route points closer than this to the previous one are dropped
 
 
@@ -88,7 +89,7 @@ def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: i
         ego=ego,
         agents=agents,
         lane_map=log.lane_map,
-        route=_route(log, ego_index, step, goal),
+        route=ego_route(log, ego_index, step, goal),
         goal=goal,
         dt=log.dt,
         name=log.name,
@@ -97,20 +98,36 @@ def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: i
     )
 
 
-def _route(log: SceneLog, ego_index: int, step: int, goal: np.ndarray | None) -> np.ndarray:
+def ego_route(
+    log: SceneLog, ego_index: int, step: int, goal: np.ndarray | None = None
+) -> np.ndarray:
+    """`(num_points, 2)` the path the ego should drive from log step `step`: the log's route for the
+    logged ego when it has one; else its logged future when it moves (extended straight past its
+    end); else along the lanes (to the goal's lane, or following successors); else a straight line
+    toward the goal or along its heading."""
     if ego_index == log.ego_index and log.route is not None:
         return np.asarray(log.route, dtype=float)
-    future = log.states[ego_index, step:, :2][log.valid[ego_index, step:]]
-    route = _dedupe(future)
-    if len(route) >= 2:
-        return route
     start = log.states[ego_index, step, :2]
-    direction = None
+    yaw = float(log.states[ego_index, step, State.YAW])
+    future = _dedupe(log.states[ego_index, step:, :2][log.valid[ego_index, step:]])
+    if len(future) >= 2 and np.linalg.norm(future[-1] - start) > MIN_ROUTE_TRAVEL:
+        direction = future[-1] - future[-2]
+        direction = direction / np.linalg.norm(direction)
+        return np.vstack([future, future[-1] + FALLBACK_ROUTE_LENGTH * direction])
+    lane_map = log.lane_map
+    if lane_map is not None:
+        route = lane_route(lane_map, start, yaw, goal) if goal is not None else None
+        if route is None:
+            on = lane_map.project(start[None], np.array([yaw]))
+            if on.distance[0] < 3.0 and abs(on.heading_error[0]) < np.pi / 3:
+                route = lane_map.path_from(
+                    int(on.lane[0]), float(on.s[0]), 2 * FALLBACK_ROUTE_LENGTH
+                )
+        if route is not None and len(route) >= 2:
+            return np.vstack([start, route]) if np.linalg.norm(route[0] - start) > 0.1 else route
+    direction = np.array([np.cos(yaw), np.sin(yaw)])
     if goal is not None and np.linalg.norm(goal - start) > 1.0:
         direction = (goal - start) / np.linalg.norm(goal - start)
-    if direction is None:
-        yaw = log.states[ego_index, step, State.YAW]
-        direction = np.array([np.cos(yaw), np.sin(yaw)])
     return np.stack([start, start + FALLBACK_ROUTE_LENGTH * direction])
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -339,6 +340,14 @@ class LaneMap:
         xy = self.seg_start[seg] + t[:, None] * (self.seg_end[seg] - self.seg_start[seg])
         normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
         return xy + offset[:, None] * normal, heading
+
+    @cached_property
+    def drivable_field(self):
+        """The drivable area's signed distance field (`tpp.maps.drivable.DrivableField`), built on
+        first use and kept."""
+        from tpp.maps.drivable import DrivableField
+
+        return DrivableField.from_geometry(self.drivable)
 
     def is_drivable(self, points: np.ndarray) -> np.ndarray:
         """`(N,)` whether each point `(N, 2)` lies inside the drivable area."""

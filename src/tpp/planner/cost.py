@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import circle_gaps, circle_reach
+from tpp.geometry import box_corners, circle_gaps, circle_reach
 from tpp.types import EgoTree, ScenarioTree, Scene, StageCosts, State
 
 TERM_NAMES = (
@@ -36,7 +36,7 @@ def stage_costs(
         raise ValueError(
             f"scenario tree has {scenario_tree.num_stages} stages, ego tree {ego_tree.num_stages}"
         )
-    per_node = _node_terms(scene, ego_tree)  # name -> per stage (n_k,)
+    per_node = _node_terms(scene, ego_tree, weights)  # name -> per stage (n_k,)
     totals, terms = [], {name: [] for name in TERM_NAMES}
     for k, (ego_stage, scenario_stage) in enumerate(zip(ego_tree.stages, scenario_tree.stages)):
         if scenario_stage.states.shape[3] != ego_stage.num_steps:
@@ -62,7 +62,9 @@ def stage_costs(
     return StageCosts(total=tuple(totals), terms={k: tuple(v) for k, v in terms.items()})
 
 
-def _node_terms(scene: Scene, ego_tree: EgoTree) -> dict[str, list[np.ndarray]]:
+def _node_terms(
+    scene: Scene, ego_tree: EgoTree, weights: CostWeights
+) -> dict[str, list[np.ndarray]]:
     """The terms that depend on the ego node only, all stages at once: name -> `(n_k,)` per stage."""
     dt = ego_tree.dt
     stages = ego_tree.stages
@@ -73,7 +75,7 @@ def _node_terms(scene: Scene, ego_tree: EgoTree) -> dict[str, list[np.ndarray]]:
         return (values**2).sum(-1) * dt
 
     flat = {
-        **_map_terms(scene, ego, dt),
+        **_map_terms(scene, ego, dt, weights.offroad_margin),
         "progress": -_progress(scene, ego_tree),
         "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
         "accel": integral("accel"),
@@ -128,39 +130,30 @@ def collision_penalty(
     return out
 
 
-def _map_terms(scene: Scene, ego: np.ndarray, dt: float) -> dict[str, np.ndarray]:
-    """Off-road and lane keeping per ego node, from one projection of every step onto the lanes."""
+def _map_terms(
+    scene: Scene, ego: np.ndarray, dt: float, offroad_margin: float
+) -> dict[str, np.ndarray]:
+    """Off-road (the footprint's corners against the drivable area's signed distance field) and
+    lane keeping (distance and heading to the closest lane centreline), per ego node."""
     num_nodes, num_steps = ego.shape[:2]
     lane_map = scene.lane_map
     if lane_map is None:
         zeros = np.zeros(num_nodes)
         return {"offroad": zeros, "lane_distance": zeros, "lane_heading": zeros}
     flat = ego.reshape(-1, 4)
+    corners = box_corners(flat[:, :2], flat[:, State.YAW], scene.ego.extent)  # (N, 4, 2)
+    signed = lane_map.drivable_field.signed_distance(corners.reshape(-1, 2)).reshape(-1, 4)
+    offroad = np.square(np.maximum(offroad_margin - signed, 0.0)).sum(-1)
     projection = lane_map.project(flat[:, :2], flat[:, State.YAW])
-    lane = projection.lane
-    half_width = lane_map.widths[lane] / 2
-    left_room = half_width + np.where(
-        lane_map.left[lane] >= 0, lane_map.widths[lane_map.left[lane]], 0.0
-    )
-    right_room = half_width + np.where(
-        lane_map.right[lane] >= 0, lane_map.widths[lane_map.right[lane]], 0.0
-    )
-    ego_half_width = scene.ego.width / 2
-    overhang = np.where(
-        projection.offset >= 0,
-        projection.offset + ego_half_width - left_room,
-        -projection.offset + ego_half_width - right_room,
-    )
-    overhang = np.maximum(
-        overhang, projection.distance - np.abs(projection.offset)
-    )  # past lane ends
-    offroad = np.square(np.maximum(overhang, 0.0)).reshape(num_nodes, num_steps)
-    lane_distance = np.square(projection.offset).reshape(num_nodes, num_steps)
-    lane_heading = np.square(projection.heading_error).reshape(num_nodes, num_steps)
+    lane_distance = np.square(projection.offset)
+    lane_heading = np.square(projection.heading_error)
     return {
-        "offroad": offroad.sum(-1) * dt,
-        "lane_distance": lane_distance.sum(-1) * dt,
-        "lane_heading": lane_heading.sum(-1) * dt,
+        name: value.reshape(num_nodes, num_steps).sum(-1) * dt
+        for name, value in (
+            ("offroad", offroad),
+            ("lane_distance", lane_distance),
+            ("lane_heading", lane_heading),
+        )
     }
 
 

@@ -93,8 +93,15 @@ class _Tables:
     lane_offset: np.ndarray  # (L,) offset along the lane normal [m]
 
 
-@lru_cache(maxsize=16)
 def _tables(config: SamplerConfig) -> _Tables:
+    try:
+        return _cached_tables(config)
+    except TypeError:  # unhashable fields (lists instead of tuples)
+        return _cached_tables.__wrapped__(config)
+
+
+@lru_cache(maxsize=16)
+def _cached_tables(config: SamplerConfig) -> _Tables:
     num_steps = config.steps_per_stage
     dt = config.dt
     duration = num_steps * dt
@@ -208,7 +215,7 @@ def _sample_stage(
 
     def pick(name: str) -> np.ndarray:  # (K, M) time-major -> (num_nodes, K)
         both = np.concatenate([getattr(straight, name), getattr(spline, name)], axis=1)
-        return both[:, columns].T
+        return np.ascontiguousarray(both[:, columns].T)
 
     local_x, local_y = pick("along"), pick("side")
     cos_p, sin_p = cos0[parent, None], sin0[parent, None]
@@ -226,7 +233,7 @@ def _sample_stage(
         yaw_rate=pick("yaw_rate"),
         curvature=pick("curvature"),
         lat_accel=pick("lat_accel"),
-        jerk=_time_derivative(accel.T, tables.dt).T,
+        jerk=np.ascontiguousarray(_time_derivative(accel.T, tables.dt).T),
         times=stage_index * tables.duration + tables.t,
     )
 

@@ -8,11 +8,11 @@ that was observed (the predicted scenario node closest to what the agents did).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from tpp.data.logs import ego_route
 from tpp.dynamics import IDMParams, controls_from_states, idm_accel
 from tpp.dynamics import step as unicycle_step
 from tpp.sim.agents import AgentPaths, paths_from_log
@@ -108,7 +108,7 @@ class Simulation:
         paths = paths_from_log(log, tracks, first_step)
         speeds = np.where(log.valid[tracks], log.states[tracks, :, State.V], 0.0)
         desired_speed = speeds.max(axis=1) if len(tracks) else np.zeros(0)
-        route = log.route if log.route is not None else _logged_route(log, start)
+        route = ego_route(log, log.ego_index, start, log.goal)
         return Simulation(
             log, config, tracks, first_step, paths, desired_speed, route, start, num_steps
         )
@@ -289,19 +289,6 @@ class Simulation:
         agents[~active & ~appearing] = state.agents[~active & ~appearing]
         valid = state.agent_valid | appearing
         return agents, valid, agent_s
-
-
-def _logged_route(log: SceneLog, start: int) -> np.ndarray | None:
-    ego = log.states[log.ego_index, start:][log.valid[log.ego_index, start:], :2]
-    from tpp.maps.polyline import dedupe
-
-    ego = dedupe(ego, tol=0.1)
-    if len(ego) >= 2 and np.linalg.norm(ego[-1] - ego[0]) > 5.0:
-        direction = (ego[-1] - ego[-2]) / np.linalg.norm(ego[-1] - ego[-2])
-        return np.vstack([ego, ego[-1] + direction * 100.0])
-    yaw = log.states[log.ego_index, start, State.YAW]
-    origin = log.states[log.ego_index, start, :2]
-    return np.stack([origin, origin + 200.0 * np.array([math.cos(yaw), math.sin(yaw)])])
 
 
 def log_from_scene(scene: Scene) -> SceneLog:
