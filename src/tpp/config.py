@@ -90,7 +90,7 @@ class CostWeights:
     """Weights of the running cost terms; each term is integrated over a stage (sum x dt)."""
 
     collision: float = 500.0
-    offroad: float = 100.0
+    offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
     progress: float = 1.0
@@ -100,7 +100,7 @@ class CostWeights:
     lat_accel: float = 0.1
     yaw_rate: float = 0.5
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
-    offroad_margin: float = 0.0  # [m]
+    offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():

@@ -143,7 +143,8 @@ def _map_terms(
     flat = ego.reshape(-1, 4)
     corners = box_corners(flat[:, :2], flat[:, State.YAW], scene.ego.extent)  # (N, 4, 2)
     signed = lane_map.drivable_field.signed_distance(corners.reshape(-1, 2)).reshape(-1, 4)
-    offroad = np.square(np.maximum(offroad_margin - signed, 0.0)).sum(-1)
+    depth = np.maximum(offroad_margin - signed, 0.0)  # [m] past the margin, per corner
+    offroad = (depth + depth**2).sum(-1)  # linear so that small violations already count
     projection = lane_map.project(flat[:, :2], flat[:, State.YAW])
     lane_distance = np.square(projection.offset)
     lane_heading = np.square(projection.heading_error)
