@@ -19,6 +19,7 @@ from tpp.sim.agents import AgentPaths, paths_from_log
 from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
 
 AGENT_MODELS = ("log", "reactive")
+EGO_LOOKAHEAD = 1.0  # [s] reactive agents also yield to where the ego will be this soon
 
 
 @dataclass(frozen=True)
@@ -265,13 +266,19 @@ class Simulation:
         speed = state.agents[:, State.V]
         extent = log.extent[self.tracks]
         ego_extent = log.extent[log.ego_index]
-        others_xy = np.vstack([state.agents[:, :2], state.ego[None, :2]])
-        others_half_width = np.concatenate([extent[:, 1], ego_extent[1:2]]) / 2
-        others_half_length = np.concatenate([extent[:, 0], ego_extent[:1]]) / 2
-        others_speed = np.concatenate([speed, state.ego[None, State.V]])
-        is_self = np.zeros((len(self.tracks), len(self.tracks) + 1), bool)
-        is_self[np.arange(len(self.tracks)), np.arange(len(self.tracks))] = True
-        is_self[:, : len(self.tracks)] |= ~state.agent_valid[None]
+        # the ego counts twice: where it is, and where it will be in EGO_LOOKAHEAD seconds at its
+        # current velocity (an ego about to cut into an agent's path makes the agent brake;
+        # its speed along that path is taken as 0, which is right for crossing traffic)
+        ego_heading = np.array([np.cos(state.ego[State.YAW]), np.sin(state.ego[State.YAW])])
+        ego_ahead = state.ego[:2] + EGO_LOOKAHEAD * state.ego[State.V] * ego_heading
+        others_xy = np.vstack([state.agents[:, :2], state.ego[None, :2], ego_ahead[None]])
+        others_half_width = np.concatenate([extent[:, 1], ego_extent[[1, 1]]]) / 2
+        others_half_length = np.concatenate([extent[:, 0], ego_extent[[0, 0]]]) / 2
+        others_speed = np.concatenate([speed, [state.ego[State.V], 0.0]])
+        num_agents = len(self.tracks)
+        is_self = np.zeros((num_agents, num_agents + 2), bool)
+        is_self[np.arange(num_agents), np.arange(num_agents)] = True
+        is_self[:, :num_agents] |= ~state.agent_valid[None]
         is_searching = state.agent_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
         gap, leader = self.paths.leaders(
             state.agent_s, others_xy, others_half_width, extent[:, 1] / 2, is_self, is_searching
