@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,12 +24,23 @@ def load_log(path: str | Path, **kwargs) -> SceneLog:
     if name.endswith(".pkl"):
         from tpp.data.scenarionet import load_scenarionet
 
-        return load_scenarionet(path, **kwargs)
-    if name.endswith((".xml", ".xml.gz")):
+        log = load_scenarionet(path, **kwargs)
+    elif name.endswith((".xml", ".xml.gz")):
         from tpp.data.commonroad import load_commonroad
 
-        return load_commonroad(path, **kwargs)
-    raise ValueError(f"cannot read {path}: expected a {', '.join(LOG_SUFFIXES)} file")
+        log = load_commonroad(path, **kwargs)
+    else:
+        raise ValueError(f"cannot read {path}: expected a {', '.join(LOG_SUFFIXES)} file")
+    return replace(log, speed_limit=max(log.speed_limit, traffic_speed(log)))
+
+
+def traffic_speed(log: SceneLog, quantile: float = 85.0) -> float:
+    """The `quantile`-th percentile speed of the moving vehicles in a log [m/s] (0 when none move):
+    a stand-in for the speed limit where the data has none (NGSIM, nuScenes)."""
+    vehicles = log.kind == AgentType.VEHICLE
+    speed = log.states[vehicles][..., State.V][log.valid[vehicles]]
+    moving = speed[speed > 1.0]
+    return float(np.percentile(moving, quantile)) if moving.size else 0.0
 
 
 def iter_sources(src: str | Path) -> list[str]:
