@@ -211,3 +211,34 @@ def test_cli_demo(tmp_path):
     assert main(["demo", "--out", str(tmp_path), "--duration", "1.0"]) == 0
     assert (tmp_path / "demo.gif").exists()
     assert "tpp" in (tmp_path / "demo.md").read_text()
+
+
+def test_spawned_agents_stand_on_lanes_near_the_ego_without_overlap():
+    from tpp.geometry import boxes_overlap
+    from tpp.sim.spawn import spawn_agents
+
+    log = log_from_scene(make_scene("intersection", seed=3))
+    step = log.num_steps - 1
+    spawned = spawn_agents(log, step, count=4, seed=1)
+    extra = spawned.num_tracks - log.num_tracks
+    assert 1 <= extra <= 4
+    assert spawn_agents(log, step, count=4, seed=1).states.tobytes() == spawned.states.tobytes()
+    new = spawned.states[log.num_tracks :, step]
+    assert spawned.lane_map.is_drivable(new[:, :2]).all()
+    ego = spawned.states[spawned.ego_index, step]
+    distance = np.linalg.norm(new[:, :2] - ego[:2], axis=1)
+    assert (distance > 8).all() and (distance < 35).all()
+    present = spawned.valid[:, step]
+    others = spawned.states[present, step]
+    extents = spawned.extent[present]
+    overlap = boxes_overlap(
+        new[:, None, :2],
+        new[:, None, 3],
+        spawned.extent[log.num_tracks :, None],
+        others[None, :, :2],
+        others[None, :, 3],
+        extents[None],
+    )
+    assert overlap.sum() == extra  # each overlaps only itself
+    simulation = Simulation.create(log, SimConfig(duration=1.0, spawn=4, seed=1))
+    assert len(simulation.tracks) == spawned.num_tracks - 1

@@ -57,6 +57,8 @@ def _sim_config(args: argparse.Namespace, keep_plans: bool = False):
         replan_interval=args.replan,
         agents=args.agents,
         follow_policy=not args.no_policy,
+        spawn=args.spawn,
+        seed=args.seed,
         keep_plans=keep_plans,
     )
 
@@ -152,6 +154,10 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
     parser.add_argument("--replan", type=float, default=0.2, help="replanning interval [s]")
     parser.add_argument("--agents", default="reactive", choices=["reactive", "log"])
+    parser.add_argument(
+        "--spawn", type=int, default=4, help="extra agents spawned near the ego (reactive agents)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed for spawning")
     parser.add_argument(
         "--ego", default="", help="track id to drive (default: the logged ego); eval: 'all'"
     )

@@ -33,6 +33,8 @@ class SimConfig:
     num_hist: int = 10  # steps of history the planner sees
     start_step: int | None = None  # log index to start at; None: num_hist - 1 (or 0)
     keep_plans: bool = False  # keep every plan in the rollout (for animations)
+    spawn: int = 0  # extra agents spawned around the ego at the start (reactive agents only)
+    seed: int = 0  # for spawning
     idm: IDMParams = field(default_factory=IDMParams)
 
     def __post_init__(self) -> None:
@@ -99,6 +101,12 @@ class Simulation:
         num_steps = round(config.duration / log.dt)
         if config.agents == "log":
             num_steps = min(num_steps, log.num_steps - 1 - start)
+        if config.spawn and config.agents == "reactive":
+            from tpp.sim.spawn import spawn_agents
+
+            log = spawn_agents(log, start, config.spawn, config.seed)
+        if log.lane_map is not None:
+            log.lane_map.drivable_field  # built now, so that no planning call pays for it
         tracks = np.array([i for i in range(log.num_tracks) if i != log.ego_index], dtype=int)
         valid_after = log.valid[tracks, start:]
         present = valid_after.any(axis=1) if len(tracks) else np.zeros(0, bool)
