@@ -14,6 +14,8 @@ from tpp.config import CostWeights
 from tpp.geometry import box_corners, circle_gaps, circle_reach
 from tpp.types import EgoTree, ScenarioTree, Scene, StageCosts, State
 
+LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
+
 TERM_NAMES = (
     "collision",
     "offroad",
@@ -145,16 +147,19 @@ def _map_terms(
     signed = lane_map.drivable_field.signed_distance(corners.reshape(-1, 2)).reshape(-1, 4)
     depth = np.maximum(offroad_margin - signed, 0.0)  # [m] past the margin, per corner
     offroad = (depth + depth**2).sum(-1)  # linear so that small violations already count
-    projection = lane_map.project(flat[:, :2], flat[:, State.YAW])
-    lane_distance = np.square(projection.offset)
-    lane_heading = np.square(projection.heading_error)
+    # lane keeping is smooth along a segment: every LANE_STRIDE-th step (ending at the stage's
+    # end), each standing for LANE_STRIDE steps, halves the projection work
+    sampled = ego[:, ::-1][:, ::LANE_STRIDE].reshape(-1, 4)
+    projection = lane_map.project(sampled[:, :2], sampled[:, State.YAW])
+    lane_dt = dt * num_steps / (len(sampled) // num_nodes)
+
+    def per_node(values: np.ndarray, step_dt: float) -> np.ndarray:
+        return values.reshape(num_nodes, -1).sum(-1) * step_dt
+
     return {
-        name: value.reshape(num_nodes, num_steps).sum(-1) * dt
-        for name, value in (
-            ("offroad", offroad),
-            ("lane_distance", lane_distance),
-            ("lane_heading", lane_heading),
-        )
+        "offroad": per_node(offroad, dt),
+        "lane_distance": per_node(np.square(projection.offset), lane_dt),
+        "lane_heading": per_node(np.square(projection.heading_error), lane_dt),
     }
 
 
