@@ -16,6 +16,8 @@ def _plan(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene)
     config = PlannerConfig(sampler=SamplerConfig(seed=args.seed))
     planner = make_planner(args.planner, args.predictor, config)
+    if scene.lane_map is not None:
+        scene.lane_map.drivable_field  # map preprocessing, once per map: not part of planning
     plan = planner.plan(scene)
     data = plan_to_dict(plan)
     if args.json:

@@ -129,8 +129,9 @@ def _draw_policy(ax, plan: Plan) -> None:
             stage2.states[node, :, 0],
             stage2.states[node, :, 1],
             color="tab:orange",
-            linewidth=1.6,
-            zorder=5,
+            linewidth=2.0,
+            linestyle="--",
+            zorder=8,
         )
 
 
@@ -141,19 +142,25 @@ def save_plan_png(scene: Scene, plan: Plan, path: str, title: str | None = None)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(10, 6), dpi=110)
     draw_plan(ax, scene, plan)
-    ego = scene.ego
-    reach = max(
-        30.0,
-        ego.speed
-        * plan.ego_tree.num_stages
-        * plan.ego_tree.stages[0].num_steps
-        * plan.ego_tree.dt
-        * 1.4,
-    )
-    center = plan.trajectory[len(plan.trajectory) // 2, :2]
-    ax.set_xlim(center[0] - reach, center[0] + reach)
-    ax.set_ylim(center[1] - reach * 0.6, center[1] + reach * 0.6)
+    tree = np.concatenate([stage.states[..., :2].reshape(-1, 2) for stage in plan.ego_tree.stages])
+    agents = scene.agents.current[scene.agents.is_present, :2]
+    near = agents[np.linalg.norm(agents - tree[0], axis=1) < 50.0]
+    points = np.concatenate([tree, near])
+    center = (points.min(0) + points.max(0)) / 2
+    half = np.maximum((points.max(0) - points.min(0)) / 2 + 10.0, np.array([25.0, 15.0]))
+    half = np.maximum(half, half[::-1] * np.array([10 / 6, 6 / 10]))  # the 10:6 figure
+    ax.set_xlim(center[0] - half[0], center[0] + half[0])
+    ax.set_ylim(center[1] - half[1], center[1] + half[1])
     ax.set_aspect("equal")
+    from matplotlib.lines import Line2D
+
+    handles = [
+        Line2D([], [], color="0.55", linewidth=0.8, label="ego tree"),
+        Line2D([], [], color="tab:green", linewidth=1.2, label="predicted agents"),
+        Line2D([], [], color="tab:orange", linewidth=2.0, linestyle="--", label="policy branches"),
+        Line2D([], [], color="tab:red", linewidth=2.2, label="most likely plan"),
+    ]
+    ax.legend(handles=handles, loc="upper left", fontsize=8)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{scene.name}: {plan.planner} plan, value {plan.value:.1f}")
