@@ -235,8 +235,9 @@ def _dedupe(points: np.ndarray) -> np.ndarray:
 def candidate_egos(log: SceneLog, min_length_s: float = 8.0, min_speed: float = 2.0) -> list[int]:
     """Vehicle tracks fit to be the ego, the logged ego first when it qualifies.
 
-    A candidate is valid without a gap from step 0 for at least `min_length_s` [s] and moves at a
-    mean speed of at least `min_speed` [m/s] over that stretch."""
+    A candidate is valid without a gap from step 0 for at least `min_length_s` [s], moves at a
+    mean speed of at least `min_speed` [m/s] over that stretch, and (with a map) its footprint
+    starts inside the drivable area (a car leaving a car park is no test of a road planner)."""
     min_steps = max(1, round(min_length_s / log.dt))
     out = []
     for i in range(log.num_tracks):
@@ -247,11 +248,21 @@ def candidate_egos(log: SceneLog, min_length_s: float = 8.0, min_speed: float = 
             continue
         if log.states[i, :run, State.V].mean() < min_speed:
             continue
+        if log.lane_map is not None and not _starts_on_road(log, i):
+            continue
         out.append(i)
     if log.ego_index in out:
         out.remove(log.ego_index)
         out.insert(0, log.ego_index)
     return out
+
+
+def _starts_on_road(log: SceneLog, track: int) -> bool:
+    from tpp.geometry import box_corners
+
+    state = log.states[track, 0]
+    corners = box_corners(state[:2], state[State.YAW], log.extent[track])
+    return bool(log.lane_map.is_drivable(corners).all())
 
 
 def _leading_run(valid: np.ndarray) -> int:
