@@ -31,7 +31,8 @@ class SimConfig:
     agents: str = "reactive"  # "log" replay or IDM-"reactive"
     follow_policy: bool = True  # at a stage boundary before a replan, let the policy choose
     num_hist: int = 10  # steps of history the planner sees
-    start_step: int | None = None  # log index to start at; None: num_hist - 1 (or 0)
+    start_step: int | None = None  # log index to start at; None: num_hist - 1, or the ego's
+    # last valid step before it (a CommonRoad ego exists at step 0 only)
     keep_plans: bool = False  # keep every plan in the rollout (for animations)
     spawn: int = 0  # extra agents spawned around the ego at the start (reactive agents only)
     seed: int = 0  # for spawning
@@ -85,11 +86,11 @@ class Simulation:
 
     @staticmethod
     def create(log: SceneLog, config: SimConfig) -> Simulation:
-        start = (
-            config.start_step
-            if config.start_step is not None
-            else min(config.num_hist - 1, log.num_steps - 1)
-        )
+        start = config.start_step
+        if start is None:  # with a full history where the ego has one, else its first step
+            ego_steps = np.flatnonzero(log.valid[log.ego_index])
+            before = ego_steps[ego_steps <= config.num_hist - 1]
+            start = int(before.max()) if len(before) else int(ego_steps[0])
         if not 0 <= start < log.num_steps:
             raise ValueError(
                 f"SimConfig.start_step {start} is outside the log (0..{log.num_steps - 1})"

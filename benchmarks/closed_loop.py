@@ -1,0 +1,73 @@
+"""The closed-loop tables of the README: TPP, NCE, NCR, NCG x predictors on the shared nuScenes-mini
+scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agents with spawning.
+
+    python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
+        [--predictors kinematic,reactive] [--replan 0.2] [--duration 15] [--workers 1]
+
+Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
+is written to `OUT/tables.md`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tpp.evaluation import EvalConfig, evaluate
+from tpp.sim.closed_loop import SimConfig
+
+DATASETS = {
+    "nuScenes-mini": ("nuscenes_mini", True, 15.0),
+    "NGSIM": ("commonroad_ngsim", False, 8.0),
+}
+PLANNERS = ["tpp", "nce", "ncr", "ncg"]
+COLUMNS = ("collision_rate", "offroad_rate", "coverage", "progress_m", "episodes", "plan_ms_p50")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--data", default="../shared/data")
+    parser.add_argument("--out", default="results/closed_loop")
+    parser.add_argument("--predictors", default="kinematic,reactive")
+    parser.add_argument("--replan", type=float, default=0.2)
+    parser.add_argument("--no-policy", action="store_true")
+    parser.add_argument("--spawn", type=int, default=4)
+    parser.add_argument("--workers", type=int, default=1)
+    args = parser.parse_args()
+    out = Path(args.out)
+    lines = [
+        f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
+        f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries\n",
+        "| data | predictor | planner | collision % | off-road % | coverage | progress [m] | episodes | plan p50 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for dataset, (folder, all_egos, duration) in DATASETS.items():
+        for predictor in args.predictors.split(","):
+            sim = SimConfig(
+                duration=duration,
+                replan_interval=args.replan,
+                spawn=args.spawn,
+                follow_policy=not args.no_policy,
+            )
+            config = EvalConfig(sim=sim, all_egos=all_egos)
+            summary = evaluate(
+                [str(Path(args.data) / folder)],
+                PLANNERS,
+                predictor,
+                out / f"{folder}_{predictor}",
+                config,
+                workers=args.workers,
+            )
+            for planner in PLANNERS:
+                row = summary.get(planner)
+                if row is None:
+                    continue
+                cells = [f"{row[c]:.0f}" if c == "episodes" else f"{row[c]:.2f}" for c in COLUMNS]
+                lines.append(f"| {dataset} | {predictor} | {planner} | " + " | ".join(cells) + " |")
+            print("\n".join(lines[-len(PLANNERS) :]), flush=True)
+    (out / "tables.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
