@@ -191,3 +191,15 @@ def test_cli_plan_writes_json_and_png(tmp_path):
 def test_cli_reports_a_bad_source(capsys):
     assert main(["plan", "--scene", "nowhere.txt"]) == 2
     assert "nowhere.txt" in capsys.readouterr().err
+
+
+def test_cli_bench_writes_the_standard_keys(tmp_path, monkeypatch):
+    import tpp.bench
+
+    monkeypatch.setattr(tpp.bench, "sim_realtime_factor", lambda duration=8.0: 1.0)
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--out", str(out), "--repeats", "2"]) == 0
+    data = json.loads(out.read_text())
+    for key in ("sample_ms", "cost_ms", "solve_ms", "plan_kinematic_ms", "sim_realtime_factor"):
+        assert data[key] > 0
+    assert data["ego_nodes"] <= 110 and data["scenario_leaves"] == 16 and data["agents"] == 12

@@ -242,3 +242,12 @@ def test_spawned_agents_stand_on_lanes_near_the_ego_without_overlap():
     assert overlap.sum() == extra  # each overlaps only itself
     simulation = Simulation.create(log, SimConfig(duration=1.0, spawn=4, seed=1))
     assert len(simulation.tracks) == spawned.num_tracks - 1
+
+
+def test_eval_with_worker_processes_matches_serial(tmp_path):
+    config = EvalConfig(sim=SimConfig(duration=0.5))
+    sources = ["synthetic:highway?seed=5", "synthetic:intersection?seed=5"]
+    serial = evaluate(sources, ["tpp"], "cv", tmp_path / "serial", config)
+    parallel = evaluate(sources, ["tpp"], "cv", tmp_path / "parallel", config, workers=2)
+    for key in ("collision_rate", "offroad_rate", "coverage", "progress_m", "episodes"):
+        assert serial["tpp"][key] == pytest.approx(parallel["tpp"][key])
