@@ -219,6 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", help="write the JSON here")
     bench.add_argument("--repeats", type=int, default=50)
     bench.set_defaults(run=_bench)
+
+    from tpp.prediction.commands import add_learning_commands
+
+    add_learning_commands(commands)
     return parser
 
 

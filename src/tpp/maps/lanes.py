@@ -23,8 +23,52 @@ MAX_SPACING = 2.0  # [m] the longest centreline segment kept
 DRIVABLE_GROWTH = 0.05  # [m] the default drivable area is grown by this so adjacent lanes merge
 HEADING_WEIGHT = 2.0  # [m/rad] heading error counted as distance when choosing a lane
 NUM_CANDIDATES = 16  # nearest segment midpoints checked first per point (then 4x more, until exact)
+GRID_CELL = 1.0  # [m] cell of the candidate grid that replaces most tree queries
+GRID_MARGIN = 20.0  # [m] the grid reaches this far past the outermost segment midpoints
+GRID_CANDIDATES = 8  # segments per grid cell
+MAX_GRID_CELLS = 2_000_000
 _SUCCESSOR_HEADING = math.radians(30.0)
 _NEIGHBOUR_HEADING = math.radians(20.0)
+
+
+@dataclass(frozen=True)
+class _CandidateGrid:
+    """Candidate segments per grid cell: `candidates` `(nx, ny, k)`, and `radius` `(nx, ny)` the
+    distance from the cell centre to its k-th nearest segment midpoint [m] (every segment whose
+    midpoint is closer is a candidate)."""
+
+    origin: np.ndarray
+    candidates: np.ndarray
+    radius: np.ndarray
+    half_diagonal: float
+
+    @staticmethod
+    def build(tree: cKDTree, k: int) -> _CandidateGrid | None:
+        low = tree.mins - GRID_MARGIN
+        shape = np.ceil((tree.maxes + GRID_MARGIN - low) / GRID_CELL).astype(int)
+        if shape.prod() > MAX_GRID_CELLS:
+            return None
+        xs = low[0] + (np.arange(shape[0]) + 0.5) * GRID_CELL
+        ys = low[1] + (np.arange(shape[1]) + 0.5) * GRID_CELL
+        centres = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+        distance, candidates = tree.query(centres, k=k)
+        distance = distance.reshape(len(centres), k)
+        return _CandidateGrid(
+            origin=low,
+            candidates=candidates.reshape(*shape, k).astype(np.int32),
+            radius=distance[:, -1].reshape(shape),
+            half_diagonal=GRID_CELL * math.sqrt(0.5),
+        )
+
+    def lookup(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Candidates `(N, k)` and radius `(N,)` of each point's cell; points off the grid get
+        radius 0 (so the caller falls back to a tree query)."""
+        index = np.floor((points - self.origin) / GRID_CELL).astype(np.intp)
+        shape = np.array(self.radius.shape)
+        inside = ((index >= 0) & (index < shape)).all(axis=1)
+        index = np.clip(index, 0, shape - 1)
+        radius = np.where(inside, self.radius[index[:, 0], index[:, 1]], 0.0)
+        return self.candidates[index[:, 0], index[:, 1]], radius
 
 
 @dataclass(frozen=True)
@@ -266,6 +310,15 @@ class LaneMap:
         best_cost = np.zeros(num_points)
         rows = np.arange(num_points)
         k = num_candidates
+        grid = self._candidate_grid if num_candidates == NUM_CANDIDATES else None
+        if grid is not None:  # first round from the precomputed grid: no tree query
+            cand, radius = grid.lookup(points)
+            sub_head = None if headings is None else headings
+            seg, cost = self._best_segments(points, sub_head, cand)
+            best_seg[:], best_cost[:] = seg, cost
+            # exact when no segment outside the cell's candidates can beat `cost`
+            rows = rows[cost + self._half_seg_max + grid.half_diagonal >= radius]
+            k *= 4
         while len(rows):
             k = min(k, num_segs)
             sub_head = None if headings is None else headings[rows]
@@ -284,6 +337,12 @@ class LaneMap:
             rows = rows[mid_dist[:, -1] < cost + self._half_seg_max]
             k *= 4
         return self._projection_on(points, headings, best_seg)
+
+    @cached_property
+    def _candidate_grid(self) -> _CandidateGrid | None:
+        """Each `GRID_CELL` cell's `NUM_CANDIDATES` nearest segment midpoints, built on first use
+        (None for a map too large to grid)."""
+        return _CandidateGrid.build(self.seg_tree, min(GRID_CANDIDATES, len(self.seg_lane)))
 
     def _best_segments(
         self, points: np.ndarray, headings: np.ndarray | None, cand: np.ndarray
