@@ -170,15 +170,7 @@ def summarize(records: list[dict]) -> dict[str, dict]:
 
 
 def markdown_table(summary: dict[str, dict]) -> str:
-    columns = (
-        "collision_rate",
-        "offroad_rate",
-        "coverage",
-        "progress_m",
-        "episodes",
-        "plan_ms_p50",
-        "plan_ms_p99",
-    )
+    columns = SUMMARY_KEYS
     lines = [
         "| planner | collision % | off-road % | coverage | progress [m] | episodes | plan p50 [ms] | plan p99 [ms] |",
         "|---|---|---|---|---|---|---|---|",
