@@ -251,3 +251,13 @@ def test_eval_with_worker_processes_matches_serial(tmp_path):
     parallel = evaluate(sources, ["tpp"], "cv", tmp_path / "parallel", config, workers=2)
     for key in ("collision_rate", "offroad_rate", "coverage", "progress_m", "episodes"):
         assert serial["tpp"][key] == pytest.approx(parallel["tpp"][key])
+
+
+def test_reactive_agents_move_as_fast_as_their_speed_says_even_past_the_map():
+    scene = make_scene("intersection", seed=4)
+    simulation = Simulation.create(log_from_scene(scene), SimConfig(duration=12.0, spawn=4, seed=2))
+    result = rollout(simulation, make_planner("tpp", "cv"))
+    valid = result.agent_valid[1:] & result.agent_valid[:-1]
+    moved = np.linalg.norm(np.diff(result.agents[..., :2], axis=0), axis=-1)[valid]
+    mean_speed = (result.agents[1:, :, State.V] + result.agents[:-1, :, State.V])[valid] / 2
+    np.testing.assert_allclose(moved, mean_speed * result.dt, atol=0.05)

@@ -102,12 +102,16 @@ def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> Agen
         yaw = log.states[track, first:][valid, State.YAW]
         if len(xy) < 2 or np.linalg.norm(xy[-1] - xy[0]) < 1.0:
             xy = _lane_or_straight(log, xy[0], yaw[0])
-        else:
-            direction = xy[-1] - xy[-2]
-            direction = direction / np.linalg.norm(direction)
-            xy = np.vstack([xy, xy[-1] + direction * PATH_EXTENSION])
-        lines.append(resample(xy, PATH_SPACING))
+        lines.append(resample(_extended(xy), PATH_SPACING))
     return _pad(lines)
+
+
+def _extended(xy: np.ndarray) -> np.ndarray:
+    """A path continued straight for `PATH_EXTENSION` past its end, so that no agent runs out of
+    road (a lane that dead-ends at the edge of a map crop, a log that stops)."""
+    direction = xy[-1] - xy[-2]
+    direction = direction / max(np.linalg.norm(direction), 1e-9)
+    return np.vstack([xy, xy[-1] + direction * PATH_EXTENSION])
 
 
 def _lane_or_straight(log: SceneLog, xy: np.ndarray, yaw: float) -> np.ndarray:
@@ -119,7 +123,7 @@ def _lane_or_straight(log: SceneLog, xy: np.ndarray, yaw: float) -> np.ndarray:
             if len(path) >= 2:
                 return np.vstack([xy, path[1:]]) if np.linalg.norm(path[0] - xy) > 0.05 else path
     direction = np.array([np.cos(yaw), np.sin(yaw)])
-    return np.stack([xy, xy + direction * 300.0])
+    return np.stack([xy, xy + direction * PATH_EXTENSION])
 
 
 def _pad(lines: list[np.ndarray]) -> AgentPaths:
