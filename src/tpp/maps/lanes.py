@@ -23,6 +23,7 @@ MAX_SPACING = 2.0  # [m] the longest centreline segment kept
 DRIVABLE_GROWTH = 0.05  # [m] the default drivable area is grown by this so adjacent lanes merge
 HEADING_WEIGHT = 2.0  # [m/rad] heading error counted as distance when choosing a lane
 NUM_CANDIDATES = 16  # nearest segment midpoints checked first per point (then 4x more, until exact)
+SLIVER_CLOSING = 0.05  # [m] gaps up to twice this between drivable polygons are closed
 GRID_CELL = 1.0  # [m] cell of the candidate grid that replaces most tree queries
 GRID_MARGIN = 20.0  # [m] the grid reaches this far past the outermost segment midpoints
 GRID_CANDIDATES = 8  # segments per grid cell
@@ -407,6 +408,23 @@ class LaneMap:
         from tpp.maps.drivable import DrivableField
 
         return DrivableField.from_geometry(self.drivable)
+
+    @cached_property
+    def drivable_closed(self):
+        """The drivable area with sliver gaps (< 10 cm, between neighbouring lane polygons) closed,
+        prepared for fast predicates: what a whole footprint is tested against."""
+        import shapely
+
+        closed = self.drivable.buffer(SLIVER_CLOSING).buffer(-SLIVER_CLOSING)
+        shapely.prepare(closed)
+        return closed
+
+    def covers_footprints(self, corners: np.ndarray) -> np.ndarray:
+        """Whether each box `(N, 4, 2)` lies wholly inside the (closed) drivable area: `(N,)`."""
+        import shapely
+
+        boxes = shapely.polygons(np.asarray(corners, dtype=float))
+        return shapely.covers(self.drivable_closed, boxes)
 
     def is_drivable(self, points: np.ndarray) -> np.ndarray:
         """`(N,)` whether each point `(N, 2)` lies inside the drivable area."""

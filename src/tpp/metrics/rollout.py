@@ -25,12 +25,12 @@ def collision_steps(rollout: Rollout) -> np.ndarray:
 
 
 def offroad_steps(rollout: Rollout) -> np.ndarray:
-    """`(num_steps + 1,)` bool: part of the ego's footprint (a corner) is outside the drivable area."""
+    """`(num_steps + 1,)` bool: the ego's footprint is not wholly inside the drivable area (a box
+    test, so a footprint that spans a traffic island with its corners on the road counts too)."""
     if rollout.lane_map is None:
         return np.zeros(rollout.num_steps + 1, dtype=bool)
     corners = box_corners(rollout.ego[:, :2], rollout.ego[:, State.YAW], rollout.ego_extent)
-    inside = rollout.lane_map.is_drivable(corners.reshape(-1, 2)).reshape(-1, 4)
-    return ~inside.all(axis=1)
+    return ~rollout.lane_map.covers_footprints(corners)
 
 
 def coverage(
