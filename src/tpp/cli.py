@@ -8,16 +8,15 @@ import sys
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from tpp.config import PlannerConfig, SamplerConfig
     from tpp.data.sources import load_scene
     from tpp.planner.tpp import make_planner
     from tpp.report import plan_to_dict
 
     scene = load_scene(args.scene)
-    config = PlannerConfig(sampler=SamplerConfig(seed=args.seed))
+    config = _planner_config(args, seed=args.seed)
     planner = make_planner(args.planner, args.predictor, config)
     if scene.lane_map is not None:
-        scene.lane_map.drivable_field  # map preprocessing, once per map: not part of planning
+        scene.lane_map.prepare()  # map preprocessing, once per map: not part of planning
     plan = planner.plan(scene)
     data = plan_to_dict(plan)
     if args.json:
@@ -51,6 +50,15 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _planner_config(args: argparse.Namespace, seed: int = 0):
+    from tpp.config import PlannerConfig, PredictorConfig, SamplerConfig
+
+    return PlannerConfig(
+        sampler=SamplerConfig(seed=seed),
+        predictor=PredictorConfig(is_ego_conditioned=not args.unconditioned),
+    )
+
+
 def _sim_config(args: argparse.Namespace, keep_plans: bool = False):
     from tpp.sim.closed_loop import SimConfig
 
@@ -66,7 +74,6 @@ def _sim_config(args: argparse.Namespace, keep_plans: bool = False):
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from tpp.config import PlannerConfig
     from tpp.evaluation import load_episode_log
     from tpp.metrics.rollout import episode_metrics
     from tpp.planner.tpp import make_planner
@@ -75,7 +82,7 @@ def _sim(args: argparse.Namespace) -> int:
     simulation = Simulation.create(
         load_episode_log(args.scene, args.ego), _sim_config(args, bool(args.gif))
     )
-    planner = make_planner(args.planner, args.predictor, PlannerConfig())
+    planner = make_planner(args.planner, args.predictor, _planner_config(args))
     result = rollout(simulation, planner)
     metrics = episode_metrics(result)
     if args.gif:
@@ -101,7 +108,9 @@ def _eval(args: argparse.Namespace) -> int:
     unknown = [p for p in planners if p not in PLANNER_NAMES]
     if unknown:
         raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}")
-    config = EvalConfig(sim=_sim_config(args), all_egos=args.ego == "all")
+    config = EvalConfig(
+        sim=_sim_config(args), planner=_planner_config(args), all_egos=args.ego == "all"
+    )
     total = len(expand_sources(args.scenes)) * len(planners)
     with tqdm(total=total if args.ego != "all" else None, desc="episodes", unit="ep") as bar:
         summary = evaluate(
@@ -154,6 +163,9 @@ def _demo(args: argparse.Namespace) -> int:
 def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--predictor", default="reactive", help="cv, kinematic, reactive")
     parser.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
+    parser.add_argument(
+        "--unconditioned", action="store_true", help="predict without ego-conditioning (ablation)"
+    )
     parser.add_argument("--replan", type=float, default=0.2, help="replanning interval [s]")
     parser.add_argument("--agents", default="reactive", choices=["reactive", "log"])
     parser.add_argument(
@@ -181,6 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--planner", default="tpp", choices=["tpp", "nce", "ncr", "ncg"])
     plan.add_argument("--predictor", default="reactive", help="cv, kinematic, reactive")
     plan.add_argument("--seed", type=int, default=0, help="sampler seed")
+    plan.add_argument(
+        "--unconditioned", action="store_true", help="predict without ego-conditioning (ablation)"
+    )
     plan.add_argument("--json", help="write the plan as JSON here")
     plan.add_argument("--png", help="draw the plan here")
     plan.set_defaults(run=_plan)

@@ -409,6 +409,12 @@ class LaneMap:
 
         return DrivableField.from_geometry(self.drivable)
 
+    def prepare(self) -> LaneMap:
+        """Build the lazily computed lookups (drivable distance field, closed drivable area,
+        projection grid) now, so that no planning call pays for them. Returns the map."""
+        _ = self.drivable_field, self.drivable_closed, self._candidate_grid
+        return self
+
     @cached_property
     def drivable_closed(self):
         """The drivable area with sliver gaps (< 10 cm, between neighbouring lane polygons) closed,

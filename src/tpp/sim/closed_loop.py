@@ -107,7 +107,7 @@ class Simulation:
 
             log = spawn_agents(log, start, config.spawn, config.seed)
         if log.lane_map is not None:
-            log.lane_map.drivable_field  # built now, so that no planning call pays for it
+            log.lane_map.prepare()  # so that no planning call pays for map preprocessing
         tracks = np.array([i for i in range(log.num_tracks) if i != log.ego_index], dtype=int)
         valid_after = log.valid[tracks, start:]
         present = valid_after.any(axis=1) if len(tracks) else np.zeros(0, bool)
