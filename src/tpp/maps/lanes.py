@@ -23,7 +23,7 @@ MAX_SPACING = 2.0  # [m] the longest centreline segment kept
 DRIVABLE_GROWTH = 0.05  # [m] the default drivable area is grown by this so adjacent lanes merge
 HEADING_WEIGHT = 2.0  # [m/rad] heading error counted as distance when choosing a lane
 NUM_CANDIDATES = 16  # nearest segment midpoints checked first per point (then 4x more, until exact)
-SLIVER_CLOSING = 0.05  # [m] gaps up to twice this between drivable polygons are closed
+SLIVER_CLOSING = 0.15  # [m] gaps up to twice this between drivable polygons are closed
 GRID_CELL = 1.0  # [m] cell of the candidate grid that replaces most tree queries
 GRID_MARGIN = 20.0  # [m] the grid reaches this far past the outermost segment midpoints
 GRID_CANDIDATES = 8  # segments per grid cell
@@ -417,7 +417,8 @@ class LaneMap:
 
     @cached_property
     def drivable_closed(self):
-        """The drivable area with sliver gaps (< 10 cm, between neighbouring lane polygons) closed,
+        """The drivable area with gaps narrower than 2 x SLIVER_CLOSING (between neighbouring lane
+        polygons) closed,
         prepared for fast predicates: what a whole footprint is tested against."""
         import shapely
 
