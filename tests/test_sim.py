@@ -261,3 +261,24 @@ def test_reactive_agents_move_as_fast_as_their_speed_says_even_past_the_map():
     moved = np.linalg.norm(np.diff(result.agents[..., :2], axis=0), axis=-1)[valid]
     mean_speed = (result.agents[1:, :, State.V] + result.agents[:-1, :, State.V])[valid] / 2
     np.testing.assert_allclose(moved, mean_speed * result.dt, atol=0.05)
+
+
+def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
+    from tpp.types import Agents, Scene
+
+    scene = make_scene("highway", seed=0)
+    ego = scene.ego
+    ahead = np.zeros((1, 10, 4))
+    ahead[0, :, State.X] = ego.x + 25.0 + np.arange(-9, 1) * 0.1 * 20.0
+    ahead[0, :, State.Y] = ego.y
+    ahead[0, :, State.V] = 20.0
+    agents = Agents(
+        states=ahead, valid=np.ones((1, 10), bool), extent=np.array([[4.5, 1.9]]), kind=np.zeros(1)
+    )
+    lonely = Scene(
+        ego=ego, agents=agents, lane_map=scene.lane_map, route=scene.route, speed_limit=25.0
+    )
+    simulation = Simulation.create(log_from_scene(lonely), SimConfig(duration=1.5))
+    result = rollout(simulation, make_planner("tpp", "cv"))
+    assert result.ego[:, State.V].min() > 20.0  # the ego closes in at speed
+    assert np.diff(result.agents[:, 0, State.V]).min() > -0.05  # and the agent ahead does not brake

@@ -13,13 +13,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tpp.data.logs import ego_route
-from tpp.dynamics import IDMParams, controls_from_states, idm_accel
+from tpp.dynamics import IDMParams, controls_from_states, idm_accel, wrap_angle
 from tpp.dynamics import step as unicycle_step
 from tpp.sim.agents import AgentPaths, paths_from_log
 from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
 
 AGENT_MODELS = ("log", "reactive")
 EGO_LOOKAHEAD = 1.0  # [s] reactive agents also yield to where the ego will be this soon
+SAME_WAY = np.radians(30.0)  # [rad] headings this close count as driving the same way
 
 
 @dataclass(frozen=True)
@@ -288,6 +289,10 @@ class Simulation:
         is_self = np.zeros((num_agents, num_agents + 2), bool)
         is_self[np.arange(num_agents), np.arange(num_agents)] = True
         is_self[:, :num_agents] |= ~state.agent_valid[None]
+        # where the ego will be only matters to crossing or merging agents: one driving the
+        # ego's way sees the ego itself (else an ego behind it would make it brake)
+        same_way = np.abs(wrap_angle(state.agents[:, State.YAW] - state.ego[State.YAW])) < SAME_WAY
+        is_self[:, num_agents + 1] = same_way
         is_searching = state.agent_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
         gap, leader = self.paths.leaders(
             state.agent_s, others_xy, others_half_width, extent[:, 1] / 2, is_self, is_searching

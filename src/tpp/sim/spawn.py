@@ -1,7 +1,7 @@
 """Extra agents spawned around the ego at the start of an episode, to force interaction.
 
 Spawned agents stand on lane centrelines near the ego, heading along their lane, at a speed from
-which they can still stop before the ego; in the simulation they drive their lane with IDM (they
+which they can still stop before the ego and before whatever stands ahead of them; in the simulation they drive their lane with IDM (they
 have no logged future), so they react to the ego like every other reactive agent.
 """
 
@@ -40,7 +40,8 @@ def spawn_agents(log: SceneLog, step: int, count: int, seed: int = 0) -> SceneLo
             continue
         projection = lane_map.project(point[None])
         heading = float(projection.lane_heading[0])
-        gap = max(float(distance[index]) - MIN_SPACING / 2, 0.0)
+        gap = min(float(distance[index]), _gap_ahead(point, heading, np.asarray(occupied)))
+        gap = max(gap - MIN_SPACING / 2, 0.0)
         limit = float(np.nan_to_num(lane_map.speed_limits[lanes[index]], nan=log.speed_limit))
         speed = min(rng.uniform(0.5, 1.0) * limit, np.sqrt(2 * COMFORT_DECEL * gap))
         chosen.append(np.array([point[0], point[1], speed, heading]))
@@ -60,3 +61,14 @@ def spawn_agents(log: SceneLog, step: int, count: int, seed: int = 0) -> SceneLo
         kind=np.concatenate([log.kind, np.full(extra, AgentType.VEHICLE)]),
         ids=(*log.ids, *(f"spawned-{i}" for i in range(extra))),
     )
+
+
+def _gap_ahead(point: np.ndarray, heading: float, others: np.ndarray) -> float:
+    """Distance to the nearest of `others` `(K, 2)` within 30 degrees ahead of `point` [m], so that
+    a spawned agent is not launched at a car it cannot stop for (inf when there is none)."""
+    offset = others - point
+    distance = np.linalg.norm(offset, axis=1)
+    ahead = (
+        offset @ np.array([np.cos(heading), np.sin(heading)]) > np.cos(np.radians(30)) * distance
+    )
+    return float(distance[ahead & (distance > 0)].min(initial=np.inf))
