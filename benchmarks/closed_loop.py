@@ -2,7 +2,8 @@
 scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agents with spawning.
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
-        [--predictors kinematic,reactive] [--replan 0.2] [--duration 15] [--workers 1]
+        [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
+        [--no-policy] [--spawn 4] [--workers 1]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
 is written to `OUT/tables.md`.
@@ -33,7 +34,9 @@ def main() -> None:
     parser.add_argument("--no-policy", action="store_true")
     parser.add_argument("--spawn", type=int, default=4)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--planners", default=",".join(PLANNERS))
     args = parser.parse_args()
+    planners = args.planners.split(",")
     out = Path(args.out)
     lines = [
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
@@ -52,19 +55,19 @@ def main() -> None:
             config = EvalConfig(sim=sim, all_egos=all_egos)
             summary = evaluate(
                 [str(Path(args.data) / folder)],
-                PLANNERS,
+                planners,
                 predictor,
                 out / f"{folder}_{predictor}",
                 config,
                 workers=args.workers,
             )
-            for planner in PLANNERS:
+            for planner in planners:
                 row = summary.get(planner)
                 if row is None:
                     continue
                 cells = [f"{row[c]:.0f}" if c == "episodes" else f"{row[c]:.2f}" for c in COLUMNS]
                 lines.append(f"| {dataset} | {predictor} | {planner} | " + " | ".join(cells) + " |")
-            print("\n".join(lines[-len(PLANNERS) :]), flush=True)
+            print("\n".join(lines[-len(planners) :]), flush=True)
     (out / "tables.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
