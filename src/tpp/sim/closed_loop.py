@@ -272,7 +272,6 @@ class Simulation:
             )
             return agents.copy(), valid.copy(), state.agent_s
         dt = log.dt
-        active = state.agent_valid | (self.first_step <= state.step)
         speed = state.agents[:, State.V]
         extent = log.extent[self.tracks]
         ego_extent = log.extent[log.ego_index]
@@ -307,7 +306,8 @@ class Simulation:
         appearing = ~state.agent_valid & (self.first_step == next_step)
         if next_step < log.num_steps:
             agents[appearing] = log.states[self.tracks[appearing], next_step]
-        agents[~active & ~appearing] = state.agents[~active & ~appearing]
+        waiting = ~state.agent_valid & ~appearing  # not on the road yet: nothing moves
+        agents[waiting] = state.agents[waiting]
         valid = state.agent_valid | appearing
         return agents, valid, agent_s
 
