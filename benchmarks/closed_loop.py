@@ -35,6 +35,7 @@ def main() -> None:
     parser.add_argument("--spawn", type=int, default=4)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--planners", default=",".join(PLANNERS))
+    parser.add_argument("--seeds", default="0,1", help="spawning seeds: episodes per ego")
     args = parser.parse_args()
     planners = args.planners.split(",")
     out = Path(args.out)
@@ -52,7 +53,8 @@ def main() -> None:
                 spawn=args.spawn,
                 follow_policy=not args.no_policy,
             )
-            config = EvalConfig(sim=sim, all_egos=all_egos)
+            seeds = tuple(int(seed) for seed in args.seeds.split(","))
+            config = EvalConfig(sim=sim, all_egos=all_egos, seeds=seeds)
             summary = evaluate(
                 [str(Path(args.data) / folder)],
                 planners,

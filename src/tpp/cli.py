@@ -108,10 +108,14 @@ def _eval(args: argparse.Namespace) -> int:
     unknown = [p for p in planners if p not in PLANNER_NAMES]
     if unknown:
         raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}")
+    seeds = tuple(int(seed) for seed in args.seeds.split(","))
     config = EvalConfig(
-        sim=_sim_config(args), planner=_planner_config(args), all_egos=args.ego == "all"
+        sim=_sim_config(args),
+        planner=_planner_config(args),
+        all_egos=args.ego == "all",
+        seeds=seeds,
     )
-    total = len(expand_sources(args.scenes)) * len(planners)
+    total = len(expand_sources(args.scenes)) * len(planners) * len(seeds)
     with tqdm(total=total if args.ego != "all" else None, desc="episodes", unit="ep") as bar:
         summary = evaluate(
             args.scenes,
@@ -215,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument(
         "--workers", type=int, default=1, help="parallel episodes on this machine"
     )
+    evaluation.add_argument("--seeds", default="0", help="spawning seeds, one episode each: 0,1,2")
     evaluation.add_argument(
         "--ray", help="run episodes on a Ray cluster at this address ('auto', 'local')"
     )

@@ -12,7 +12,7 @@ import json
 import logging
 import os
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,16 +35,18 @@ SUMMARY_KEYS = (
 
 @dataclass(frozen=True)
 class Episode:
-    """One episode to run: a scene source, which track is the ego ("" = the logged ego), a planner."""
+    """One episode to run: a scene source, which track is the ego ("" = the logged ego), a planner,
+    a predictor, and the seed of the agents spawned around the ego."""
 
     source: str
     ego: str
     planner: str
     predictor: str
+    seed: int = 0
 
     @property
     def key(self) -> str:
-        return f"{self.source}|{self.ego}|{self.planner}|{self.predictor}"
+        return f"{self.source}|{self.ego}|{self.planner}|{self.predictor}|{self.seed}"
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,7 @@ class EvalConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     all_egos: bool = False  # also run every other long, moving vehicle track as the ego
+    seeds: tuple[int, ...] = (0,)  # one episode per spawning seed (each ego, each planner)
 
 
 def expand_sources(sources: Iterable[str]) -> list[str]:
@@ -69,8 +72,6 @@ def expand_sources(sources: Iterable[str]) -> list[str]:
 
 def load_episode_log(source: str, ego: str = ""):
     """The `SceneLog` of a source with the requested ego track."""
-    from dataclasses import replace
-
     from tpp.sim.closed_loop import log_from_scene
 
     if source.startswith("synthetic:"):
@@ -89,7 +90,11 @@ def load_episode_log(source: str, ego: str = ""):
 
 
 def plan_episodes(
-    sources: list[str], planners: list[str], predictor: str, all_egos: bool
+    sources: list[str],
+    planners: list[str],
+    predictor: str,
+    all_egos: bool,
+    seeds: tuple[int, ...] = (0,),
 ) -> list[Episode]:
     episodes = []
     for source in sources:
@@ -102,7 +107,10 @@ def plan_episodes(
                 scene_log.ids[i] for i in candidate_egos(scene_log) if i != scene_log.ego_index
             ]
         episodes += [
-            Episode(source, ego, planner, predictor) for ego in egos for planner in planners
+            Episode(source, ego, planner, predictor, seed)
+            for ego in egos
+            for seed in seeds
+            for planner in planners
         ]
     return episodes
 
@@ -116,7 +124,7 @@ def run_episode(episode: Episode, config: EvalConfig) -> dict:
     record = {"key": episode.key, **asdict(episode)}
     try:
         scene_log = load_episode_log(episode.source, episode.ego)
-        simulation = Simulation.create(scene_log, config.sim)
+        simulation = Simulation.create(scene_log, replace(config.sim, seed=episode.seed))
         planner = make_planner(episode.planner, episode.predictor, config.planner)
         result = rollout(simulation, planner)
         record.update(episode_metrics(result))
@@ -277,7 +285,9 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     episodes_path = out / "episodes.jsonl"
     done = {r["key"] for r in read_records(episodes_path) if "error" not in r}
-    episodes = plan_episodes(expand_sources(sources), planners, predictor, config.all_egos)
+    episodes = plan_episodes(
+        expand_sources(sources), planners, predictor, config.all_egos, config.seeds
+    )
     todo = [e for e in episodes if e.key not in done]
     log.info("%d episodes, %d already done", len(episodes), len(episodes) - len(todo))
     with open(episodes_path, "a") as handle:

@@ -11,6 +11,7 @@ from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State
 
 LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
 FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
+MIN_ON_ROAD = 0.95  # share of an ego candidate's logged footprints inside the drivable area
 MIN_ROUTE_TRAVEL = 5.0  # [m] a logged future shorter than this does not make a route
 MIN_ROUTE_STEP = 0.1  # [m] route points closer than this to the previous one are dropped
 
@@ -236,8 +237,8 @@ def candidate_egos(log: SceneLog, min_length_s: float = 8.0, min_speed: float = 
     """Vehicle tracks fit to be the ego, the logged ego first when it qualifies.
 
     A candidate is valid without a gap from step 0 for at least `min_length_s` [s], moves at a
-    mean speed of at least `min_speed` [m/s] over that stretch, and (with a map) its footprint
-    starts inside the drivable area (a car leaving a car park is no test of a road planner)."""
+    mean speed of at least `min_speed` [m/s] over that stretch, and (with a map) drives on the
+    road: its footprint starts inside the drivable area and stays there (`_stays_on_road`)."""
     min_steps = max(1, round(min_length_s / log.dt))
     out = []
     for i in range(log.num_tracks):
@@ -248,7 +249,7 @@ def candidate_egos(log: SceneLog, min_length_s: float = 8.0, min_speed: float = 
             continue
         if log.states[i, :run, State.V].mean() < min_speed:
             continue
-        if log.lane_map is not None and not _starts_on_road(log, i):
+        if log.lane_map is not None and not _stays_on_road(log, i, run):
             continue
         out.append(i)
     if log.ego_index in out:
@@ -257,12 +258,16 @@ def candidate_egos(log: SceneLog, min_length_s: float = 8.0, min_speed: float = 
     return out
 
 
-def _starts_on_road(log: SceneLog, track: int) -> bool:
+def _stays_on_road(log: SceneLog, track: int, run: int, share: float = MIN_ON_ROAD) -> bool:
+    """Whether the track's footprint starts inside the drivable area and stays inside it for at
+    least `share` of its first `run` steps (a car leaving a car park is no test of a road planner,
+    nor a route through a part of the map that has no lanes)."""
     from tpp.geometry import box_corners
 
-    state = log.states[track, 0]
-    corners = box_corners(state[:2], state[State.YAW], log.extent[track])
-    return bool(log.lane_map.is_drivable(corners).all())
+    states = log.states[track, :run]
+    corners = box_corners(states[:, :2], states[:, State.YAW], log.extent[track])
+    covered = log.lane_map.covers_footprints(corners)
+    return bool(covered[0] and covered.mean() >= share)
 
 
 def _leading_run(valid: np.ndarray) -> int:

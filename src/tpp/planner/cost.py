@@ -135,7 +135,7 @@ def collision_penalty(
 def _map_terms(
     scene: Scene, ego: np.ndarray, dt: float, offroad_margin: float
 ) -> dict[str, np.ndarray]:
-    """Off-road (the footprint's corners against the drivable area's signed distance field) and
+    """Off-road (the footprint's outline against the drivable area's signed distance field) and
     lane keeping (distance and heading to the closest lane centreline), per ego node."""
     num_nodes, num_steps = ego.shape[:2]
     lane_map = scene.lane_map
@@ -143,9 +143,9 @@ def _map_terms(
         zeros = np.zeros(num_nodes)
         return {"offroad": zeros, "lane_distance": zeros, "lane_heading": zeros}
     flat = ego.reshape(-1, 4)
-    corners = box_corners(flat[:, :2], flat[:, State.YAW], scene.ego.extent)  # (N, 4, 2)
-    signed = lane_map.drivable_field.signed_distance(corners.reshape(-1, 2)).reshape(-1, 4)
-    depth = np.maximum(offroad_margin - signed, 0.0)  # [m] past the margin, per corner
+    outline = _footprint_outline(flat, scene.ego.extent)  # (N, 8, 2)
+    signed = lane_map.drivable_field.signed_distance(outline.reshape(-1, 2)).reshape(-1, 8)
+    depth = np.maximum(offroad_margin - signed, 0.0)  # [m] past the margin, per outline point
     offroad = (depth + depth**2).sum(-1)  # linear so that small violations already count
     # lane keeping is smooth along a segment: every LANE_STRIDE-th step (ending at the stage's
     # end), each standing for LANE_STRIDE steps, halves the projection work
@@ -161,6 +161,14 @@ def _map_terms(
         "lane_distance": per_node(np.square(projection.offset), lane_dt),
         "lane_heading": per_node(np.square(projection.heading_error), lane_dt),
     }
+
+
+def _footprint_outline(states: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """The footprint's corners and edge midpoints `(N, 8, 2)` for states `(N, 4)`: a box whose
+    corners are on the road can still cut across a kerb between them."""
+    corners = box_corners(states[:, :2], states[:, State.YAW], extent)  # (N, 4, 2)
+    midpoints = (corners + np.roll(corners, -1, axis=1)) / 2
+    return np.concatenate([corners, midpoints], axis=1)
 
 
 def _progress(scene: Scene, ego_tree: EgoTree) -> np.ndarray:
