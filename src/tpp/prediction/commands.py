@@ -1,0 +1,153 @@
+"""The `tpp train` and `tpp predict-eval` commands. Torch is imported inside the commands only."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DEFAULT_DATA = "../shared/data"
+
+
+def _train(args: argparse.Namespace) -> int:
+    import time
+
+    from tpp.prediction.model import ModelConfig
+    from tpp.prediction.training import TrainConfig, train_and_save
+    from tpp.prediction.windows import (
+        WindowConfig,
+        cached_windows,
+        data_files,
+        default_cache_dir,
+        split_files,
+    )
+
+    started = time.perf_counter()
+    files = data_files(args.data)
+    if args.limit_files:
+        files = files[: args.limit_files]
+    window_config = WindowConfig(
+        stride=args.stride,
+        egos_per_step=args.egos_per_step,
+        counterfactual_per_log=args.counterfactual_per_log,
+        seed=args.seed,
+    )
+    cache = None if args.cache == "none" else (args.cache or default_cache_dir())
+    train_files = split_files(files, "train")
+    val_files = split_files(files, "val")
+    if not train_files:
+        raise ValueError(f"no training logs under {args.data}")
+    train_windows = cached_windows(train_files, window_config, cache, progress=True)
+    val_windows = (
+        cached_windows(val_files, window_config, cache, progress=True) if val_files else None
+    )
+    print(
+        f"{len(train_windows)} training windows from {len(train_files)} logs, "
+        f"{0 if val_windows is None else len(val_windows)} validation windows from "
+        f"{len(val_files)} logs ({time.perf_counter() - started:.0f} s)"
+    )
+    model_config = ModelConfig(hidden=args.hidden, num_modes=args.num_modes)
+    config = TrainConfig(
+        minutes=args.minutes,
+        max_steps=args.max_steps,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        num_threads=args.threads,
+    )
+    command = "tpp " + " ".join(sys.argv[1:])
+    result = train_and_save(
+        args.out,
+        train_windows,
+        val_windows,
+        model_config,
+        config,
+        progress=True,
+        metadata={"command": command, "data_files": [Path(f).name for f in files]},
+    )
+    print(
+        f"trained {result.steps} steps in {result.seconds / 60:.1f} min; "
+        f"final validation loss {result.val_curve[-1][1] if result.val_curve else float('nan'):.3f}"
+    )
+    print(f"wrote {args.out} and {Path(args.out).with_suffix('.png')}")
+    return 0
+
+
+def _predict_eval(args: argparse.Namespace) -> int:
+    from tpp.config import PredictorConfig
+    from tpp.io import write_json
+    from tpp.prediction.base import make_predictor
+    from tpp.prediction.evaluation import (
+        METRICS,
+        counterfactual_comparison,
+        evaluate_windows,
+        expand_eval_sources,
+    )
+
+    sources = expand_eval_sources(args.scenes, args.split)
+    if not sources:
+        raise ValueError(f"no scenes in {args.scenes} for split {args.split!r}")
+    options = {"latent": args.latent} if args.latent else {}
+
+    def make(is_conditioned: bool):
+        config = PredictorConfig(is_ego_conditioned=is_conditioned, seed=args.seed)
+        return make_predictor(args.predictor, config, **options)
+
+    if args.counterfactual:
+        result = counterfactual_comparison(
+            make, sources, per_log=args.per_log, seed=args.seed, progress=True
+        )
+        rows = result.items()
+    else:
+        result = evaluate_windows(make(True), sources, stride=args.stride, progress=True)
+        rows = [("moving", result), ("all", result["all"])]
+    result = {"predictor": args.predictor, "split": args.split, "scenes": args.scenes, **result}
+    write_json(args.out, result)
+    header = ["", *METRICS, "num_samples"]
+    extra = ["ego_collision_rate"] if args.counterfactual else []
+    print(" | ".join(header + extra))
+    for name, figures in rows:
+        cells = [f"{figures[m]:.3f}" for m in METRICS] + [str(figures["num_samples"])]
+        cells += [f"{figures[m]:.2f}" for m in extra]
+        print(" | ".join([name, *cells]))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def add_learning_commands(commands) -> None:
+    """Add `train` and `predict-eval` to the CLI's subparsers."""
+    train = commands.add_parser("train", help="train the learned behaviour model")
+    train.add_argument("--out", default="out/learned.pt", help="checkpoint path (a .png beside it)")
+    train.add_argument("--minutes", type=float, default=18.0, help="training wall time")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--data", default=DEFAULT_DATA, help="data directory (nuscenes_mini/, ...)")
+    train.add_argument(
+        "--cache", default="", help="window cache directory (default ~/.cache/tpp; 'none': off)"
+    )
+    train.add_argument("--max-steps", type=int, help="stop after this many steps")
+    train.add_argument("--batch-size", type=int, default=32)
+    train.add_argument("--hidden", type=int, default=64)
+    train.add_argument("--num-modes", type=int, default=4)
+    train.add_argument("--stride", type=int, default=2, help="log steps between windows")
+    train.add_argument("--egos-per-step", type=int, default=2)
+    train.add_argument("--counterfactual-per-log", type=int, default=40)
+    train.add_argument("--limit-files", type=int, default=0, help="use the first N logs only")
+    train.add_argument("--threads", type=int, help="torch threads")
+    train.set_defaults(run=_train)
+
+    evaluate = commands.add_parser("predict-eval", help="open-loop prediction metrics")
+    evaluate.add_argument("--scenes", nargs="+", required=True, help="scene sources (SRC...)")
+    evaluate.add_argument(
+        "--predictor", default="cv", help="cv, kinematic, reactive, learned, PATH"
+    )
+    evaluate.add_argument("--out", required=True, help="JSON output")
+    evaluate.add_argument("--split", default="all", choices=["all", "train", "val"])
+    evaluate.add_argument("--stride", type=int, default=5, help="log steps between windows")
+    evaluate.add_argument(
+        "--counterfactual",
+        action="store_true",
+        help="compare the ego-conditioned and unconditioned predictor on counterfactual windows",
+    )
+    evaluate.add_argument("--per-log", type=int, default=20, help="counterfactual windows per log")
+    evaluate.add_argument("--latent", choices=["discrete", "gaussian"], help="learned model latent")
+    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.set_defaults(run=_predict_eval)

@@ -1,0 +1,348 @@
+"""Open-loop prediction metrics (`tpp predict-eval`): displacement errors of scenario trees.
+
+A window is one log step with 1 s of history and the 2 s horizon after it recorded. The
+conditioning ego is the logged ego or, where it has no recording (NGSIM), the recorded vehicle
+with the most other vehicles within 30 m (`windows.eval_ego`); ego-conditioned predictors get its
+true future as a one-node-per-stage ego tree (`log_ego_tree`). Evaluated agents: the other
+vehicles present now and recorded over the whole horizon. Per window and set of evaluated agents:
+
+- `minADE` / `minFDE` [m]: of the best *joint* mode, the scenario leaf with the smallest mean ADE
+  over the window's evaluated agents (its FDE is reported with it);
+- `meanADE` / `meanFDE` [m]: averaged over the leaves weighted by their predicted probability.
+
+Figures are means over agent-windows (`num_samples`); the top level over vehicles moving at
+>= 1 m/s now, `"all"` over every evaluated vehicle, `"per_dataset"` by the source's folder.
+`counterfactual_comparison` scores a predictor with and without ego conditioning on
+counterfactual windows (the ego's motion perturbed, the agents re-simulated), adding the rate of
+predicted collisions with the ego.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tpp.types import AgentType, EgoStage, EgoTree, ScenarioTree, SceneLog, State
+
+log = logging.getLogger(__name__)
+
+MOVING_SPEED = 1.0  # [m/s]
+METRICS = ("minADE", "minFDE", "meanADE", "meanFDE")
+
+
+def log_ego_tree(
+    scene_log: SceneLog, ego_index: int, step: int, num_stages: int = 2, stage_steps: int = 10
+) -> EgoTree:
+    """The logged future of track `ego_index` from `step` as an ego tree with one node per stage."""
+    from tpp.dynamics import controls_from_states
+
+    dt = scene_log.dt
+    end = step + num_stages * stage_steps
+    if end >= scene_log.num_steps or not scene_log.valid[ego_index, step : end + 1].all():
+        raise ValueError(
+            f"track {scene_log.ids[ego_index]!r} is not recorded over steps {step}..{end}"
+        )
+    states = scene_log.states[ego_index, step : end + 1].copy()
+    states[:, State.V] = np.maximum(states[:, State.V], 0.0)
+    stages = []
+    for k in range(num_stages):
+        segment = states[k * stage_steps : (k + 1) * stage_steps + 1]
+        controls = controls_from_states(segment, dt)
+        controls = np.vstack([controls, controls[-1:]])
+        speed = segment[:, State.V]
+        jerk = np.gradient(controls[:, 0], dt)
+        stages.append(
+            EgoStage(
+                parent=np.zeros(1, dtype=int),
+                states=segment[None],
+                accel=controls[None, :, 0],
+                yaw_rate=controls[None, :, 1],
+                curvature=(controls[:, 1] / np.maximum(speed, 0.5))[None],
+                lat_accel=(speed * controls[:, 1])[None],
+                jerk=jerk[None],
+                times=(k * stage_steps + np.arange(stage_steps + 1)) * dt,
+            )
+        )
+    return EgoTree(root=states[0], stages=tuple(stages), dt=dt)
+
+
+def leaf_paths(tree: ScenarioTree, ego_path: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The scenario leaves along one ego path (one node per stage): states
+    `(num_leaves, A, sum T_k, 4)` over the whole horizon and probabilities `(num_leaves,)`."""
+    num_leaves = tree.stages[-1].num_modes
+    leaves = np.arange(num_leaves)
+    below = num_leaves
+    pieces, prob = [], np.ones(num_leaves)
+    for stage, node in zip(tree.stages, ego_path):
+        below //= stage.branching
+        mode = leaves // below  # the leaf's ancestor at this stage
+        row = node if stage.states.shape[0] > 1 else 0
+        pieces.append(stage.states[row, mode])
+        prob = prob * stage.prob[row if stage.prob.shape[0] > 1 else 0, mode]
+    return np.concatenate(pieces, axis=2), prob
+
+
+def window_errors(pred: np.ndarray, prob: np.ndarray, truth: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-agent errors of one window: `pred` `(num_leaves, A, T, 2)`, `prob` `(num_leaves,)`,
+    `truth` `(A, T, 2)` for the evaluated agents. The best joint leaf minimises the mean ADE over
+    the `A` agents. Returns `(A,)` arrays under `METRICS`."""
+    disp = np.linalg.norm(pred - truth[None], axis=-1)  # (L, A, T)
+    ade, fde = disp.mean(-1), disp[..., -1]  # (L, A)
+    best = int(np.argmin(ade.mean(axis=1)))
+    prob = np.asarray(prob, dtype=float) / np.sum(prob)
+    return {
+        "minADE": ade[best],
+        "minFDE": fde[best],
+        "meanADE": prob @ ade,
+        "meanFDE": prob @ fde,
+    }
+
+
+@dataclass
+class _Tally:
+    values: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    windows: int = 0
+
+    def add(self, errors: dict[str, np.ndarray]) -> None:
+        for name, value in errors.items():
+            self.values.setdefault(name, []).append(np.atleast_1d(value))
+        self.windows += 1
+
+    def summary(self) -> dict:
+        out: dict = {}
+        for name in self.values or dict.fromkeys(METRICS):
+            joined = np.concatenate(self.values[name]) if self.values.get(name) else np.zeros(0)
+            out[name] = float(joined.mean()) if len(joined) else float("nan")
+        first = next(iter(self.values.values()), [])
+        out["num_samples"] = int(sum(len(v) for v in first))
+        out["num_windows"] = self.windows
+        return out
+
+
+def load_eval_log(source: str) -> SceneLog:
+    """A log file (NGSIM smoothed) or a synthetic scene played forward (`synthetic_log`)."""
+    if source.startswith("synthetic:"):
+        return synthetic_log(source)
+    from tpp.prediction.windows import load_training_log
+
+    return load_training_log(source)
+
+
+def synthetic_log(spec: str, future_steps: int | None = None) -> SceneLog:
+    """A synthetic scene's history followed by `future_steps` simulated steps: the agents
+    IDM-reactive, the ego at constant velocity."""
+    from tpp.data.synthetic import parse_source
+    from tpp.prediction.windows import FUTURE_STEPS
+    from tpp.sim.closed_loop import SimConfig, Simulation, log_from_scene
+
+    future_steps = FUTURE_STEPS if future_steps is None else future_steps
+    scene = parse_source(spec)
+    history = log_from_scene(scene)
+    start = history.num_steps - 1
+    simulation = Simulation.create(
+        history,
+        SimConfig(duration=future_steps * history.dt, agents="reactive", start_step=start),
+    )
+    state = simulation.reset()
+    num_tracks = history.num_tracks
+    states = np.zeros((num_tracks, start + 1 + future_steps, 4))
+    valid = np.zeros((num_tracks, start + 1 + future_steps), dtype=bool)
+    states[:, : start + 1] = history.states
+    valid[:, : start + 1] = history.valid
+    for t in range(future_steps):
+        state = simulation.step(state, np.zeros(2))
+        states[0, start + 1 + t] = state.ego
+        valid[0, start + 1 + t] = True
+        states[simulation.tracks, start + 1 + t] = state.agents
+        valid[simulation.tracks, start + 1 + t] = state.agent_valid
+    states[..., State.V] = np.maximum(states[..., State.V], 0.0)
+    from dataclasses import replace
+
+    return replace(history, states=states, valid=valid)
+
+
+def evaluate_windows(
+    predictor,
+    sources: Iterable[str],
+    stride: int = 5,
+    progress: bool = False,
+    scene_logs: Callable[[str], list[tuple[SceneLog, list[int]]]] | None = None,
+) -> dict:
+    """The metrics (module docstring) of `predictor` over the windows of `sources`, every
+    `stride` steps. `scene_logs` maps a source to `(log, window steps)` pairs (default: the
+    source's log and every `stride`-th step with a fit ego)."""
+    from tpp.data.logs import scene_at
+    from tpp.prediction.base import present_agents
+    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST, STAGE_STEPS, eval_ego
+
+    sources = list(sources)
+    moving, everyone = _Tally(), _Tally()
+    per_dataset: dict[str, _Tally] = {}
+    iterator = sources
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(sources, desc="predict-eval", unit="log")
+    for source in iterator:
+        dataset = "synthetic" if source.startswith("synthetic:") else Path(source).parent.name
+        tally = per_dataset.setdefault(dataset, _Tally())
+        if scene_logs is None:
+            scene_log = load_eval_log(source)
+            steps = range(NUM_HIST - 1, scene_log.num_steps - FUTURE_STEPS, stride)
+            pairs = [(scene_log, list(steps))]
+        else:
+            pairs = scene_logs(source)
+        for scene_log, steps in pairs:
+            track_of = {name: i for i, name in enumerate(scene_log.ids)}
+            for step in steps:
+                ego = eval_ego(scene_log, step)
+                if ego is None:
+                    continue
+                scene = scene_at(scene_log, step, ego_index=ego, num_hist=NUM_HIST)
+                agents = present_agents(scene)
+                tracks = np.array([track_of[name] for name in agents.ids], dtype=int)
+                window = slice(step + 1, step + 1 + FUTURE_STEPS)
+                if not len(tracks):
+                    continue
+                is_eval = (agents.kind == AgentType.VEHICLE) & scene_log.valid[tracks, window].all(
+                    axis=1
+                )
+                if not is_eval.any():
+                    continue
+                tree = predictor.predict(
+                    scene, log_ego_tree(scene_log, ego, step, stage_steps=STAGE_STEPS)
+                )
+                pred, prob = leaf_paths(tree, [0] * tree.num_stages)
+                truth = scene_log.states[tracks, window, :2]
+                is_moving = is_eval & (agents.current[:, State.V] >= MOVING_SPEED)
+                everyone.add(window_errors(pred[:, is_eval, :, :2], prob, truth[is_eval]))
+                if is_moving.any():
+                    errors = window_errors(pred[:, is_moving, :, :2], prob, truth[is_moving])
+                    moving.add(errors)
+                    tally.add(errors)
+    out = moving.summary()
+    out["all"] = everyone.summary()
+    out["per_dataset"] = {name: t.summary() for name, t in sorted(per_dataset.items())}
+    return out
+
+
+def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[tuple[SceneLog, list[int]]]:
+    """`num` counterfactual logs of a source (`windows.counterfactual_log`), each with its one
+    window step."""
+    from tpp.prediction.windows import NUM_HIST, conditioning_egos, counterfactual_log
+
+    scene_log = load_eval_log(source)
+    rng = np.random.default_rng(seed)
+    starts = [s for s in range(scene_log.num_steps) if conditioning_egos(scene_log, s)]
+    out = []
+    for _ in range(num):
+        if not starts:
+            break
+        start = int(rng.choice(starts))
+        egos = conditioning_egos(scene_log, start)
+        ego = egos[0] if egos[0] == scene_log.ego_index else int(rng.choice(egos))
+        try:
+            out.append((counterfactual_log(scene_log, ego, start, rng), [NUM_HIST]))
+        except ValueError as error:
+            log.debug("counterfactual of %s at %s failed: %s", source, start, error)
+    return out
+
+
+def ego_collisions(predictor, cases: list[tuple[SceneLog, list[int]]]) -> dict[str, float]:
+    """Predicted collisions with the ego's true future over counterfactual windows (the ego is
+    track 0 of every log): `ego_collision_rate` [%] of vehicle agent-windows, probability-weighted
+    over leaves; `ego_collision_window_rate` [%] the probability that some agent collides, per
+    window; `true_collision_rate` [%] of agent-windows that collide in the simulation."""
+    from tpp.data.logs import scene_at
+    from tpp.geometry import boxes_overlap
+    from tpp.prediction.base import present_agents
+    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
+
+    agent_rates, window_rates, true_rates = [], [], []
+    for scene_log, steps in cases:
+        track_of = {name: i for i, name in enumerate(scene_log.ids)}
+        for step in steps:
+            scene = scene_at(scene_log, step, ego_index=0, num_hist=NUM_HIST)
+            agents = present_agents(scene)
+            is_vehicle = agents.kind == AgentType.VEHICLE
+            if not is_vehicle.any():
+                continue
+            tracks = np.array([track_of[name] for name in agents.ids], dtype=int)
+            tree = predictor.predict(scene, log_ego_tree(scene_log, 0, step))
+            pred, prob = leaf_paths(tree, [0] * tree.num_stages)  # (L, A, T, 4)
+            ego = scene_log.states[0, step + 1 : step + 1 + FUTURE_STEPS]  # (T, 4)
+            ego_extent = scene_log.extent[0]
+            extent = agents.extent[None, :, None]
+            hit = boxes_overlap(
+                pred[..., :2],
+                pred[..., State.YAW],
+                extent,
+                ego[:, :2],
+                ego[:, State.YAW],
+                ego_extent,
+            ).any(-1)[:, is_vehicle]  # (L, A')
+            prob = prob / prob.sum()
+            agent_rates.append(prob @ hit)
+            window_rates.append(float(prob @ hit.any(-1)))
+            truth = scene_log.states[tracks, step + 1 : step + 1 + FUTURE_STEPS]
+            true_hit = boxes_overlap(
+                truth[..., :2],
+                truth[..., State.YAW],
+                agents.extent[:, None],
+                ego[:, :2],
+                ego[:, State.YAW],
+                ego_extent,
+            ).any(-1)[is_vehicle]
+            true_rates.append(true_hit.astype(float))
+    if not agent_rates:
+        return {"ego_collision_rate": float("nan"), "ego_collision_window_rate": float("nan")}
+    return {
+        "ego_collision_rate": 100.0 * float(np.concatenate(agent_rates).mean()),
+        "ego_collision_window_rate": 100.0 * float(np.mean(window_rates)),
+        "true_collision_rate": 100.0 * float(np.concatenate(true_rates).mean()),
+    }
+
+
+def counterfactual_comparison(
+    make: Callable[[bool], object],
+    sources: Iterable[str],
+    per_log: int = 20,
+    seed: int = 0,
+    progress: bool = False,
+) -> dict:
+    """`make(is_ego_conditioned)` -> predictor, scored on the same counterfactual windows of
+    `sources` (`per_log` each): displacement metrics and `ego_collisions`, per variant."""
+    sources = list(sources)
+    cases = {
+        source: counterfactual_logs(source, per_log, seed + i) for i, source in enumerate(sources)
+    }
+    out = {}
+    for name, conditioned in (("conditioned", True), ("unconditioned", False)):
+        predictor = make(conditioned)
+        result = evaluate_windows(
+            predictor, sources, progress=progress, scene_logs=lambda source: cases[source]
+        )
+        result.update(ego_collisions(predictor, [c for s in sources for c in cases[s]]))
+        out[name] = result
+    return out
+
+
+def expand_eval_sources(sources: Iterable[str], split: str = "all") -> list[str]:
+    """Log files and synthetic specs of `sources` (directories expanded), filtered to `split`
+    ("train", "val", "all"; synthetic sources count as "all" only)."""
+    from tpp.data.logs import iter_sources
+    from tpp.prediction.windows import split_files
+
+    files: list[str] = []
+    synthetic: list[str] = []
+    for source in sources:
+        if source.startswith("synthetic:"):
+            synthetic.append(source)
+        else:
+            files.extend(iter_sources(source))
+    files = split_files(files, split)
+    return files + (synthetic if split == "all" else [])

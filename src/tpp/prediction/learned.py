@@ -1,0 +1,240 @@
+"""The learned behaviour model as a scenario-tree `Predictor` ("learned", or a checkpoint path).
+
+`predict` featurises the scene once (`tpp.prediction.windows.featurize`: the scene frame at the
+ego's pose now), encodes the lane map once, and then runs one batched model call per stage for all
+(ego node, parent scenario node) pairs of that stage, encoding each distinct history context once
+(stage 1: the scene; stage `k`: one per stage-`k-1` (ego node, scenario node)). Stage `k` reads
+the ego tree's segments up to stage `k` only, so two ego paths that agree up to stage `k` get the
+same scenario nodes up to stage `k`. In eval mode it is deterministic; the Gaussian-latent variant
+(`latent="gaussian"`) draws new latent samples at every call from a generator seeded with
+`PredictorConfig.seed`, shared by all ego nodes of a stage. With
+`PredictorConfig.is_ego_conditioned=False` the ego's future is masked and every stage is
+predicted once (`num_ego` = 1, broadcast).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tpp.config import PredictorConfig
+from tpp.prediction.base import PREDICTORS, make_tree, present_agents
+from tpp.prediction.model import (
+    MODEL_VERSION,
+    BehaviorModel,
+    ContextBatch,
+    MapBatch,
+    ModelConfig,
+    PairBatch,
+)
+from tpp.prediction.windows import NUM_HIST, featurize, from_frame, to_frame
+from tpp.types import EgoTree, ScenarioStage, ScenarioTree, Scene
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "learned.pt"
+CHECKPOINT_FORMAT = "tpp-learned-behavior"
+LATENTS = ("discrete", "gaussian")
+
+
+class LearnedPredictor:
+    """Scenario trees from a `BehaviorModel` (see the module docstring).
+
+    `latent`: "discrete" (the trained joint modes and their probabilities) or "gaussian" (`B`
+    Gaussian samples per stage, equal probabilities). `num_threads`: torch threads used inside
+    `predict` (restored afterwards); None keeps the caller's setting.
+    """
+
+    name = "learned"
+
+    def __init__(
+        self,
+        model: BehaviorModel,
+        config: PredictorConfig | None = None,
+        latent: str = "discrete",
+        num_threads: int | None = 1,
+    ) -> None:
+        if latent not in LATENTS:
+            raise ValueError(f"latent must be one of {LATENTS}, got {latent!r}")
+        self.model = model.eval()
+        self.config = PredictorConfig() if config is None else config
+        self.latent = latent
+        self.num_threads = num_threads
+        self.generator = torch.Generator().manual_seed(int(self.config.seed))
+
+    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+        previous = torch.get_num_threads()
+        if self.num_threads is not None and self.num_threads != previous:
+            torch.set_num_threads(self.num_threads)
+        try:
+            with torch.inference_mode():
+                return self._predict(scene, ego_tree)
+        finally:
+            if torch.get_num_threads() != previous:
+                torch.set_num_threads(previous)
+
+    def _predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+        model, config = self.model, self.model.config
+        self._check_tree(ego_tree)
+        agents = present_agents(scene)
+        num_agents = agents.num_agents
+        features = featurize(scene, agents, max(num_agents, 1))  # one padded agent at least
+        origin = features.origin
+        is_conditioned = self.config.is_ego_conditioned
+        tensor = functools.partial(torch.as_tensor, dtype=torch.float32)
+        maps = MapBatch(
+            points=tensor(features.map_points)[None],
+            valid=torch.as_tensor(features.map_valid)[None],
+        )
+        map_tokens = model.encode_map(maps)
+        ego_hist = np.zeros((1, NUM_HIST, 4))
+        ego_hist[0, -1] = features.ego_current
+        ego_hist_valid = np.zeros((1, NUM_HIST), dtype=bool)
+        ego_hist_valid[0, -1] = True
+        ctx = ContextBatch(
+            hist=tensor(features.agent_hist)[None],
+            hist_valid=torch.as_tensor(features.agent_hist_valid)[None],
+            agent_valid=torch.as_tensor(features.agent_valid)[None],
+            extent=tensor(features.agent_extent)[None],
+            kind=torch.as_tensor(features.agent_kind, dtype=torch.long)[None],
+            ego_hist=tensor(ego_hist),
+            ego_hist_valid=torch.as_tensor(ego_hist_valid),
+            ego_extent=tensor(features.ego_extent)[None],
+            scene=torch.zeros(1, dtype=torch.long),
+            stage=0,
+        )
+        num_modes = config.num_modes
+        stages = []
+        pairs = output = None
+        num_prev = 1  # M_{k-1}
+        for k, stage in enumerate(ego_tree.stages):
+            if k:
+                ctx = model.advance(ctx, pairs, output.states)
+            num_ego = stage.num_nodes if is_conditioned else 1
+            if is_conditioned:
+                parent = stage.parent if k else np.zeros(num_ego, dtype=int)
+                segment = to_frame(stage.states, origin)  # (n_k, T+1, 4)
+            else:
+                parent = np.zeros(1, dtype=int)
+                segment = np.zeros((1, stage.num_steps + 1, 4))
+            # pair (r, m) reads context parent(r) * M_{k-1} + m, row r * M_{k-1} + m
+            context = (parent[:, None] * num_prev + np.arange(num_prev)[None]).reshape(-1)
+            pairs = PairBatch(
+                context=torch.as_tensor(context, dtype=torch.long),
+                ego_segment=tensor(np.repeat(segment, num_prev, axis=0)),
+                is_conditioned=torch.full((len(context),), float(is_conditioned)),
+            )
+            latent = model.latent(self.latent, 1, self.generator)
+            output = model.stage(ctx, pairs, maps, map_tokens, latent)
+            states = output.states[:, :, :num_agents].double().numpy()  # (n*M, B, A, T, 4)
+            shape = (num_ego, num_prev * num_modes, num_agents, stage.num_steps, 4)
+            states = from_frame(states.reshape(shape), origin)
+            if self.latent == "discrete":
+                prob = torch.softmax(output.logits.double(), -1).numpy()
+            else:
+                prob = np.full((len(context), num_modes), 1.0 / num_modes)
+            prob = prob.reshape(num_ego, num_prev * num_modes)
+            stages.append(ScenarioStage(branching=num_modes, states=states, prob=prob))
+            num_prev *= num_modes
+        return make_tree(stages, agents, is_ego_conditioned=is_conditioned)
+
+    def _check_tree(self, ego_tree: EgoTree) -> None:
+        config = self.model.config
+        if abs(ego_tree.dt - config.dt) > 1e-9:
+            raise ValueError(
+                f"the learned model predicts at dt={config.dt} s; the ego tree has dt={ego_tree.dt}"
+            )
+        for k, stage in enumerate(ego_tree.stages):
+            if stage.num_steps != config.stage_steps:
+                raise ValueError(
+                    f"the learned model predicts stages of {config.stage_steps} steps; "
+                    f"ego tree stage {k + 1} has {stage.num_steps}"
+                )
+
+
+def save_checkpoint(path: str | Path, model: BehaviorModel, metadata: dict | None = None) -> None:
+    """Write the model atomically (`tpp.io.atomic_path`)."""
+    from tpp.io import atomic_path
+
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": MODEL_VERSION,
+        "model_config": model.config.to_dict(),
+        "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
+        "metadata": dict(metadata or {}),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
+def load_model(path: str | Path, **expected) -> BehaviorModel:
+    """The model of a checkpoint. `expected`: `ModelConfig` fields (e.g. `hidden=64`,
+    `num_modes=4`) it must have. Raises ValueError naming any mismatch (format, version,
+    configuration, weights)."""
+    path = Path(path)
+    payload = _read_checkpoint(str(path), path.stat().st_mtime_ns if path.is_file() else 0)
+    known = {f.name for f in fields(ModelConfig)}
+    unknown = sorted(set(expected) - known)
+    if unknown:
+        raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(known)}")
+    stored = dict(payload["model_config"])
+    if payload.get("version") != MODEL_VERSION or stored.get("version") != MODEL_VERSION:
+        raise ValueError(
+            f"checkpoint {path} has model version {payload.get('version')!r}; "
+            f"this code reads version {MODEL_VERSION}"
+        )
+    mismatch = [
+        f"{name}={stored.get(name)!r} (configuration asks for {value!r})"
+        for name, value in expected.items()
+        if stored.get(name) != value
+    ]
+    if mismatch:
+        raise ValueError(
+            f"checkpoint {path} does not fit the configuration: " + ", ".join(mismatch)
+        )
+    try:
+        config = ModelConfig(**{k: v for k, v in stored.items() if k in known})
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"checkpoint {path} has an invalid model configuration: {error}") from None
+    model = BehaviorModel(config)
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as error:
+        raise ValueError(f"checkpoint {path} does not fit model {config}: {error}") from None
+    return model.eval()
+
+
+@functools.lru_cache(maxsize=8)
+def _read_checkpoint(path: str, mtime_ns: int) -> dict:
+    if not Path(path).is_file():
+        raise ValueError(f"no checkpoint at {path}; train one with `tpp train --out {path}`")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many kinds for a file that is not a checkpoint
+        raise ValueError(f"{path} is not a learned-model checkpoint: {error}") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a learned-model checkpoint (format {CHECKPOINT_FORMAT})")
+    for key in ("version", "model_config", "state_dict"):
+        if key not in payload:
+            raise ValueError(f"checkpoint {path} lacks {key!r}")
+    return payload
+
+
+def from_checkpoint(
+    path: str | Path, config: PredictorConfig | None = None, **options
+) -> LearnedPredictor:
+    """A `LearnedPredictor` from a checkpoint. `options`: `latent`, `num_threads`, and
+    `ModelConfig` fields the checkpoint must match (e.g. `num_modes=4`)."""
+    predictor_options = {k: options.pop(k) for k in ("latent", "num_threads") if k in options}
+    model = load_model(path, **options)
+    return LearnedPredictor(model, config, **predictor_options)
+
+
+def default_predictor(config: PredictorConfig | None = None, **options) -> LearnedPredictor:
+    """The shipped model (`DEFAULT_CHECKPOINT`)."""
+    return from_checkpoint(DEFAULT_CHECKPOINT, config, **options)
+
+
+PREDICTORS["learned"] = default_predictor

@@ -1,0 +1,453 @@
+"""The learned behaviour model: ego-conditioned, multi-stage, multi-modal and scene-centric.
+
+One call of the model predicts one stage for a batch of *pairs* (an ego tree node and a parent
+scenario node) that read a smaller batch of *contexts* (the scene's history as that parent
+scenario node left it), so identical work is done once:
+
+1. `encode_map`: one token per lane segment (`SEGMENT_POINTS` points in the scene frame), once
+   per scene.
+2. `encode_context`: one token per agent and one for the ego. Each agent's history steps are
+   tokens pooled by attention across time (query: the agent's current state); then attention to
+   the `MAP_NEIGHBOURS` nearest lane segments and across agents, both with relative-pose
+   encodings (the other token's pose in the agent's own frame) added to keys and values.
+3. `decode`: per pair, every agent token is fused with the ego's stage segment expressed in that
+   agent's frame (the conditioning; zeroed for the unconditioned ablation); a head over the pooled
+   agents and the ego segment gives the probabilities of `B` joint modes (a discrete latent
+   shared by all agents of the scene); per mode and agent an MLP outputs (accel, yaw rate) per
+   step, bounded by `tanh`, integrated through the unicycle (`integrate`, speed >= 0), so every
+   predicted motion is dynamically feasible. The Gaussian-latent variant feeds `B` samples of a
+   continuous latent instead of the mode embeddings (equal probabilities).
+4. `advance`: the next stage's contexts, one per (pair, mode): the history window moved forward
+   by the predicted states (the oldest steps dropped) and the ego's segment appended to its own.
+
+Stage `k` reads the ego's segments up to stage `k` only, so causal consistency holds by
+construction. Coordinates are in the scene frame (the ego's pose now), divided by `POS_SCALE`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+MODEL_VERSION = 1
+POS_SCALE = 20.0  # [m]
+SPEED_SCALE = 10.0  # [m/s]
+EXTENT_SCALE = 5.0  # [m]
+MAX_ACCEL = 4.0  # [m/s^2]
+MAX_DECEL = 8.0  # [m/s^2]
+MAX_YAW_RATE = 1.0  # [rad/s]
+NUM_KINDS = 4  # tpp.types.AgentType
+STATIC_KIND = 3  # AgentType.STATIC: never moves
+MAP_NEIGHBOURS = 8  # lane segments each agent attends to
+EGO_SAMPLES = (0, 2, 4, 6, 8, 10)  # rows of the ego's stage segment the conditioning reads
+NEG = -1e9
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the model; a checkpoint only loads into the same configuration."""
+
+    hidden: int = 64
+    num_modes: int = 4  # B, joint modes per stage
+    num_heads: int = 4
+    num_social_layers: int = 1
+    num_hist: int = 10  # steps of history, the last one now
+    stage_steps: int = 10  # steps per stage
+    dt: float = 0.1  # [s]
+    gaussian_dim: int = 8  # the Gaussian-latent variant's latent size
+    version: int = MODEL_VERSION
+
+    def __post_init__(self) -> None:
+        if self.hidden % self.num_heads:
+            raise ValueError(
+                f"ModelConfig.hidden={self.hidden} must be a multiple of num_heads={self.num_heads}"
+            )
+        if self.num_modes < 1:
+            raise ValueError(f"ModelConfig.num_modes must be >= 1, got {self.num_modes}")
+        if self.stage_steps < max(EGO_SAMPLES):
+            raise ValueError(f"ModelConfig.stage_steps must be >= {max(EGO_SAMPLES)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class MapBatch:
+    """Lane segments of `W` scenes: `points` `(W, L, P, 2)` scene frame [m]; `valid` `(W, L)`."""
+
+    points: Tensor
+    valid: Tensor
+
+
+@dataclass
+class ContextBatch:
+    """`C` scene histories.
+
+    `hist`: `(C, A, H, 4)` agent states, scene frame; `hist_valid`: `(C, A, H)`; `agent_valid`:
+    `(C, A)`; `extent`: `(C, A, 2)`; `kind`: `(C, A)` long; `ego_hist`: `(C, H, 4)`;
+    `ego_hist_valid`: `(C, H)`; `ego_extent`: `(C, 2)`; `scene`: `(C,)` long, the row of the
+    `MapBatch`; `stage`: the 0-based stage these histories start.
+    """
+
+    hist: Tensor
+    hist_valid: Tensor
+    agent_valid: Tensor
+    extent: Tensor
+    kind: Tensor
+    ego_hist: Tensor
+    ego_hist_valid: Tensor
+    ego_extent: Tensor
+    scene: Tensor
+    stage: int
+
+
+@dataclass
+class PairBatch:
+    """`Q` (ego node, parent scenario node) pairs: `context` `(Q,)` long into the `ContextBatch`;
+    `ego_segment`: `(Q, T + 1, 4)` the ego's stage states from the stage start, scene frame;
+    `is_conditioned`: `(Q,)` float, 0 masks the ego segment (the unconditioned ablation)."""
+
+    context: Tensor
+    ego_segment: Tensor
+    is_conditioned: Tensor
+
+
+@dataclass
+class StageOutput:
+    """`states`: `(Q, B, A, T, 4)` scene frame; `logits`: `(Q, B)` mode scores;
+    `controls`: `(Q, B, A, T, 2)` [m/s^2, rad/s]."""
+
+    states: Tensor
+    logits: Tensor
+    controls: Tensor
+
+
+def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
+    """The unicycle as in `tpp.dynamics.rollout`, differentiable: `start` `(..., 4)`, `controls`
+    `(..., T, 2)` -> states `(..., T, 4)` after each step (speed clipped at 0)."""
+    x, y, v, yaw = start.unbind(-1)
+    out = []
+    for t in range(controls.shape[-2]):
+        x = x + v * torch.cos(yaw) * dt
+        y = y + v * torch.sin(yaw) * dt
+        v = torch.clamp(v + controls[..., t, 0] * dt, min=0.0)
+        yaw = yaw + controls[..., t, 1] * dt
+        out.append(torch.stack([x, y, v, yaw], -1))
+    return torch.stack(out, -2)
+
+
+def bound_controls(raw: Tensor) -> Tensor:
+    """Raw decoder outputs `(..., 2)` to bounded (accel, yaw rate), slope 1 at 0."""
+    accel = torch.where(
+        raw[..., 0] >= 0,
+        MAX_ACCEL * torch.tanh(raw[..., 0] / MAX_ACCEL),
+        MAX_DECEL * torch.tanh(raw[..., 0] / MAX_DECEL),
+    )
+    yaw_rate = MAX_YAW_RATE * torch.tanh(raw[..., 1] / MAX_YAW_RATE)
+    return torch.stack([accel, yaw_rate], -1)
+
+
+def relative_pose(states: Tensor, origin: Tensor) -> Tensor:
+    """Poses `(..., 4)` in the frames of `origin` `(..., 4)` (broadcast): `(..., 5)`
+    `[dx, dy] / POS_SCALE, cos, sin of the heading difference, speed / SPEED_SCALE`."""
+    states, origin = torch.broadcast_tensors(states, origin)
+    cos, sin = torch.cos(origin[..., 3]), torch.sin(origin[..., 3])
+    dx = states[..., 0] - origin[..., 0]
+    dy = states[..., 1] - origin[..., 1]
+    dyaw = states[..., 3] - origin[..., 3]
+    return torch.stack(
+        [
+            (cos * dx + sin * dy) / POS_SCALE,
+            (-sin * dx + cos * dy) / POS_SCALE,
+            torch.cos(dyaw),
+            torch.sin(dyaw),
+            states[..., 2] / SPEED_SCALE,
+        ],
+        -1,
+    )
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class RelativeAttention(nn.Module):
+    """Multi-head attention of queries `x` `(C, N, d)` over keys and values `kv` `(C, M, 2d)`
+    shared by all queries or `(C, N, M, 2d)` per query (`project` them from tokens first), with
+    the relative encoding `rel` `(C, N, M, r)` (the key's pose in the query's frame) as a
+    per-head logit bias and, pooled by the attention weights, as an extra value; `mask`
+    `(C, N, M)` true where a key may be read. Residual, layer norm and feed-forward."""
+
+    def __init__(self, hidden: int, rel_dim: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(hidden, hidden)
+        self.kv = nn.Linear(hidden, 2 * hidden)
+        self.bias = _mlp([rel_dim, 16, heads])
+        self.out = nn.Linear(hidden, hidden)
+        self.rel_out = nn.Linear(heads * rel_dim, hidden)
+        self.norm1 = nn.LayerNorm(hidden)
+        self.ffn = _mlp([hidden, 2 * hidden, hidden])
+        self.norm2 = nn.LayerNorm(hidden)
+
+    def project(self, tokens: Tensor) -> Tensor:
+        return self.kv(tokens)
+
+    def forward(self, x: Tensor, kv: Tensor, rel: Tensor, mask: Tensor) -> Tensor:
+        c, n, d = x.shape
+        h = self.heads
+        q = self.q(x).view(c, n, h, d // h) / math.sqrt(d // h)
+        k, v = kv.chunk(2, -1)
+        if kv.dim() == 3:  # shared keys
+            k = k.reshape(c, -1, h, d // h)
+            v = v.reshape(c, -1, h, d // h)
+            logits = torch.einsum("cnhe,cmhe->cnmh", q, k)
+        else:
+            k = k.reshape(c, n, -1, h, d // h)
+            v = v.reshape(c, n, -1, h, d // h)
+            logits = torch.einsum("cnhe,cnmhe->cnmh", q, k)
+        logits = (logits + self.bias(rel)).masked_fill(~mask.unsqueeze(-1), NEG)
+        weight = torch.softmax(logits, dim=2) * mask.any(-1)[..., None, None]  # none: 0
+        if kv.dim() == 3:
+            pooled = torch.einsum("cnmh,cmhe->cnhe", weight, v)
+        else:
+            pooled = torch.einsum("cnmh,cnmhe->cnhe", weight, v)
+        rel_pooled = torch.einsum("cnmh,cnmr->cnhr", weight, rel)
+        update = self.out(pooled.reshape(c, n, d)) + self.rel_out(rel_pooled.reshape(c, n, -1))
+        x = self.norm1(x + update)
+        return self.norm2(x + self.ffn(x))
+
+
+class BehaviorModel(nn.Module):
+    """See the module docstring. All methods take and return the batch dataclasses above."""
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = ModelConfig() if config is None else config
+        d, steps = config.hidden, config.stage_steps
+        self.map_encoder = _mlp([SEGMENT_FEATURES, d, d])
+        self.step_encoder = nn.Linear(6 + config.num_hist, d)
+        self.agent_encoder = _mlp([5 + 2 + NUM_KINDS + 1 + 6 * config.num_hist, d, d])
+        self.time_q = nn.Linear(d, d)
+        self.time_out = nn.Linear(d, d)
+        self.time_norm = nn.LayerNorm(d)
+        self.stage_embedding = nn.Embedding(8, d)
+        self.map_attention = RelativeAttention(d, MAP_REL_FEATURES, config.num_heads)
+        self.social = nn.ModuleList(
+            RelativeAttention(d, 6, config.num_heads) for _ in range(config.num_social_layers)
+        )
+        ego_dim = 5 * len(EGO_SAMPLES) + 1
+        self.condition = _mlp([d + ego_dim, d, d])
+        self.condition_norm = nn.LayerNorm(d)
+        self.ego_global = _mlp([ego_dim, d, d])
+        self.mode_head = _mlp([4 * d, d, config.num_modes])
+        self.mode_embedding = nn.Embedding(config.num_modes, d)
+        self.gaussian = nn.Linear(config.gaussian_dim, d)
+        self.decoder_in = nn.Linear(d, d)
+        self.decoder = _mlp([d, 32, 2 * steps])
+        with torch.no_grad():  # start near constant velocity
+            self.decoder[-1].weight.mul_(0.1)
+            self.decoder[-1].bias.zero_()
+
+    # -- 1. map --------------------------------------------------------------------------------
+    def encode_map(self, maps: MapBatch) -> Tensor:
+        """`(W, L, d)` one token per lane segment."""
+        return self.map_encoder(segment_features(maps.points).flatten(-2))
+
+    # -- 2. context ----------------------------------------------------------------------------
+    def encode_context(self, ctx: ContextBatch, maps: MapBatch, map_tokens: Tensor) -> Tensor:
+        """`(C, A + 1, d)`: the agents' tokens, then the ego's."""
+        hist = torch.cat([ctx.hist, ctx.ego_hist.unsqueeze(1)], 1)  # (C, A+1, H, 4)
+        hist_valid = torch.cat([ctx.hist_valid, ctx.ego_hist_valid.unsqueeze(1)], 1)
+        token_valid = torch.cat([ctx.agent_valid, ctx.ego_hist_valid[:, -1:]], 1)  # (C, A+1)
+        c, n, num_hist, _ = hist.shape
+        d = self.config.hidden
+        current = hist[:, :, -1]  # (C, A+1, 4)
+        extent = torch.cat([ctx.extent, ctx.ego_extent.unsqueeze(1)], 1)
+        kind = torch.cat([ctx.kind, torch.zeros_like(ctx.kind[:, :1])], 1)
+        is_ego = torch.zeros(c, n, 1, dtype=hist.dtype)
+        is_ego[:, -1] = 1.0
+        static = torch.cat(
+            [
+                relative_pose(current, torch.zeros_like(current)),
+                extent / EXTENT_SCALE,
+                F.one_hot(kind.clamp(0, NUM_KINDS - 1), NUM_KINDS).to(hist.dtype),
+                is_ego,
+            ],
+            -1,
+        )
+        # the history steps in the agent's current frame, flattened and as tokens
+        steps = torch.cat(
+            [relative_pose(hist, current.unsqueeze(2)), hist_valid.unsqueeze(-1).to(hist.dtype)],
+            -1,
+        ) * hist_valid.unsqueeze(-1)  # (C, A+1, H, 6)
+        token = self.agent_encoder(torch.cat([static, steps.flatten(-2)], -1))
+        token = token + self.stage_embedding.weight[ctx.stage]
+        # attention across time: step tokens pooled by a query from the agent's token
+        position = torch.eye(num_hist, dtype=hist.dtype).expand(c, n, num_hist, num_hist)
+        step_tokens = F.relu(self.step_encoder(torch.cat([steps, position], -1)))  # (C,A+1,H,d)
+        logits = (self.time_q(token).unsqueeze(2) * step_tokens).sum(-1) / math.sqrt(d)
+        weight = torch.softmax(logits.masked_fill(~hist_valid, NEG), -1)
+        token = self.time_norm(token + self.time_out((weight.unsqueeze(-1) * step_tokens).sum(2)))
+        # attention to the nearest lane segments
+        points = maps.points[ctx.scene]  # (C, L, P, 2)
+        seg_valid = maps.valid[ctx.scene]  # (C, L)
+        num_neighbours = min(MAP_NEIGHBOURS, points.shape[1])
+        if num_neighbours:
+            with torch.no_grad():  # by the segments' first, middle and last points
+                probe = points[:, :, [0, points.shape[2] // 2, -1]]  # (C, L, 3, 2)
+                gap = (probe.unsqueeze(1) - current[:, :, None, None, :2]).square().sum(-1)
+                gap = gap.amin(-1).masked_fill(~seg_valid.unsqueeze(1), 1e18)  # (C, A+1, L)
+                nearest = gap.topk(num_neighbours, dim=-1, largest=False).indices  # (C, A+1, K)
+            row = torch.arange(c).view(c, 1, 1)
+            near_points = points[row, nearest]  # (C, A+1, K, P, 2)
+            near_valid = seg_valid[row, nearest] & token_valid.unsqueeze(-1)
+            map_kv = self.map_attention.project(map_tokens)  # (W, L, 2d), once per scene
+            near_kv = map_kv[ctx.scene.view(c, 1, 1), nearest]  # (C, A+1, K, 2d)
+            rel = map_relative(near_points, current)
+            token = self.map_attention(token, near_kv, rel, near_valid)
+        # attention across agents and the ego
+        rel = relative_pose(current.unsqueeze(1), current.unsqueeze(2))  # (C, i, j, 5)
+        distance = rel[..., :2].norm(dim=-1, keepdim=True)
+        rel = torch.cat([rel, distance], -1)
+        mask = token_valid.unsqueeze(1).expand(c, n, n)
+        for layer in self.social:
+            token = layer(token, layer.project(token), rel, mask)
+        return token
+
+    # -- 3. decode -----------------------------------------------------------------------------
+    def latent(self, kind: str, num_pairs: int, generator: torch.Generator | None = None) -> Tensor:
+        """`(Q or 1, B, d)` the mode embeddings ("discrete") or `B` Gaussian samples per pair
+        ("gaussian"; `num_pairs` 1 shares them across pairs)."""
+        if kind == "discrete":
+            return self.mode_embedding.weight.unsqueeze(0)
+        if kind == "gaussian":
+            z = torch.randn(
+                num_pairs, self.config.num_modes, self.config.gaussian_dim, generator=generator
+            )
+            return self.gaussian(z)
+        raise ValueError(f"latent must be 'discrete' or 'gaussian', got {kind!r}")
+
+    def decode(
+        self, tokens: Tensor, ctx: ContextBatch, pairs: PairBatch, latent: Tensor
+    ) -> StageOutput:
+        """One stage for every pair: `tokens` `(C, A + 1, d)` from `encode_context`, `latent`
+        `(Q or 1, B, d)` from `latent`."""
+        config = self.config
+        index = pairs.context
+        agent_tokens = tokens[index, :-1]  # (Q, A, d)
+        ego_token = tokens[index, -1]  # (Q, d)
+        start = ctx.hist[index, :, -1]  # (Q, A, 4)
+        valid = ctx.agent_valid[index]  # (Q, A)
+        cond = pairs.is_conditioned.to(start.dtype)  # (Q,)
+        segment = pairs.ego_segment[:, list(EGO_SAMPLES)]  # (Q, S, 4)
+        ego_rel = relative_pose(segment.unsqueeze(1), start.unsqueeze(2))  # (Q, A, S, 5)
+        ego_rel = torch.cat(
+            [
+                ego_rel.flatten(-2) * cond.view(-1, 1, 1),
+                cond.view(-1, 1, 1).expand(*valid.shape, 1),
+            ],
+            -1,
+        )
+        x = self.condition_norm(
+            agent_tokens + self.condition(torch.cat([agent_tokens, ego_rel], -1))
+        )  # (Q, A, d)
+        ego_own = relative_pose(segment, torch.zeros_like(segment)).flatten(-2)
+        ego_own = torch.cat([ego_own * cond.view(-1, 1), cond.view(-1, 1)], -1)
+        weight = valid.unsqueeze(-1).to(x.dtype)
+        mean = (x * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+        peak = x.masked_fill(~valid.unsqueeze(-1), NEG).amax(1).clamp(min=-10.0)
+        pooled = torch.cat([mean, peak, self.ego_global(ego_own), ego_token], -1)
+        logits = self.mode_head(pooled)  # (Q, B)
+        hidden = F.relu(self.decoder_in(x).unsqueeze(1) + latent.unsqueeze(2))  # (Q, B, A, d)
+        raw = self.decoder(hidden).view(*hidden.shape[:3], config.stage_steps, 2)
+        controls = bound_controls(raw)
+        is_static = (ctx.kind[index] == STATIC_KIND).view(-1, 1, valid.shape[1], 1, 1)
+        controls = controls.masked_fill(is_static, 0.0)
+        begin = start.unsqueeze(1).expand(-1, latent.shape[1], -1, -1)
+        begin = torch.where(
+            is_static.view(-1, 1, valid.shape[1], 1),
+            begin * torch.tensor([1.0, 1.0, 0.0, 1.0]),
+            begin,
+        )
+        states = integrate(begin, controls, config.dt)  # (Q, B, A, T, 4)
+        return StageOutput(states=states, logits=logits, controls=controls)
+
+    # -- 4. advance ----------------------------------------------------------------------------
+    def advance(self, ctx: ContextBatch, pairs: PairBatch, states: Tensor) -> ContextBatch:
+        """The next stage's contexts, one per (pair, mode), row `q * B + b`: every history moved
+        forward by `states` `(Q, B, A, T, 4)` and the ego's by its segment (conditioned pairs;
+        an unconditioned pair's ego history is masked out, its motion being unknown)."""
+        num_modes = states.shape[1]
+        num_hist = ctx.hist.shape[2]
+        index = pairs.context.repeat_interleave(num_modes)  # (Q*B,)
+        flat = states.flatten(0, 1)  # (Q*B, A, T, 4)
+        hist = torch.cat([ctx.hist[index], flat], 2)[:, :, -num_hist:]
+        future_valid = ctx.agent_valid[index].unsqueeze(-1).expand(*flat.shape[:3])
+        hist_valid = torch.cat([ctx.hist_valid[index], future_valid], 2)[:, :, -num_hist:]
+        segment = pairs.ego_segment.repeat_interleave(num_modes, 0)[:, 1:]  # (Q*B, T, 4)
+        ego_hist = torch.cat([ctx.ego_hist[index], segment], 1)[:, -num_hist:]
+        cond = pairs.is_conditioned.repeat_interleave(num_modes) > 0
+        seg_valid = cond.view(-1, 1).expand(-1, segment.shape[1])
+        ego_valid = torch.cat([ctx.ego_hist_valid[index] & cond.view(-1, 1), seg_valid], 1)
+        return ContextBatch(
+            hist=hist,
+            hist_valid=hist_valid,
+            agent_valid=ctx.agent_valid[index],
+            extent=ctx.extent[index],
+            kind=ctx.kind[index],
+            ego_hist=ego_hist,
+            ego_hist_valid=ego_valid[:, -num_hist:],
+            ego_extent=ctx.ego_extent[index],
+            scene=ctx.scene[index],
+            stage=ctx.stage + 1,
+        )
+
+    def stage(
+        self,
+        ctx: ContextBatch,
+        pairs: PairBatch,
+        maps: MapBatch,
+        map_tokens: Tensor,
+        latent: Tensor,
+    ) -> StageOutput:
+        return self.decode(self.encode_context(ctx, maps, map_tokens), ctx, pairs, latent)
+
+
+SEGMENT_FEATURES = 8 * 4  # SEGMENT_POINTS x (x, y, direction)
+MAP_REL_FEATURES = 3 * 2 + 4
+
+
+def segment_features(points: Tensor) -> Tensor:
+    """`(..., P, 4)`: every point's position / POS_SCALE and the unit travel direction."""
+    delta = points[..., 1:, :] - points[..., :-1, :]
+    delta = torch.cat([delta, delta[..., -1:, :]], -2)
+    direction = delta / delta.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    return torch.cat([points / POS_SCALE, direction], -1)
+
+
+def map_relative(points: Tensor, pose: Tensor) -> Tensor:
+    """Lane segments `(C, N, K, P, 2)` in the frames of poses `(C, N, 4)`: `(C, N, K, 10)` the
+    first, middle and last point / POS_SCALE and the first and last unit directions."""
+    cos = torch.cos(pose[..., 3])[:, :, None, None]
+    sin = torch.sin(pose[..., 3])[:, :, None, None]
+    dx = points[..., 0] - pose[:, :, None, None, 0]
+    dy = points[..., 1] - pose[:, :, None, None, 1]
+    local = torch.stack([cos * dx + sin * dy, -sin * dx + cos * dy], -1)  # (C, N, K, P, 2)
+    num_points = points.shape[-2]
+    picked = local[..., [0, num_points // 2, num_points - 1], :].flatten(-2) / POS_SCALE
+    first = local[..., 1, :] - local[..., 0, :]
+    last = local[..., -1, :] - local[..., -2, :]
+    last = torch.where(last.norm(dim=-1, keepdim=True) > 1e-6, last, first)
+    first = first / first.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    last = last / last.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    return torch.cat([picked, first, last], -1)

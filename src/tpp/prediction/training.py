@@ -1,0 +1,485 @@
+"""Training the behaviour model on windows (`tpp.prediction.windows`): losses, loop, curves.
+
+Each window is predicted as the full two-stage scenario tree under the window's ego future
+(stage 2 from every stage-1 mode), `B^2` joint leaves of the whole horizon. Losses:
+
+- winner-takes-all joint displacement: the leaf with the smallest mean displacement over all
+  target agents and steps gets the regression loss (mean displacement [m]); likewise the best
+  stage-1 mode over the first stage; a small weight on the other leaves keeps them from drifting
+  away;
+- mode classification: cross-entropy of stage 1 toward the winning leaf's first mode and of
+  stage 2 (under that mode) toward its second;
+- collision with the conditioned ego's future and among predicted agents: soft penalties on the
+  overlap [m] of inscribed circles (three along each vehicle), averaged over all leaves.
+
+The ego conditioning is dropped for a fraction of windows (so the same model serves the
+unconditioned ablation), windows are mirrored at random (y -> -y), and a fraction of batches
+trains the Gaussian latent instead (best-of-`B`-samples regression). The learning rate follows a
+cosine over the time budget; the checkpoint is written atomically with train/validation curves as
+a PNG beside it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from tpp.prediction.model import (
+    BehaviorModel,
+    ContextBatch,
+    MapBatch,
+    ModelConfig,
+    PairBatch,
+)
+from tpp.prediction.windows import NUM_HIST, STAGE_STEPS, Windows
+
+log = logging.getLogger(__name__)
+
+COLLISION_KINDS = (0, 2)  # vehicles and cyclists
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings. `minutes` bounds the wall time of the loop (data building aside);
+    `max_steps` stops earlier when given."""
+
+    minutes: float = 18.0
+    max_steps: int | None = None
+    batch_size: int = 32
+    learning_rate: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_fraction: float = 0.03
+    seed: int = 0
+    uncond_fraction: float = 0.15  # windows trained without the ego conditioning
+    mirror_fraction: float = 0.5
+    gaussian_fraction: float = 0.2  # batches that train the Gaussian latent
+    other_leaves_weight: float = 0.02
+    stage1_weight: float = 0.0  # best-of-B regression of stage 1 alone (0: off)
+    classification_weight: float = 0.5
+    ego_collision_weight: float = 1.0
+    agent_collision_weight: float = 0.5
+    val_every: int = 250  # steps between validation losses
+    val_windows: int = 256
+    num_threads: int | None = None  # torch threads (None: torch's default)
+
+
+@dataclass
+class WindowBatch:
+    """Windows as tensors (float32), the `Windows` fields with a leading `(N, ...)` axis."""
+
+    agent_hist: torch.Tensor
+    agent_hist_valid: torch.Tensor
+    agent_valid: torch.Tensor
+    agent_extent: torch.Tensor
+    agent_kind: torch.Tensor
+    ego_current: torch.Tensor
+    ego_extent: torch.Tensor
+    map_points: torch.Tensor
+    map_valid: torch.Tensor
+    agent_future: torch.Tensor
+    future_valid: torch.Tensor
+    ego_future: torch.Tensor
+    is_conditioned: torch.Tensor  # (N,) float
+
+    @staticmethod
+    def from_windows(
+        windows: Windows, is_conditioned: np.ndarray | None = None, mirror: np.ndarray | None = None
+    ) -> WindowBatch:
+        n = len(windows)
+        hist, future, ego_future = windows.agent_hist, windows.agent_future, windows.ego_future
+        map_points = windows.map_points
+        if mirror is not None and mirror.any():
+            flip = np.array([1.0, -1.0, 1.0, -1.0])
+            m = mirror.astype(bool)
+            hist, future, ego_future = hist.copy(), future.copy(), ego_future.copy()
+            map_points = map_points.copy()
+            hist[m] *= flip
+            future[m] *= flip
+            ego_future[m] *= flip
+            map_points[m] *= np.array([1.0, -1.0])
+        cond = np.ones(n) if is_conditioned is None else is_conditioned
+
+        def f32(a):
+            return torch.as_tensor(np.asarray(a), dtype=torch.float32)
+
+        return WindowBatch(
+            agent_hist=f32(hist),
+            agent_hist_valid=torch.as_tensor(windows.agent_hist_valid),
+            agent_valid=torch.as_tensor(windows.agent_valid),
+            agent_extent=f32(windows.agent_extent),
+            agent_kind=torch.as_tensor(windows.agent_kind, dtype=torch.long),
+            ego_current=f32(windows.ego_current),
+            ego_extent=f32(windows.ego_extent),
+            map_points=f32(map_points),
+            map_valid=torch.as_tensor(windows.map_valid),
+            agent_future=f32(future),
+            future_valid=torch.as_tensor(windows.future_valid),
+            ego_future=f32(ego_future),
+            is_conditioned=f32(cond),
+        )
+
+
+@dataclass
+class TreeOutput:
+    """`states`: `(N, B^2, A, 2T, 4)` the leaves over the horizon; `log_prob1`: `(N, B)`;
+    `log_prob2`: `(N, B, B)` stage 2 given stage 1's mode."""
+
+    states: torch.Tensor
+    log_prob1: torch.Tensor
+    log_prob2: torch.Tensor
+
+
+def forward_tree(
+    model: BehaviorModel,
+    batch: WindowBatch,
+    latent: str = "discrete",
+    generator: torch.Generator | None = None,
+) -> TreeOutput:
+    """Both stages of every window's scenario tree under its ego future."""
+    n = batch.agent_hist.shape[0]
+    steps = model.config.stage_steps
+    num_modes = model.config.num_modes
+    maps = MapBatch(batch.map_points, batch.map_valid)
+    map_tokens = model.encode_map(maps)
+    ego_hist = torch.zeros(n, NUM_HIST, 4)
+    ego_hist[:, -1] = batch.ego_current
+    ego_hist_valid = torch.zeros(n, NUM_HIST, dtype=torch.bool)
+    ego_hist_valid[:, -1] = True
+    ctx = ContextBatch(
+        hist=batch.agent_hist,
+        hist_valid=batch.agent_hist_valid,
+        agent_valid=batch.agent_valid,
+        extent=batch.agent_extent,
+        kind=batch.agent_kind,
+        ego_hist=ego_hist,
+        ego_hist_valid=ego_hist_valid,
+        ego_extent=batch.ego_extent,
+        scene=torch.arange(n),
+        stage=0,
+    )
+    cond = batch.is_conditioned
+    segment1 = torch.cat([batch.ego_current[:, None], batch.ego_future[:, :steps]], 1)
+    segment2 = batch.ego_future[:, steps - 1 : 2 * steps]
+    mask = cond.view(-1, 1, 1)
+    pairs1 = PairBatch(torch.arange(n), segment1 * mask, cond)
+    out1 = model.stage(
+        ctx, pairs1, maps, map_tokens, model.latent(latent, n, generator)
+    )  # (N, B, A, T, 4)
+    ctx2 = model.advance(ctx, pairs1, out1.states)
+    pairs2 = PairBatch(
+        torch.arange(n * num_modes),
+        (segment2 * mask).repeat_interleave(num_modes, 0),
+        cond.repeat_interleave(num_modes),
+    )
+    out2 = model.stage(
+        ctx2, pairs2, maps, map_tokens, model.latent(latent, n * num_modes, generator)
+    )
+    num_agents = batch.agent_hist.shape[1]
+    first = out1.states.unsqueeze(2).expand(-1, -1, num_modes, -1, -1, -1)
+    second = out2.states.view(n, num_modes, num_modes, num_agents, steps, 4)
+    states = torch.cat([first, second], -2).reshape(n, num_modes**2, num_agents, 2 * steps, 4)
+    return TreeOutput(
+        states=states,
+        log_prob1=F.log_softmax(out1.logits, -1),
+        log_prob2=F.log_softmax(out2.logits, -1).view(n, num_modes, num_modes),
+    )
+
+
+def _circles(states: torch.Tensor, extent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Three inscribed circles along each box: centres `(..., 3, 2)` and radius `(...)`, from
+    states `(..., 4)` and extents broadcast to `(..., 2)`."""
+    length, width = extent[..., 0], extent[..., 1]
+    offset = (length / 2 - width / 2).clamp(min=0.0)
+    heading = torch.stack([torch.cos(states[..., 3]), torch.sin(states[..., 3])], -1)
+    steps = torch.tensor([-1.0, 0.0, 1.0])
+    centres = (
+        states[..., None, :2] + (offset[..., None, None] * steps[:, None]) * heading[..., None, :]
+    )
+    return centres, width / 2
+
+
+def _overlap(a: tuple, b: tuple) -> torch.Tensor:
+    """Summed overlap [m] of every circle pair of two broadcast circle sets."""
+    centres_a, radius_a = a
+    centres_b, radius_b = b
+    distance = (centres_a[..., :, None, :] - centres_b[..., None, :, :]).norm(dim=-1)
+    return F.relu(radius_a[..., None, None] + radius_b[..., None, None] - distance).sum((-1, -2))
+
+
+def tree_losses(
+    output: TreeOutput, batch: WindowBatch, config: TrainConfig, latent: str = "discrete"
+) -> dict[str, torch.Tensor]:
+    """The loss terms by name and their weighted `total`."""
+    states = output.states  # (N, L, A, T, 4)
+    n, num_leaves, num_agents, num_steps, _ = states.shape
+    num_modes = output.log_prob1.shape[1]
+    target = batch.agent_valid & (batch.agent_kind == 0)
+    mask = (target.unsqueeze(-1) & batch.future_valid).float()  # (N, A, T)
+    truth = batch.agent_future[..., :2]
+    disp = (states[..., :2] - truth.unsqueeze(1)).norm(dim=-1)  # (N, L, A, T)
+    count = mask.sum((1, 2))  # (N,)
+    has = count > 0
+    per_leaf = (disp * mask.unsqueeze(1)).sum((2, 3)) / count.clamp(min=1.0).unsqueeze(1)
+    winner = per_leaf.detach().argmin(1)  # (N,)
+    rows = torch.arange(n)
+    best = per_leaf[rows, winner]
+    weight = has.float() / has.float().sum().clamp(min=1.0)
+    regression = (best * weight).sum()
+    others = (per_leaf.mean(1) * weight).sum()
+    # stage 1 on its own: the best of its B modes over the first stage's steps
+    steps1 = num_steps // 2
+    mask1 = mask[..., :steps1]
+    stage1 = states[:, ::num_modes, :, :steps1, :2]  # (N, B, A, T/2, 2), leaves j * B
+    disp1 = (stage1 - truth[:, None, :, :steps1]).norm(dim=-1)
+    per_mode1 = (disp1 * mask1.unsqueeze(1)).sum((2, 3)) / mask1.sum((1, 2)).clamp(min=1.0)[:, None]
+    regression1 = (per_mode1.min(1).values * weight).sum()
+    terms = {"regression": regression, "other_leaves": others, "stage1_regression": regression1}
+    if latent == "discrete":
+        first, second = winner // num_modes, winner % num_modes
+        ce1 = -output.log_prob1[rows, first]
+        ce2 = -output.log_prob2[rows, first, second]
+        terms["classification"] = ((ce1 + ce2) * weight).sum()
+    else:
+        terms["classification"] = torch.zeros(())
+    # collisions: inscribed circles of predicted road users against the ego and each other,
+    # computed only where the centres are close enough for the circles to touch
+    is_road_user = batch.agent_valid & (
+        (batch.agent_kind == COLLISION_KINDS[0]) | (batch.agent_kind == COLLISION_KINDS[1])
+    )
+    reach = batch.agent_extent.max(-1).values / 2  # (N, A) half the longer side
+    ego_reach = batch.ego_extent.max(-1).values / 2  # (N,)
+    ego_xy = batch.ego_future[:, None, None, :, :2]  # (N, 1, 1, T, 2)
+    with torch.no_grad():
+        centre_gap = (states[..., :2] - ego_xy).norm(dim=-1)  # (N, L, A, T)
+        near = centre_gap < (reach[:, None, :, None] + ego_reach.view(-1, 1, 1, 1))
+        near &= is_road_user[:, None, :, None] & (batch.is_conditioned > 0).view(-1, 1, 1, 1)
+    w, leaf, agent, step = near.nonzero(as_tuple=True)
+    ego_penalty = _overlap(
+        _circles(states[w, leaf, agent, step], batch.agent_extent[w, agent]),
+        _circles(batch.ego_future[w, step], batch.ego_extent[w]),
+    )
+    ego_count = (
+        (is_road_user.float() * batch.is_conditioned[:, None]).sum() * num_leaves * num_steps
+    )
+    terms["ego_collision"] = ego_penalty.sum() / ego_count.clamp(min=1.0)
+    every = slice(1, None, 3)  # a third of the steps is enough for a soft penalty
+    sub = states[:, :, :, every]  # (N, L, A, T', 4)
+    with torch.no_grad():
+        xy = sub[..., :2].transpose(2, 3)  # (N, L, T', A, 2)
+        centre_gap = torch.cdist(xy.flatten(0, 2), xy.flatten(0, 2)).view(*xy.shape[:-1], -1)
+        pair_ok = is_road_user[:, :, None] & is_road_user[:, None, :]
+        pair_ok &= torch.triu(torch.ones(num_agents, num_agents, dtype=torch.bool), 1)
+        near = centre_gap < (reach[:, :, None] + reach[:, None, :])[:, None, None]
+        near &= pair_ok[:, None, None]
+    w, leaf, step, i, j = near.nonzero(as_tuple=True)
+    pair_penalty = _overlap(
+        _circles(sub[w, leaf, i, step], batch.agent_extent[w, i]),
+        _circles(sub[w, leaf, j, step], batch.agent_extent[w, j]),
+    )
+    pair_count = pair_ok.float().sum() * num_leaves * sub.shape[3]
+    terms["agent_collision"] = pair_penalty.sum() / pair_count.clamp(min=1.0)
+    terms["total"] = (
+        terms["regression"]
+        + config.other_leaves_weight * terms["other_leaves"]
+        + config.stage1_weight * terms["stage1_regression"]
+        + config.classification_weight * terms["classification"]
+        + config.ego_collision_weight * terms["ego_collision"]
+        + config.agent_collision_weight * terms["agent_collision"]
+    )
+    return terms
+
+
+def _learning_rate(config: TrainConfig, progress: float) -> float:
+    if progress < config.warmup_fraction:
+        return config.learning_rate * max(progress / config.warmup_fraction, 0.02)
+    rest = (progress - config.warmup_fraction) / max(1.0 - config.warmup_fraction, 1e-9)
+    return config.learning_rate * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * min(rest, 1.0))))
+
+
+@dataclass
+class TrainResult:
+    model: BehaviorModel
+    steps: int
+    seconds: float
+    train_curve: list[tuple[int, float]]
+    val_curve: list[tuple[int, float]]
+
+
+def evaluate_loss(model: BehaviorModel, windows: Windows, config: TrainConfig) -> float:
+    """The mean total loss over `windows` (eval mode, discrete latent, conditioned)."""
+    model.eval()
+    totals, weights = [], []
+    with torch.no_grad():
+        for first in range(0, len(windows), 64):
+            part = windows.take(np.arange(first, min(first + 64, len(windows))))
+            batch = WindowBatch.from_windows(part)
+            totals.append(float(tree_losses(forward_tree(model, batch), batch, config)["total"]))
+            weights.append(len(part))
+    model.train()
+    return float(np.average(totals, weights=weights)) if totals else float("nan")
+
+
+def train(
+    train_windows: Windows,
+    val_windows: Windows | None,
+    model_config: ModelConfig | None = None,
+    config: TrainConfig | None = None,
+    progress: bool = False,
+) -> TrainResult:
+    """Train a fresh model for `config.minutes` (or `config.max_steps`)."""
+    config = TrainConfig() if config is None else config
+    previous = torch.get_num_threads()
+    if config.num_threads:
+        torch.set_num_threads(config.num_threads)
+    try:
+        return _train(train_windows, val_windows, model_config, config, progress)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _train(
+    train_windows: Windows,
+    val_windows: Windows | None,
+    model_config: ModelConfig | None,
+    config: TrainConfig,
+    progress: bool,
+) -> TrainResult:
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    model = BehaviorModel(model_config)
+    model.train()
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    if val_windows is not None and len(val_windows) > config.val_windows:
+        pick = np.sort(
+            np.random.default_rng(config.seed + 1).choice(
+                len(val_windows), config.val_windows, replace=False
+            )
+        )
+        val_windows = val_windows.take(pick)
+    budget = config.minutes * 60.0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.max_steps or None, desc="train", unit="step")
+    start = time.perf_counter()
+    train_curve: list[tuple[int, float]] = []
+    val_curve: list[tuple[int, float]] = []
+    running = None
+    step = 0
+    order = rng.permutation(len(train_windows))
+    cursor = 0
+    while True:
+        elapsed = time.perf_counter() - start
+        if config.max_steps is not None and step >= config.max_steps:
+            break
+        if config.max_steps is None and elapsed >= budget:
+            break
+        if val_windows is not None and len(val_windows) and step % config.val_every == 0:
+            val_curve.append((step, evaluate_loss(model, val_windows, config)))
+        progress_fraction = (
+            step / config.max_steps if config.max_steps is not None else elapsed / budget
+        )
+        for group in optimizer.param_groups:
+            group["lr"] = _learning_rate(config, progress_fraction)
+        if cursor + config.batch_size > len(order):
+            order, cursor = rng.permutation(len(train_windows)), 0
+        index = np.sort(order[cursor : cursor + config.batch_size])
+        cursor += config.batch_size
+        part = train_windows.take(index)
+        size = len(part)
+        is_conditioned = (rng.random(size) >= config.uncond_fraction).astype(float)
+        mirror = rng.random(size) < config.mirror_fraction
+        batch = WindowBatch.from_windows(part, is_conditioned, mirror)
+        latent = "gaussian" if rng.random() < config.gaussian_fraction else "discrete"
+        terms = tree_losses(forward_tree(model, batch, latent, generator), batch, config, latent)
+        optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        optimizer.step()
+        value = float(terms["total"].detach())
+        running = value if running is None else 0.98 * running + 0.02 * value
+        step += 1
+        if step % 10 == 0:
+            train_curve.append((step, running))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(
+                loss=f"{running:.3f}",
+                ade=f"{float(terms['regression'].detach()):.2f}",
+                val=f"{val_curve[-1][1]:.3f}" if val_curve else "-",
+            )
+    if val_windows is not None and len(val_windows):
+        val_curve.append((step, evaluate_loss(model, val_windows, config)))
+    if bar is not None:
+        bar.close()
+    model.eval()
+    return TrainResult(model, step, time.perf_counter() - start, train_curve, val_curve)
+
+
+def save_curves(result: TrainResult, path: str | Path) -> None:
+    """Train (running mean) and validation loss against steps, as a PNG (written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tpp.io import atomic_path
+
+    figure, axis = plt.subplots(figsize=(6, 4))
+    if result.train_curve:
+        steps, values = zip(*result.train_curve)
+        axis.plot(steps, values, label="train (running mean)")
+    if result.val_curve:
+        steps, values = zip(*result.val_curve)
+        axis.plot(steps, values, "o-", label="validation")
+    axis.set_xlabel("step")
+    axis.set_ylabel("loss")
+    axis.set_yscale("log")
+    axis.grid(True, alpha=0.3)
+    if result.train_curve or result.val_curve:
+        axis.legend()
+    figure.tight_layout()
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=100)
+    plt.close(figure)
+
+
+def train_and_save(
+    out: str | Path,
+    train_windows: Windows,
+    val_windows: Windows | None,
+    model_config: ModelConfig | None = None,
+    config: TrainConfig | None = None,
+    progress: bool = False,
+    metadata: dict | None = None,
+) -> TrainResult:
+    """`train`, then the checkpoint at `out` and the curves at `out` with suffix `.png`."""
+    from tpp.prediction.learned import save_checkpoint
+
+    config = TrainConfig() if config is None else config
+    result = train(train_windows, val_windows, model_config, config, progress)
+    info = {
+        "train_config": asdict(config),
+        "steps": result.steps,
+        "seconds": round(result.seconds, 1),
+        "train_windows": len(train_windows),
+        "val_windows": 0 if val_windows is None else len(val_windows),
+        "final_train_loss": result.train_curve[-1][1] if result.train_curve else None,
+        "final_val_loss": result.val_curve[-1][1] if result.val_curve else None,
+        "stage_steps": STAGE_STEPS,
+    }
+    info.update(metadata or {})
+    save_checkpoint(out, result.model, info)
+    save_curves(result, Path(out).with_suffix(".png"))
+    return result

@@ -1,0 +1,363 @@
+"""The learned behaviour model: layout, causal consistency, determinism, training, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tpp.config import PredictorConfig
+from tpp.data.synthetic import make_scene
+from tpp.dynamics import rollout
+from tpp.prediction.base import make_predictor
+from tpp.prediction.evaluation import synthetic_log
+from tpp.prediction.learned import (
+    DEFAULT_CHECKPOINT,
+    LearnedPredictor,
+    from_checkpoint,
+    load_model,
+    save_checkpoint,
+)
+from tpp.prediction.model import BehaviorModel, ModelConfig, integrate
+from tpp.prediction.training import TrainConfig, evaluate_loss, train
+from tpp.prediction.windows import (
+    NUM_HIST,
+    Windows,
+    _stack,
+    counterfactual_log,
+    from_frame,
+    is_validation,
+    lane_segments,
+    split_files,
+    to_frame,
+    window_at,
+)
+from tpp.types import EgoStage, EgoTree
+
+DT = 0.1
+STEPS = 10
+SMALL = ModelConfig(hidden=32, num_modes=3, num_heads=4)
+
+
+def small_model(seed: int = 0, config: ModelConfig = SMALL) -> BehaviorModel:
+    torch.manual_seed(seed)
+    return BehaviorModel(config).eval()
+
+
+def make_stage(parent: np.ndarray, states: np.ndarray, first_step: int) -> EgoStage:
+    num_nodes, num_rows = states.shape[:2]
+    zeros = np.zeros((num_nodes, num_rows))
+    return EgoStage(
+        parent=np.asarray(parent, dtype=int),
+        states=states,
+        accel=zeros,
+        yaw_rate=zeros,
+        curvature=zeros,
+        lat_accel=zeros,
+        jerk=zeros,
+        times=(first_step + np.arange(num_rows)) * DT,
+    )
+
+
+def grow(rng: np.random.Generator, parent_end: np.ndarray, parent: np.ndarray) -> np.ndarray:
+    """Random unicycle segments `(n, STEPS + 1, 4)` from the parents' end states."""
+    num = len(parent)
+    controls = np.stack([rng.uniform(-5.0, 2.0, num), rng.uniform(-0.3, 0.3, num)], -1)
+    return rollout(parent_end[parent], np.repeat(controls[:, None], STEPS, 1), DT)
+
+
+def random_tree(rng: np.random.Generator, root: np.ndarray, sizes: tuple[int, ...]) -> EgoTree:
+    stages, end, num_prev = [], root[None], 1
+    for k, num in enumerate(sizes):
+        extra = rng.integers(0, num_prev, max(num - num_prev, 0))
+        parent = np.sort(np.concatenate([np.arange(num_prev), extra]))
+        states = grow(rng, end, parent)
+        stages.append(make_stage(parent, states, k * STEPS))
+        end, num_prev = states[:, -1], num
+    return EgoTree(root=root, stages=tuple(stages), dt=DT)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene("highway", seed=1)
+
+
+def check_layout(tree, ego_tree, num_modes, num_agents, is_conditioned=True):
+    num_prev = 1
+    for stage, ego_stage in zip(tree.stages, ego_tree.stages):
+        num_ego = ego_stage.num_nodes if is_conditioned else 1
+        num_scen = num_prev * num_modes
+        assert stage.branching == num_modes
+        assert stage.states.shape == (num_ego, num_scen, num_agents, ego_stage.num_steps, 4)
+        assert stage.prob.shape == (num_ego, num_scen)
+        assert np.isfinite(stage.states).all()
+        np.testing.assert_allclose(stage.prob.reshape(num_ego, num_prev, -1).sum(-1), 1.0)
+        assert (stage.prob >= 0).all()
+        assert (stage.states[..., 2] >= 0).all()
+        num_prev = num_scen
+
+
+def test_layout_probabilities_and_determinism(scene):
+    predictor = LearnedPredictor(small_model())
+    ego_tree = random_tree(np.random.default_rng(0), scene.ego.array, (4, 9))
+    tree = predictor.predict(scene, ego_tree)
+    check_layout(tree, ego_tree, SMALL.num_modes, scene.agents.num_agents)
+    assert tree.agent_ids == scene.agents.ids
+    assert tree.is_ego_conditioned
+    again = predictor.predict(scene, ego_tree)
+    for a, b in zip(tree.stages, again.stages):
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.prob, b.prob)
+    # stage 1 starts at the agents' current states: the first step is one unicycle step away
+    first = tree.stages[0].states[..., 0, :2]
+    current = scene.agents.current[:, :2]
+    assert np.abs(first - current[None, None]).max() < 3.5  # <= 30 m/s * 0.1 s + slack
+
+
+def test_unconditioned_ablation_broadcasts(scene):
+    model = small_model()
+    predictor = LearnedPredictor(model, PredictorConfig(is_ego_conditioned=False))
+    ego_tree = random_tree(np.random.default_rng(1), scene.ego.array, (3, 7))
+    tree = predictor.predict(scene, ego_tree)
+    check_layout(tree, ego_tree, SMALL.num_modes, scene.agents.num_agents, is_conditioned=False)
+    assert not tree.is_ego_conditioned
+    other = random_tree(np.random.default_rng(2), scene.ego.array, (5, 6))
+    for a, b in zip(tree.stages, predictor.predict(scene, other).stages):
+        np.testing.assert_array_equal(a.states, b.states)  # the ego's future is not read
+    conditioned = LearnedPredictor(model).predict(scene, ego_tree)
+    assert not np.allclose(conditioned.stages[0].states[0], tree.stages[0].states[0])
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    sizes=st.sampled_from([(1, 2), (2, 5), (3, 3, 6), (4, 8)]),
+    latent=st.sampled_from(["discrete", "gaussian"]),
+)
+def test_causal_consistency(seed, sizes, latent):
+    """Ego trees equal in stages 1..k and different afterwards get equal scenarios up to k."""
+    rng = np.random.default_rng(seed)
+    scene = make_scene("highway", seed=seed % 7)
+    model = _shared_model()
+    num_stages = len(sizes)
+    k = int(rng.integers(1, num_stages))  # stages 1..k shared
+    first = random_tree(rng, scene.ego.array, sizes)
+    end = first.stages[k - 1].states[:, -1]
+    stages = list(first.stages[:k])
+    num_prev = first.stages[k - 1].num_nodes
+    for j in range(k, num_stages):
+        num = int(rng.integers(num_prev, num_prev + 4))
+        parent = np.sort(
+            np.concatenate([np.arange(num_prev), rng.integers(0, num_prev, num - num_prev)])
+        )
+        states = grow(rng, end, parent)
+        stages.append(make_stage(parent, states, j * STEPS))
+        end, num_prev = states[:, -1], num
+    second = dataclasses.replace(first, stages=tuple(stages))
+    a = LearnedPredictor(model, PredictorConfig(seed=3), latent=latent).predict(scene, first)
+    b = LearnedPredictor(model, PredictorConfig(seed=3), latent=latent).predict(scene, second)
+    for j in range(k):
+        np.testing.assert_array_equal(a.stages[j].states, b.stages[j].states)
+        np.testing.assert_array_equal(a.stages[j].prob, b.stages[j].prob)
+
+
+_MODEL_CACHE: dict[str, BehaviorModel] = {}
+
+
+def _shared_model() -> BehaviorModel:
+    if "model" not in _MODEL_CACHE:
+        _MODEL_CACHE["model"] = small_model(5)
+    return _MODEL_CACHE["model"]
+
+
+def test_gaussian_latent_samples_at_every_call(scene):
+    predictor = LearnedPredictor(small_model(), latent="gaussian")
+    ego_tree = random_tree(np.random.default_rng(3), scene.ego.array, (2, 4))
+    a = predictor.predict(scene, ego_tree)
+    b = predictor.predict(scene, ego_tree)
+    check_layout(a, ego_tree, SMALL.num_modes, scene.agents.num_agents)
+    np.testing.assert_allclose(a.stages[0].prob, 1.0 / SMALL.num_modes)
+    assert not np.array_equal(a.stages[0].states, b.stages[0].states)
+    # the same seed gives the same sequence of samples
+    c = LearnedPredictor(predictor.model, latent="gaussian").predict(scene, ego_tree)
+    np.testing.assert_array_equal(a.stages[0].states, c.stages[0].states)
+
+
+def test_no_agents_and_no_map(scene):
+    empty = dataclasses.replace(
+        scene, agents=scene.agents.select(np.zeros(scene.agents.num_agents, bool)), lane_map=None
+    )
+    ego_tree = random_tree(np.random.default_rng(4), scene.ego.array, (2, 3))
+    tree = LearnedPredictor(small_model()).predict(empty, ego_tree)
+    check_layout(tree, ego_tree, SMALL.num_modes, 0)
+    tree = LearnedPredictor(small_model()).predict(
+        dataclasses.replace(scene, lane_map=None), ego_tree
+    )
+    check_layout(tree, ego_tree, SMALL.num_modes, scene.agents.num_agents)
+
+
+def test_wrong_stage_length_is_refused(scene):
+    states = rollout(scene.ego.array[None], np.zeros((1, 5, 2)), DT)
+    tree = EgoTree(root=scene.ego.array, stages=(make_stage(np.zeros(1), states, 0),), dt=DT)
+    with pytest.raises(ValueError, match="10 steps"):
+        LearnedPredictor(small_model()).predict(scene, tree)
+
+
+def test_integrate_matches_numpy_unicycle():
+    rng = np.random.default_rng(0)
+    start = np.column_stack([rng.normal(size=(6, 2)), rng.uniform(0, 5, 6), rng.normal(size=6)])
+    controls = np.stack([rng.uniform(-8, 4, (6, 10)), rng.uniform(-1, 1, (6, 10))], -1)
+    expected = rollout(start, controls, DT)[:, 1:]
+    got = integrate(torch.as_tensor(start), torch.as_tensor(controls), DT).numpy()
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+def test_frames_round_trip_and_lane_segments(scene):
+    rng = np.random.default_rng(0)
+    states = np.column_stack(
+        [rng.normal(size=(5, 2)) * 30, rng.uniform(0, 9, 5), rng.normal(size=5)]
+    )
+    origin = np.array([3.0, -2.0, 0.7])
+    np.testing.assert_allclose(from_frame(to_frame(states, origin), origin), states, atol=1e-9)
+    segments = lane_segments(scene.lane_map)
+    assert segments.ndim == 3 and segments.shape[1:] == (8, 2)
+    assert lane_segments(scene.lane_map) is segments  # cached
+
+
+def _tiny_windows(num_logs: int = 3) -> Windows:
+    samples = []
+    for seed in range(num_logs):
+        scene_log = synthetic_log(f"synthetic:highway?seed={seed}&num_agents=6")
+        samples.append(window_at(scene_log, NUM_HIST - 1, 0, max_agents=8))
+        rng = np.random.default_rng(seed)
+        counterfactual = counterfactual_log(scene_log, 0, NUM_HIST - 1, rng)
+        samples.append(window_at(counterfactual, NUM_HIST, 0, max_agents=8, is_counterfactual=True))
+    windows = _stack(samples, ("synthetic",))
+    assert windows.agent_hist.shape[1:] == (8, NUM_HIST, 4)
+    assert windows.is_target.any()
+    return windows
+
+
+def test_short_training_lowers_the_loss(tmp_path):
+    windows = _tiny_windows()
+    config = TrainConfig(
+        max_steps=30,
+        batch_size=6,
+        learning_rate=3e-3,
+        val_every=1000,
+        mirror_fraction=0.0,
+        uncond_fraction=0.0,
+        gaussian_fraction=0.0,
+        warmup_fraction=0.0,
+        num_threads=1,
+    )
+    torch.manual_seed(0)
+    before = evaluate_loss(BehaviorModel(SMALL), windows, config)
+    result = train(windows, windows, SMALL, config)
+    after = evaluate_loss(result.model, windows, config)
+    assert result.steps == 30
+    assert after < 0.8 * before
+    # checkpoint round trip: the same predictions
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, result.model, {"note": "test"})
+    loaded = load_model(path)
+    scene = make_scene("highway", seed=0)
+    ego_tree = random_tree(np.random.default_rng(0), scene.ego.array, (3, 5))
+    a = LearnedPredictor(result.model).predict(scene, ego_tree)
+    b = make_predictor(str(path)).predict(scene, ego_tree)
+    for x, y in zip(a.stages, b.stages):
+        np.testing.assert_array_equal(x.states, y.states)
+        np.testing.assert_array_equal(x.prob, y.prob)
+    assert loaded.config == SMALL
+
+
+def test_mismatched_checkpoints_are_refused(tmp_path):
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, small_model())
+    with pytest.raises(ValueError, match="hidden=32"):
+        from_checkpoint(path, hidden=64)
+    with pytest.raises(ValueError, match="num_modes"):
+        from_checkpoint(path, num_modes=4)
+    payload = torch.load(path, weights_only=True)
+    payload["version"] = 99
+    torch.save(payload, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="version"):
+        from_checkpoint(tmp_path / "old.pt")
+    payload = torch.load(path, weights_only=True)
+    payload["model_config"]["hidden"] = 48
+    payload["model_config"]["num_heads"] = 4
+    torch.save(payload, tmp_path / "shape.pt")
+    with pytest.raises(ValueError, match="does not fit"):
+        from_checkpoint(tmp_path / "shape.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="checkpoint"):
+        make_predictor(str(tmp_path / "junk.pt"))
+
+
+def test_shipped_checkpoint_predicts_and_plans():
+    from tpp.planner.tpp import make_planner
+
+    assert DEFAULT_CHECKPOINT.is_file(), "the shipped model src/tpp/models/learned.pt is missing"
+    scene = make_scene("highway")
+    predictor = make_predictor("learned")
+    assert predictor.model.config == ModelConfig()
+    ego_tree = random_tree(np.random.default_rng(0), scene.ego.array, (4, 12))
+    tree = predictor.predict(scene, ego_tree)
+    check_layout(tree, ego_tree, predictor.model.config.num_modes, scene.agents.num_agents)
+    plan = make_planner("tpp", "learned").plan(scene)
+    assert np.isfinite(plan.value)
+    assert plan.scenario_tree.stages[-1].num_modes == 16
+    assert plan.trajectory.shape[1] == 4
+
+
+def test_split_is_by_scene_and_deterministic():
+    assert is_validation("/x/nuscenes_mini/scene-0916.pkl")
+    assert is_validation("scene-1100.pkl")
+    assert not is_validation("scene-0061.pkl")
+    names = [f"USA_US101-{i}_1_T-1.xml.gz" for i in range(1, 40)]
+    val = split_files(names, "val")
+    train_files = split_files(names, "train")
+    assert set(val).isdisjoint(train_files) and len(val) + len(train_files) == len(names)
+    assert 0.05 < len(val) / len(names) < 0.4
+    assert val == split_files(list(reversed(names)), "val")[::-1]
+
+
+def test_train_command_end_to_end(tmp_path, shared_data):
+    from tpp.cli import main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    source = shared_data / "commonroad_ngsim" / "USA_US101-1_1_T-1.xml.gz"
+    assert not is_validation(source)
+    shutil.copy(source, data / source.name)
+    out = tmp_path / "model" / "learned.pt"
+    args = [
+        "train",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--max-steps",
+        "3",
+        "--counterfactual-per-log",
+        "2",
+        "--cache",
+        str(tmp_path / "cache"),
+        "--hidden",
+        "32",
+        "--threads",
+        "1",
+    ]
+    assert main(args) == 0
+    assert out.is_file() and out.with_suffix(".png").is_file()
+    assert list((tmp_path / "cache").glob("windows-*.npz"))
+    model = load_model(out, hidden=32)
+    assert model.config.hidden == 32
+    assert main(args) == 0  # a rerun reads the cached windows
+    json.dumps(torch.load(out, weights_only=True)["metadata"])
