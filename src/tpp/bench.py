@@ -62,6 +62,23 @@ def sim_realtime_factor(duration: float = 8.0) -> float:
     return duration / (time.perf_counter() - start)
 
 
+def _learned_ms(scene, tree, config, repeats: int) -> dict[str, float]:
+    """`predict_learned_ms` (the whole tree) and `plan_learned_ms`; empty without torch."""
+    try:
+        from tpp.prediction.learned import default_predictor
+    except ImportError:
+        return {}
+    from tpp.planner.tpp import TreePlanner
+
+    predictor = default_predictor(config.predictor)
+    planner = TreePlanner("tpp", predictor, config)
+    count = max(5, repeats // 5)
+    return {
+        "predict_learned_ms": median_ms(lambda: predictor.predict(scene, tree), count),
+        "plan_learned_ms": median_ms(lambda: planner.plan(scene), count),
+    }
+
+
 def run_benchmarks(repeats: int = 50) -> dict[str, float]:
     """The keys of DESIGN section 4 that exist so far, in milliseconds (medians)."""
     from tpp.planner.cost import stage_costs
@@ -76,12 +93,14 @@ def run_benchmarks(repeats: int = 50) -> dict[str, float]:
     total = list(costs.total)
     kinematic = make_planner("tpp", "kinematic", config)
     reactive = make_planner("tpp", "reactive", config)
+    learned_ms = _learned_ms(scene, tree, config, repeats)
     results = {
         "sample_ms": median_ms(lambda: sample_scene_tree(scene, config.sampler), repeats),
         "cost_ms": median_ms(lambda: stage_costs(scene, tree, scenarios, config.cost), repeats),
         "solve_ms": median_ms(lambda: solve(parents, prob, total), repeats * 4),
         "plan_kinematic_ms": median_ms(lambda: kinematic.plan(scene), repeats),
         "plan_reactive_ms": median_ms(lambda: reactive.plan(scene), max(5, repeats // 5)),
+        **learned_ms,
         "sim_realtime_factor": sim_realtime_factor(),
         "ego_nodes": int(sum(stage.num_nodes for stage in tree.stages)),
         "scenario_leaves": int(scenarios.stages[-1].num_modes),

@@ -165,7 +165,11 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--predictor", default="reactive", help="cv, kinematic, reactive")
+    parser.add_argument(
+        "--predictor",
+        default="reactive",
+        help="cv, kinematic, reactive, learned or a checkpoint path",
+    )
     parser.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
     parser.add_argument(
         "--unconditioned", action="store_true", help="predict without ego-conditioning (ablation)"
@@ -195,7 +199,11 @@ def build_parser() -> argparse.ArgumentParser:
     plan = commands.add_parser("plan", help="one planning call on a scene")
     plan.add_argument("--scene", default="synthetic:highway?seed=0", help="scene source (SRC)")
     plan.add_argument("--planner", default="tpp", choices=["tpp", "nce", "ncr", "ncg"])
-    plan.add_argument("--predictor", default="reactive", help="cv, kinematic, reactive")
+    plan.add_argument(
+        "--predictor",
+        default="reactive",
+        help="cv, kinematic, reactive, learned or a checkpoint path",
+    )
     plan.add_argument("--seed", type=int, default=0, help="sampler seed")
     plan.add_argument(
         "--unconditioned", action="store_true", help="predict without ego-conditioning (ablation)"
@@ -230,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="the main job: a closed-loop drive on a synthetic scene"
     )
     demo.add_argument("--scene", default="synthetic:merge?seed=0")
-    demo.add_argument("--predictor", default="reactive")
+    demo.add_argument("--predictor", default="learned")
     demo.add_argument("--duration", type=float, default=8.0)
     demo.add_argument("--out", default="out")
     demo.set_defaults(run=_demo)
