@@ -38,7 +38,8 @@ from tpp.prediction.windows import (
     to_frame,
     window_at,
 )
-from tpp.types import EgoStage, EgoTree
+from tpp.types import EgoTree
+from trees import make_stage
 
 DT = 0.1
 STEPS = 10
@@ -48,21 +49,6 @@ SMALL = ModelConfig(hidden=32, num_modes=3, num_heads=4)
 def small_model(seed: int = 0, config: ModelConfig = SMALL) -> BehaviorModel:
     torch.manual_seed(seed)
     return BehaviorModel(config).eval()
-
-
-def make_stage(parent: np.ndarray, states: np.ndarray, first_step: int) -> EgoStage:
-    num_nodes, num_rows = states.shape[:2]
-    zeros = np.zeros((num_nodes, num_rows))
-    return EgoStage(
-        parent=np.asarray(parent, dtype=int),
-        states=states,
-        accel=zeros,
-        yaw_rate=zeros,
-        curvature=zeros,
-        lat_accel=zeros,
-        jerk=zeros,
-        times=(first_step + np.arange(num_rows)) * DT,
-    )
 
 
 def grow(rng: np.random.Generator, parent_end: np.ndarray, parent: np.ndarray) -> np.ndarray:

@@ -19,25 +19,11 @@ from tpp.prediction import (
     make_predictor,
 )
 from tpp.prediction.reactive import Mode
-from tpp.types import Agents, AgentType, EgoStage, EgoState, EgoTree, ScenarioTree, Scene, State
+from tpp.types import Agents, AgentType, EgoState, EgoTree, ScenarioTree, Scene, State
+from trees import make_stage
 
 DT = 0.1
 STEPS = 10
-
-
-def make_stage(parent: np.ndarray, states: np.ndarray) -> EgoStage:
-    num_nodes, num_rows = states.shape[:2]
-    zeros = np.zeros((num_nodes, num_rows))
-    return EgoStage(
-        parent=np.asarray(parent, dtype=int),
-        states=states,
-        accel=zeros,
-        yaw_rate=zeros,
-        curvature=zeros,
-        lat_accel=zeros,
-        jerk=zeros,
-        times=np.arange(num_rows) * DT,
-    )
 
 
 def grow_stage(
