@@ -137,6 +137,7 @@ def test_eval_appends_resumes_and_summarizes(tmp_path):
     ):
         assert key in data["planners"]["tpp"]
     assert (tmp_path / "metrics.png").exists() and (tmp_path / "summary.md").exists()
+    assert (tmp_path / "bar_collision_rate.png").exists()
     evaluate(sources, ["tpp", "ncg"], "kinematic", tmp_path, config)  # nothing left to do
     assert len(read_records(tmp_path / "episodes.jsonl")) == 4
 

@@ -323,22 +323,31 @@ def _latest(records: list[dict]) -> list[dict]:
     return list(best.values())
 
 
+BAR_CHART_METRICS = ("collision_rate", "offroad_rate", "coverage", "progress_m", "plan_ms_p50")
+
+
 def save_bar_charts(summary: dict[str, dict], out: Path) -> None:
+    """One bar chart per metric (`bar_<metric>.png`, planners side by side) and all of them in
+    one figure (`metrics.png`)."""
     from tpp.io import atomic_path
     from tpp.viz.plot import _pyplot
 
     plt = _pyplot()
-    metrics = ("collision_rate", "offroad_rate", "coverage", "progress_m", "plan_ms_p50")
-    fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3), dpi=100)
     planners = list(summary)
-    for ax, metric in zip(axes, metrics):
-        ax.bar(
-            planners,
-            [summary[p][metric] for p in planners],
-            color=["tab:red", "tab:blue", "tab:green", "tab:orange"][: len(planners)],
-        )
+    colors = ["tab:red", "tab:blue", "tab:green", "tab:orange"] * len(planners)
+
+    def bars(ax, metric: str) -> None:
+        ax.bar(planners, [summary[p][metric] for p in planners], color=colors[: len(planners)])
         ax.set_title(metric)
-    fig.tight_layout()
-    with atomic_path(out / "metrics.png") as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+
+    figures = {"metrics.png": plt.subplots(1, len(BAR_CHART_METRICS), figsize=(16, 3), dpi=100)}
+    for ax, metric in zip(figures["metrics.png"][1], BAR_CHART_METRICS):
+        bars(ax, metric)
+    for metric in BAR_CHART_METRICS:
+        figures[f"bar_{metric}.png"] = plt.subplots(figsize=(4, 3), dpi=100)
+        bars(figures[f"bar_{metric}.png"][1], metric)
+    for name, (fig, _) in figures.items():
+        fig.tight_layout()
+        with atomic_path(out / name) as tmp:
+            fig.savefig(tmp, format="png")
+        plt.close(fig)

@@ -20,6 +20,7 @@ from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
 
 AGENT_MODELS = ("log", "reactive")
 EGO_LOOKAHEAD = 1.0  # [s] reactive agents also yield to where the ego will be this soon
+OBSERVATION_SCALE = 10.0  # [m] agents this far from the ego count half when matching a branch
 SAME_WAY = np.radians(30.0)  # [rad] headings this close count as driving the same way
 
 
@@ -257,7 +258,10 @@ class Simulation:
                 known = rows >= 0
                 predicted = scenario_stage.states[ego_row][children][:, known, -1, :2]  # (B, A, 2)
                 actual = state.agents[rows[known], :2]
-                error = ((predicted - actual[None]) ** 2).sum(-1).sum(-1)
+                # agents near the ego decide which branch matters: weight by proximity
+                distance = np.linalg.norm(actual - state.ego[:2], axis=-1)
+                weight = 1.0 / (1.0 + (distance / OBSERVATION_SCALE) ** 2)
+                error = (((predicted - actual[None]) ** 2).sum(-1) * weight).sum(-1)
                 observed = children[int(np.argmin(error))]
             parent = int(observed)
         return parent
