@@ -25,9 +25,6 @@ MIN_GAP = 8.0  # [m] bumper gap kept at spawn, plus GAP_TIME * speed
 GAP_TIME = 0.5  # [s]
 
 
-# ---------------------------------------------------------------------- shared helpers
-
-
 def _offset_line(ref: np.ndarray, offset: float) -> np.ndarray:
     """`ref` moved `offset` [m] along its left normal (vertex normals averaged from the segments)."""
     tangent = np.gradient(ref, axis=0)
@@ -132,9 +129,6 @@ def _ego_from(spawner: _Spawner, lane: int, s: float, speed: float) -> EgoState:
 def _route(lane_map: LaneMap, lanes: list[int]) -> np.ndarray:
     pieces = [lane_map.centerlines[lanes[0]]] + [lane_map.centerlines[j][1:] for j in lanes[1:]]
     return np.concatenate(pieces, axis=0)
-
-
-# ---------------------------------------------------------------------- scenes
 
 
 def highway(

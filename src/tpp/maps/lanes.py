@@ -186,8 +186,6 @@ class LaneMap:
         set_(self, "_half_seg_max", 0.5 * float(self.seg_length.max()))
         shapely.prepare(self.drivable)
 
-    # ------------------------------------------------------------------ construction
-
     @classmethod
     def from_centerlines(
         cls,
@@ -274,8 +272,6 @@ class LaneMap:
             speed_limits=limits,
             drivable=drivable,
         )
-
-    # ------------------------------------------------------------------ queries
 
     @property
     def num_lanes(self) -> int:
@@ -464,9 +460,6 @@ class LaneMap:
     def speed_limit_at(self, lane: np.ndarray) -> np.ndarray:
         """`(N,)` speed limit [m/s] of each lane index, NaN where unknown."""
         return self.speed_limits[np.asarray(lane, dtype=int)]
-
-
-# ---------------------------------------------------------------------- inference helpers
 
 
 def _end_headings(lines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -50,10 +50,6 @@ VAL_NGSIM_SALT = "v1"  # prefix of the file stem hashed for the NGSIM split
 CACHE_VERSION = 3
 
 
-# ---------------------------------------------------------------------------------------------
-# frames and features
-
-
 def to_frame(states: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Packed states `(..., 4)` from the world into the frame at `origin` `(3,)` `[x, y, yaw]`."""
     states = np.asarray(states, dtype=float)
@@ -189,10 +185,6 @@ def featurize(scene: Scene, agents: Agents, num_agents: int | None = None) -> Sc
         map_points=map_points,
         map_valid=map_valid,
     )
-
-
-# ---------------------------------------------------------------------------------------------
-# windows
 
 
 @dataclass(frozen=True)
@@ -505,10 +497,6 @@ def counterfactual_windows(
             continue
         out.append(window_at(sim_log, NUM_HIST, 0, is_counterfactual=True, source=source))
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# split and datasets
 
 
 def is_validation(path: str | Path) -> bool:
