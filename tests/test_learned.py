@@ -12,7 +12,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tpp.config import PredictorConfig
+from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import rollout
 from tpp.prediction.base import make_predictor
@@ -347,3 +347,25 @@ def test_train_command_end_to_end(tmp_path, shared_data):
     assert model.config.hidden == 32
     assert main(args) == 0  # a rerun reads the cached windows
     json.dumps(torch.load(out, weights_only=True)["metadata"])
+
+
+def test_agents_beyond_the_nearest_max_agents_are_predicted_at_constant_velocity():
+    from tpp.data.synthetic import make_scene
+    from tpp.prediction.learned import default_predictor
+    from tpp.prediction.windows import MAX_AGENTS
+    from tpp.sampler.tree import sample_scene_tree
+
+    scene = make_scene("highway", seed=1, num_agents=40, num_lanes=4, length=900.0)
+    assert scene.agents.num_agents > MAX_AGENTS
+    tree = sample_scene_tree(scene, PlannerConfig().sampler)
+    scenarios = default_predictor().predict(scene, tree)
+    assert scenarios.num_agents == scene.agents.num_agents
+    assert set(scenarios.agent_ids) == set(scene.agents.ids)
+    far = scenarios.agent_ids.index(
+        scene.agents.ids[int(np.argmax(np.abs(scene.agents.current[:, 0] - scene.ego.x)))]
+    )
+    assert far >= MAX_AGENTS
+    current = scene.agents.current[scene.agents.ids.index(scenarios.agent_ids[far])]
+    end = scenarios.stages[0].states[0, 0, far, -1]
+    expected = current[:2] + current[2] * 1.0 * np.array([np.cos(current[3]), np.sin(current[3])])
+    np.testing.assert_allclose(end[:2], expected, atol=1e-6)

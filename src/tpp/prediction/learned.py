@@ -14,6 +14,7 @@ predicted once (`num_ego` = 1, broadcast).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import fields
 from pathlib import Path
@@ -23,6 +24,7 @@ import torch
 
 from tpp.config import PredictorConfig
 from tpp.prediction.base import PREDICTORS, make_tree, present_agents
+from tpp.prediction.kinematic import ConstantVelocityPredictor
 from tpp.prediction.model import (
     MODEL_VERSION,
     BehaviorModel,
@@ -31,7 +33,7 @@ from tpp.prediction.model import (
     ModelConfig,
     PairBatch,
 )
-from tpp.prediction.windows import NUM_HIST, featurize, from_frame, to_frame
+from tpp.prediction.windows import MAX_AGENTS, NUM_HIST, featurize, from_frame, to_frame
 from tpp.types import EgoTree, ScenarioStage, ScenarioTree, Scene
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "learned.pt"
@@ -70,10 +72,36 @@ class LearnedPredictor:
             torch.set_num_threads(self.num_threads)
         try:
             with torch.inference_mode():
-                return self._predict(scene, ego_tree)
+                return self._predict_nearest(scene, ego_tree)
         finally:
             if torch.get_num_threads() != previous:
                 torch.set_num_threads(previous)
+
+    def _predict_nearest(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+        """The model for the `MAX_AGENTS` agents nearest to the ego (as it was trained), constant
+        velocity for the rest (a crowd of parked cars would otherwise dominate the run time)."""
+        agents = present_agents(scene)
+        if agents.num_agents <= MAX_AGENTS:
+            return self._predict(scene, ego_tree)
+        distance = np.linalg.norm(agents.current[:, :2] - scene.ego.array[:2], axis=1)
+        is_near = np.zeros(agents.num_agents, dtype=bool)
+        is_near[np.argsort(distance, kind="stable")[:MAX_AGENTS]] = True
+        near = self._predict(dataclasses.replace(scene, agents=agents.select(is_near)), ego_tree)
+        far_scene = dataclasses.replace(scene, agents=agents.select(~is_near))
+        far = ConstantVelocityPredictor(self.config).predict(far_scene, ego_tree)
+        stages = []
+        for near_stage, far_stage in zip(near.stages, far.stages):
+            shape = near_stage.states.shape[:2] + far_stage.states.shape[2:]
+            far_states = np.broadcast_to(far_stage.states, shape)
+            states = np.concatenate([near_stage.states, far_states], axis=2)
+            stages.append(dataclasses.replace(near_stage, states=states))
+        return dataclasses.replace(
+            near,
+            stages=tuple(stages),
+            agent_extent=np.concatenate([near.agent_extent, far.agent_extent]),
+            agent_kind=np.concatenate([near.agent_kind, far.agent_kind]),
+            agent_ids=near.agent_ids + far.agent_ids,
+        )
 
     def _predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
         model, config = self.model, self.model.config
