@@ -283,3 +283,26 @@ def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
     result = rollout(simulation, make_planner("tpp", "cv"))
     assert result.ego[:, State.V].min() > 20.0  # the ego closes in at speed
     assert np.diff(result.agents[:, 0, State.V]).min() > -0.05  # and the agent ahead does not brake
+
+
+@pytest.mark.parametrize("mode", [0, 1])
+def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
+    simulation = _short_sim("highway", seed=0, replan_interval=2.0)
+    state = simulation.reset()
+    plan = make_planner("tpp", "kinematic").plan(simulation.observe(state))
+    state = simulation.with_plan(state, plan)
+    for _ in range(plan.ego_tree.stages[0].num_steps):  # to the end of stage 1
+        state = simulation.step(state)
+    # the agents end stage 1 exactly where scenario node `mode` (keep speed / brake) said
+    names = [simulation.log.ids[t] for t in simulation.tracks]
+    rows = [names.index(name) for name in plan.scenario_tree.agent_ids]
+    agents = state.agents.copy()
+    agents[rows] = plan.scenario_tree.stages[0].states[0, mode, :, -1]
+    state = replace(state, agents=agents)
+    assert simulation._observed_scenario(state, 1) == mode
+    extended = simulation._extend_reference(state)
+    chosen = int(plan.policy.choice[0][plan.stage_nodes[0], mode])
+    assert extended.stage_nodes == (plan.stage_nodes[0], chosen)
+    np.testing.assert_array_equal(
+        extended.reference[-10:], plan.ego_tree.stages[1].states[chosen, 1:]
+    )
