@@ -287,7 +287,8 @@ def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
 
 @pytest.mark.parametrize("mode", [0, 1])
 def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
-    simulation = _short_sim("highway", seed=0, replan_interval=2.0)
+    # on this scene the policy takes a different second stage in the two branches
+    simulation = _short_sim("merge", seed=1, replan_interval=2.0)
     state = simulation.reset()
     plan = make_planner("tpp", "kinematic").plan(simulation.observe(state))
     state = simulation.with_plan(state, plan)
@@ -302,6 +303,7 @@ def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
     assert simulation._observed_scenario(state, 1) == mode
     extended = simulation._extend_reference(state)
     chosen = int(plan.policy.choice[0][plan.stage_nodes[0], mode])
+    assert chosen != int(plan.policy.choice[0][plan.stage_nodes[0], 1 - mode])
     assert extended.stage_nodes == (plan.stage_nodes[0], chosen)
     np.testing.assert_array_equal(
         extended.reference[-10:], plan.ego_tree.stages[1].states[chosen, 1:]
