@@ -188,7 +188,7 @@ def featurize(scene: Scene, agents: Agents, num_agents: int | None = None) -> Sc
 
 
 @dataclass(frozen=True)
-class Windows:
+class Windows(SceneFeatures):
     """A stack of `N` windows; the `SceneFeatures` fields with a leading `(N, ...)` axis, plus:
 
     `agent_future`: `(N, A, FUTURE_STEPS, 4)` the agents' states after now, scene frame;
@@ -196,16 +196,6 @@ class Windows:
     conditioning ego's; `is_counterfactual`: `(N,)`; `source`: `(N,)` index into `sources`.
     """
 
-    origin: np.ndarray
-    agent_hist: np.ndarray
-    agent_hist_valid: np.ndarray
-    agent_valid: np.ndarray
-    agent_extent: np.ndarray
-    agent_kind: np.ndarray
-    ego_current: np.ndarray
-    ego_extent: np.ndarray
-    map_points: np.ndarray
-    map_valid: np.ndarray
     agent_future: np.ndarray
     future_valid: np.ndarray
     ego_future: np.ndarray
