@@ -96,10 +96,16 @@ class Policy:
                     f"prob[{k}] (stage {k + 1}): shape {p.shape}, expected {self.value[k].shape}"
                 )
             r = self.root_choice if k == 0 else int(self.choice[k - 1][ego[-1], scenario[-1]])
-            first = scenario[-1] * b if scenario else 0
             ego.append(r)
-            scenario.append(first + int(np.argmax(p[r, first : first + b])))
+            scenario.append(most_likely_child(p, r, scenario[-1] if scenario else 0, b))
         return ego, scenario
+
+
+def most_likely_child(prob: np.ndarray, ego_node: int, parent: int, branching: int) -> int:
+    """The most likely child of scenario node `parent` under `ego_node`, for a stage's
+    ``(n_k, M_k)`` probabilities with `branching` children per node (ties: lowest index)."""
+    first = parent * branching
+    return first + int(np.argmax(prob[ego_node, first : first + branching]))
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import numpy as np
 
 from tpp.config import PlannerConfig
 from tpp.planner.cost import stage_costs
-from tpp.planner.dp import solve, solve_open_loop
+from tpp.planner.dp import most_likely_child, solve, solve_open_loop
 from tpp.sampler.tree import sample_scene_tree
 from tpp.types import Plan, Scene
 
@@ -139,10 +139,7 @@ def fixed_path_choice(prob: list[np.ndarray], path: list[int]) -> list[np.ndarra
 def most_likely_scenarios(prob: list[np.ndarray], path: list[int]) -> list[int]:
     """The most likely scenario node per stage along a fixed ego path (ties: lowest index)."""
     nodes: list[int] = []
-    parent = 0
     for k, node in enumerate(path):
         branching = prob[k].shape[1] // (prob[k - 1].shape[1] if k else 1)
-        siblings = prob[k][node, parent * branching : (parent + 1) * branching]
-        parent = parent * branching + int(np.argmax(siblings))
-        nodes.append(parent)
+        nodes.append(most_likely_child(prob[k], node, nodes[-1] if nodes else 0, branching))
     return nodes
