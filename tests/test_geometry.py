@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -56,3 +57,20 @@ def test_rollout_straight_and_no_reversing():
         rollout(np.array([0, 0, 5.0, 0]), np.tile([1.0, 0.2], (5, 1)), 0.1), 0.1
     )
     np.testing.assert_allclose(controls, np.tile([1.0, 0.2], (5, 1)), atol=1e-9)
+
+
+def test_fastest_drive_on_a_straight_and_around_a_circle():
+    from tpp.dynamics import fastest_drive
+
+    line = np.stack([np.linspace(0.0, 100.0, 11), np.zeros(11)], 1)
+    # 10 -> 20 m/s at 4 m/s^2 in 2.5 s (37.5 m), then 2.5 s at 20 m/s; past the end it goes on
+    assert fastest_drive(line, 10.0, 20.0, 5.0, 4.0, 6.0) == pytest.approx(87.5)
+    assert fastest_drive(line, 10.0, 20.0, 10.0, 4.0, 6.0) == pytest.approx(187.5)
+    angle = np.linspace(0.0, np.pi, 400)
+    circle = 20.0 * np.stack([np.cos(angle), np.sin(angle)], 1)  # 20 m radius, 62.8 m long
+    cap = np.sqrt(6.0 * 20.0)  # lateral acceleration 6 m/s^2
+    expected = (cap**2 - 25.0) / 8.0 + (5.0 - (cap - 5.0) / 4.0) * cap
+    assert fastest_drive(circle, 5.0, 20.0, 5.0, 4.0, 6.0) == pytest.approx(expected, rel=0.01)
+    # a yaw-rate limit of 0.4 rad/s caps the speed at 8 m/s on the circle
+    expected = (8.0**2 - 25.0) / 8.0 + (5.0 - 3.0 / 4.0) * 8.0
+    assert fastest_drive(circle, 5.0, 20.0, 5.0, 4.0, 6.0, 0.4) == pytest.approx(expected, rel=0.01)

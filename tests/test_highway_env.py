@@ -21,6 +21,9 @@ from tpp.integrations.highway_env import (
     collision_margin,
     controls_from_plan,
     curve_speed,
+    episode_duration,
+    free_road_bound,
+    make_controller,
     make_env,
     normalized_action,
     resample_history,
@@ -209,3 +212,21 @@ def test_history_resampled_to_the_scene_step():
 def test_collision_margin_grows_with_speed_only_past_the_base():
     assert collision_margin(5.0, 1.0, 0.07) == 1.0  # slow: the planner's own margin
     assert collision_margin(30.0, 1.0, 0.07) == pytest.approx(2.1)
+
+
+def test_free_road_bound_is_above_what_the_drivers_reach():
+    config = HighwayConfig(env_id="roundabout-v0", planner="idm", duration=3.0)
+    env = make_env(config)
+    env.reset(seed=0)
+    duration = episode_duration(env, config)
+    bound = free_road_bound(env, "roundabout-v0", duration, DynamicLimits())
+    looser = free_road_bound(env, "roundabout-v0", duration, DynamicLimits(max_lat_accel=12.0))
+    assert 0.0 < bound < looser <= 20.0  # the lane speed limit
+    result = run_episode(
+        env,
+        HighwayConfig(env_id="roundabout-v0", duration=3.0),
+        0,
+        make_controller(HighwayConfig(env_id="roundabout-v0")),
+    )
+    assert result.mean_speed <= bound + 0.5
+    env.close()

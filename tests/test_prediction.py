@@ -340,6 +340,27 @@ def test_reactive_deviate_mode_changes_lane():
     assert abs(y[4]) < 1e-9  # no-yield, no-yield: stays
 
 
+def test_reactive_completes_a_lane_change_under_way():
+    lane_map = lane_map_or_none()
+    if lane_map is None:
+        pytest.skip("tpp.maps not available")
+    # 0.8 m left of the middle lane's centre, heading 0.1 rad left at 15 m/s (1.5 m/s sideways);
+    # a second car 0.3 m right of centre creeping right (0.4 m/s sideways), a third straight
+    agents = np.array(
+        [[-30.0, 0.8, 15.0, 0.1], [-60.0, -0.3, 15.0, -0.027], [-90.0, 0.0, 15.0, 0.0]]
+    )
+    tree = ReactivePredictor(num_modes=3).predict(
+        make_scene_(agents, lane_map=lane_map), random_tree(0, (2, 4))
+    )
+    y = tree.stages[1].states[0, :, :, -1, State.Y]  # (M, A) at the horizon
+    keep, deviate = y[Mode.NO_YIELD * 3 + Mode.NO_YIELD], y[Mode.DEVIATE * 3 + Mode.DEVIATE]
+    assert keep[0] > 2.5  # goes on into the left lane (centre 3.5 m) without deviating
+    assert deviate[0] < keep[0] - 1.0  # its deviation turns back
+    assert abs(keep[1]) < 0.5  # a small drift is no lane change ...
+    assert deviate[1] < -0.5  # ... but its deviation goes the way it drifts
+    assert abs(keep[2]) < 1e-6 and deviate[2] > 0.5  # straight: deviates left
+
+
 @pytest.mark.parametrize("name", ALL)
 def test_zero_agents(name):
     scene = Scene(ego=EgoState(x=0.0, y=0.0, speed=10.0, yaw=0.0), agents=Agents.empty(3))

@@ -90,6 +90,7 @@ class CostWeights:
     """Weights of the running cost terms; each term is integrated over a stage (sum x dt)."""
 
     collision: float = 500.0
+    headway: float = 0.0  # off by default: the paper's cost has no following-distance term
     offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
@@ -101,6 +102,7 @@ class CostWeights:
     yaw_rate: float = 0.5
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
+    headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():

@@ -11,7 +11,15 @@ import numpy as np
 from tpp.geometry import wrap_angle
 from tpp.types import State
 
-__all__ = ["IDMParams", "controls_from_states", "idm_accel", "rollout", "step", "wrap_angle"]
+__all__ = [
+    "IDMParams",
+    "controls_from_states",
+    "fastest_drive",
+    "idm_accel",
+    "rollout",
+    "step",
+    "wrap_angle",
+]
 
 
 def rollout(initial: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
@@ -79,3 +87,57 @@ def idm_accel(speed, desired_speed, gap, closing_speed, params: IDMParams) -> np
     interaction = (desired_gap / np.maximum(gap, 0.1)) ** 2
     accel = params.max_accel * (free - np.where(np.isfinite(gap), interaction, 0.0))
     return np.clip(accel, -params.max_decel, params.max_accel)
+
+
+CURVATURE_WINDOW = 2.0  # [m] `fastest_drive` averages the path's turn over this length
+
+
+def fastest_drive(
+    path: np.ndarray,
+    initial_speed: float,
+    speed_limit: float,
+    duration: float,
+    max_accel: float,
+    max_lat_accel: float,
+    max_yaw_rate: float = np.inf,
+    spacing: float = 0.25,
+) -> float:
+    """[m] the farthest a vehicle can drive along `path` `(num_points, 2)` [m] in `duration` [s]
+    from `initial_speed` [m/s] on an empty road: at most `speed_limit`, `max_lat_accel` [m/s^2]
+    and `max_yaw_rate` [rad/s] in the path's curves, accelerating at most `max_accel` [m/s^2].
+    (Braking is not limited: slowing for curves ahead only lowers the bound, and the bound is
+    an upper one.) Curvature is the turn of the path per arc length, over vertices resampled
+    every `spacing` [m] and averaged over `CURVATURE_WINDOW`; past the path's end the road is
+    straight."""
+    from tpp.maps.polyline import arc_length, resample
+
+    points = resample(np.asarray(path, dtype=float), spacing)
+    s = arc_length(points)
+    heading = np.unwrap(np.arctan2(*np.diff(points, axis=0).T[::-1]))  # per segment
+    heading = np.concatenate([heading[:1], heading])  # per vertex: the segment arriving
+    # the turn over a window of `CURVATURE_WINDOW` metres around each vertex, per metre
+    half = max(round(0.5 * CURVATURE_WINDOW / spacing), 1)
+    ahead = np.minimum(np.arange(len(points)) + half, len(points) - 1)
+    behind = np.maximum(np.arange(len(points)) - half, 0)
+    curvature = np.abs(heading[ahead] - heading[behind]) / np.maximum(s[ahead] - s[behind], 1e-9)
+    with np.errstate(divide="ignore"):
+        cap = np.minimum(np.sqrt(max_lat_accel / curvature), max_yaw_rate / curvature)
+    cap = np.minimum(cap, speed_limit)
+    # forward pass: v^2 grows by at most 2 a ds, and never exceeds the curve cap
+    speed = np.empty(len(points))
+    speed[0] = initial_speed
+    for i in range(1, len(points)):
+        grown = np.sqrt(speed[i - 1] ** 2 + 2.0 * max_accel * (s[i] - s[i - 1]))
+        speed[i] = min(grown, cap[i])
+    # time along the path (trapezoid in 1/v), then straight road at the last speed, accelerating
+    mean_speed = 0.5 * (speed[1:] + speed[:-1])
+    elapsed = np.concatenate([[0.0], np.cumsum(np.diff(s) / np.maximum(mean_speed, 1e-6))])
+    if elapsed[-1] >= duration:
+        return float(np.interp(duration, elapsed, s))
+    left, v = duration - elapsed[-1], speed[-1]
+    to_limit = max(speed_limit - v, 0.0) / max_accel
+    if left <= to_limit:
+        return float(s[-1] + v * left + 0.5 * max_accel * left**2)
+    return float(
+        s[-1] + v * to_limit + 0.5 * max_accel * to_limit**2 + speed_limit * (left - to_limit)
+    )

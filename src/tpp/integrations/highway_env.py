@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tpp.config import DynamicLimits, PlannerConfig, SamplerConfig
+from tpp.config import CostWeights, DynamicLimits, PlannerConfig, SamplerConfig
 from tpp.dynamics import wrap_angle
 from tpp.planner.tpp import PLANNER_NAMES
 from tpp.types import Agents, AgentType, EgoState, Plan, Scene, State
@@ -52,6 +52,7 @@ CURVE_LAT_ACCEL = 3.0  # [m/s^2] lateral acceleration the desired speed allows i
 CURVE_DECEL = 2.0  # [m/s^2] braking the desired speed allows to slow for a curve ahead
 CURVE_HORIZON = 4.0  # [s] curves this far ahead (at the current speed) lower the desired speed
 MARGIN_TIME = 0.07  # [s] the collision margin grows with speed: this many seconds of travel
+HEADWAY_WEIGHT = 100.0  # following closer than 1 s at highway speeds (see `CostWeights.headway`)
 
 LaneKey = tuple[str, str, int]
 
@@ -59,7 +60,8 @@ HIGHWAY_PLANNER_CONFIG = PlannerConfig(
     sampler=SamplerConfig(
         yaw_rates=(-0.8, -0.4, -0.15, 0.0, 0.15, 0.4, 0.8),  # [rad/s] turns of 13 m radius at 8 m/s
         selection="spread",  # keep children spread out: a random pick often dropped every turn
-    )
+    ),
+    cost=CostWeights(headway=HEADWAY_WEIGHT),
 )
 """The planner settings for highway-env: intersections and roundabouts need sharper turns than
 the default grid holds, and the turning lane terminals must survive the pick of children."""
@@ -620,6 +622,51 @@ def make_controller(config: HighwayConfig):
     return make_planner(config.planner, config.predictor, config.planner_config)
 
 
+def episode_maps(env, env_id: str, maps: dict | None = None) -> tuple[object, RoadMap, list]:
+    """For the episode `env` was just reset to: the whole road network's lane map (the traffic's),
+    the ego's map (its route's lanes on the whole drivable road) and its route's lane keys.
+    `maps` caches road maps by geometry across episodes."""
+    maps = {} if maps is None else maps
+    unwrapped = env.unwrapped
+    network = unwrapped.road.network
+    fingerprint = road_fingerprint(network)
+    if fingerprint not in maps:
+        maps[fingerprint] = road_map(network)
+    destination = unwrapped.config.get("destination") or DESTINATIONS.get(env_id)
+    lanes = route_lanes(network, unwrapped.vehicle.lane_index, destination)
+    if (fingerprint, tuple(lanes)) not in maps:
+        maps[fingerprint, tuple(lanes)] = road_map(
+            network, route_roads(network, lanes), drivable=maps[fingerprint].lane_map.drivable
+        )
+    return maps[fingerprint].lane_map, maps[fingerprint, tuple(lanes)], lanes
+
+
+def free_road_bound(env, env_id: str, duration: float, limits: DynamicLimits) -> float:
+    """[m/s] the highest mean speed any driver within `limits` could reach over `duration` [s]
+    from the ego's state in the episode `env` was just reset to, along its route on an empty
+    road at the lane speed limit (`tpp.dynamics.fastest_drive`)."""
+    from tpp.dynamics import fastest_drive
+    from tpp.maps.polyline import arc_length, interpolate, project
+
+    _, roads, lanes = episode_maps(env, env_id)
+    route = route_polyline(roads, lanes)
+    ego = env.unwrapped.vehicle
+    along, _, _ = project(np.asarray(ego.position, dtype=float)[None], route)
+    s_cum = arc_length(route)
+    start, _ = interpolate(route, s_cum, along)
+    ahead = np.concatenate([start, route[s_cum > along[0]]])
+    distance = fastest_drive(
+        ahead,
+        max(float(ego.speed), 0.0),
+        desired_speed(env),
+        duration,
+        limits.max_accel,
+        limits.max_lat_accel,
+        limits.max_yaw_rate,
+    )
+    return distance / duration
+
+
 def run_episode(
     env,
     config: HighwayConfig,
@@ -637,25 +684,11 @@ def run_episode(
         raise ValueError(
             f"planner {config.planner!r} needs {'no' if planner is None else 'a'} planner object"
         )
-    maps = {} if maps is None else maps
     env.reset(seed=seed)
     unwrapped = env.unwrapped
-    network = unwrapped.road.network
-    fingerprint = road_fingerprint(network)
-    if fingerprint not in maps:
-        maps[fingerprint] = road_map(network)
-    destination = unwrapped.config.get("destination") or DESTINATIONS.get(config.env_id)
-    lanes = route_lanes(network, unwrapped.vehicle.lane_index, destination)
-    if (fingerprint, tuple(lanes)) not in maps:
-        maps[fingerprint, tuple(lanes)] = road_map(
-            network, route_roads(network, lanes), drivable=maps[fingerprint].lane_map.drivable
-        )
-    # the ego's map: its route's lanes (lane keeping, lane terminals) on the whole road
-    roads = maps[fingerprint, tuple(lanes)]
+    traffic_map, roads, lanes = episode_maps(env, config.env_id, maps)
     if planner is not None:  # the traffic is predicted on the whole network
-        planner = replace(
-            planner, predictor=TrafficMapPredictor(planner.predictor, maps[fingerprint].lane_map)
-        )
+        planner = replace(planner, predictor=TrafficMapPredictor(planner.predictor, traffic_map))
     route = route_polyline(roads, lanes)
     speed_limit = desired_speed(env)
     if planner is None:

@@ -13,10 +13,13 @@ Joint modes per stage (the first `num_modes` of these, all agents at once):
   0 `YIELD`: IDM with the ego as a leader when the ego node is on the agent's path ahead of it, or
      will enter it later in the same stage (then the entry point is the leader).
   1 `NO_YIELD`: IDM ignoring the ego.
-  2 `DEVIATE`: ignoring the ego, every vehicle drifts laterally toward a neighbour lane (left if
-     there is one, else right; without a map or lane, 3.5 m to the left), at most 0.1 m per metre
-     travelled and 1 m/s; later stages keep drifting toward that target whatever their mode.
-     Vehicles on a lane without neighbours stay in lane (the mode is then `NO_YIELD` for them).
+  2 `DEVIATE`: ignoring the ego, every vehicle drifts laterally toward a neighbour lane (the side
+     it is already moving to if that has one, else left if there is one, else right; without a
+     map or lane, 3.5 m to the left), at most 0.1 m per metre travelled and 1 m/s; later stages
+     keep drifting toward that target whatever their mode. Vehicles on a lane without neighbours
+     stay in lane (the mode is then `NO_YIELD` for them). A vehicle whose lateral motion would take
+     it out of its lane within 2 s is changing lanes: its path is the neighbour lane's in every
+     mode, and its `DEVIATE` turns back to the lane it came from.
   3 `HURRY`: ignoring the ego, IDM with a 20 % higher desired speed and a 30 % shorter headway.
 Probabilities depend on the ego node: with `tau` the smallest time gap [s], over the stage's rows,
 from an agent (kept at its start speed) to the ego node where the ego is on the agent's path ahead
@@ -75,6 +78,8 @@ LANE_MATCH_HEADING = np.pi / 3  # [rad]
 DEFAULT_LANE_WIDTH = 3.5  # [m]
 LATERAL_SLOPE = 0.1  # [m/m] lateral drift per metre travelled at most
 MAX_LATERAL_SPEED = 1.0  # [m/s] at the stage's start speed
+LANE_CHANGE_LOOKAHEAD = 2.0  # [s] how far an agent's lateral motion is carried on
+MIN_LANE_CHANGE_SPEED = 0.3  # [m/s] lateral speed below which no lane change is under way
 DEVIATE_PROB = 0.1
 HURRY_PROB = 0.1
 HURRY_SPEED_SCALE = 1.2
@@ -252,6 +257,64 @@ def _polyline_to_grid(
     return xy + (start - xy[0]) * weight[:, None]
 
 
+def _lane_changes(
+    lane_map, proj, xy: np.ndarray, speed: np.ndarray, yaw: np.ndarray, on_lane: np.ndarray
+):
+    """Each agent's lane and its `DEVIATE` lateral target [m] (left positive), with lane changes
+    under way taken into account: an agent whose offset from its lane centre, carried on by its
+    lateral speed for `LANE_CHANGE_LOOKAHEAD`, would leave its lane toward a neighbour lane is
+    given that neighbour as its lane (every mode completes the change; `DEVIATE` turns back).
+    Other agents deviate toward the side they are moving to, where that side has a neighbour,
+    else left, else right. Returns the lane `(A,)` (-1 off lane), the lateral target `(A,)` and
+    the projection on the lanes chosen."""
+    left = np.asarray(lane_map.left)[proj.lane]
+    right = np.asarray(lane_map.right)[proj.lane]
+    widths = np.asarray(getattr(lane_map, "widths", np.full(lane_map.num_lanes, 3.5)))
+    width = widths[proj.lane]
+    lateral_speed = speed * np.sin(proj.heading_error)  # [m/s] left positive
+    ahead = proj.offset + LANE_CHANGE_LOOKAHEAD * lateral_speed  # [m] offset in the lookahead
+    is_moving_over = np.abs(lateral_speed) > MIN_LANE_CHANGE_SPEED
+    to_left = on_lane & (left >= 0) & is_moving_over & (ahead > 0.5 * width)
+    to_right = on_lane & (right >= 0) & is_moving_over & (ahead < -0.5 * width) & ~to_left
+    # where the neighbour lane is not the one found near the agent's point moved across, the
+    # change is ignored (lanes that are neighbours in the graph but apart in space)
+    changing = to_left | to_right
+    new_lane = np.where(to_left, left, np.where(to_right, right, proj.lane))
+    if changing.any():
+        rows = np.flatnonzero(changing)
+        shift = np.where(to_left, 1.0, -1.0)[rows] * width[rows] - proj.offset[rows]
+        normal = np.stack([-np.sin(proj.lane_heading[rows]), np.cos(proj.lane_heading[rows])], 1)
+        moved = lane_map.project(xy[rows] + shift[:, None] * normal, yaw[rows])
+        found = moved.lane == new_lane[rows]
+        rows, moved = rows[found], _select(moved, found)
+        changing[:] = False
+        changing[rows] = True
+        new_lane = np.where(changing, new_lane, proj.lane)
+        proj = _replace_rows(proj, rows, moved)
+    # toward the motion under way where that side has a neighbour, else left, else right
+    prefer_right = (ahead < -0.3) & (right >= 0)
+    side = np.where(prefer_right, -1.0, np.where(left >= 0, 1.0, np.where(right >= 0, -1.0, 0.0)))
+    target = side * width
+    # a lane change under way: DEVIATE turns back to the lane it came from
+    back = np.where(new_lane == left, -1.0, 1.0)
+    target = np.where(changing, back * width, target)
+    lane = np.where(on_lane, new_lane, -1)
+    return lane, target, proj
+
+
+def _select(proj, keep: np.ndarray):
+    return type(proj)(**{f: getattr(proj, f)[keep] for f in proj.__dataclass_fields__})
+
+
+def _replace_rows(proj, rows: np.ndarray, other):
+    fields = {}
+    for f in proj.__dataclass_fields__:
+        value = getattr(proj, f).copy()
+        value[rows] = getattr(other, f)
+        fields[f] = value
+    return type(proj)(**fields)
+
+
 def _build_context(
     scene: Scene, agents: Agents, ego: EgoState, horizon: float, idm: IDMParams
 ) -> _Context:
@@ -272,11 +335,8 @@ def _build_context(
             & (proj.distance < 0.5 * width + LANE_MATCH_DISTANCE)
             & (np.abs(proj.heading_error) < LANE_MATCH_HEADING)
         )
-        lane = np.where(on_lane, proj.lane, -1)
         limit = np.where(on_lane, lane_map.speed_limit_at(proj.lane), np.nan)
-        has_left = np.asarray(lane_map.left)[proj.lane] >= 0
-        has_right = np.asarray(lane_map.right)[proj.lane] >= 0
-        lane_target = np.where(has_left, width, np.where(has_right, -width, 0.0))
+        lane, lane_target, proj = _lane_changes(lane_map, proj, xy, speed, yaw, on_lane)
         lateral_target = np.where(is_road_user, lane_target, 0.0)
     limit = np.where(np.isfinite(limit), limit, scene.speed_limit)
     is_vehicle = agents.kind == AgentType.VEHICLE
