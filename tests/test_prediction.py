@@ -361,6 +361,35 @@ def test_reactive_completes_a_lane_change_under_way():
     assert abs(keep[2]) < 1e-6 and deviate[2] > 0.5  # straight: deviates left
 
 
+def fork_map():
+    from tpp.maps import LaneMap
+
+    angle = np.linspace(0.0, np.pi / 2, 30)
+    turn = np.stack([50.0 + 20.0 * np.sin(angle), 20.0 - 20.0 * np.cos(angle)], 1)
+    approach = np.stack([np.linspace(0.0, 50.0, 11), np.zeros(11)], 1)
+    straight = np.stack([np.linspace(50.0, 150.0, 21), np.zeros(21)], 1)
+    # the turn first: the lane graph lists it as the first successor
+    return LaneMap.from_centerlines([approach, turn, straight], 3.5, speed_limits=10.0)
+
+
+def test_reactive_deviate_takes_the_other_branch_of_a_fork():
+    pytest.importorskip("tpp.maps")
+    lane_map = fork_map()
+    assert lane_map.successors_by_turn[0] == (2, 1)  # straight on first
+    agents = np.array([[35.0, 0.0, 10.0, 0.0], [70.0, 0.0, 10.0, 0.0]])  # before, past the fork
+    tree = ReactivePredictor(num_modes=3).predict(
+        make_scene_(agents, lane_map=lane_map), random_tree(0, (2, 4))
+    )
+    end = tree.stages[1].states[0, :, :, -1]  # (M, A, 4) at the horizon
+    keep, deviate = end[Mode.NO_YIELD * 3 + Mode.NO_YIELD], end[Mode.DEVIATE * 3 + Mode.DEVIATE]
+    assert abs(keep[0, State.Y]) < 1e-6  # straight on
+    assert deviate[0, State.Y] > 0.3 and deviate[0, State.YAW] > 0.15  # turns left
+    # on the turn from stage 2 on: the same as a turn from stage 1 until stage 1 ends
+    late = tree.stages[1].states[0, Mode.NO_YIELD * 3 + Mode.DEVIATE, 0, -1]
+    assert 0.0 < late[State.Y] <= deviate[0, State.Y] + 1e-9
+    np.testing.assert_allclose(deviate[1], keep[1])  # past the fork: nothing to take
+
+
 @pytest.mark.parametrize("name", ALL)
 def test_zero_agents(name):
     scene = Scene(ego=EgoState(x=0.0, y=0.0, speed=10.0, yaw=0.0), agents=Agents.empty(3))

@@ -434,10 +434,24 @@ class LaneMap:
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         return shapely.contains_xy(self.drivable, points[:, 0], points[:, 1])
 
-    def path_from(self, lane: int, s: float, length: float, choose: int = 0) -> np.ndarray:
+    @cached_property
+    def successors_by_turn(self) -> tuple[tuple[int, ...], ...]:
+        """Each lane's successors, the straightest first: ordered by how far each successor
+        lane turns from the lane's end heading to its own end heading [rad]."""
+        _, end = _end_headings(list(self.centerlines))
+        return tuple(
+            tuple(sorted(nexts, key=lambda j, i=i: abs(wrap_angle(end[j] - end[i]))))
+            for i, nexts in enumerate(self.successors)
+        )
+
+    def path_from(
+        self, lane: int, s: float, length: float, choose: int = 0, by_turn: bool = False
+    ) -> np.ndarray:
         """`(num_points, 2)` the centreline from `(lane, s)` on through successors (successor
-        `choose % count` at each junction, stopping at a dead end or a loop back to the start lane
-        after 1000 lanes), at least `length` [m] long when the lane graph allows."""
+        `choose % count` at each junction, of `successors_by_turn` if `by_turn` (the straightest
+        first), else in the lane graph's order; stopping at a dead end or a loop back to the start
+        lane after 1000 lanes), at least `length` [m] long when the lane graph allows."""
+        successors = self.successors_by_turn if by_turn else self.successors
         lane = int(lane)
         line = self.centerlines[lane]
         s_cum = arc_length(line)
@@ -446,9 +460,9 @@ class LaneMap:
         pieces = [start, line[s_cum > s + 1e-6]]
         covered = self._lengths[lane] - s
         for _ in range(1000):
-            if covered >= length or not self.successors[lane]:
+            if covered >= length or not successors[lane]:
                 break
-            nexts = self.successors[lane]
+            nexts = successors[lane]
             lane = nexts[choose % len(nexts)]
             pieces.append(self.centerlines[lane][1:])
             covered += self._lengths[lane]

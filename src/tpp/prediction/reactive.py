@@ -1,8 +1,9 @@
 """An ego-conditioned scenario tree without learning: agents follow their lanes under IDM.
 
-Each agent gets one reference path per `predict` call: its lane from its current position on
-through successors (`LaneMap.path_from`, first successor at a fork), or a straight line along its
-heading where there is no map or no lane fits (pedestrians and static objects always). The path is
+Each agent gets two reference paths (routes) per `predict` call: its lane from its current
+position on through successors (`LaneMap.path_from`), taking the straightest successor at every
+fork (route 0) or the next straightest (route 1), or a straight line along its heading where
+there is no map or no lane fits (pedestrians and static objects always). The path is
 blended from the agent's exact position into the lane centreline and resampled at a uniform
 spacing, so positions along paths are a vectorised lookup. Longitudinal motion is the Intelligent
 Driver Model, integrated at the ego tree's `dt` for all (ego node, scenario node, agent) at once.
@@ -17,7 +18,10 @@ Joint modes per stage (the first `num_modes` of these, all agents at once):
      it is already moving to if that has one, else left if there is one, else right; without a
      map or lane, 3.5 m to the left), at most 0.1 m per metre travelled and 1 m/s; later stages
      keep drifting toward that target whatever their mode. Vehicles on a lane without neighbours
-     stay in lane (the mode is then `NO_YIELD` for them). A vehicle whose lateral motion would take
+     stay in lane (the mode is then `NO_YIELD` for them). A vehicle with a fork ahead takes route 1
+     instead (the other branch, from the stage on in which the mode is chosen, if it has not
+     passed the fork; it then does not yield to the ego, which is located on route 0's paths).
+     A vehicle whose lateral motion would take
      it out of its lane within 2 s is changing lanes: its path is the neighbour lane's in every
      mode, and its `DEVIATE` turns back to the lane it came from.
   3 `HURRY`: ignoring the ego, IDM with a 20 % higher desired speed and a 30 % shorter headway.
@@ -65,9 +69,12 @@ class Carry(IntEnum):
     V = 1  # [m/s] speed
     D = 2  # [m] lateral offset from the path, left positive
     D_TARGET = 3  # [m] lateral offset the agent drifts toward
+    ROUTE = 4  # which of the agent's routes it follows (0: the straightest at every fork)
 
 
 PATH_SPACING = 1.0  # [m] resampled path vertex spacing
+NUM_ROUTES = 2  # routes per agent: the straightest successor at every fork, and the next one
+FORK_TOL = 0.3  # [m] routes this far apart have forked
 COARSE_STRIDE = 4  # vertices per coarse projection candidate
 NEWTON_STEPS = 2  # projection refinements along the tangent
 PROJECTION_TOL = 1.0  # [m] a projection that moves more than this has not converged
@@ -117,14 +124,17 @@ class AgentPaths:
             spacing=spacing,
         )
 
-    def _locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Flat index of the segment start and the fraction along it for `s` `(..., A)`."""
-        num_agents, num_points = self.x.shape
+    def _locate(
+        self, s: np.ndarray, rows: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Flat index of the segment start and the fraction along it for `s` `(..., A)` on the
+        paths `rows` (broadcast with `s`; by default path `a` for column `a`)."""
+        num_paths, num_points = self.x.shape
         u = s * (1.0 / self.spacing)
         i = np.floor(u).astype(np.intp)
         np.clip(i, 0, num_points - 2, out=i)
         f = u - i
-        i += np.arange(num_agents) * num_points
+        i += (np.arange(num_paths) if rows is None else rows) * num_points
         return i, f
 
     def _lerp(self, values: np.ndarray, i: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -194,7 +204,9 @@ class PathProjection:
 class _Context:
     """Everything per agent `(A,)` that one `predict` call computes once."""
 
-    paths: AgentPaths
+    paths: AgentPaths  # route 0 of every agent
+    route_paths: AgentPaths  # every route: row `r * A + a` is agent `a`'s route `r`
+    fork_s: np.ndarray  # [m] arc length where route 1 leaves route 0, inf where they agree
     desired_speed: np.ndarray  # [m/s]
     max_accel: np.ndarray  # [m/s^2], 0 for agents that do not move by themselves
     leader: np.ndarray  # index of the agent ahead on the path, -1 for none
@@ -345,23 +357,32 @@ def _build_context(
 
     reach = HURRY_SPEED_SCALE * desired_speed * horizon + 0.5 * idm.max_accel * horizon**2 + 10.0
     num_points = int(np.ceil(reach.max() / PATH_SPACING)) + 2
-    xy_grid = np.empty((num_agents, num_points, 2))
-    lane_paths = {}  # one centreline path per lane, from the lane's start, for all its agents
+    xy_grid = np.empty((NUM_ROUTES, num_agents, num_points, 2))
+    lane_paths = {}  # centreline paths per (lane, route), from the lane's start, for its agents
     for lane_index in np.unique(lane[lane >= 0]):
         users = lane == lane_index
         length = float((proj.s[users] + reach[users]).max())
-        lane_paths[lane_index] = lane_map.path_from(int(lane_index), 0.0, length)
+        for route in range(NUM_ROUTES):
+            lane_paths[lane_index, route] = lane_map.path_from(
+                int(lane_index), 0.0, length, choose=route, by_turn=True
+            )
     for a in range(num_agents):
         direction = np.array([np.cos(yaw[a]), np.sin(yaw[a])])
-        if lane[a] >= 0:
-            poly, s_start = lane_paths[lane[a]], float(proj.s[a])
-        else:
-            poly, s_start = np.stack([xy[a], xy[a] + direction * reach[a]]), 0.0
         blend = max(15.0, 3.0 * speed[a])
-        xy_grid[a] = _polyline_to_grid(
-            poly, s_start, xy[a], direction, num_points, PATH_SPACING, blend
-        )
-    paths = AgentPaths.from_vertices(xy_grid, PATH_SPACING)
+        for route in range(NUM_ROUTES):
+            if lane[a] >= 0:
+                poly, s_start = lane_paths[lane[a], route], float(proj.s[a])
+            else:
+                poly, s_start = np.stack([xy[a], xy[a] + direction * reach[a]]), 0.0
+            xy_grid[route, a] = _polyline_to_grid(
+                poly, s_start, xy[a], direction, num_points, PATH_SPACING, blend
+            )
+    paths = AgentPaths.from_vertices(xy_grid[0], PATH_SPACING)
+    route_paths = AgentPaths.from_vertices(xy_grid.reshape(-1, num_points, 2), PATH_SPACING)
+    apart = np.linalg.norm(xy_grid[1] - xy_grid[0], axis=-1) > FORK_TOL  # (A, P)
+    fork_s = np.where(apart.any(-1), apart.argmax(-1) * PATH_SPACING, np.inf)
+    # at a fork ahead, DEVIATE takes the other branch rather than drifting to a neighbour lane
+    lateral_target = np.where(np.isfinite(fork_s), 0.0, lateral_target)
 
     # leaders: other agents now on my path ahead of me, heading my way; the nearest one
     proj_on = paths.project(xy)  # (A other, A path)
@@ -381,6 +402,8 @@ def _build_context(
     length = agents.extent[:, 0]
     return _Context(
         paths=paths,
+        route_paths=route_paths,
+        fork_s=fork_s,
         desired_speed=np.maximum(desired_speed, 0.1),
         max_accel=max_accel,
         leader=np.where(has_leader, leader, -1),
@@ -477,10 +500,13 @@ class ReactivePredictor:
                 end = start
                 continue
             ego = _ego_on_paths(ctx, stage.states) if is_conditioned else None
+            is_deviate = (mode == Mode.DEVIATE)[None, :, None]
             start[..., Carry.D_TARGET] = np.where(
-                (mode == Mode.DEVIATE)[None, :, None],
-                ctx.lateral_target,
-                start[..., Carry.D_TARGET],
+                is_deviate, ctx.lateral_target, start[..., Carry.D_TARGET]
+            )
+            # DEVIATE takes the other branch of a fork the agent has not passed yet
+            start[..., Carry.ROUTE] = np.where(
+                is_deviate & (start[..., Carry.S] < ctx.fork_s), 1.0, start[..., Carry.ROUTE]
             )
             prob = self._stage_prob(ctx, start[:, ::num_modes], ego, dt)
             # one job per distinct (start state, parameters, ego node it reacts to); many
@@ -562,12 +588,14 @@ class ReactivePredictor:
     ) -> tuple[np.ndarray, np.ndarray]:
         """IDM along the path and lateral drift over one stage for `J` jobs.
 
-        `start`: `(J, A, 4)` carry at the stage start; `is_hurry`: `(J,)` the `HURRY` parameters;
-        `ego_index`: `(J,)` the ego node a job reacts to, -1 for none. Returns the carry
-        `(T, J, A, 4)` (time first) and the heading offset `(T, J, A)` of the lateral motion.
+        `start`: `(J, A, C)` carry (`Carry`) at the stage start; `is_hurry`: `(J,)` the `HURRY`
+        parameters; `ego_index`: `(J,)` the ego node a job reacts to, -1 for none. Returns the
+        carry `(T, J, A, C)` (time first) and the heading offset `(T, J, A)` of the lateral motion.
         """
         idm = self.idm
-        s0, v0, d0, d_target = (start[..., c] for c in Carry)
+        s0, v0, d0, d_target = (start[..., c] for c in (Carry.S, Carry.V, Carry.D, Carry.D_TARGET))
+        # the ego is on route 0's paths: an agent on another route does not yield to it
+        on_route0 = start[..., Carry.ROUTE] == 0
         s, v = s0.copy(), v0.copy()
         inv_desired = 1.0 / (
             ctx.desired_speed * np.where(is_hurry, HURRY_SPEED_SCALE, 1.0)[:, None]
@@ -590,7 +618,7 @@ class ReactivePredictor:
             lead_v = v.take(leader, axis=1) * ctx.leader_cos
             if reacts:
                 ego_gap = ego_s[t] - s - ego_length
-                use = ego_entering[t] & (ego_s[t] > s) & (ego_gap < gap)
+                use = ego_entering[t] & (ego_s[t] > s) & (ego_gap < gap) & on_route0
                 gap = np.where(use, ego_gap, gap)
                 lead_v = np.where(use, ego_v[t], lead_v)
             s_star = v * (headway + (v - lead_v) * inv_sqrt_ab)
@@ -618,17 +646,20 @@ class ReactivePredictor:
         d = d0 + np.clip(d_target - d0, -reach, reach)
         carry[..., Carry.D] = d
         carry[..., Carry.D_TARGET] = d_target
+        carry[..., Carry.ROUTE] = start[..., Carry.ROUTE]
         step = np.diff(carry[..., Carry.S], axis=0, prepend=s0[None])
         d_step = np.diff(d, axis=0, prepend=d0[None])
         yaw_offset = d_step / np.maximum(step, 1e-6)  # atan(x) ~ x for these small slopes
         return carry, yaw_offset
 
     def _states(self, ctx: _Context, carry: np.ndarray, yaw_offset: np.ndarray) -> np.ndarray:
-        """Packed agent states `(J, A, T, 4)` from the carry `(T, J, A, 4)` and the heading
+        """Packed agent states `(J, A, T, 4)` from the carry `(T, J, A, C)` and the heading
         offset `(T, J, A)`."""
-        i, f = ctx.paths._locate(carry[..., Carry.S])
+        num_agents = carry.shape[2]
+        rows = carry[..., Carry.ROUTE].astype(np.intp) * num_agents + np.arange(num_agents)
+        paths = ctx.route_paths
+        i, f = paths._locate(carry[..., Carry.S], rows)
         g = np.minimum(f, 1.0)
-        paths = ctx.paths
         x, y = paths._lerp(paths.x, i, f), paths._lerp(paths.y, i, f)
         tx, ty = paths._lerp(paths.tx, i, g), paths._lerp(paths.ty, i, g)
         heading = paths._lerp(paths.heading, i, g)
