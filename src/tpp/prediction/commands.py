@@ -47,15 +47,27 @@ def _train(args: argparse.Namespace) -> int:
         f"{0 if val_windows is None else len(val_windows)} validation windows from "
         f"{len(val_files)} logs ({time.perf_counter() - started:.0f} s)"
     )
-    model_config = ModelConfig(
-        hidden=args.hidden, num_modes=args.num_modes, architecture=args.model
+    is_posterior = (
+        args.model != "behavior" if args.latent_posterior is None else args.latent_posterior
     )
+    model_config = ModelConfig(
+        hidden=args.hidden,
+        num_modes=args.num_modes,
+        architecture=args.model,
+        latent_posterior=is_posterior,
+    )
+    weights = {
+        name: getattr(args, name)
+        for name in ("wta_weight", "kl_weight")
+        if getattr(args, name) is not None
+    }
     config = TrainConfig(
         minutes=args.minutes,
         max_steps=args.max_steps,
         batch_size=args.batch_size,
         seed=args.seed,
         num_threads=args.threads,
+        **weights,
     )
     command = "tpp " + " ".join(sys.argv[1:])
     result = train_and_save(
@@ -141,6 +153,14 @@ def add_learning_commands(commands) -> None:
     train.add_argument("--counterfactual-per-log", type=int, default=40)
     train.add_argument("--limit-files", type=int, default=0, help="use the first N logs only")
     train.add_argument("--threads", type=int, help="torch threads")
+    train.add_argument(
+        "--latent-posterior",
+        action=argparse.BooleanOptionalAction,
+        help="train the joint modes as a discrete CVAE with a recognition head "
+        "(default: on for raster and predictionnet, off for behavior)",
+    )
+    train.add_argument("--wta-weight", type=float, help="CVAE: winner-takes-all term weight")
+    train.add_argument("--kl-weight", type=float, help="CVAE: KL term weight")
     train.set_defaults(run=_train)
 
     evaluate = commands.add_parser("predict-eval", help="open-loop prediction metrics")

@@ -13,7 +13,9 @@ scenario node left it), so identical work is done once:
 3. `decode`: per pair, every agent token is fused with the ego's stage segment expressed in that
    agent's frame (the conditioning; zeroed for the unconditioned ablation); a head over the pooled
    agents and the ego segment gives the probabilities of `B` joint modes (a discrete latent
-   shared by all agents of the scene); per mode and agent an MLP outputs (accel, yaw rate) per
+   shared by all agents of the scene: its prior; with `ModelConfig.latent_posterior` a
+   recognition head, `StageModel.posterior`, also reads the stage's true future and the model
+   trains as a discrete CVAE, see `tpp.prediction.training`); per mode and agent an MLP outputs (accel, yaw rate) per
    step, bounded by `tanh`, integrated through the unicycle (`integrate`, speed >= 0), so every
    predicted motion is dynamically feasible. The Gaussian-latent variant feeds `B` samples of a
    continuous latent instead of the mode embeddings (equal probabilities).
@@ -65,6 +67,7 @@ class ModelConfig:
     dt: float = 0.1  # [s]
     gaussian_dim: int = 8  # the Gaussian-latent variant's latent size
     architecture: str = "behavior"  # one of ARCHITECTURES: the scene encoder
+    latent_posterior: bool = False  # a recognition head q(mode | context, future): a CVAE
     version: int = MODEL_VERSION
 
     def __post_init__(self) -> None:
@@ -131,13 +134,15 @@ class PairBatch:
 
 @dataclass
 class StageOutput:
-    """`states`: `(Q, B, A, T, 4)` scene frame; `logits`: `(Q, B)` mode scores;
-    `controls`: `(Q, B, A, T, 2)` [m/s^2, rad/s]; `features`: `(C, A + 1, F)` per-context
-    token features for `advance` to roll forward (None: the encoder keeps none)."""
+    """`states`: `(Q, B, A, T, 4)` scene frame; `logits`: `(Q, B)` the prior's mode scores;
+    `controls`: `(Q, B, A, T, 2)` [m/s^2, rad/s]; `context`: `(Q, 4d)` the pooled scene
+    context the prior reads (and the posterior, in training); `features`: `(C, A + 1, F)`
+    per-context token features for `advance` to roll forward (None: the encoder keeps none)."""
 
     states: Tensor
     logits: Tensor
     controls: Tensor
+    context: Tensor | None = None
     features: Tensor | None = None
 
 
@@ -269,6 +274,34 @@ class StageModel(nn.Module):
         with torch.no_grad():  # start near constant velocity
             self.decoder[-1].weight.mul_(0.1)
             self.decoder[-1].bias.zero_()
+        if config.latent_posterior:  # built last: the other heads initialise as without it
+            self.future_encoder = _mlp([6 * steps, d, d])
+            self.posterior_head = _mlp([6 * d, d, config.num_modes])
+
+    def posterior(
+        self,
+        context: Tensor,
+        start: Tensor,
+        future: Tensor,
+        future_valid: Tensor,
+        is_target: Tensor,
+    ) -> Tensor:
+        """`(Q, B)` the recognition network's mode scores, q(mode | context, future), one per
+        pair like the prior (training only; prediction uses the prior). `context` `(Q, 4d)`
+        (`StageOutput.context`); `start` `(Q, A, 4)` the agents' poses at the stage start;
+        `future` `(Q, A, T, 4)` their true states over the stage, `future_valid` `(Q, A, T)`;
+        `is_target` `(Q, A)` the agents whose future is read."""
+        if not self.config.latent_posterior:
+            raise ValueError("this model has no posterior: ModelConfig.latent_posterior=False")
+        seen = future_valid & is_target.unsqueeze(-1)  # (Q, A, T)
+        rel = relative_pose(future, start.unsqueeze(2))  # (Q, A, T, 5)
+        steps = torch.cat([rel, seen.unsqueeze(-1).to(rel.dtype)], -1) * seen.unsqueeze(-1)
+        x = self.future_encoder(steps.flatten(-2))  # (Q, A, d)
+        has = seen.any(-1)  # (Q, A)
+        weight = has.unsqueeze(-1).to(x.dtype)
+        mean = (x * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+        peak = x.masked_fill(~has.unsqueeze(-1), NEG).amax(1).clamp(min=-10.0)
+        return self.posterior_head(torch.cat([context, mean, peak], -1))
 
     # -- 3. decode -----------------------------------------------------------------------------
     def latent(self, kind: str, num_pairs: int, generator: torch.Generator | None = None) -> Tensor:
@@ -326,7 +359,7 @@ class StageModel(nn.Module):
             begin,
         )
         states = integrate(begin, controls, config.dt)  # (Q, B, A, T, 4)
-        return StageOutput(states=states, logits=logits, controls=controls)
+        return StageOutput(states=states, logits=logits, controls=controls, context=pooled)
 
     # -- 4. advance ----------------------------------------------------------------------------
     def advance(

@@ -9,6 +9,11 @@ Each window is predicted as the full two-stage scenario tree under the window's 
   away;
 - mode classification: cross-entropy of stage 1 toward the winning leaf's first mode and of
   stage 2 (under that mode) toward its second;
+- or, for a model with a recognition head (`ModelConfig.latent_posterior`, a discrete CVAE),
+  instead of the classification: the negative ELBO, enumerated exactly over the `B^2` leaves:
+  the mean displacement expected under the posterior q(leaf) = q1[b1] q2[b2 | b1] plus
+  KL(q1 || p1) + sum_b1 q1[b1] KL(q2[. | b1] || p2[. | b1]) (`kl_weight`), beside the
+  winner-takes-all term (`wta_weight`), which keeps the modes apart;
 - collision with the conditioned ego's future and among predicted agents: soft penalties on the
   overlap [m] of inscribed circles (three along each vehicle), averaged over all leaves.
 
@@ -64,6 +69,8 @@ class TrainConfig:
     other_leaves_weight: float = 0.02
     stage1_weight: float = 0.0  # best-of-B regression of stage 1 alone (0: off)
     classification_weight: float = 0.5
+    wta_weight: float = 1.0  # the winner-takes-all regression of a posterior (CVAE) model
+    kl_weight: float = 1.0  # the ELBO's KL terms (posterior models)
     ego_collision_weight: float = 1.0
     agent_collision_weight: float = 0.5
     val_every: int = 250  # steps between validation losses
@@ -129,12 +136,16 @@ class WindowBatch:
 
 @dataclass
 class TreeOutput:
-    """`states`: `(N, B^2, A, 2T, 4)` the leaves over the horizon; `log_prob1`: `(N, B)`;
-    `log_prob2`: `(N, B, B)` stage 2 given stage 1's mode."""
+    """`states`: `(N, B^2, A, 2T, 4)` the leaves over the horizon; `log_prob1`: `(N, B)` the
+    prior; `log_prob2`: `(N, B, B)` stage 2's given stage 1's mode; `log_post1`, `log_post2`:
+    the posterior's likewise, given the true future (None: the model has none, or the latent
+    is Gaussian)."""
 
     states: torch.Tensor
     log_prob1: torch.Tensor
     log_prob2: torch.Tensor
+    log_post1: torch.Tensor | None = None
+    log_post2: torch.Tensor | None = None
 
 
 def forward_tree(
@@ -186,11 +197,52 @@ def forward_tree(
     first = out1.states.unsqueeze(2).expand(-1, -1, num_modes, -1, -1, -1)
     second = out2.states.view(n, num_modes, num_modes, num_agents, steps, 4)
     states = torch.cat([first, second], -2).reshape(n, num_modes**2, num_agents, 2 * steps, 4)
+    log_post1 = log_post2 = None
+    if model.config.latent_posterior and latent == "discrete":
+        # q(b1 | context, stage-1 truth) and q(b2 | b1, stage-2 truth from where b1 ended)
+        is_target = batch.agent_valid & (batch.agent_kind == 0)
+        future, future_valid = batch.agent_future, batch.future_valid
+        post1 = model.posterior(
+            out1.context,
+            ctx.hist[:, :, -1],
+            future[:, :, :steps],
+            future_valid[:, :, :steps],
+            is_target,
+        )
+        post2 = model.posterior(
+            out2.context,
+            ctx2.hist[:, :, -1].detach(),  # (N*B, A, 4) stage 1's end under each mode
+            future[:, :, steps : 2 * steps].repeat_interleave(num_modes, 0),
+            future_valid[:, :, steps : 2 * steps].repeat_interleave(num_modes, 0),
+            is_target.repeat_interleave(num_modes, 0),
+        )
+        log_post1 = F.log_softmax(post1, -1)
+        log_post2 = F.log_softmax(post2, -1).view(n, num_modes, num_modes)
     return TreeOutput(
         states=states,
         log_prob1=F.log_softmax(out1.logits, -1),
         log_prob2=F.log_softmax(out2.logits, -1).view(n, num_modes, num_modes),
+        log_post1=log_post1,
+        log_post2=log_post2,
     )
+
+
+def discrete_kl(log_q: torch.Tensor, log_p: torch.Tensor) -> torch.Tensor:
+    """KL(q || p) over the last axis of two log-probability tensors `(..., B)` -> `(...)`."""
+    return (log_q.exp() * (log_q - log_p)).sum(-1)
+
+
+def elbo_terms(output: TreeOutput, per_leaf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The discrete CVAE's negative ELBO per window, enumerated over the leaves: the displacement
+    `per_leaf` `(N, B^2)` expected under q(leaf) = q1[b1] q2[b2 | b1], and the KL of that
+    posterior to the prior, KL(q1 || p1) + sum_b1 q1[b1] KL(q2[. | b1] || p2[. | b1]); both
+    `(N,)`."""
+    log_q1, log_q2 = output.log_post1, output.log_post2  # (N, B), (N, B, B)
+    q_leaf = (log_q1.unsqueeze(-1) + log_q2).exp().flatten(1)  # (N, B^2), leaf b1 * B + b2
+    expected = (q_leaf * per_leaf).sum(1)
+    kl = discrete_kl(log_q1, output.log_prob1)
+    kl = kl + (log_q1.exp() * discrete_kl(log_q2, output.log_prob2)).sum(-1)
+    return expected, kl
 
 
 def _circles(states: torch.Tensor, extent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -249,6 +301,11 @@ def tree_losses(
         terms["classification"] = ((ce1 + ce2) * weight).sum()
     else:
         terms["classification"] = torch.zeros(())
+    is_cvae = output.log_post1 is not None
+    if is_cvae:
+        expected, kl = elbo_terms(output, per_leaf)
+        terms["expected_regression"] = (expected * weight).sum()
+        terms["kl"] = (kl * weight).sum()
     # collisions: inscribed circles of predicted road users against the ego and each other,
     # computed only where the centres are close enough for the circles to touch
     is_road_user = batch.agent_valid & (
@@ -286,11 +343,18 @@ def tree_losses(
     )
     pair_count = pair_ok.float().sum() * num_leaves * sub.shape[3]
     terms["agent_collision"] = pair_penalty.sum() / pair_count.clamp(min=1.0)
+    if is_cvae:  # the ELBO in place of the prior's classification toward the winner
+        fit = (
+            config.wta_weight * terms["regression"]
+            + terms["expected_regression"]
+            + config.kl_weight * terms["kl"]
+        )
+    else:
+        fit = terms["regression"] + config.classification_weight * terms["classification"]
     terms["total"] = (
-        terms["regression"]
+        fit
         + config.other_leaves_weight * terms["other_leaves"]
         + config.stage1_weight * terms["stage1_regression"]
-        + config.classification_weight * terms["classification"]
         + config.ego_collision_weight * terms["ego_collision"]
         + config.agent_collision_weight * terms["agent_collision"]
     )

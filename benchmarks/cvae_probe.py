@@ -1,0 +1,96 @@
+"""Does the discrete CVAE's posterior use the future? Short runs of one objective each on the
+cached windows, then on validation windows: the KL of the posterior to the prior, the mutual
+information between stage-1 mode and future (H(mean q1) - mean H(q1)), how often the
+posterior's most likely leaf is the winner-takes-all leaf, and the best leaf's displacement.
+
+    taskset -c 1 python benchmarks/cvae_probe.py --data ../shared/data --steps 300 \
+        --out results/cvae/probe.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+import torch
+
+from tpp.io import write_json
+from tpp.prediction.model import ModelConfig
+from tpp.prediction.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
+from tpp.prediction.windows import (
+    WindowConfig,
+    cached_windows,
+    data_files,
+    default_cache_dir,
+    split_files,
+)
+
+OBJECTIVES = {  # name -> (wta_weight, kl_weight)
+    "elbo": (0.0, 1.0),
+    "elbo+wta": (1.0, 1.0),
+}
+
+
+def diagnostics(model, windows, config: TrainConfig) -> dict[str, float]:
+    model.eval()
+    with torch.no_grad():
+        batch = WindowBatch.from_windows(windows)
+        output = forward_tree(model, batch)
+        terms = tree_losses(output, batch, config)
+        states = output.states[..., :2]
+        target = (batch.agent_valid & (batch.agent_kind == 0)).unsqueeze(-1) & batch.future_valid
+        mask = target.float()
+        disp = (states - batch.agent_future[..., :2].unsqueeze(1)).norm(dim=-1)
+        per_leaf = (disp * mask.unsqueeze(1)).sum((2, 3)) / mask.sum((1, 2)).clamp(min=1)[:, None]
+        has = mask.sum((1, 2)) > 0
+        q1 = output.log_post1.exp()[has]
+        q_leaf = (output.log_post1.unsqueeze(-1) + output.log_post2).exp().flatten(1)[has]
+        p_leaf = (output.log_prob1.unsqueeze(-1) + output.log_prob2).exp().flatten(1)[has]
+        per_leaf = per_leaf[has]
+        mean_q1 = q1.mean(0)
+        entropy = -(q1 * q1.clamp(min=1e-12).log()).sum(-1).mean()
+        mutual = -(mean_q1 * mean_q1.clamp(min=1e-12).log()).sum() - entropy
+        winner = per_leaf.argmin(1)
+    model.train()
+    return {
+        "kl": float(terms["kl"]),
+        "mutual_information_stage1": float(mutual),
+        "posterior_picks_winner": float((q_leaf.argmax(1) == winner).float().mean()),
+        "prior_picks_winner": float((p_leaf.argmax(1) == winner).float().mean()),
+        "best_leaf_ade": float(per_leaf.min(1).values.mean()),
+        "prior_expected_ade": float((p_leaf * per_leaf).sum(1).mean()),
+        "posterior_expected_ade": float((q_leaf * per_leaf).sum(1).mean()),
+        "leaf_spread": float((per_leaf.max(1).values - per_leaf.min(1).values).mean()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--data", default="../shared/data")
+    parser.add_argument("--model", default="behavior")
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--out", default="results/cvae/probe.json")
+    args = parser.parse_args()
+    files = data_files(args.data)
+    window_config = WindowConfig()
+    cache = default_cache_dir()
+    train_windows = cached_windows(split_files(files, "train"), window_config, cache)
+    val_windows = cached_windows(split_files(files, "val"), window_config, cache)
+    pick = np.sort(np.random.default_rng(1).choice(len(val_windows), 256, replace=False))
+    val_windows = val_windows.take(pick)
+    model_config = ModelConfig(architecture=args.model, latent_posterior=True)
+    result = {"model": args.model, "steps": args.steps, "objectives": {}}
+    for name, (wta, kl) in OBJECTIVES.items():
+        config = TrainConfig(
+            max_steps=args.steps, num_threads=1, val_every=10**9, wta_weight=wta, kl_weight=kl
+        )
+        trained = train(train_windows, None, model_config, config)
+        figures = diagnostics(trained.model, val_windows, config)
+        result["objectives"][name] = {"train_config": dataclasses.asdict(config), **figures}
+        print(name, {k: round(v, 3) for k, v in figures.items()}, flush=True)
+        write_json(args.out, result)
+
+
+if __name__ == "__main__":
+    main()
