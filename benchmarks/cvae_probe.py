@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,9 +28,11 @@ from tpp.prediction.windows import (
     split_files,
 )
 
-OBJECTIVES = {  # name -> (wta_weight, kl_weight)
-    "elbo": (0.0, 1.0),
-    "elbo+wta": (1.0, 1.0),
+OBJECTIVES = {  # name -> (wta_weight, kl_weight, posterior_winner_weight)
+    "elbo": (0.0, 1.0, 0.0),
+    "elbo+wta": (1.0, 1.0, 0.0),
+    "elbo+wta, kl 0.05": (1.0, 0.05, 0.0),
+    "elbo+wta+posterior wta": (1.0, 1.0, 0.5),
 }
 
 
@@ -71,6 +75,7 @@ def main() -> None:
     parser.add_argument("--model", default="behavior")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--out", default="results/cvae/probe.json")
+    parser.add_argument("--objectives", nargs="+", default=list(OBJECTIVES), choices=OBJECTIVES)
     args = parser.parse_args()
     files = data_files(args.data)
     window_config = WindowConfig()
@@ -81,9 +86,17 @@ def main() -> None:
     val_windows = val_windows.take(pick)
     model_config = ModelConfig(architecture=args.model, latent_posterior=True)
     result = {"model": args.model, "steps": args.steps, "objectives": {}}
-    for name, (wta, kl) in OBJECTIVES.items():
+    if Path(args.out).is_file():  # resumable: earlier objectives stay
+        result = json.loads(Path(args.out).read_text())
+    for name in args.objectives:
+        wta, kl, winner = OBJECTIVES[name]
         config = TrainConfig(
-            max_steps=args.steps, num_threads=1, val_every=10**9, wta_weight=wta, kl_weight=kl
+            max_steps=args.steps,
+            num_threads=1,
+            val_every=10**9,
+            wta_weight=wta,
+            kl_weight=kl,
+            posterior_winner_weight=winner,
         )
         trained = train(train_windows, None, model_config, config)
         figures = diagnostics(trained.model, val_windows, config)

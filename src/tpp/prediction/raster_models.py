@@ -2,8 +2,9 @@
 
 Both read the lane map as an image (`tpp.prediction.raster.map_raster`, once per scene) and the
 agents' and the ego's history as boxes painted on it (`scene_raster`); both end in the same
-ego conditioning, discrete joint-mode head (a discrete latent with a learned prior, trained
-winner-takes-all), control decoder and unicycle as `BehaviorModel`, and predict stage by stage
+ego conditioning, discrete joint-mode head (a discrete latent: its learned prior predicts; the
+shipped checkpoints are trained as a discrete CVAE with a recognition head that reads the true
+future, `ModelConfig.latent_posterior`), control decoder and unicycle as `BehaviorModel`, and predict stage by stage
 with `StageModel.advance`, so stage `k` sees the ego only up to stage `k` (its segment enters
 `decode`; the image holds its past only).
 

@@ -13,7 +13,10 @@ Each window is predicted as the full two-stage scenario tree under the window's 
   instead of the classification: the negative ELBO, enumerated exactly over the `B^2` leaves:
   the mean displacement expected under the posterior q(leaf) = q1[b1] q2[b2 | b1] plus
   KL(q1 || p1) + sum_b1 q1[b1] KL(q2[. | b1] || p2[. | b1]) (`kl_weight`), beside the
-  winner-takes-all term (`wta_weight`), which keeps the modes apart;
+  winner-takes-all terms: the regression (`wta_weight`), which keeps the modes apart, and the
+  posterior's cross-entropy toward the winning leaf (`posterior_winner_weight`), without which
+  the posterior ignores the future (the gain in expected displacement is a few centimetres,
+  less than the KL costs; `benchmarks/cvae_probe.py`); the prior learns through the KL only;
 - collision with the conditioned ego's future and among predicted agents: soft penalties on the
   overlap [m] of inscribed circles (three along each vehicle), averaged over all leaves.
 
@@ -71,6 +74,7 @@ class TrainConfig:
     classification_weight: float = 0.5
     wta_weight: float = 1.0  # the winner-takes-all regression of a posterior (CVAE) model
     kl_weight: float = 1.0  # the ELBO's KL terms (posterior models)
+    posterior_winner_weight: float = 0.5  # cross-entropy of the posterior toward the winner
     ego_collision_weight: float = 1.0
     agent_collision_weight: float = 0.5
     val_every: int = 250  # steps between validation losses
@@ -306,6 +310,9 @@ def tree_losses(
         expected, kl = elbo_terms(output, per_leaf)
         terms["expected_regression"] = (expected * weight).sum()
         terms["kl"] = (kl * weight).sum()
+        first, second = winner // num_modes, winner % num_modes
+        ce = -output.log_post1[rows, first] - output.log_post2[rows, first, second]
+        terms["posterior_classification"] = (ce * weight).sum()
     # collisions: inscribed circles of predicted road users against the ego and each other,
     # computed only where the centres are close enough for the circles to touch
     is_road_user = batch.agent_valid & (
@@ -348,6 +355,7 @@ def tree_losses(
             config.wta_weight * terms["regression"]
             + terms["expected_regression"]
             + config.kl_weight * terms["kl"]
+            + config.posterior_winner_weight * terms["posterior_classification"]
         )
     else:
         fit = terms["regression"] + config.classification_weight * terms["classification"]
