@@ -5,6 +5,8 @@ posterior's most likely leaf is the winner-takes-all leaf, and the best leaf's d
 
     taskset -c 1 python benchmarks/cvae_probe.py --data ../shared/data --steps 300 \
         --out results/cvae/probe.json
+    taskset -c 1 python benchmarks/cvae_probe.py --data ../shared/data \
+        --checkpoint src/tpp/models/raster.pt --out results/cvae/checkpoints.json
 """
 
 from __future__ import annotations
@@ -76,6 +78,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--out", default="results/cvae/probe.json")
     parser.add_argument("--objectives", nargs="+", default=list(OBJECTIVES), choices=OBJECTIVES)
+    parser.add_argument(
+        "--checkpoint", nargs="+", default=[], help="only the figures of trained checkpoints"
+    )
     args = parser.parse_args()
     files = data_files(args.data)
     window_config = WindowConfig()
@@ -84,6 +89,16 @@ def main() -> None:
     val_windows = cached_windows(split_files(files, "val"), window_config, cache)
     pick = np.sort(np.random.default_rng(1).choice(len(val_windows), 256, replace=False))
     val_windows = val_windows.take(pick)
+    if args.checkpoint:
+        from tpp.prediction.learned import load_model
+
+        checkpoints = {}
+        for path in args.checkpoint:
+            figures = diagnostics(load_model(path), val_windows, TrainConfig())
+            checkpoints[path] = figures
+            print(path, {k: round(v, 3) for k, v in figures.items()}, flush=True)
+        write_json(args.out, checkpoints)
+        return
     model_config = ModelConfig(architecture=args.model, latent_posterior=True)
     result = {"model": args.model, "steps": args.steps, "objectives": {}}
     if Path(args.out).is_file():  # resumable: earlier objectives stay
