@@ -1,7 +1,11 @@
 """Does the discrete CVAE's posterior use the future? Short runs of one objective each on the
 cached windows, then on validation windows: the KL of the posterior to the prior, the mutual
 information between stage-1 mode and future (H(mean q1) - mean H(q1)), how often the
-posterior's most likely leaf is the winner-takes-all leaf, and the best leaf's displacement.
+posterior's (and the prior's) most likely leaf is the winner-takes-all leaf, the best leaf's
+displacement and the spread of the leaves' displacements (0: the modes collapsed into one).
+`results/cvae/probe.json` has the figures of the shipped posterior;
+`results/cvae/probe_start_features.json` those of a first posterior that read only the future's
+poses relative to the start (no offsets from constant velocity).
 
     taskset -c 1 python benchmarks/cvae_probe.py --data ../shared/data --steps 300 \
         --out results/cvae/probe.json

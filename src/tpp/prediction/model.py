@@ -43,6 +43,7 @@ MODEL_VERSION = 1
 POS_SCALE = 20.0  # [m]
 SPEED_SCALE = 10.0  # [m/s]
 EXTENT_SCALE = 5.0  # [m]
+OFFSET_SCALE = 1.0  # [m] the posterior's offsets from constant velocity
 MAX_ACCEL = 4.0  # [m/s^2]
 MAX_DECEL = 8.0  # [m/s^2]
 MAX_YAW_RATE = 1.0  # [rad/s]
@@ -275,7 +276,7 @@ class StageModel(nn.Module):
             self.decoder[-1].weight.mul_(0.1)
             self.decoder[-1].bias.zero_()
         if config.latent_posterior:  # built last: the other heads initialise as without it
-            self.future_encoder = _mlp([6 * steps, d, d])
+            self.future_encoder = _mlp([8 * steps, d, d])
             self.posterior_head = _mlp([6 * d, d, config.num_modes])
 
     def posterior(
@@ -295,7 +296,12 @@ class StageModel(nn.Module):
             raise ValueError("this model has no posterior: ModelConfig.latent_posterior=False")
         seen = future_valid & is_target.unsqueeze(-1)  # (Q, A, T)
         rel = relative_pose(future, start.unsqueeze(2))  # (Q, A, T, 5)
-        steps = torch.cat([rel, seen.unsqueeze(-1).to(rel.dtype)], -1) * seen.unsqueeze(-1)
+        # and the offset [m] from holding the start's speed and heading, where modes differ
+        time = self.config.dt * torch.arange(1, future.shape[2] + 1, dtype=rel.dtype)
+        ahead = start[..., 2:3] * time / POS_SCALE  # (Q, A, T)
+        offset = torch.stack([rel[..., 0] - ahead, rel[..., 1]], -1) * POS_SCALE / OFFSET_SCALE
+        steps = torch.cat([rel, offset, seen.unsqueeze(-1).to(rel.dtype)], -1)
+        steps = steps * seen.unsqueeze(-1)  # (Q, A, T, 8)
         x = self.future_encoder(steps.flatten(-2))  # (Q, A, d)
         has = seen.any(-1)  # (Q, A)
         weight = has.unsqueeze(-1).to(x.dtype)
