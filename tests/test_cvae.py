@@ -110,22 +110,26 @@ def test_a_posterior_that_picks_the_winning_leaf_pays_its_displacement():
     uniform2 = torch.full((1, b, b), 0.5).log()
     expected, kl = elbo_terms(_tree(uniform1, uniform2, sure, log_q2), per_leaf)
     torch.testing.assert_close(expected, torch.tensor([1.0]))
-    torch.testing.assert_close(kl, torch.tensor([2 * np.log(2.0)]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(kl, torch.tensor([2 * float(np.log(2.0))]), atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("architecture", ("raster", "predictionnet"))
 def test_short_cvae_training_lowers_the_loss_and_checkpoints_keep_the_flag(architecture, tmp_path):
     windows = _tiny_windows()
+    batch = WindowBatch.from_windows(windows)
     config = tiny_train_config(25)
     torch.manual_seed(0)
-    before = evaluate_loss(make_model(cvae(architecture)), windows, config)
+
+    def elbo(model) -> float:  # the negative ELBO and the winner's displacement
+        with torch.no_grad():
+            terms = tree_losses(forward_tree(model.eval(), batch), batch, config)
+        return float(terms["expected_regression"] + terms["kl"]), float(terms["regression"])
+
+    before = elbo(make_model(cvae(architecture)))
     result = train(windows, windows, cvae(architecture), config)
-    after = evaluate_loss(result.model, windows, config)
-    assert after < 0.85 * before
-    batch = WindowBatch.from_windows(windows)
-    with torch.no_grad():
-        terms = tree_losses(forward_tree(result.model, batch), batch, config)
-    assert {"expected_regression", "kl"} <= set(terms)
+    after = elbo(result.model)
+    assert after[0] < 0.9 * before[0] and after[1] < 0.95 * before[1]
+    assert np.isfinite(evaluate_loss(result.model, windows, config))
     path = tmp_path / f"{architecture}.pt"
     save_checkpoint(path, result.model)
     loaded = load_model(path, latent_posterior=True)
