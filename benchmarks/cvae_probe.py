@@ -54,25 +54,29 @@ def diagnostics(model, windows, config: TrainConfig) -> dict[str, float]:
         disp = (states - batch.agent_future[..., :2].unsqueeze(1)).norm(dim=-1)
         per_leaf = (disp * mask.unsqueeze(1)).sum((2, 3)) / mask.sum((1, 2)).clamp(min=1)[:, None]
         has = mask.sum((1, 2)) > 0
-        q1 = output.log_post1.exp()[has]
-        q_leaf = (output.log_post1.unsqueeze(-1) + output.log_post2).exp().flatten(1)[has]
         p_leaf = (output.log_prob1.unsqueeze(-1) + output.log_prob2).exp().flatten(1)[has]
         per_leaf = per_leaf[has]
-        mean_q1 = q1.mean(0)
-        entropy = -(q1 * q1.clamp(min=1e-12).log()).sum(-1).mean()
-        mutual = -(mean_q1 * mean_q1.clamp(min=1e-12).log()).sum() - entropy
         winner = per_leaf.argmin(1)
+        figures = {
+            "prior_picks_winner": float((p_leaf.argmax(1) == winner).float().mean()),
+            "best_leaf_ade": float(per_leaf.min(1).values.mean()),
+            "prior_expected_ade": float((p_leaf * per_leaf).sum(1).mean()),
+            "leaf_spread": float((per_leaf.max(1).values - per_leaf.min(1).values).mean()),
+        }
+        if output.log_post1 is not None:  # a CVAE model
+            q1 = output.log_post1.exp()[has]
+            q_leaf = (output.log_post1.unsqueeze(-1) + output.log_post2).exp().flatten(1)[has]
+            mean_q1 = q1.mean(0)
+            entropy = -(q1 * q1.clamp(min=1e-12).log()).sum(-1).mean()
+            mutual = -(mean_q1 * mean_q1.clamp(min=1e-12).log()).sum() - entropy
+            figures |= {
+                "kl": float(terms["kl"]),
+                "mutual_information_stage1": float(mutual),
+                "posterior_picks_winner": float((q_leaf.argmax(1) == winner).float().mean()),
+                "posterior_expected_ade": float((q_leaf * per_leaf).sum(1).mean()),
+            }
     model.train()
-    return {
-        "kl": float(terms["kl"]),
-        "mutual_information_stage1": float(mutual),
-        "posterior_picks_winner": float((q_leaf.argmax(1) == winner).float().mean()),
-        "prior_picks_winner": float((p_leaf.argmax(1) == winner).float().mean()),
-        "best_leaf_ade": float(per_leaf.min(1).values.mean()),
-        "prior_expected_ade": float((p_leaf * per_leaf).sum(1).mean()),
-        "posterior_expected_ade": float((q_leaf * per_leaf).sum(1).mean()),
-        "leaf_spread": float((per_leaf.max(1).values - per_leaf.min(1).values).mean()),
-    }
+    return figures
 
 
 def main() -> None:
