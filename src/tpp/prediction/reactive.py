@@ -21,9 +21,8 @@ Joint modes per stage (the first `num_modes` of these, all agents at once):
      stay in lane (the mode is then `NO_YIELD` for them). A vehicle with a fork ahead takes route 1
      instead (the other branch, from the stage on in which the mode is chosen, if it has not
      passed the fork; it then does not yield to the ego, which is located on route 0's paths).
-     A vehicle whose lateral motion would take
-     it out of its lane within 2 s is changing lanes: its path is the neighbour lane's in every
-     mode, and its `DEVIATE` turns back to the lane it came from.
+     A vehicle whose lateral motion would take it out of its lane within 2 s is changing lanes:
+     its path is the neighbour lane's in every mode, and its `DEVIATE` turns back.
   3 `HURRY`: ignoring the ego, IDM with a 20 % higher desired speed and a 30 % shorter headway.
 Probabilities depend on the ego node: with `tau` the smallest time gap [s], over the stage's rows,
 from an agent (kept at its start speed) to the ego node where the ego is on the agent's path ahead
@@ -87,6 +86,7 @@ LATERAL_SLOPE = 0.1  # [m/m] lateral drift per metre travelled at most
 MAX_LATERAL_SPEED = 1.0  # [m/s] at the stage's start speed
 LANE_CHANGE_LOOKAHEAD = 2.0  # [s] how far an agent's lateral motion is carried on
 MIN_LANE_CHANGE_SPEED = 0.3  # [m/s] lateral speed below which no lane change is under way
+DRIFT_SIDE_TOL = 0.3  # [m] an offset (after the lookahead) this far right makes DEVIATE go right
 DEVIATE_PROB = 0.1
 HURRY_PROB = 0.1
 HURRY_SPEED_SCALE = 1.2
@@ -304,7 +304,7 @@ def _lane_changes(
         new_lane = np.where(changing, new_lane, proj.lane)
         proj = _replace_rows(proj, rows, moved)
     # toward the motion under way where that side has a neighbour, else left, else right
-    prefer_right = (ahead < -0.3) & (right >= 0)
+    prefer_right = (ahead < -DRIFT_SIDE_TOL) & (right >= 0)
     side = np.where(prefer_right, -1.0, np.where(left >= 0, 1.0, np.where(right >= 0, -1.0, 0.0)))
     target = side * width
     # a lane change under way: DEVIATE turns back to the lane it came from
@@ -315,10 +315,12 @@ def _lane_changes(
 
 
 def _select(proj, keep: np.ndarray):
+    """The projection of the points `keep` selects."""
     return type(proj)(**{f: getattr(proj, f)[keep] for f in proj.__dataclass_fields__})
 
 
 def _replace_rows(proj, rows: np.ndarray, other):
+    """`proj` with its points `rows` replaced by those of `other`."""
     fields = {}
     for f in proj.__dataclass_fields__:
         value = getattr(proj, f).copy()
