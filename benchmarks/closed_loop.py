@@ -3,7 +3,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1]
+        [--no-policy] [--spawn 4] [--workers 1] [--headway 0]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
 is written to `OUT/tables.md`.
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tpp.config import CostWeights, PlannerConfig
 from tpp.evaluation import EvalConfig, _latest, evaluate, read_records
 from tpp.experiment import (
     DATASETS,
@@ -37,6 +38,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--planners", default=",".join(PLANNERS))
     parser.add_argument("--seeds", default="0,1", help="spawning seeds: episodes per ego")
+    parser.add_argument(
+        "--headway", type=float, default=0.0, help="weight of the following-distance cost term"
+    )
     args = parser.parse_args()
     planners = args.planners.split(",")
     out = Path(args.out)
@@ -51,7 +55,10 @@ def main() -> None:
                 follow_policy=not args.no_policy,
             )
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
-            config = EvalConfig(sim=sim, all_egos=all_egos, seeds=seeds)
+            cost = CostWeights(headway=args.headway)
+            config = EvalConfig(
+                sim=sim, planner=PlannerConfig(cost=cost), all_egos=all_egos, seeds=seeds
+            )
             summary = evaluate(
                 [str(Path(args.data) / folder)],
                 planners,
@@ -66,7 +73,8 @@ def main() -> None:
             print(closed_loop_markdown({dataset: {predictor: summary}}), flush=True)
     heading = (
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
-        f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries\n\n"
+        f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
+        f"{f', headway cost weight {args.headway}' if args.headway else ''}\n\n"
     )
     text = heading + closed_loop_markdown(table) + "\n" + closed_loop_verdicts(paired)
     (out / "tables.md").write_text(text)
