@@ -40,10 +40,11 @@ def main() -> None:
     for env_id in args.envs.split(","):
         config = HighwayConfig(env_id=env_id, planner="idm")
         env = make_env(config)
-        bounds = []
+        bounds, maps = [], {}
         for seed in range(args.episodes):
             env.reset(seed=seed)
-            bounds.append(free_road_bound(env, env_id, episode_duration(env, config), limits))
+            duration = episode_duration(env, config)
+            bounds.append(free_road_bound(env, env_id, duration, limits, maps))
         idm = summary.get(env_id, {}).get("idm", {}).get("mean_speed", float("nan"))
         rows[env_id] = {"free_road_bound": float(np.mean(bounds)), "idm_mean_speed": idm}
     write_json(Path(args.results) / "speed_bound.json", rows)

@@ -64,7 +64,8 @@ HIGHWAY_PLANNER_CONFIG = PlannerConfig(
     cost=CostWeights(headway=HEADWAY_WEIGHT),
 )
 """The planner settings for highway-env: intersections and roundabouts need sharper turns than
-the default grid holds, and the turning lane terminals must survive the pick of children."""
+the default grid holds, the turning lane terminals must survive the pick of children, and at
+25-30 m/s the ego must keep a following distance the collision margin alone does not give."""
 
 
 def _require_highway_env():
@@ -641,14 +642,16 @@ def episode_maps(env, env_id: str, maps: dict | None = None) -> tuple[object, Ro
     return maps[fingerprint].lane_map, maps[fingerprint, tuple(lanes)], lanes
 
 
-def free_road_bound(env, env_id: str, duration: float, limits: DynamicLimits) -> float:
+def free_road_bound(
+    env, env_id: str, duration: float, limits: DynamicLimits, maps: dict | None = None
+) -> float:
     """[m/s] the highest mean speed any driver within `limits` could reach over `duration` [s]
     from the ego's state in the episode `env` was just reset to, along its route on an empty
-    road at the lane speed limit (`tpp.dynamics.fastest_drive`)."""
+    road at the lane speed limit (`tpp.dynamics.fastest_drive`). `maps`: as `episode_maps`."""
     from tpp.dynamics import fastest_drive
     from tpp.maps.polyline import arc_length, interpolate, project
 
-    _, roads, lanes = episode_maps(env, env_id)
+    _, roads, lanes = episode_maps(env, env_id, maps)
     route = route_polyline(roads, lanes)
     ego = env.unwrapped.vehicle
     along, _, _ = project(np.asarray(ego.position, dtype=float)[None], route)
