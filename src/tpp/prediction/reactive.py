@@ -270,7 +270,13 @@ def _polyline_to_grid(
 
 
 def _lane_changes(
-    lane_map, proj, xy: np.ndarray, speed: np.ndarray, yaw: np.ndarray, on_lane: np.ndarray
+    lane_map,
+    proj,
+    width: np.ndarray,
+    xy: np.ndarray,
+    speed: np.ndarray,
+    yaw: np.ndarray,
+    on_lane: np.ndarray,
 ):
     """Each agent's lane and its `DEVIATE` lateral target [m] (left positive), with lane changes
     under way taken into account: an agent whose offset from its lane centre, carried on by its
@@ -278,11 +284,10 @@ def _lane_changes(
     given that neighbour as its lane (every mode completes the change; `DEVIATE` turns back).
     Other agents deviate toward the side they are moving to, where that side has a neighbour,
     else left, else right. Returns the lane `(A,)` (-1 off lane), the lateral target `(A,)` and
-    the projection on the lanes chosen."""
+    the projection on the lanes chosen. `width`: `(A,)` the width [m] of each agent's lane in
+    `proj`."""
     left = np.asarray(lane_map.left)[proj.lane]
     right = np.asarray(lane_map.right)[proj.lane]
-    widths = np.asarray(getattr(lane_map, "widths", np.full(lane_map.num_lanes, 3.5)))
-    width = widths[proj.lane]
     lateral_speed = speed * np.sin(proj.heading_error)  # [m/s] left positive
     ahead = proj.offset + LANE_CHANGE_LOOKAHEAD * lateral_speed  # [m] offset in the lookahead
     is_moving_over = np.abs(lateral_speed) > MIN_LANE_CHANGE_SPEED
@@ -350,7 +355,7 @@ def _build_context(
             & (np.abs(proj.heading_error) < LANE_MATCH_HEADING)
         )
         limit = np.where(on_lane, lane_map.speed_limit_at(proj.lane), np.nan)
-        lane, lane_target, proj = _lane_changes(lane_map, proj, xy, speed, yaw, on_lane)
+        lane, lane_target, proj = _lane_changes(lane_map, proj, width, xy, speed, yaw, on_lane)
         lateral_target = np.where(is_road_user, lane_target, 0.0)
     limit = np.where(np.isfinite(limit), limit, scene.speed_limit)
     is_vehicle = agents.kind == AgentType.VEHICLE
