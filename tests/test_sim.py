@@ -264,6 +264,22 @@ def test_reactive_agents_move_as_fast_as_their_speed_says_even_past_the_map():
     np.testing.assert_allclose(moved, mean_speed * result.dt, atol=0.05)
 
 
+def test_a_car_standing_across_the_path_blocks_it_with_its_length():
+    from tpp.sim.agents import PATH_SPACING, _pad
+
+    straight = np.stack([np.arange(0.0, 120.0, PATH_SPACING), np.zeros(120)], axis=1)
+    paths = _pad([straight])
+    # its centre 2.5 m beside the path: across it, its nose reaches in; along it, it is clear
+    half_extent = np.array([[2.25, 1.0]])
+    rest = (half_extent, np.array([0.9]), np.zeros((1, 1), bool), np.ones(1, bool))
+    start = np.array([0.0])
+    gap, leader = paths.leaders(start, np.array([[20.0, 2.5, np.pi / 2]]), *rest)
+    assert gap[0] == pytest.approx(20.0 - 1.0)  # to the near edge of its box: its half width
+    assert leader[0] == 0
+    gap, _ = paths.leaders(start, np.array([[20.0, 2.5, 0.0]]), *rest)
+    assert np.isinf(gap[0])
+
+
 def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
     from tpp.types import Agents, Scene
 

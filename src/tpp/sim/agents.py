@@ -40,23 +40,29 @@ class AgentPaths:
     def leaders(
         self,
         s: np.ndarray,
-        others_xy: np.ndarray,
-        others_half_width: np.ndarray,
+        others_pose: np.ndarray,
+        others_half_extent: np.ndarray,
         half_width: np.ndarray,
         is_self: np.ndarray,
         is_searching: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """For each agent, the nearest other body on its path ahead within `LOOK_AHEAD` metres.
 
-        s: `(A,)`; others_xy: `(O, 2)`; others_half_width: `(O,)`; half_width: `(A,)`;
-        is_self: `(A, O)` masks an agent out of its own search; is_searching: `(A,)` which agents
-        need a leader at all (a parked car does not). Returns `(gap (A,), leader (A,))`:
-        the distance along the path to the leader's projection [m] (inf for none), and its index.
+        A body is on the path when its oriented box, seen across the path, comes within the
+        agent's half width (plus a margin): a car standing across the lane blocks it with its
+        length, one driving along it with its width.
+
+        s: `(A,)`; others_pose: `(O, 3)` x, y [m], heading [rad]; others_half_extent: `(O, 2)`
+        half length, half width [m]; half_width: `(A,)`; is_self: `(A, O)` masks an agent out of
+        its own search; is_searching: `(A,)` which agents need a leader at all (a parked car does
+        not). Returns `(gap (A,), leader (A,))`: the distance along the path from the agent's
+        position to the near edge of the leader's box [m] (inf for none), and its index.
         """
         num_agents = len(s)
         gap = np.full(num_agents, np.inf)
         leader = np.zeros(num_agents, dtype=int)
         here, heading = self.pose(s)
+        others_xy = others_pose[:, :2]
         offset = others_xy[None] - here[:, None]  # (A, O, 2)
         along = (
             offset[..., 0] * np.cos(heading)[:, None] + offset[..., 1] * np.sin(heading)[:, None]
@@ -76,13 +82,17 @@ class AgentPaths:
         squared = ((path - others_xy[other][:, None]) ** 2).sum(-1)  # (pairs, W)
         nearest = squared.argmin(-1)
         lateral = np.sqrt(squared[np.arange(agent.size), nearest])
+        path_heading = self.heading[agent, window[np.arange(agent.size), nearest]]
+        relative = others_pose[other, 2] - path_heading
+        sin, cos = np.abs(np.sin(relative)), np.abs(np.cos(relative))
+        other_length, other_width = others_half_extent[other].T
+        across = other_length * sin + other_width * cos  # the box's half extent across the path
+        lengthwise = other_length * cos + other_width * sin  # and along it
         ahead = nearest * PATH_SPACING - (s[agent] - start * PATH_SPACING)
         is_on_path = (
-            (lateral < half_width[agent] + others_half_width[other] + 0.3)
-            & (ahead > 0)
-            & (nearest < LOOK_AHEAD - 1)
+            (lateral < half_width[agent] + across + 0.3) & (ahead > 0) & (nearest < LOOK_AHEAD - 1)
         )
-        distance = np.where(is_on_path, ahead, np.inf)
+        distance = np.where(is_on_path, ahead - lengthwise, np.inf)
         order = np.lexsort((distance, agent))  # per agent, nearest first
         first = np.ones(order.size, dtype=bool)
         first[1:] = agent[order][1:] != agent[order][:-1]

@@ -284,9 +284,12 @@ class Simulation:
         # its speed along that path is taken as 0, which is right for crossing traffic)
         ego_heading = np.array([np.cos(state.ego[State.YAW]), np.sin(state.ego[State.YAW])])
         ego_ahead = state.ego[:2] + EGO_LOOKAHEAD * state.ego[State.V] * ego_heading
-        others_xy = np.vstack([state.agents[:, :2], state.ego[None, :2], ego_ahead[None]])
-        others_half_width = np.concatenate([extent[:, 1], ego_extent[[1, 1]]]) / 2
-        others_half_length = np.concatenate([extent[:, 0], ego_extent[[0, 0]]]) / 2
+        ego_pose = np.array([*state.ego[:2], state.ego[State.YAW]])
+        ego_ahead_pose = np.array([*ego_ahead, state.ego[State.YAW]])
+        others_pose = np.vstack(
+            [state.agents[:, [State.X, State.Y, State.YAW]], ego_pose, ego_ahead_pose]
+        )
+        others_half_extent = np.vstack([extent, ego_extent[None], ego_extent[None]]) / 2
         others_speed = np.concatenate([speed, [state.ego[State.V], 0.0]])
         num_agents = len(self.tracks)
         is_self = np.zeros((num_agents, num_agents + 2), bool)
@@ -298,9 +301,9 @@ class Simulation:
         is_self[:, num_agents + 1] = same_way
         is_searching = state.agent_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
         gap, leader = self.paths.leaders(
-            state.agent_s, others_xy, others_half_width, extent[:, 1] / 2, is_self, is_searching
+            state.agent_s, others_pose, others_half_extent, extent[:, 1] / 2, is_self, is_searching
         )
-        gap = gap - extent[:, 0] / 2 - others_half_length[leader]
+        gap = gap - extent[:, 0] / 2
         closing = speed - others_speed[leader]
         accel = idm_accel(speed, self.desired_speed, gap, closing, self.config.idm)
         new_speed = np.maximum(speed + accel * dt, 0.0)
