@@ -245,6 +245,28 @@ def test_spawned_agents_stand_on_lanes_near_the_ego_without_overlap():
     assert len(simulation.tracks) == spawned.num_tracks - 1
 
 
+def test_no_car_is_spawned_in_the_ego_way_too_slow_for_it_to_stop_behind():
+    from tpp.sim.spawn import COMFORT_DECEL, EGO_WAY_HALF_WIDTH, MIN_SPACING, spawn_agents
+
+    log = log_from_scene(make_scene("highway", seed=0, num_agents=2))
+    step = log.num_steps - 1
+    ego = log.states[log.ego_index, step]
+    forward = np.array([np.cos(ego[State.YAW]), np.sin(ego[State.YAW])])
+    in_the_way = 0
+    for seed in range(20):
+        spawned = spawn_agents(log, step, count=8, seed=seed)
+        new = spawned.states[log.num_tracks :, step]
+        offset = new[:, :2] - ego[:2]
+        along = offset @ forward
+        across = offset @ np.array([-forward[1], forward[0]])
+        ahead = (along > 0) & (np.abs(across) < EGO_WAY_HALF_WIDTH)
+        in_the_way += ahead.sum()
+        closing = np.maximum(ego[State.V] - new[ahead, State.V], 0.0)
+        room = 2 * COMFORT_DECEL * (along[ahead] - MIN_SPACING / 2)
+        assert (closing**2 <= room + 1e-9).all()
+    assert in_the_way > 0
+
+
 def test_eval_with_worker_processes_matches_serial(tmp_path):
     config = EvalConfig(sim=SimConfig(duration=0.5))
     sources = ["synthetic:highway?seed=5", "synthetic:intersection?seed=5"]

@@ -1,8 +1,9 @@
 """Extra agents spawned around the ego at the start of an episode, to force interaction.
 
 Spawned agents stand on lane centrelines near the ego, heading along their lane, at a speed from
-which they can still stop before the ego and before whatever stands ahead of them; in the simulation they drive their lane with IDM (they
-have no logged future), so they react to the ego like every other reactive agent.
+which they can still stop before the ego and before whatever stands ahead of them, and, in the
+ego's way, fast enough for the ego to stop behind them; in the simulation they drive their lane
+with IDM (they have no logged future), so they react to the ego like every other reactive agent.
 """
 
 from __future__ import annotations
@@ -11,12 +12,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from tpp.types import AgentType, SceneLog
+from tpp.types import AgentType, SceneLog, State
 
 SPAWN_RADIUS = (8.0, 35.0)  # [m] from the ego
 MIN_SPACING = 9.0  # [m] centre to centre, from the ego and every agent present
 COMFORT_DECEL = 4.0  # [m/s^2] a spawned agent can stop short of the ego braking at this
 EXTENT = (4.6, 1.9)  # [m] length, width
+EGO_WAY_HALF_WIDTH = 2.5  # [m] a car this close to the ego's heading line is in its way
 
 
 def spawn_agents(log: SceneLog, step: int, count: int, seed: int = 0) -> SceneLog:
@@ -43,7 +45,11 @@ def spawn_agents(log: SceneLog, step: int, count: int, seed: int = 0) -> SceneLo
         gap = min(float(distance[index]), _gap_ahead(point, heading, np.asarray(occupied)))
         gap = max(gap - MIN_SPACING / 2, 0.0)
         limit = float(np.nan_to_num(lane_map.speed_limits[lanes[index]], nan=log.speed_limit))
-        speed = min(rng.uniform(0.5, 1.0) * limit, np.sqrt(2 * COMFORT_DECEL * gap))
+        fastest = min(limit, np.sqrt(2 * COMFORT_DECEL * gap))
+        slowest = _slowest_ahead_of_ego(ego, point, heading)
+        if slowest > fastest:
+            continue
+        speed = float(np.clip(rng.uniform(0.5, 1.0) * limit, slowest, fastest))
         chosen.append(np.array([point[0], point[1], speed, heading]))
         occupied.append(point)
     if not chosen:
@@ -61,6 +67,25 @@ def spawn_agents(log: SceneLog, step: int, count: int, seed: int = 0) -> SceneLo
         kind=np.concatenate([log.kind, np.full(extra, AgentType.VEHICLE)]),
         ids=(*log.ids, *(f"spawned-{i}" for i in range(extra))),
     )
+
+
+def _slowest_ahead_of_ego(ego: np.ndarray, point: np.ndarray, heading: float) -> float:
+    """The lowest speed [m/s] a car spawned at `point` in the ego's way, driving its way, may
+    have: one the ego can match braking at `COMFORT_DECEL` before the gap closes (0 for a car
+    elsewhere). Without it a slow car can appear just ahead of a fast ego, a crash no planner
+    avoids."""
+    ego_xy, ego_speed, ego_yaw = ego[:2], ego[State.V], ego[State.YAW]
+    forward = np.array([np.cos(ego_yaw), np.sin(ego_yaw)])
+    along, across = (
+        (point - ego_xy) @ forward,
+        (point - ego_xy) @ np.array([-forward[1], forward[0]]),
+    )
+    in_the_way = along > 0 and abs(across) < EGO_WAY_HALF_WIDTH
+    same_way = np.cos(heading - ego_yaw) > 0
+    if not (in_the_way and same_way):
+        return 0.0
+    gap = max(along - MIN_SPACING / 2, 0.0)
+    return max(ego_speed - np.sqrt(2 * COMFORT_DECEL * gap), 0.0)
 
 
 def _gap_ahead(point: np.ndarray, heading: float, others: np.ndarray) -> float:
