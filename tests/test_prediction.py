@@ -322,6 +322,28 @@ def test_reactive_yields_to_an_ego_standing_across_its_lane():
     assert end[1, State.V] > 11.5  # drives past the ego standing along the lane
 
 
+def test_reactive_carries_on_braking_under_way():
+    # an agent that braked at 6 m/s^2 over its last 0.4 s, with nothing ahead of it on the map
+    speed = 12.0 - 0.6 * np.arange(5)
+    x = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) / 2 * DT)]) - 20.0
+    history = np.stack([x, np.zeros(5), speed, np.zeros(5)], axis=-1)[None]
+    agents = Agents(
+        states=history,
+        valid=np.ones((1, 5), bool),
+        extent=np.array([[4.5, 2.0]]),
+        kind=np.array([AgentType.VEHICLE]),
+    )
+    scene = Scene(ego=EgoState(x=0.0, y=20.0, speed=10.0, yaw=0.0), agents=agents)
+    tree = ReactivePredictor().predict(scene, random_tree(0, (3, 6)))
+    first = tree.stages[0].states[..., 0, :, State.V]  # (E, M, T)
+    assert (first[..., -1] < speed[-1] - 5.0).all()  # every mode keeps braking for a second
+    constant = np.repeat(history[:, -1:], 5, axis=1)
+    steady = dataclasses.replace(scene, agents=dataclasses.replace(agents, states=constant))
+    cruising = ReactivePredictor().predict(steady, random_tree(0, (3, 6)))
+    no_yield = cruising.stages[0].states[:, Mode.NO_YIELD, 0, -1, State.V]
+    assert (no_yield > speed[-1]).all()  # the same agent at a steady speed: IDM speeds it up
+
+
 def test_reactive_unconditioned_ignores_ego():
     scene = traffic_scene(4)
     predictor = ReactivePredictor(PredictorConfig(is_ego_conditioned=False))

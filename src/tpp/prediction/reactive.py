@@ -24,6 +24,9 @@ Joint modes per stage (the first `num_modes` of these, all agents at once):
      A vehicle whose lateral motion would take it out of its lane within 2 s is changing lanes:
      its path is the neighbour lane's in every mode, and its `DEVIATE` turns back.
   3 `HURRY`: ignoring the ego, IDM with a 20 % higher desired speed and a 30 % shorter headway.
+An agent that decelerated harder than 2 m/s^2 over the last 0.3 s of its history keeps braking
+at least that hard for the first second in every mode (braking under way is carried on, as a
+lane change is: a car that brakes for something the map does not show still stops).
 Probabilities depend on the ego node: with `tau` the smallest time gap [s], over the stage's rows,
 from an agent (kept at its start speed) to the ego node where the ego is on the agent's path ahead
 of it, `P(yield | yield or not) = 0.5 + 0.45 exp(-tau / 2 s)` (0.5 without interaction);
@@ -92,6 +95,9 @@ HURRY_PROB = 0.1
 HURRY_SPEED_SCALE = 1.2
 HURRY_HEADWAY_SCALE = 0.7
 YIELD_TAU_SCALE = 2.0  # [s]
+BRAKING_WINDOW = 0.3  # [s] of history over which an agent's deceleration is measured
+BRAKING_THRESHOLD = -2.0  # [m/s^2] decelerating harder than this is braking under way
+BRAKING_CARRY = 1.0  # [s] after the prediction time that braking under way is carried on
 
 
 @dataclass(frozen=True)
@@ -216,6 +222,7 @@ class _Context:
     lateral_target: np.ndarray  # [m] the DEVIATE mode's lateral offset
     ego_lateral_tol: np.ndarray  # [m] half this agent's width and a margin
     ego_half_extent: tuple[float, float]  # [m] half the ego's length and width
+    braking: np.ndarray  # [m/s^2] deceleration under way (negative), inf where none
     ego_length: np.ndarray  # [m] half the ego's and this agent's lengths
 
 
@@ -335,6 +342,18 @@ def _replace_rows(proj, rows: np.ndarray, other):
     return type(proj)(**fields)
 
 
+def _braking_under_way(agents: Agents, dt: float) -> np.ndarray:
+    """Each agent's deceleration [m/s^2] over the last `BRAKING_WINDOW` of its history where it
+    is braking harder than `BRAKING_THRESHOLD`, else inf (no bound on its acceleration)."""
+    steps = max(round(BRAKING_WINDOW / dt), 1)
+    if agents.states.shape[1] <= steps:
+        return np.full(agents.num_agents, np.inf)
+    speed = agents.states[:, :, State.V]
+    seen = agents.valid[:, -1] & agents.valid[:, -1 - steps]
+    accel = (speed[:, -1] - speed[:, -1 - steps]) / (steps * dt)
+    return np.where(seen & (accel < BRAKING_THRESHOLD), accel, np.inf)
+
+
 def _build_context(
     scene: Scene, agents: Agents, ego: EgoState, horizon: float, idm: IDMParams
 ) -> _Context:
@@ -421,6 +440,7 @@ def _build_context(
         lateral_target=lateral_target,
         ego_lateral_tol=0.5 * agents.extent[:, 1] + EGO_LATERAL_MARGIN,
         ego_half_extent=(0.5 * ego.length, 0.5 * ego.width),
+        braking=_braking_under_way(agents, scene.dt),
         ego_length=0.5 * (ego.length + length),
     )
 
@@ -548,7 +568,7 @@ class ReactivePredictor:
                 is_hurry.reshape(-1)[job],
                 ego_index.reshape(-1)[job],
                 ego,
-                stage.num_steps,
+                stage.times[1:],
                 dt,
             )  # (T, J, A, 4), (T, J, A)
             states = self._states(ctx, carry, yaw_offset)[inverse]  # (E * M, A, T, 4)
@@ -596,16 +616,18 @@ class ReactivePredictor:
         is_hurry: np.ndarray,
         ego_index: np.ndarray,
         ego: _EgoOnPaths | None,
-        num_steps: int,
+        times: np.ndarray,
         dt: float,
     ) -> tuple[np.ndarray, np.ndarray]:
         """IDM along the path and lateral drift over one stage for `J` jobs.
 
         `start`: `(J, A, C)` carry (`Carry`) at the stage start; `is_hurry`: `(J,)` the `HURRY`
-        parameters; `ego_index`: `(J,)` the ego node a job reacts to, -1 for none. Returns the
+        parameters; `ego_index`: `(J,)` the ego node a job reacts to, -1 for none; `times`:
+        `(T,)` seconds from the prediction time at the end of each step. Returns the
         carry `(T, J, A, C)` (time first) and the heading offset `(T, J, A)` of the lateral motion.
         """
         idm = self.idm
+        num_steps = len(times)
         s0, v0, d0, d_target = (start[..., c] for c in (Carry.S, Carry.V, Carry.D, Carry.D_TARGET))
         # the ego is on route 0's paths: an agent on another route does not yield to it
         on_route0 = start[..., Carry.ROUTE] == 0
@@ -645,6 +667,8 @@ class ReactivePredictor:
             else:
                 free **= idm.exponent
             accel = ctx.max_accel * (1.0 - free - interaction * interaction)
+            if times[t] <= BRAKING_CARRY + 1e-9:
+                np.minimum(accel, ctx.braking, out=accel)  # braking under way is carried on
             np.maximum(accel, -idm.max_decel, out=accel)
             v_next = v + accel * dt
             np.maximum(v_next, 0.0, out=v_next)
