@@ -335,8 +335,8 @@ def test_reactive_carries_on_braking_under_way():
     )
     scene = Scene(ego=EgoState(x=0.0, y=20.0, speed=10.0, yaw=0.0), agents=agents)
     tree = ReactivePredictor().predict(scene, random_tree(0, (3, 6)))
-    first = tree.stages[0].states[..., 0, :, State.V]  # (E, M, T)
-    assert (first[..., -1] < speed[-1] - 5.0).all()  # every mode keeps braking for a second
+    first = tree.stages[0].states[:, Mode.YIELD, 0, -1, State.V]
+    assert (first < speed[-1] - 5.0).all()  # the yield mode keeps braking for a second
     constant = np.repeat(history[:, -1:], 5, axis=1)
     steady = dataclasses.replace(scene, agents=dataclasses.replace(agents, states=constant))
     cruising = ReactivePredictor().predict(steady, random_tree(0, (3, 6)))

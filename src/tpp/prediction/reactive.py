@@ -12,7 +12,9 @@ assumed to keep to the same path) and, in the yield mode, the ego.
 
 Joint modes per stage (the first `num_modes` of these, all agents at once):
   0 `YIELD`: IDM with the ego as a leader when the ego node is on the agent's path ahead of it, or
-     will enter it later in the same stage (then the entry point is the leader).
+     will enter it later in the same stage (then the entry point is the leader); an agent that
+     decelerated harder than 2 m/s^2 over the last 0.3 s of its history keeps braking at least
+     that hard for the first second (it may be braking for something the map does not show).
   1 `NO_YIELD`: IDM ignoring the ego.
   2 `DEVIATE`: ignoring the ego, every vehicle drifts laterally toward a neighbour lane (the side
      it is already moving to if that has one, else left if there is one, else right; without a
@@ -24,9 +26,6 @@ Joint modes per stage (the first `num_modes` of these, all agents at once):
      A vehicle whose lateral motion would take it out of its lane within 2 s is changing lanes:
      its path is the neighbour lane's in every mode, and its `DEVIATE` turns back.
   3 `HURRY`: ignoring the ego, IDM with a 20 % higher desired speed and a 30 % shorter headway.
-An agent that decelerated harder than 2 m/s^2 over the last 0.3 s of its history keeps braking
-at least that hard for the first second in every mode (braking under way is carried on, as a
-lane change is: a car that brakes for something the map does not show still stops).
 Probabilities depend on the ego node: with `tau` the smallest time gap [s], over the stage's rows,
 from an agent (kept at its start speed) to the ego node where the ego is on the agent's path ahead
 of it, `P(yield | yield or not) = 0.5 + 0.45 exp(-tau / 2 s)` (0.5 without interaction);
@@ -546,6 +545,8 @@ class ReactivePredictor:
             # (ego node, scenario node) pairs share one: a mode that ignores the ego, or an ego
             # node that is on no agent's path, does not depend on the ego node
             is_hurry = np.broadcast_to(mode == Mode.HURRY, (num_ego, num_scen))
+            is_braking = np.isfinite(ctx.braking).any()
+            keeps_braking = np.broadcast_to((mode == Mode.YIELD) & is_braking, is_hurry.shape)
             ego_index = np.full((num_ego, num_scen), -1)
             if ego is not None:
                 # the ego is a leader only where it is on an agent's path ahead of the agent
@@ -557,6 +558,7 @@ class ReactivePredictor:
                 [
                     start.reshape(num_ego * num_scen, -1),
                     is_hurry.reshape(-1, 1),
+                    keeps_braking.reshape(-1, 1),
                     ego_index.reshape(-1, 1),
                 ],
                 axis=1,
@@ -566,6 +568,7 @@ class ReactivePredictor:
                 ctx,
                 start.reshape(num_ego * num_scen, num_agents, -1)[job],
                 is_hurry.reshape(-1)[job],
+                keeps_braking.reshape(-1)[job],
                 ego_index.reshape(-1)[job],
                 ego,
                 stage.times[1:],
@@ -614,6 +617,7 @@ class ReactivePredictor:
         ctx: _Context,
         start: np.ndarray,
         is_hurry: np.ndarray,
+        keeps_braking: np.ndarray,
         ego_index: np.ndarray,
         ego: _EgoOnPaths | None,
         times: np.ndarray,
@@ -622,7 +626,8 @@ class ReactivePredictor:
         """IDM along the path and lateral drift over one stage for `J` jobs.
 
         `start`: `(J, A, C)` carry (`Carry`) at the stage start; `is_hurry`: `(J,)` the `HURRY`
-        parameters; `ego_index`: `(J,)` the ego node a job reacts to, -1 for none; `times`:
+        parameters; `keeps_braking`: `(J,)` braking under way is carried on (`YIELD`);
+        `ego_index`: `(J,)` the ego node a job reacts to, -1 for none; `times`:
         `(T,)` seconds from the prediction time at the end of each step. Returns the
         carry `(T, J, A, C)` (time first) and the heading offset `(T, J, A)` of the lateral motion.
         """
@@ -639,6 +644,7 @@ class ReactivePredictor:
         inv_sqrt_ab = 1.0 / (2.0 * np.sqrt(idm.max_accel * idm.comfort_decel))
         leader = np.where(ctx.leader >= 0, ctx.leader, np.arange(len(ctx.leader)))
         leader_offset = ctx.leader_s - ctx.leader_length  # inf without a leader
+        braking = np.where(keeps_braking[:, None], ctx.braking, np.inf)  # (J, A)
         reacts = ego is not None and bool((ego_index >= 0).any())
         if reacts:
             rows = np.maximum(ego_index, 0)
@@ -668,7 +674,7 @@ class ReactivePredictor:
                 free **= idm.exponent
             accel = ctx.max_accel * (1.0 - free - interaction * interaction)
             if times[t] <= BRAKING_CARRY + 1e-9:
-                np.minimum(accel, ctx.braking, out=accel)  # braking under way is carried on
+                np.minimum(accel, braking, out=accel)
             np.maximum(accel, -idm.max_decel, out=accel)
             v_next = v + accel * dt
             np.maximum(v_next, 0.0, out=v_next)
