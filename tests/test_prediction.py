@@ -305,23 +305,6 @@ def test_reactive_yields_to_ego_merging_in():
     assert tree.stages[0].prob[0, 0] > tree.stages[0].prob[1, 0] == 0.5
 
 
-def test_reactive_yields_to_an_ego_standing_across_its_lane():
-    # the ego stands still 3 m beside the agent's lane: across it, its nose is in the lane;
-    # along it, its side is clear of the agent's
-    agent = np.array([[-12.0, 0.0, 12.0, 0.0]])
-    scene = make_scene_(agent)
-    rows = np.ones(STEPS + 1)
-    across = np.stack([10.0 * rows, 3.0 * rows, 0.0 * rows, np.full(STEPS + 1, np.pi / 2)], -1)
-    along = across * np.array([1.0, 1.0, 1.0, 0.0])
-    stage = make_stage(np.zeros(2), np.stack([across, along]))
-    tree = ReactivePredictor(num_modes=2).predict(
-        scene, EgoTree(root=across[0], stages=(stage,), dt=DT)
-    )
-    end = tree.stages[0].states[:, Mode.YIELD, 0, -1]
-    assert end[0, State.V] < end[1, State.V] - 2.0  # brakes for the nose
-    assert end[1, State.V] > 11.5  # drives past the ego standing along the lane
-
-
 def test_reactive_carries_on_braking_under_way():
     # an agent that braked at 6 m/s^2 over its last 0.4 s, with nothing ahead of it on the map
     speed = 12.0 - 0.6 * np.arange(5)

@@ -219,8 +219,7 @@ class _Context:
     leader_cos: np.ndarray  # cos of its heading relative to this agent's path
     leader_length: np.ndarray  # [m] half the two lengths
     lateral_target: np.ndarray  # [m] the DEVIATE mode's lateral offset
-    ego_lateral_tol: np.ndarray  # [m] half this agent's width and a margin
-    ego_half_extent: tuple[float, float]  # [m] half the ego's length and width
+    ego_lateral_tol: np.ndarray  # [m]
     braking: np.ndarray  # [m/s^2] deceleration under way (negative), inf where none
     ego_length: np.ndarray  # [m] half the ego's and this agent's lengths
 
@@ -437,8 +436,7 @@ def _build_context(
         leader_cos=np.where(has_leader, cos_rel[leader, cols], 0.0),
         leader_length=0.5 * (length + length[leader]),
         lateral_target=lateral_target,
-        ego_lateral_tol=0.5 * agents.extent[:, 1] + EGO_LATERAL_MARGIN,
-        ego_half_extent=(0.5 * ego.length, 0.5 * ego.width),
+        ego_lateral_tol=0.5 * (ego.width + agents.extent[:, 1]) + EGO_LATERAL_MARGIN,
         braking=_braking_under_way(agents, scene.dt),
         ego_length=0.5 * (ego.length + length),
     )
@@ -460,12 +458,8 @@ def _ego_on_paths(ctx: _Context, ego_states: np.ndarray) -> _EgoOnPaths:
     yaw = ego_states[..., State.YAW, None]
     cos_rel = np.cos(yaw) * proj.tx.reshape(s.shape) + np.sin(yaw) * proj.ty.reshape(s.shape)
     v = np.maximum(ego_states[..., State.V, None] * cos_rel, 0.0)
-    # the ego's box seen across the path: its width when it drives along, its length when across
-    sin_rel = np.sqrt(np.maximum(1.0 - cos_rel**2, 0.0))
-    half_length, half_width = ctx.ego_half_extent
-    across = half_length * sin_rel + half_width * np.abs(cos_rel)
     on_path = (
-        (np.abs(lateral) < ctx.ego_lateral_tol + across)
+        (np.abs(lateral) < ctx.ego_lateral_tol)
         & (np.abs(along) < PROJECTION_TOL)
         & (s > -ctx.ego_length)
     )
