@@ -160,7 +160,7 @@ def test_raster_model_rolls_its_patch_features_forward():
 @pytest.mark.parametrize("architecture", RASTERS)
 def test_short_training_lowers_the_loss_and_checkpoints_round_trip(architecture, tmp_path):
     windows = _tiny_windows()
-    config = tiny_train_config(25)
+    config = tiny_train_config(40)
     torch.manual_seed(0)
     before = evaluate_loss(make_model(small(architecture)), windows, config)
     result = train(windows, windows, small(architecture), config)
