@@ -23,7 +23,7 @@ from tpp.evaluation import expand_sources, load_episode_log
 from tpp.experiment import DATASETS
 from tpp.io import write_json
 from tpp.planner.tpp import make_planner
-from tpp.sim.closed_loop import SimConfig, Simulation
+from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 from tpp.types import State
 
 BASELINES = ("nce", "ncr", "ncg")
@@ -35,27 +35,37 @@ def first_stage(plan) -> np.ndarray:
     return plan.trajectory[: plan.ego_tree.stages[0].num_steps + 1]
 
 
+class ComparingPlanner:
+    """TPP, which drives; at every call the baselines plan the same scene, and per baseline it
+    records whether its first stage is TPP's (`same`) and TPP's first-stage end speed minus the
+    baseline's (`faster`, m/s)."""
+
+    name = "tpp"
+
+    def __init__(self, predictor: str) -> None:
+        self.tpp = make_planner("tpp", predictor)
+        self.baselines = {name: make_planner(name, predictor) for name in BASELINES}
+        self.records = {name: {"same": [], "faster": []} for name in BASELINES}
+
+    def plan(self, scene):
+        plan = self.tpp.plan(scene)
+        ours = first_stage(plan)
+        for name, planner in self.baselines.items():
+            theirs = first_stage(planner.plan(scene))
+            record = self.records[name]
+            record["same"].append(bool(np.abs(ours[:, :2] - theirs[:, :2]).max() < SAME))
+            record["faster"].append(float(ours[-1, State.V] - theirs[-1, State.V]))
+        return plan
+
+
 def compare_episode(source: str, predictor: str, duration: float) -> dict[str, dict[str, list]]:
-    """Per baseline, at every replan: whether its first stage is TPP's (`same`) and TPP's
-    first-stage end speed minus the baseline's (`faster`, m/s)."""
-    log = load_episode_log(source)
-    simulation = Simulation.create(log, SimConfig(duration=duration, spawn=4, seed=0))
-    tpp = make_planner("tpp", predictor)
-    baselines = {name: make_planner(name, predictor) for name in BASELINES}
-    out = {name: {"same": [], "faster": []} for name in BASELINES}
-    state = simulation.reset()
-    for _ in range(simulation.num_steps):
-        if simulation.needs_plan(state):
-            scene = simulation.observe(state)
-            plan = tpp.plan(scene)
-            ours = first_stage(plan)
-            for name, planner in baselines.items():
-                theirs = first_stage(planner.plan(scene))
-                out[name]["same"].append(bool(np.abs(ours[:, :2] - theirs[:, :2]).max() < SAME))
-                out[name]["faster"].append(float(ours[-1, State.V] - theirs[-1, State.V]))
-            state = simulation.with_plan(state, plan)
-        state = simulation.step(state)
-    return out
+    """One TPP episode of `source` with the baselines compared at every replan."""
+    simulation = Simulation.create(
+        load_episode_log(source), SimConfig(duration=duration, spawn=4, seed=0)
+    )
+    planner = ComparingPlanner(predictor)
+    rollout(simulation, planner)
+    return planner.records
 
 
 def summarize(results: list[dict]) -> dict[str, dict[str, float]]:
