@@ -15,9 +15,9 @@ scenario node left it), so identical work is done once:
    agents and the ego segment gives the probabilities of `B` joint modes (a discrete latent
    shared by all agents of the scene: its prior; with `ModelConfig.latent_posterior` a
    recognition head, `StageModel.posterior`, also reads the stage's true future and the model
-   trains as a discrete CVAE, see `tpp.prediction.training`); per mode and agent an MLP outputs (accel, yaw rate) per
-   step, bounded by `tanh`, integrated through the unicycle (`integrate`, speed >= 0), so every
-   predicted motion is dynamically feasible. The Gaussian-latent variant feeds `B` samples of a
+   trains as a discrete CVAE, see `tpp.prediction.training`); per mode and agent an MLP outputs
+   (accel, yaw rate) per step, bounded by `tanh`, integrated through the unicycle (`integrate`,
+   speed >= 0), so every predicted motion is dynamically feasible. The Gaussian-latent variant feeds `B` samples of a
    continuous latent instead of the mode embeddings (equal probabilities).
 4. `advance`: the next stage's contexts, one per (pair, mode): the history window moved forward
    by the predicted states (the oldest steps dropped) and the ego's segment appended to its own.

@@ -4,9 +4,9 @@ Both read the lane map as an image (`tpp.prediction.raster.map_raster`, once per
 agents' and the ego's history as boxes painted on it (`scene_raster`); both end in the same
 ego conditioning, discrete joint-mode head (a discrete latent: its learned prior predicts; the
 shipped checkpoints are trained as a discrete CVAE with a recognition head that reads the true
-future, `ModelConfig.latent_posterior`), control decoder and unicycle as `BehaviorModel`, and predict stage by stage
-with `StageModel.advance`, so stage `k` sees the ego only up to stage `k` (its segment enters
-`decode`; the image holds its past only).
+future, `ModelConfig.latent_posterior`), control decoder and unicycle as `BehaviorModel`, and
+predict stage by stage with `StageModel.advance`, so stage `k` sees the ego only up to stage `k`
+(its segment enters `decode`; the image holds its past only).
 
 - `RasterModel` (the paper appendix's rasterized model): at the first stage a patch per agent
   and for the ego, rotated to its heading (`crop_patches`), goes through a small ResNet; the
