@@ -24,7 +24,7 @@ from tpp.prediction.learned import (
     load_model,
     save_checkpoint,
 )
-from tpp.prediction.model import BehaviorModel, ModelConfig, integrate
+from tpp.prediction.model import BehaviorModel, ModelConfig, integrate, leader_features
 from tpp.prediction.training import TrainConfig, evaluate_loss, train
 from tpp.prediction.windows import (
     NUM_HIST,
@@ -85,6 +85,53 @@ def test_layout_probabilities_and_determinism(scene):
     first = tree.stages[0].states[..., 0, :2]
     current = scene.agents.current[:, :2]
     assert np.abs(first - current[None, None]).max() < 3.5  # <= 30 m/s * 0.1 s + slack
+
+
+def test_leader_features_see_the_road_user_ahead_in_its_strip():
+    # [x, y, v, yaw]: a reader at the origin facing +x, a slower car 12 m ahead and 0.5 m aside,
+    # a faster one 20 m ahead and 2 m aside, one 5 m behind, and an absent token 3 m ahead
+    current = torch.tensor(
+        [[[0, 0, 10, 0], [12, 0.5, 6, 0], [20, 2.0, 12, 0], [-5, 0, 10, 0], [3, 0, 0, 0]]],
+        dtype=torch.float32,
+    )
+    valid = torch.tensor([[True, True, True, True, False]])
+    features = leader_features(current, valid)[0]
+    # narrow strip gap, closing speed; wide strip likewise; gap behind; has-ahead, has-behind
+    expected_reader = [12 / 80, -0.4, 12 / 80, -0.4, 5 / 80, 1.0, 1.0]
+    np.testing.assert_allclose(features[0], expected_reader, atol=1e-6)
+    # the car 12 m ahead sees only the faster one, 8 m ahead and 1.5 m aside: the wide strip
+    expected_second = [1.0, 0.0, 8 / 80, 0.6, 12 / 80, 0.0, 1.0]
+    np.testing.assert_allclose(features[1], expected_second, atol=1e-6)
+    assert (features[4] == 0).all()  # an absent token reads nothing
+    # turned around, the reader sees the car behind as its leader
+    turned = current.clone()
+    turned[0, 0, 3] = np.pi
+    np.testing.assert_allclose(leader_features(turned, valid)[0, 0, :2], [5 / 80, 0.0], atol=1e-6)
+
+
+def test_every_mode_offsets_the_base_motion(scene):
+    model = small_model()
+    assert model.config.base_head
+    with torch.no_grad():  # no offsets: every mode is the base motion
+        model.decoder[-1].weight.zero_()
+        model.decoder[-1].bias.zero_()
+    tree = LearnedPredictor(model).predict(
+        scene, random_tree(np.random.default_rng(0), scene.ego.array, (2, 4))
+    )
+    states = tree.stages[0].states  # (ego nodes, modes, agents, steps, 4)
+    np.testing.assert_allclose(states, np.broadcast_to(states[:, :1], states.shape), atol=1e-5)
+    assert np.abs(np.diff(states[..., 2], axis=-1)).max() > 1e-3  # the base itself is not cv
+
+
+def test_checkpoints_from_before_the_base_head_still_load(tmp_path):
+    old = dataclasses.replace(SMALL, base_head=False, leader_features=False)
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, small_model(config=old))
+    payload = torch.load(path, weights_only=True)
+    for key in ("base_head", "leader_features"):
+        del payload["model_config"][key]
+    torch.save(payload, path)
+    assert load_model(path).config == old
 
 
 def test_unconditioned_ablation_broadcasts(scene):
@@ -217,12 +264,12 @@ def tiny_train_config(max_steps: int) -> TrainConfig:
 
 def test_short_training_lowers_the_loss(tmp_path):
     windows = _tiny_windows()
-    config = tiny_train_config(30)
+    config = tiny_train_config(60)
     torch.manual_seed(0)
     before = evaluate_loss(BehaviorModel(SMALL), windows, config)
     result = train(windows, windows, SMALL, config)
     after = evaluate_loss(result.model, windows, config)
-    assert result.steps == 30
+    assert result.steps == 60
     assert after < 0.8 * before
     # checkpoint round trip: the same predictions
     path = tmp_path / "model.pt"
@@ -277,6 +324,39 @@ def test_shipped_checkpoint_predicts_and_plans():
     assert plan.trajectory.shape[1] == 4
 
 
+def test_far_tiles_cover_every_far_agent_once():
+    from tpp.prediction.learned import far_tiles
+    from tpp.prediction.windows import MAX_AGENTS
+    from tpp.types import Agents
+
+    # 80 cars on 4 lanes, 15 m apart, 10 steps of history at 20 m/s
+    lane, slot = np.divmod(np.arange(80), 20)
+    x = (slot - 10) * 15.0 + 2.0 * lane
+    time = np.arange(-9, 1) * 0.1
+    states = np.zeros((80, 10, 4))
+    states[..., 0] = x[:, None] + 20.0 * time
+    states[..., 1] = 3.7 * lane[:, None]
+    states[..., 2] = 20.0
+    agents = Agents(
+        states, np.ones((80, 10), dtype=bool), np.tile([4.5, 2.0], (80, 1)), np.zeros(80)
+    )
+    scene = dataclasses.replace(make_scene("highway", seed=0), agents=agents)
+    distance = np.linalg.norm(agents.current[:, :2] - scene.ego.array[:2], axis=1)
+    is_far = np.zeros(agents.num_agents, dtype=bool)
+    is_far[np.argsort(distance, kind="stable")[MAX_AGENTS:]] = True
+    covered = np.zeros(agents.num_agents, dtype=int)
+    tiles = list(far_tiles(scene, agents, is_far, distance))
+    assert len(tiles) >= 2
+    for tile_scene, members, adopt in tiles:
+        assert members.sum() <= MAX_AGENTS and tile_scene.agents.num_agents == members.sum()
+        assert list(tile_scene.agents.ids) == [i for i, m in zip(agents.ids, members) if m]
+        frame = tile_scene.ego.array[:2]
+        assert not any(np.allclose(frame, p) for p in agents.current[members, :2])
+        assert is_far[np.flatnonzero(members)[adopt]].all()
+        covered[np.flatnonzero(members)[adopt]] += 1
+    np.testing.assert_array_equal(covered, is_far.astype(int))
+
+
 def test_split_is_by_scene_and_deterministic():
     assert is_validation("/x/nuscenes_mini/scene-0916.pkl")
     assert is_validation("scene-1100.pkl")
@@ -324,7 +404,7 @@ def test_train_command_end_to_end(tmp_path, shared_data):
     json.dumps(torch.load(out, weights_only=True)["metadata"])
 
 
-def test_agents_beyond_the_nearest_max_agents_are_predicted_at_constant_velocity():
+def test_agents_beyond_the_nearest_max_agents_are_predicted_by_the_model_in_tiles():
     from tpp.data.synthetic import make_scene
     from tpp.prediction.learned import default_predictor
     from tpp.prediction.windows import MAX_AGENTS
@@ -333,16 +413,23 @@ def test_agents_beyond_the_nearest_max_agents_are_predicted_at_constant_velocity
     scene = make_scene("highway", seed=1, num_agents=40, num_lanes=4, length=900.0)
     assert scene.agents.num_agents > MAX_AGENTS
     tree = sample_scene_tree(scene, PlannerConfig().sampler)
-    scenarios = default_predictor().predict(scene, tree)
+    predictor = default_predictor()
+    scenarios = predictor.predict(scene, tree)
     assert scenarios.num_agents == scene.agents.num_agents
     assert list(scenarios.agent_ids) == list(scene.agents.ids)  # the scene's order
     np.testing.assert_array_equal(scenarios.agent_extent, scene.agents.extent)
     distance = np.linalg.norm(scene.agents.current[:, :2] - scene.ego.array[:2], axis=1)
-    far = int(np.argmax(distance))
-    current = scene.agents.current[far]
-    end = scenarios.stages[0].states[0, 0, far, -1]
-    expected = current[:2] + current[2] * 1.0 * np.array([np.cos(current[3]), np.sin(current[3])])
-    np.testing.assert_allclose(end[:2], expected, atol=1e-6)
+    far = np.argsort(distance, kind="stable")[MAX_AGENTS:]
+    near = np.argsort(distance, kind="stable")[:MAX_AGENTS]
+    states = scenarios.stages[1].states  # (ego nodes, 16 leaves, agents, steps, 4)
+    # the far agents are the model's (its modes differ), not constant velocity's (one path)
+    spread = np.ptp(states[0, :, far, -1, :2], axis=0).max(-1)  # (far,)
+    assert (spread > 0.05).mean() > 0.5
+    # unconditioned: the same for every ego node, where the near agents are conditioned
+    np.testing.assert_array_equal(
+        states[:, :, far], np.broadcast_to(states[:1, :, far], states[:, :, far].shape)
+    )
+    assert not np.allclose(states[:, :, near], states[:1, :, near])
     # every agent's first predicted step starts next to where it is now
     first = scenarios.stages[0].states[0, :, :, 0, :2]
     assert np.abs(first - scene.agents.current[None, :, :2]).max() < 5.0

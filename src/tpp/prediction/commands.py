@@ -50,11 +50,14 @@ def _train(args: argparse.Namespace) -> int:
     is_posterior = (
         args.model != "behavior" if args.latent_posterior is None else args.latent_posterior
     )
+    is_vector = args.model == "behavior"  # the raster models train as they were shipped
     model_config = ModelConfig(
         hidden=args.hidden,
         num_modes=args.num_modes,
         architecture=args.model,
         latent_posterior=is_posterior,
+        base_head=is_vector,
+        leader_features=is_vector,
     )
     weights = {
         name: getattr(args, name)

@@ -10,12 +10,17 @@ same scenario nodes up to stage `k`. In eval mode it is deterministic; the Gauss
 `PredictorConfig.seed`, shared by all ego nodes of a stage. With
 `PredictorConfig.is_ego_conditioned=False` the ego's future is masked and every stage is
 predicted once (`num_ego` = 1, broadcast).
+
+The model reads the `MAX_AGENTS` agents nearest to the ego, as it was trained. The agents beyond
+them are predicted by the same model in tiles (`far_tiles`), each in the frame of a nearer agent,
+unconditioned, and their joint modes keep the index (and take the probabilities) of the ego's.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Iterator
 from dataclasses import fields
 from pathlib import Path
 
@@ -24,7 +29,6 @@ import torch
 
 from tpp.config import PredictorConfig
 from tpp.prediction.base import PREDICTORS, make_tree, present_agents
-from tpp.prediction.kinematic import ConstantVelocityPredictor
 from tpp.prediction.model import (
     MODEL_VERSION,
     ContextBatch,
@@ -35,7 +39,7 @@ from tpp.prediction.model import (
     make_model,
 )
 from tpp.prediction.windows import MAX_AGENTS, NUM_HIST, featurize, from_frame, to_frame
-from tpp.types import EgoTree, ScenarioStage, ScenarioTree, Scene
+from tpp.types import Agents, EgoState, EgoTree, ScenarioStage, ScenarioTree, Scene
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 DEFAULT_CHECKPOINT = MODELS_DIR / "learned.pt"
@@ -88,8 +92,8 @@ class LearnedPredictor:
                 torch.set_num_threads(previous)
 
     def _predict_nearest(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
-        """The model for the `MAX_AGENTS` agents nearest to the ego (as it was trained), constant
-        velocity for the rest (a crowd of parked cars would otherwise dominate the run time)."""
+        """The model for the `MAX_AGENTS` agents nearest to the ego (as it was trained), ego
+        conditioned; the agents beyond them in `far_tiles`, each around its own centre."""
         agents = present_agents(scene)
         if agents.num_agents <= MAX_AGENTS:
             return self._predict(scene, ego_tree)
@@ -97,32 +101,41 @@ class LearnedPredictor:
         is_near = np.zeros(agents.num_agents, dtype=bool)
         is_near[np.argsort(distance, kind="stable")[:MAX_AGENTS]] = True
         near = self._predict(dataclasses.replace(scene, agents=agents.select(is_near)), ego_tree)
-        far_scene = dataclasses.replace(scene, agents=agents.select(~is_near))
-        far = ConstantVelocityPredictor(self.config).predict(far_scene, ego_tree)
-        # back to the scene's agent order, which every consumer of the tree indexes by
-        order = np.argsort(np.concatenate([np.flatnonzero(is_near), np.flatnonzero(~is_near)]))
-        stages = []
-        for near_stage, far_stage in zip(near.stages, far.stages):
-            shape = near_stage.states.shape[:2] + far_stage.states.shape[2:]
-            far_states = np.broadcast_to(far_stage.states, shape)
-            states = np.concatenate([near_stage.states, far_states], axis=2)[:, :, order]
-            stages.append(dataclasses.replace(near_stage, states=states))
+        stages = [
+            np.empty((*stage.states.shape[:2], agents.num_agents, *stage.states.shape[3:]))
+            for stage in near.stages
+        ]
+        for stage, near_stage in zip(stages, near.stages):
+            stage[:, :, is_near] = near_stage.states
+        for tile_scene, members, adopt in far_tiles(scene, agents, ~is_near, distance):
+            tile = self._predict(tile_scene, ego_tree, is_conditioned=False)
+            rows = np.flatnonzero(members)
+            for stage, tile_stage in zip(stages, tile.stages):
+                stage[:, :, rows[adopt]] = tile_stage.states[:, :, adopt]
         return dataclasses.replace(
             near,
-            stages=tuple(stages),
+            stages=tuple(
+                dataclasses.replace(near_stage, states=states)
+                for near_stage, states in zip(near.stages, stages)
+            ),
             agent_extent=agents.extent.copy(),
             agent_kind=agents.kind.copy(),
             agent_ids=agents.ids,
         )
 
-    def _predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+    def _predict(
+        self, scene: Scene, ego_tree: EgoTree, is_conditioned: bool | None = None
+    ) -> ScenarioTree:
+        """The model's tree for all of `scene`'s present agents, conditioned on `ego_tree` where
+        `is_conditioned` (None: as the predictor's configuration says)."""
         model, config = self.model, self.model.config
         self._check_tree(ego_tree)
         agents = present_agents(scene)
         num_agents = agents.num_agents
         features = featurize(scene, agents, max(num_agents, 1))  # one padded agent at least
         origin = features.origin
-        is_conditioned = self.config.is_ego_conditioned
+        if is_conditioned is None:
+            is_conditioned = self.config.is_ego_conditioned
         tensor = functools.partial(torch.as_tensor, dtype=torch.float32)
         maps = MapBatch(
             points=tensor(features.map_points)[None],
@@ -194,6 +207,33 @@ class LearnedPredictor:
                 )
 
 
+def far_tiles(
+    scene: Scene, agents: Agents, is_far: np.ndarray, distance: np.ndarray
+) -> Iterator[tuple[Scene, np.ndarray, np.ndarray]]:
+    """Tiles that cover the `is_far` agents (`(A,)` over `agents`, the scene's present ones, some
+    not far; `distance` `(A,)` [m] to the ego), nearest to the ego first. A tile is centred on
+    the nearest far agent not yet covered; its frame is the covered agent nearest to that centre,
+    which stands in for the ego (unconditioned), and its agents are the `MAX_AGENTS` others
+    nearest to the centre, covered or not (the context). Yields `(tile scene, members (A,)
+    mask, adopt)`: `adopt` marks the members whose prediction is taken from this tile (those not
+    covered before; the centre at least)."""
+    remaining = is_far.copy()
+    current = agents.current
+    while remaining.any():
+        centre = int(np.flatnonzero(remaining)[np.argmin(distance[remaining])])
+        gap = np.linalg.norm(current[:, :2] - current[centre, :2], axis=1)
+        frame = int(np.flatnonzero(~remaining)[np.argmin(gap[~remaining])])
+        gap[frame] = np.inf
+        members = np.zeros(len(gap), dtype=bool)
+        members[np.argsort(gap, kind="stable")[: min(MAX_AGENTS, len(gap) - 1)]] = True
+        adopt = remaining[members]
+        x, y, speed, yaw = current[frame]
+        length, width = agents.extent[frame]
+        ego = EgoState(x, y, max(float(speed), 0.0), yaw, float(length), float(width))
+        yield dataclasses.replace(scene, ego=ego, agents=agents.select(members)), members, adopt
+        remaining &= ~members
+
+
 def save_checkpoint(path: str | Path, model: StageModel, metadata: dict | None = None) -> None:
     """Write the model atomically (`tpp.io.atomic_path`)."""
     from tpp.io import atomic_path
@@ -219,7 +259,9 @@ def load_model(path: str | Path, **expected) -> StageModel:
     unknown = sorted(set(expected) - known)
     if unknown:
         raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(known)}")
-    stored = {"architecture": "behavior", **payload["model_config"]}  # older: no architecture
+    # older checkpoints name no architecture and predate the base head and leader features
+    legacy = {"architecture": "behavior", "base_head": False, "leader_features": False}
+    stored = {**legacy, **payload["model_config"]}
     if payload.get("version") != MODEL_VERSION or stored.get("version") != MODEL_VERSION:
         raise ValueError(
             f"checkpoint {path} has model version {payload.get('version')!r}; "

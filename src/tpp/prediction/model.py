@@ -9,7 +9,10 @@ scenario node left it), so identical work is done once:
 2. `encode_context`: one token per agent and one for the ego. Each agent's history steps are
    tokens pooled by attention across time (query: the agent's current state); then attention to
    the `MAP_NEIGHBOURS` nearest lane segments and across agents, both with relative-pose
-   encodings (the other token's pose in the agent's own frame) added to keys and values.
+   encodings (the other token's pose in the agent's own frame) added to keys and values. With
+   `ModelConfig.leader_features` each token also reads, as a car follower would, the gap to the
+   nearest road user ahead in a narrow and a wide strip and its speed, and the gap behind
+   (`leader_features`).
 3. `decode`: per pair, every agent token is fused with the ego's stage segment expressed in that
    agent's frame (the conditioning; zeroed for the unconditioned ablation); a head over the pooled
    agents and the ego segment gives the probabilities of `B` joint modes (a discrete latent
@@ -17,8 +20,11 @@ scenario node left it), so identical work is done once:
    recognition head, `StageModel.posterior`, also reads the stage's true future and the model
    trains as a discrete CVAE, see `tpp.prediction.training`); per mode and agent an MLP outputs
    (accel, yaw rate) per step, bounded by `tanh`, integrated through the unicycle (`integrate`,
-   speed >= 0), so every predicted motion is dynamically feasible. The Gaussian-latent variant feeds `B` samples of a
-   continuous latent instead of the mode embeddings (equal probabilities).
+   speed >= 0), so every predicted motion is dynamically feasible. With `ModelConfig.base_head`
+   the per-mode outputs are offsets added to one base output per agent, whose own motion
+   (`StageOutput.base`) training fits to every agent's truth. The Gaussian-latent variant
+   feeds `B` samples of a continuous latent instead of the mode embeddings (equal
+   probabilities).
 4. `advance`: the next stage's contexts, one per (pair, mode): the history window moved forward
    by the predicted states (the oldest steps dropped) and the ego's segment appended to its own.
 
@@ -69,6 +75,8 @@ class ModelConfig:
     gaussian_dim: int = 8  # the Gaussian-latent variant's latent size
     architecture: str = "behavior"  # one of ARCHITECTURES: the scene encoder
     latent_posterior: bool = False  # a recognition head q(mode | context, future): a CVAE
+    base_head: bool = True  # a per-agent base motion that every mode offsets (`decode`)
+    leader_features: bool = True  # each token reads the gap and speed of the road user ahead
     version: int = MODEL_VERSION
 
     def __post_init__(self) -> None:
@@ -138,13 +146,16 @@ class StageOutput:
     """`states`: `(Q, B, A, T, 4)` scene frame; `logits`: `(Q, B)` the prior's mode scores;
     `controls`: `(Q, B, A, T, 2)` [m/s^2, rad/s]; `context`: `(Q, 4d)` the pooled scene
     context the prior reads (and the posterior, in training); `features`: `(C, A + 1, F)`
-    per-context token features for `advance` to roll forward (None: the encoder keeps none)."""
+    per-context token features for `advance` to roll forward (None: the encoder keeps none);
+    `base`: `(Q, A, T, 4)` the base motion the modes offset (None: `ModelConfig.base_head` off).
+    """
 
     states: Tensor
     logits: Tensor
     controls: Tensor
     context: Tensor | None = None
     features: Tensor | None = None
+    base: Tensor | None = None
 
 
 def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
@@ -272,9 +283,14 @@ class StageModel(nn.Module):
         self.gaussian = nn.Linear(config.gaussian_dim, d)
         self.decoder_in = nn.Linear(d, d)
         self.decoder = _mlp([d, 32, 2 * steps])
+        decoders = [self.decoder]
+        if config.base_head:
+            self.base_decoder = _mlp([d, d, 2 * steps])
+            decoders.append(self.base_decoder)
         with torch.no_grad():  # start near constant velocity
-            self.decoder[-1].weight.mul_(0.1)
-            self.decoder[-1].bias.zero_()
+            for decoder in decoders:
+                decoder[-1].weight.mul_(0.1)
+                decoder[-1].bias.zero_()
         if config.latent_posterior:  # built last: the other heads initialise as without it
             self.future_encoder = _mlp([8 * steps, d, d])
             self.posterior_head = _mlp([6 * d, d, config.num_modes])
@@ -355,17 +371,22 @@ class StageModel(nn.Module):
         logits = self.mode_head(pooled)  # (Q, B)
         hidden = F.relu(self.decoder_in(x).unsqueeze(1) + latent.unsqueeze(2))  # (Q, B, A, d)
         raw = self.decoder(hidden).view(*hidden.shape[:3], config.stage_steps, 2)
-        controls = bound_controls(raw)
         is_static = (ctx.kind[index] == STATIC_KIND).view(-1, 1, valid.shape[1], 1, 1)
-        controls = controls.masked_fill(is_static, 0.0)
-        begin = start.unsqueeze(1).expand(-1, latent.shape[1], -1, -1)
         begin = torch.where(
-            is_static.view(-1, 1, valid.shape[1], 1),
-            begin * torch.tensor([1.0, 1.0, 0.0, 1.0]),
-            begin,
-        )
+            is_static.view(-1, valid.shape[1], 1), start * torch.tensor([1.0, 1.0, 0.0, 1.0]), start
+        )  # (Q, A, 4)
+        base = None
+        if config.base_head:  # the modes are offsets of one base motion per agent
+            base_raw = self.base_decoder(x).view(*x.shape[:2], config.stage_steps, 2)
+            raw = raw + base_raw.unsqueeze(1)
+            base_controls = bound_controls(base_raw).masked_fill(is_static[:, 0], 0.0)
+            base = integrate(begin, base_controls, config.dt)  # (Q, A, T, 4)
+        controls = bound_controls(raw).masked_fill(is_static, 0.0)
+        begin = begin.unsqueeze(1).expand(-1, latent.shape[1], -1, -1)
         states = integrate(begin, controls, config.dt)  # (Q, B, A, T, 4)
-        return StageOutput(states=states, logits=logits, controls=controls, context=pooled)
+        return StageOutput(
+            states=states, logits=logits, controls=controls, context=pooled, base=base
+        )
 
     # -- 4. advance ----------------------------------------------------------------------------
     def advance(
@@ -437,7 +458,8 @@ class BehaviorModel(StageModel):
         d = config.hidden
         self.map_encoder = _mlp([SEGMENT_FEATURES, d, d])
         self.step_encoder = nn.Linear(6 + config.num_hist, d)
-        self.agent_encoder = _mlp([STATIC_FEATURES + 6 * config.num_hist, d, d])
+        leader = LEADER_FEATURES if config.leader_features else 0
+        self.agent_encoder = _mlp([STATIC_FEATURES + leader + 6 * config.num_hist, d, d])
         self.time_q = nn.Linear(d, d)
         self.time_out = nn.Linear(d, d)
         self.time_norm = nn.LayerNorm(d)
@@ -459,6 +481,8 @@ class BehaviorModel(StageModel):
         tokens = token_inputs(ctx)
         current, token_valid, hist_valid = tokens.current, tokens.valid, tokens.hist_valid
         static, steps = tokens.static, tokens.steps
+        if self.config.leader_features:
+            static = torch.cat([static, leader_features(current, token_valid)], -1)
         c, n, num_hist = hist_valid.shape
         d = self.config.hidden
         token = self.agent_encoder(torch.cat([static, steps.flatten(-2)], -1))
@@ -532,6 +556,37 @@ def token_inputs(ctx: ContextBatch) -> TokenInputs:
         -1,
     ) * hist_valid.unsqueeze(-1)  # (C, A+1, H, 6)
     return TokenInputs(current, token_valid, hist_valid, static, steps)
+
+
+LEADER_FEATURES = 7
+LEADER_LANES = (1.0, 2.5)  # [m] half widths of the strips ahead a leader is looked for in
+LEADER_RANGE = 80.0  # [m] gaps are capped at this (and "none ahead" reads as it)
+
+
+def leader_features(current: Tensor, valid: Tensor) -> Tensor:
+    """`(C, N, LEADER_FEATURES)` per token of `current` `(C, N, 4)` (`valid` `(C, N)`): for each
+    strip of `LEADER_LANES` ahead, the gap [m] to the nearest other token's centre in it and that
+    token's speed minus its own; the gap to the nearest behind in the narrow strip; gaps /
+    `LEADER_RANGE`, speeds / SPEED_SCALE."""
+    n = valid.shape[1]
+    with torch.no_grad():
+        rel = relative_pose(current.unsqueeze(1), current.unsqueeze(2))  # (C, i, j, 5)
+        along, across = rel[..., 0] * POS_SCALE, rel[..., 1] * POS_SCALE
+        other = valid.unsqueeze(1) & ~torch.eye(n, dtype=torch.bool).unsqueeze(0)
+        speed = current[..., 2]
+        out = []
+        for half_width in LEADER_LANES:
+            ahead = other & (along > 0) & (across.abs() < half_width)
+            gap = along.masked_fill(~ahead, LEADER_RANGE).clamp(max=LEADER_RANGE)
+            gap, j = gap.min(-1)  # (C, N)
+            closing = speed.gather(1, j) - speed
+            out += [gap / LEADER_RANGE, closing * (gap < LEADER_RANGE) / SPEED_SCALE]
+        behind = other & (along < 0) & (across.abs() < LEADER_LANES[0])
+        gap_behind = (-along).masked_fill(~behind, LEADER_RANGE).clamp(max=LEADER_RANGE)
+        out.append(gap_behind.min(-1).values / LEADER_RANGE)
+        has_ahead = (out[0] < 1.0).to(current.dtype)
+        out += [has_ahead, (out[2] < 1.0).to(current.dtype)]
+        return torch.stack(out, -1) * valid.unsqueeze(-1)
 
 
 def social_attention(

@@ -7,6 +7,9 @@ Each window is predicted as the full two-stage scenario tree under the window's 
   target agents and steps gets the regression loss (mean displacement [m]); likewise the best
   stage-1 mode over the first stage; a small weight on the other leaves keeps them from drifting
   away;
+- base regression (a model with `ModelConfig.base_head`): every agent's base motion, the one the
+  modes offset (stage 2's from where the winning leaf's first mode ended), fitted to its own
+  truth, so each agent gets a displacement loss whichever leaf wins the window;
 - mode classification: cross-entropy of stage 1 toward the winning leaf's first mode and of
   stage 2 (under that mode) toward its second;
 - or, for a model with a recognition head (`ModelConfig.latent_posterior`, a discrete CVAE),
@@ -71,6 +74,7 @@ class TrainConfig:
     gaussian_fraction: float = 0.2  # batches that train the Gaussian latent
     other_leaves_weight: float = 0.02
     stage1_weight: float = 0.0  # best-of-B regression of stage 1 alone (0: off)
+    base_weight: float = 1.0  # every agent's own regression of the base motion (base head)
     classification_weight: float = 0.5
     wta_weight: float = 1.0  # the winner-takes-all regression of a posterior (CVAE) model
     kl_weight: float = 1.0  # the ELBO's KL terms (posterior models)
@@ -150,6 +154,8 @@ class TreeOutput:
     log_prob2: torch.Tensor
     log_post1: torch.Tensor | None = None
     log_post2: torch.Tensor | None = None
+    base: torch.Tensor | None = None  # (N, B, A, 2T, 4): stage 1's base, then stage 2's
+    # under each stage-1 mode (None: the model has no base head)
 
 
 def forward_tree(
@@ -201,6 +207,11 @@ def forward_tree(
     first = out1.states.unsqueeze(2).expand(-1, -1, num_modes, -1, -1, -1)
     second = out2.states.view(n, num_modes, num_modes, num_agents, steps, 4)
     states = torch.cat([first, second], -2).reshape(n, num_modes**2, num_agents, 2 * steps, 4)
+    base = None
+    if out1.base is not None:
+        base2 = out2.base.view(n, num_modes, num_agents, steps, 4)
+        base1 = out1.base.unsqueeze(1).expand(-1, num_modes, -1, -1, -1)
+        base = torch.cat([base1, base2], -2)
     log_post1 = log_post2 = None
     if model.config.latent_posterior and latent == "discrete":
         # q(b1 | context, stage-1 truth) and q(b2 | b1, stage-2 truth from where b1 ended)
@@ -228,6 +239,7 @@ def forward_tree(
         log_prob2=F.log_softmax(out2.logits, -1).view(n, num_modes, num_modes),
         log_post1=log_post1,
         log_post2=log_post2,
+        base=base,
     )
 
 
@@ -298,6 +310,13 @@ def tree_losses(
     per_mode1 = (disp1 * mask1.unsqueeze(1)).sum((2, 3)) / mask1.sum((1, 2)).clamp(min=1.0)[:, None]
     regression1 = (per_mode1.min(1).values * weight).sum()
     terms = {"regression": regression, "other_leaves": others, "stage1_regression": regression1}
+    if output.base is not None:  # every agent's base motion (under the winner's first mode)
+        base = output.base[rows, winner // num_modes, :, :, :2]  # (N, A, 2T, 2)
+        base_disp = (base - truth).norm(dim=-1)
+        per_window = (base_disp * mask).sum((1, 2)) / count.clamp(min=1.0)
+        terms["base_regression"] = (per_window * weight).sum()
+    else:
+        terms["base_regression"] = torch.zeros(())
     if latent == "discrete":
         first, second = winner // num_modes, winner % num_modes
         ce1 = -output.log_prob1[rows, first]
@@ -363,6 +382,7 @@ def tree_losses(
         fit
         + config.other_leaves_weight * terms["other_leaves"]
         + config.stage1_weight * terms["stage1_regression"]
+        + config.base_weight * terms["base_regression"]
         + config.ego_collision_weight * terms["ego_collision"]
         + config.agent_collision_weight * terms["agent_collision"]
     )
