@@ -1,6 +1,7 @@
-"""What the learned model's leader features and base head each buy: short training runs of the
-four variants on the cached windows of `tpp train`, then displacement errors on the validation
-windows (log windows only; vehicles moving >= 1 m/s with a full history and future), per dataset:
+"""What the learned model's leader features, base head and lane features each buy: short
+training runs of the variants on the cached windows of `tpp train`, then displacement errors on
+the validation windows (log windows only; vehicles moving >= 1 m/s with a full history and
+future), per dataset:
 the best joint leaf (`joint_min`), the most likely leaf (`top`), every agent's best leaf
 (`marginal_min`) and constant velocity (`cv`), mean ADE [m] over agent-windows. The windows
 differ from `tpp predict-eval`'s (every 2 steps, two conditioning egos each), so the figures
@@ -32,11 +33,12 @@ from tpp.prediction.windows import (
     split_files,
 )
 
-VARIANTS = {  # name -> (leader_features, base_head)
-    "neither": (False, False),
-    "base head": (False, True),
-    "leader features": (True, False),
-    "both": (True, True),
+VARIANTS = {  # name -> the ModelConfig options it sets
+    "neither": {"leader_features": False, "base_head": False},
+    "base head": {"leader_features": False, "base_head": True},
+    "leader features": {"leader_features": True, "base_head": False},
+    "both": {"leader_features": True, "base_head": True},
+    "both + lane features": {"leader_features": True, "base_head": True, "lane_features": True},
 }
 MOVING_SPEED = 1.0  # [m/s]
 
@@ -123,8 +125,7 @@ def main() -> None:
         if name in results:
             print(f"{name}: done before")
             continue
-        leader, base = VARIANTS[name]
-        model_config = ModelConfig(leader_features=leader, base_head=base)
+        model_config = ModelConfig(**VARIANTS[name])
         train_config = TrainConfig(minutes=args.minutes, seed=args.seed, num_threads=1)
         result = train(train_windows, None, model_config, train_config, progress=True)
         results[name] = {

@@ -24,7 +24,13 @@ from tpp.prediction.learned import (
     load_model,
     save_checkpoint,
 )
-from tpp.prediction.model import BehaviorModel, ModelConfig, integrate, leader_features
+from tpp.prediction.model import (
+    BehaviorModel,
+    ModelConfig,
+    integrate,
+    lane_features,
+    leader_features,
+)
 from tpp.prediction.training import TrainConfig, evaluate_loss, train
 from tpp.prediction.windows import (
     NUM_HIST,
@@ -107,6 +113,25 @@ def test_leader_features_see_the_road_user_ahead_in_its_strip():
     turned = current.clone()
     turned[0, 0, 3] = np.pi
     np.testing.assert_allclose(leader_features(turned, valid)[0, 0, :2], [5 / 80, 0.0], atol=1e-6)
+
+
+def test_lane_features_read_where_the_lane_runs_ahead():
+    # a reader at the origin facing +x; its lane runs 1 m to its left, then bends left from
+    # 12 m on; a lane the other way 3 m to its right; a second reader faces -x
+    x = torch.arange(8, dtype=torch.float32) * 2.0
+    straight = torch.stack([x - 4.0, torch.full((8,), 1.0)], -1)
+    bend = torch.stack([12 + x * 0.96, 1.0 + x * 0.28], -1)  # direction's sine 0.28
+    oncoming = torch.stack([20 - x, torch.full((8,), -3.0)], -1)
+    points = torch.stack([straight, bend, oncoming])[None]  # (1, 3, 8, 2)
+    current = torch.tensor([[[0, 0, 10, 0], [0, 0, 10, np.pi]]], dtype=torch.float32)
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    features = lane_features(current, valid, points, torch.ones(1, 3, dtype=torch.bool))
+    per_probe = features[0, 0].view(4, 3)  # probes 0, 8, 20, 40 m: offset / 5 m, sine, found
+    np.testing.assert_allclose(per_probe[:2], [[0.2, 0.0, 1.0]] * 2, atol=1e-6)
+    # 20 m ahead the nearest lane point is the bend's (19.68, 3.24)
+    np.testing.assert_allclose(per_probe[2], [3.24 / 5, 0.28, 1.0], atol=1e-5)
+    assert (per_probe[3] == 0).all()  # 40 m ahead lies more than 5 m from every lane point
+    assert (features[0, 1] == 0).all()  # facing -x: the oncoming lane lies behind it
 
 
 def test_every_mode_offsets_the_base_motion(scene):
