@@ -104,6 +104,8 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=8.0, help="training budget per variant")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
+    parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
     parser.add_argument("--out", default="results/learned_ablation.json")
     args = parser.parse_args()
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -121,13 +123,26 @@ def main() -> None:
         cv = constant_velocity_ade(val_windows)
         results["constant velocity"] = summarise({"cv": cv}, val_windows)
         write_json(out, results)
-    for name in names:
+    settings = ""
+    if args.learning_rate != TrainConfig.learning_rate:
+        settings += f", learning rate {args.learning_rate:g}"
+    if args.batch_size != TrainConfig.batch_size:
+        settings += f", batch {args.batch_size}"
+    for variant in names:
+        name = variant + (f" ({settings[2:]})" if settings else "")
         if name in results:
             print(f"{name}: done before")
             continue
-        model_config = ModelConfig(**VARIANTS[name])
-        train_config = TrainConfig(minutes=args.minutes, seed=args.seed, num_threads=1)
+        model_config = ModelConfig(**VARIANTS[variant])
+        train_config = TrainConfig(
+            minutes=args.minutes,
+            seed=args.seed,
+            num_threads=1,
+            learning_rate=args.learning_rate,
+            batch_size=args.batch_size,
+        )
         result = train(train_windows, None, model_config, train_config, progress=True)
+        results = json.loads(out.read_text())  # again: another run may have added to it
         results[name] = {
             "steps": result.steps,
             "minutes": args.minutes,
