@@ -134,6 +134,14 @@ def test_lane_features_read_where_the_lane_runs_ahead():
     assert (features[0, 1] == 0).all()  # facing -x: the oncoming lane lies behind it
 
 
+def test_a_model_with_lane_features_predicts(scene):
+    model = small_model(config=dataclasses.replace(SMALL, lane_features=True))
+    ego_tree = random_tree(np.random.default_rng(0), scene.ego.array, (2, 4))
+    tree = LearnedPredictor(model).predict(scene, ego_tree)
+    assert np.isfinite(tree.stages[1].states).all()
+    assert tree.stages[1].states.shape[:2] == (ego_tree.stages[1].num_nodes, 3 * 3)
+
+
 def test_every_mode_offsets_the_base_motion(scene):
     model = small_model()
     assert model.config.base_head

@@ -259,8 +259,13 @@ def load_model(path: str | Path, **expected) -> StageModel:
     unknown = sorted(set(expected) - known)
     if unknown:
         raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(known)}")
-    # older checkpoints name no architecture and predate the base head and leader features
-    legacy = {"architecture": "behavior", "base_head": False, "leader_features": False}
+    # older checkpoints name no architecture and predate the base head, leader and lane features
+    legacy = {
+        "architecture": "behavior",
+        "base_head": False,
+        "leader_features": False,
+        "lane_features": False,
+    }
     stored = {**legacy, **payload["model_config"]}
     if payload.get("version") != MODEL_VERSION or stored.get("version") != MODEL_VERSION:
         raise ValueError(

@@ -12,7 +12,8 @@ scenario node left it), so identical work is done once:
    encodings (the other token's pose in the agent's own frame) added to keys and values. With
    `ModelConfig.leader_features` each token also reads, as a car follower would, the gap to the
    nearest road user ahead in a narrow and a wide strip and its speed, and the gap behind
-   (`leader_features`).
+   (`leader_features`); with `ModelConfig.lane_features` (off by default) where the lanes run
+   straight ahead of it (`lane_features`).
 3. `decode`: per pair, every agent token is fused with the ego's stage segment expressed in that
    agent's frame (the conditioning; zeroed for the unconditioned ablation); a head over the pooled
    agents and the ego segment gives the probabilities of `B` joint modes (a discrete latent
@@ -611,11 +612,8 @@ def lane_features(current: Tensor, valid: Tensor, points: Tensor, points_valid: 
     the token sits off its centre, read directly instead of learnt by the map attention (off by
     default: in short training runs it bought nothing beyond the noise)."""
     with torch.no_grad():
-        delta = points[:, :, 1:] - points[:, :, :-1]
-        delta = torch.cat([delta, delta[:, :, -1:]], 2)
-        direction = delta / delta.norm(dim=-1, keepdim=True).clamp(min=1e-6)
         flat = points.flatten(1, 2)  # (C, M, 2)
-        flat_direction = direction.flatten(1, 2)
+        flat_direction = segment_features(points)[..., 2:].flatten(1, 2)  # unit travel direction
         flat_valid = points_valid.repeat_interleave(points.shape[2], 1)  # (C, M)
         cos, sin = torch.cos(current[..., 3:4]), torch.sin(current[..., 3:4])  # (C, N, 1)
         dx = flat[:, None, :, 0] - current[..., 0:1]
