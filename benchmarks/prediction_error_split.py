@@ -15,18 +15,16 @@ import json
 
 import numpy as np
 
-from tpp.data.logs import scene_at
 from tpp.io import write_json
-from tpp.prediction.base import make_predictor, present_agents
+from tpp.prediction.base import make_predictor
 from tpp.prediction.evaluation import (
-    MOVING_SPEED,
+    ScoredWindow,
     expand_eval_sources,
-    leaf_paths,
     load_eval_log,
-    log_ego_tree,
+    scored_windows,
 )
-from tpp.prediction.windows import FUTURE_STEPS, MAX_AGENTS, NUM_HIST, STAGE_STEPS, eval_ego
-from tpp.types import AgentType, State
+from tpp.prediction.windows import FUTURE_STEPS, MAX_AGENTS, NUM_HIST
+from tpp.types import State
 
 COLUMNS = ("joint_min", "marginal_min", "mean", "cv", "along", "across")
 
@@ -39,40 +37,22 @@ def constant_velocity(current: np.ndarray, num_steps: int, dt: float = 0.1) -> n
     return current[:, None, :2] + travelled * heading[:, None]
 
 
-def window_rows(predictor, scene_log, step: int) -> np.ndarray | None:
-    """`(moving agents, 1 + len(COLUMNS))`: is-near, then `COLUMNS`, of one window."""
-    ego = eval_ego(scene_log, step)
-    if ego is None:
-        return None
-    scene = scene_at(scene_log, step, ego_index=ego, num_hist=NUM_HIST)
-    agents = present_agents(scene)
-    if not agents.num_agents:
-        return None
-    track_of = {name: i for i, name in enumerate(scene_log.ids)}
-    tracks = np.array([track_of[name] for name in agents.ids])
-    window = slice(step + 1, step + 1 + FUTURE_STEPS)
-    current = agents.current
-    moving = (
-        (agents.kind == AgentType.VEHICLE)
-        & scene_log.valid[tracks, window].all(1)
-        & (current[:, State.V] >= MOVING_SPEED)
-    )
-    if not moving.any():
-        return None
-    distance = np.linalg.norm(current[:, :2] - scene.ego.array[:2], axis=1)
+def window_rows(window: ScoredWindow) -> np.ndarray:
+    """`(moving agents, 1 + len(COLUMNS))`: is-near, then `COLUMNS`, of one window with a moving
+    vehicle."""
+    current = window.agents.current
+    distance = np.linalg.norm(current[:, :2] - window.scene.ego.array[:2], axis=1)
     near = np.zeros(len(distance), dtype=bool)
     near[np.argsort(distance, kind="stable")[:MAX_AGENTS]] = True
-    tree = predictor.predict(scene, log_ego_tree(scene_log, ego, step, stage_steps=STAGE_STEPS))
-    pred, prob = leaf_paths(tree, [0] * tree.num_stages)  # (L, A, T, 4), (L,)
-    truth = scene_log.states[tracks, window, :2]
-    error = np.linalg.norm(pred[..., :2] - truth[None], axis=-1).mean(-1)  # (L, A)
+    pred, truth, moving = window.pred[..., :2], window.truth, window.is_moving
+    error = np.linalg.norm(pred - truth[None], axis=-1).mean(-1)  # (L, A)
     best = error[:, moving].mean(1).argmin()
-    cv = np.linalg.norm(constant_velocity(current, FUTURE_STEPS) - truth, axis=-1).mean(-1)
-    delta = pred[best, :, :, :2] - truth  # (A, T, 2)
+    cv = np.linalg.norm(constant_velocity(current, truth.shape[1]) - truth, axis=-1).mean(-1)
+    delta = pred[best] - truth  # (A, T, 2)
     cos, sin = np.cos(current[:, State.YAW, None]), np.sin(current[:, State.YAW, None])
     along = np.abs(delta[..., 0] * cos + delta[..., 1] * sin).mean(-1)
     across = np.abs(-delta[..., 0] * sin + delta[..., 1] * cos).mean(-1)
-    columns = [near, error[best], error.min(0), prob @ error, cv, along, across]
+    columns = [near, error[best], error.min(0), window.prob @ error, cv, along, across]
     return np.stack(columns, -1)[moving].astype(float)
 
 
@@ -103,10 +83,9 @@ def main() -> None:
     rows = []
     for source in expand_eval_sources(args.scenes, args.split):
         scene_log = load_eval_log(source)
-        for step in range(NUM_HIST - 1, scene_log.num_steps - FUTURE_STEPS, args.stride):
-            part = window_rows(predictor, scene_log, step)
-            if part is not None:
-                rows.append(part)
+        steps = range(NUM_HIST - 1, scene_log.num_steps - FUTURE_STEPS, args.stride)
+        windows = scored_windows(predictor, scene_log, steps)
+        rows += [window_rows(w) for w in windows if w.is_moving.any()]
     result = summary(np.concatenate(rows))
     print(json.dumps(result, indent=1))
     if args.out:

@@ -20,13 +20,22 @@ predicted collisions with the ego.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from tpp.types import AgentType, EgoStage, EgoTree, ScenarioTree, SceneLog, State
+from tpp.types import (
+    Agents,
+    AgentType,
+    EgoStage,
+    EgoTree,
+    ScenarioTree,
+    Scene,
+    SceneLog,
+    State,
+)
 
 log = logging.getLogger(__name__)
 
@@ -165,6 +174,50 @@ def synthetic_log(spec: str, future_steps: int | None = None) -> SceneLog:
     return replace(history, states=states, valid=valid)
 
 
+@dataclass(frozen=True)
+class ScoredWindow:
+    """One evaluation window: `scene` (the ego and agents now); `agents`, its present agents;
+    `pred` `(L, A, T, 4)` and `prob` `(L,)` the predicted leaves; `truth` `(A, T, 2)`;
+    `is_eval` `(A,)` the vehicles recorded over the whole horizon; `is_moving` `(A,)` those of
+    them moving at >= MOVING_SPEED now."""
+
+    scene: Scene
+    agents: Agents
+    pred: np.ndarray
+    prob: np.ndarray
+    truth: np.ndarray
+    is_eval: np.ndarray
+    is_moving: np.ndarray
+
+
+def scored_windows(predictor, scene_log: SceneLog, steps: Iterable[int]) -> Iterator[ScoredWindow]:
+    """The windows of `scene_log` at `steps` that have a conditioning ego and an evaluated
+    vehicle, each predicted by `predictor` (module docstring)."""
+    from tpp.data.logs import scene_at
+    from tpp.prediction.base import present_agents
+    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST, STAGE_STEPS, eval_ego
+
+    track_of = {name: i for i, name in enumerate(scene_log.ids)}
+    for step in steps:
+        ego = eval_ego(scene_log, step)
+        if ego is None:
+            continue
+        scene = scene_at(scene_log, step, ego_index=ego, num_hist=NUM_HIST)
+        agents = present_agents(scene)
+        tracks = np.array([track_of[name] for name in agents.ids], dtype=int)
+        window = slice(step + 1, step + 1 + FUTURE_STEPS)
+        if not len(tracks):
+            continue
+        is_eval = (agents.kind == AgentType.VEHICLE) & scene_log.valid[tracks, window].all(axis=1)
+        if not is_eval.any():
+            continue
+        tree = predictor.predict(scene, log_ego_tree(scene_log, ego, step, stage_steps=STAGE_STEPS))
+        pred, prob = leaf_paths(tree, [0] * tree.num_stages)
+        is_moving = is_eval & (agents.current[:, State.V] >= MOVING_SPEED)
+        truth = scene_log.states[tracks, window, :2]
+        yield ScoredWindow(scene, agents, pred, prob, truth, is_eval, is_moving)
+
+
 def evaluate_windows(
     predictor,
     sources: Iterable[str],
@@ -175,9 +228,7 @@ def evaluate_windows(
     """The metrics (module docstring) of `predictor` over the windows of `sources`, every
     `stride` steps. `scene_logs` maps a source to `(log, window steps)` pairs (default: the
     source's log and every `stride`-th step with a fit ego)."""
-    from tpp.data.logs import scene_at
-    from tpp.prediction.base import present_agents
-    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST, STAGE_STEPS, eval_ego
+    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
 
     sources = list(sources)
     moving, everyone = _Tally(), _Tally()
@@ -197,31 +248,12 @@ def evaluate_windows(
         else:
             pairs = scene_logs(source)
         for scene_log, steps in pairs:
-            track_of = {name: i for i, name in enumerate(scene_log.ids)}
-            for step in steps:
-                ego = eval_ego(scene_log, step)
-                if ego is None:
-                    continue
-                scene = scene_at(scene_log, step, ego_index=ego, num_hist=NUM_HIST)
-                agents = present_agents(scene)
-                tracks = np.array([track_of[name] for name in agents.ids], dtype=int)
-                window = slice(step + 1, step + 1 + FUTURE_STEPS)
-                if not len(tracks):
-                    continue
-                is_eval = (agents.kind == AgentType.VEHICLE) & scene_log.valid[tracks, window].all(
-                    axis=1
-                )
-                if not is_eval.any():
-                    continue
-                tree = predictor.predict(
-                    scene, log_ego_tree(scene_log, ego, step, stage_steps=STAGE_STEPS)
-                )
-                pred, prob = leaf_paths(tree, [0] * tree.num_stages)
-                truth = scene_log.states[tracks, window, :2]
-                is_moving = is_eval & (agents.current[:, State.V] >= MOVING_SPEED)
-                everyone.add(window_errors(pred[:, is_eval, :, :2], prob, truth[is_eval]))
+            for window in scored_windows(predictor, scene_log, steps):
+                pred, prob, truth = window.pred[..., :2], window.prob, window.truth
+                is_eval, is_moving = window.is_eval, window.is_moving
+                everyone.add(window_errors(pred[:, is_eval], prob, truth[is_eval]))
                 if is_moving.any():
-                    errors = window_errors(pred[:, is_moving, :, :2], prob, truth[is_moving])
+                    errors = window_errors(pred[:, is_moving], prob, truth[is_moving])
                     moving.add(errors)
                     tally.add(errors)
     out = moving.summary()
