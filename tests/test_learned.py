@@ -31,7 +31,7 @@ from tpp.prediction.model import (
     lane_features,
     leader_features,
 )
-from tpp.prediction.training import TrainConfig, evaluate_loss, train
+from tpp.prediction.training import TrainConfig, WeightAverage, evaluate_loss, train
 from tpp.prediction.windows import (
     NUM_HIST,
     Windows,
@@ -316,6 +316,31 @@ def test_short_training_lowers_the_loss(tmp_path):
         np.testing.assert_array_equal(x.states, y.states)
         np.testing.assert_array_equal(x.prob, y.prob)
     assert loaded.config == SMALL
+
+
+def test_weight_average_follows_the_weights_and_is_what_training_returns():
+    model = small_model()
+    average = WeightAverage(model, decay=0.5)
+    start = [p.detach().clone() for p in model.parameters()]
+    with torch.no_grad():
+        for param in model.parameters():
+            param.add_(1.0)
+    for _ in range(30):  # the warm-up lets the first updates move further than `decay`
+        average.update(model)
+    for first, param, mean in zip(start, model.parameters(), average.model.parameters()):
+        np.testing.assert_allclose(mean.numpy(), param.detach().numpy(), atol=1e-6)
+        assert not torch.equal(mean, first)
+    windows = _tiny_windows(2)
+    seen = []
+    config = dataclasses.replace(tiny_train_config(12), ema_decay=0.9, val_every=5)
+    result = train(windows, None, SMALL, config, on_validation=lambda s, m: seen.append((s, m)))
+    assert [step for step, _ in seen] == [0, 5, 10, 12]
+    assert all(m is result.model and not m.training for _, m in seen)
+    last = train(windows, None, SMALL, tiny_train_config(12)).model  # the same run, no average
+    pairs = zip(result.model.parameters(), last.parameters())
+    assert any(not torch.equal(mean, weights) for mean, weights in pairs)
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
 
 
 def test_mismatched_checkpoints_are_refused(tmp_path):

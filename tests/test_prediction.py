@@ -104,7 +104,7 @@ def lane_map_or_none():
     return LaneMap.from_centerlines(lines, 3.5, speed_limits=15.0)
 
 
-ALL = ["cv", "kinematic", "reactive"]
+ALL = ["cv", "ctr", "kinematic", "reactive"]
 
 
 def predictors() -> list:
@@ -233,6 +233,25 @@ def test_cv_is_straight_constant_speed():
     np.testing.assert_allclose(path[:, State.Y], 2.0 + 8.0 * t * np.sin(0.3), atol=1e-9)
     np.testing.assert_allclose(path[:, State.V], 8.0)
     np.testing.assert_allclose(path[:, State.YAW], 0.3)
+
+
+def test_ctr_keeps_speed_and_the_yaw_rate_now():
+    rate = 0.2  # [rad/s]
+    yaw = 3.1 + rate * DT * np.arange(-4, 1)  # crosses +pi at the last step
+    hist = np.zeros((2, 5, 4))
+    hist[:, :, State.V] = 8.0
+    hist[:, :, State.YAW] = np.arctan2(np.sin(yaw), np.cos(yaw))
+    valid = np.ones((2, 5), bool)
+    valid[1, -3] = False  # too short a record: no turn
+    agents = Agents(
+        states=hist, valid=valid, extent=np.tile([4.5, 2.0], (2, 1)), kind=np.zeros(2, int)
+    )
+    scene = Scene(ego=EgoState(x=0.0, y=0.0, speed=10.0, yaw=0.0), agents=agents)
+    tree = make_predictor("ctr").predict(scene, random_tree(0, (2, 3)))
+    path = np.concatenate([s.states[0, 0] for s in tree.stages], axis=1)  # (2, 20, 4)
+    turned = np.unwrap(np.concatenate([hist[:, -1:, State.YAW], path[..., State.YAW]], 1), axis=1)
+    np.testing.assert_allclose(np.diff(turned, axis=1), [[rate * DT] * 20, [0.0] * 20], atol=1e-9)
+    np.testing.assert_allclose(path[..., State.V], 8.0)
 
 
 def test_kinematic_braking_stops_and_never_reverses():

@@ -68,6 +68,7 @@ def _train(args: argparse.Namespace) -> int:
         minutes=args.minutes,
         max_steps=args.max_steps,
         batch_size=args.batch_size,
+        ema_decay=args.ema_decay,
         seed=args.seed,
         num_threads=args.threads,
         **weights,
@@ -149,6 +150,12 @@ def add_learning_commands(commands) -> None:
     )
     train.add_argument("--max-steps", type=int, help="stop after this many steps")
     train.add_argument("--batch-size", type=int, default=32)
+    train.add_argument(
+        "--ema-decay",
+        type=float,
+        default=0.0,
+        help="keep a moving average of the weights with this decay per step and save it (0: off)",
+    )
     train.add_argument("--hidden", type=int, default=64)
     train.add_argument("--num-modes", type=int, default=4)
     train.add_argument("--stride", type=int, default=2, help="log steps between windows")
@@ -171,7 +178,7 @@ def add_learning_commands(commands) -> None:
     evaluate.add_argument(
         "--predictor",
         default="cv",
-        help="cv, kinematic, reactive, learned, raster, predictionnet, PATH",
+        help="cv, ctr, kinematic, reactive, learned, raster, predictionnet, PATH",
     )
     evaluate.add_argument("--out", required=True, help="JSON output")
     evaluate.add_argument("--split", default="all", choices=["all", "train", "val"])

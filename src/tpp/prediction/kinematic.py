@@ -3,8 +3,10 @@
 `ConstantVelocityPredictor` ("cv"): one mode per stage, everyone keeps speed.
 `KinematicPredictor` ("kinematic", the paper's 2-mode model): per stage, joint mode 0 everyone
 keeps speed (probability `keep_prob`), joint mode 1 everyone brakes at `brake_decel` to a stop.
-Each stage continues from its parent scenario node's end state, through the unicycle with zero yaw
-rate (`tpp.dynamics.rollout`, so speed never goes below zero).
+`ConstantTurnPredictor` ("ctr"): one mode, everyone keeps speed and its yaw rate now (a
+reference for the learned models: it is what turning cars mostly do over 2 s).
+Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
+rate but for "ctr"; `tpp.dynamics.rollout`, so speed never goes below zero).
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ import numpy as np
 
 from tpp.config import PredictorConfig
 from tpp.dynamics import rollout
+from tpp.geometry import wrap_angle
 from tpp.prediction.base import PREDICTORS, make_tree, present_agents, stage_start, tile_mode_prob
-from tpp.types import EgoTree, ScenarioStage, ScenarioTree, Scene
+from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 
 class _ConstantAccelPredictor:
@@ -29,9 +32,15 @@ class _ConstantAccelPredictor:
         self.mode_accels = np.asarray(mode_accels, dtype=float)
         self.mode_prob = np.asarray(mode_prob, dtype=float)
 
+    def yaw_rates(self, agents: Agents, dt: float) -> np.ndarray:
+        """`(A,)` [rad/s] every agent's yaw rate over the prediction (here 0), from its history
+        sampled every `dt` [s]."""
+        return np.zeros(agents.num_agents)
+
     def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
         agents = present_agents(scene)
         current = agents.current  # (A, 4)
+        yaw_rates = self.yaw_rates(agents, scene.dt)
         num_modes = len(self.mode_accels)
         stages = []
         end = None
@@ -41,6 +50,7 @@ class _ConstantAccelPredictor:
             accel = self.mode_accels[np.arange(num_scen) % num_modes]  # (M,)
             controls = np.zeros((*start.shape[:3], stage.num_steps, 2))
             controls[..., 0] = accel[None, :, None, None]
+            controls[..., 1] = yaw_rates[None, None, :, None]
             states = rollout(start, controls, ego_tree.dt)[..., 1:, :]  # (1, M, A, T, 4)
             end = states[..., -1, :]
             prob = tile_mode_prob(self.mode_prob, num_scen // num_modes)
@@ -70,5 +80,29 @@ class KinematicPredictor(_ConstantAccelPredictor):
         )
 
 
+TURN_RATE_STEPS = 3  # steps of history the yaw rate now is read over
+MAX_TURN_RATE = 1.0  # [rad/s]
+
+
+class ConstantTurnPredictor(_ConstantAccelPredictor):
+    """One mode: every agent keeps its speed and its yaw rate now, read over the last
+    `TURN_RATE_STEPS` steps of its history (0 where those are not all recorded)."""
+
+    name = "ctr"
+
+    def __init__(self, config: PredictorConfig | None = None) -> None:
+        super().__init__(mode_accels=np.zeros(1), mode_prob=np.ones(1))
+
+    def yaw_rates(self, agents: Agents, dt: float) -> np.ndarray:
+        k = TURN_RATE_STEPS
+        if agents.num_hist <= k:
+            return np.zeros(agents.num_agents)
+        change = wrap_angle(agents.states[:, -1, State.YAW] - agents.states[:, -1 - k, State.YAW])
+        seen = agents.valid[:, -1 - k :].all(axis=1)
+        rate = np.clip(change / (k * dt), -MAX_TURN_RATE, MAX_TURN_RATE)
+        return np.where(seen, rate, 0.0)
+
+
 PREDICTORS["cv"] = ConstantVelocityPredictor
 PREDICTORS["kinematic"] = KinematicPredictor
+PREDICTORS["ctr"] = ConstantTurnPredictor

@@ -35,6 +35,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -81,9 +82,15 @@ class TrainConfig:
     posterior_winner_weight: float = 0.5  # cross-entropy of the posterior toward the winner
     ego_collision_weight: float = 1.0
     agent_collision_weight: float = 0.5
+    ema_decay: float = 0.0  # the model returned is an exponential moving average of the
+    # weights with this decay per step (0: the last weights)
     val_every: int = 250  # steps between validation losses
     val_windows: int = 256
     num_threads: int | None = None  # torch threads (None: torch's default)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
 
 
 @dataclass
@@ -407,6 +414,7 @@ class TrainResult:
 
 def evaluate_loss(model: StageModel, windows: Windows, config: TrainConfig) -> float:
     """The mean total loss over `windows` (eval mode, discrete latent, conditioned)."""
+    was_training = model.training
     model.eval()
     totals, weights = [], []
     with torch.no_grad():
@@ -415,8 +423,34 @@ def evaluate_loss(model: StageModel, windows: Windows, config: TrainConfig) -> f
             batch = WindowBatch.from_windows(part)
             totals.append(float(tree_losses(forward_tree(model, batch), batch, config)["total"]))
             weights.append(len(part))
-    model.train()
+    model.train(was_training)
     return float(np.average(totals, weights=weights)) if totals else float("nan")
+
+
+class WeightAverage:
+    """An exponential moving average of a model's weights (`decay` per step, less in the
+    first steps: `min(decay, (1 + step) / (10 + step))`); `model` holds the average."""
+
+    def __init__(self, model: StageModel, decay: float) -> None:
+        import copy
+
+        self.model = copy.deepcopy(model).eval()
+        self.decay = decay
+        self.updates = 0
+        for param in self.model.parameters():
+            param.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: StageModel) -> None:
+        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        self.updates += 1
+        averaged = list(self.model.parameters())
+        torch._foreach_lerp_(averaged, [p.detach() for p in model.parameters()], 1.0 - decay)
+        for mine, theirs in zip(self.model.buffers(), model.buffers()):
+            mine.copy_(theirs)
+
+
+Snapshot = Callable[[int, StageModel], None]
 
 
 def train(
@@ -425,14 +459,17 @@ def train(
     model_config: ModelConfig | None = None,
     config: TrainConfig | None = None,
     progress: bool = False,
+    on_validation: Snapshot | None = None,
 ) -> TrainResult:
-    """Train a fresh model for `config.minutes` (or `config.max_steps`)."""
+    """Train a fresh model for `config.minutes` (or `config.max_steps`). `on_validation(step,
+    model)` is called at every validation point with the model as it would be returned then
+    (the weight average where `config.ema_decay` is set; eval mode, not to be changed)."""
     config = TrainConfig() if config is None else config
     previous = torch.get_num_threads()
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
     try:
-        return _train(train_windows, val_windows, model_config, config, progress)
+        return _train(train_windows, val_windows, model_config, config, progress, on_validation)
     finally:
         torch.set_num_threads(previous)
 
@@ -443,6 +480,7 @@ def _train(
     model_config: ModelConfig | None,
     config: TrainConfig,
     progress: bool,
+    on_validation: Snapshot | None = None,
 ) -> TrainResult:
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
@@ -452,6 +490,19 @@ def _train(
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
+    average = WeightAverage(model, config.ema_decay) if config.ema_decay > 0 else None
+
+    def current() -> StageModel:
+        return model if average is None else average.model
+
+    def validate() -> None:
+        if val_windows is not None and len(val_windows):
+            val_curve.append((step, evaluate_loss(current(), val_windows, config)))
+        if on_validation is not None:
+            model.eval()
+            on_validation(step, current())
+            model.train()
+
     if val_windows is not None and len(val_windows) > config.val_windows:
         pick = np.sort(
             np.random.default_rng(config.seed + 1).choice(
@@ -478,8 +529,8 @@ def _train(
             break
         if config.max_steps is None and elapsed >= budget:
             break
-        if val_windows is not None and len(val_windows) and step % config.val_every == 0:
-            val_curve.append((step, evaluate_loss(model, val_windows, config)))
+        if step % config.val_every == 0:
+            validate()
         progress_fraction = (
             step / config.max_steps if config.max_steps is not None else elapsed / budget
         )
@@ -500,6 +551,8 @@ def _train(
         terms["total"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         optimizer.step()
+        if average is not None:
+            average.update(model)
         value = float(terms["total"].detach())
         running = value if running is None else 0.98 * running + 0.02 * value
         step += 1
@@ -512,12 +565,12 @@ def _train(
                 ade=f"{float(terms['regression'].detach()):.2f}",
                 val=f"{val_curve[-1][1]:.3f}" if val_curve else "-",
             )
-    if val_windows is not None and len(val_windows):
-        val_curve.append((step, evaluate_loss(model, val_windows, config)))
+    validate()
     if bar is not None:
         bar.close()
     model.eval()
-    return TrainResult(model, step, time.perf_counter() - start, train_curve, val_curve)
+    current().eval()
+    return TrainResult(current(), step, time.perf_counter() - start, train_curve, val_curve)
 
 
 def save_curves(result: TrainResult, path: str | Path) -> None:
