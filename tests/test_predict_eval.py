@@ -91,12 +91,18 @@ def test_predict_eval_on_a_synthetic_scene():
 
 
 def test_predict_eval_on_a_real_scene(shared_data):
-    source = str(shared_data / "nuscenes_mini" / "scene-1100.pkl")
-    result = evaluate_windows(make_predictor("cv"), [source], stride=10)
+    sources = [str(shared_data / "nuscenes_mini" / f"scene-{n}.pkl") for n in ("1100", "0916")]
+    result = evaluate_windows(make_predictor("cv"), sources, stride=10)
     assert result["num_samples"] > 20
     assert 0.2 < result["minADE"] < 2.0 and result["minADE"] < result["minFDE"] < 5.0
     assert result["all"]["minADE"] <= result["minADE"]  # parked cars are easy for cv
     assert set(result["per_dataset"]) == {"nuscenes_mini"}
+    logs = result["per_log"]
+    assert set(logs) == {"scene-1100.pkl", "scene-0916.pkl"}
+    counts = [logs[name]["num_samples"] for name in logs]
+    assert sum(counts) == result["num_samples"]
+    weighted = sum(logs[name]["minADE"] * n for name, n in zip(logs, counts)) / sum(counts)
+    assert weighted == pytest.approx(result["minADE"])
 
 
 def test_counterfactual_comparison_runs():

@@ -11,7 +11,8 @@ vehicles present now and recorded over the whole horizon. Per window and set of 
 - `meanADE` / `meanFDE` [m]: averaged over the leaves weighted by their predicted probability.
 
 Figures are means over agent-windows (`num_samples`); the top level over vehicles moving at
->= 1 m/s now, `"all"` over every evaluated vehicle, `"per_dataset"` by the source's folder.
+>= 1 m/s now, `"all"` over every evaluated vehicle, `"per_dataset"` by the source's folder and
+`"per_log"` by the source's file name (moving vehicles likewise).
 `counterfactual_comparison` scores a predictor with and without ego conditioning on
 counterfactual windows (the ego's motion perturbed, the agents re-simulated), adding the rate of
 predicted collisions with the ego.
@@ -233,6 +234,7 @@ def evaluate_windows(
     sources = list(sources)
     moving, everyone = _Tally(), _Tally()
     per_dataset: dict[str, _Tally] = {}
+    per_log: dict[str, _Tally] = {}
     iterator = sources
     if progress:
         from tqdm import tqdm
@@ -241,6 +243,7 @@ def evaluate_windows(
     for source in iterator:
         dataset = "synthetic" if source.startswith("synthetic:") else Path(source).parent.name
         tally = per_dataset.setdefault(dataset, _Tally())
+        log_tally = per_log.setdefault(Path(source).name, _Tally())
         if scene_logs is None:
             scene_log = load_eval_log(source)
             steps = range(NUM_HIST - 1, scene_log.num_steps - FUTURE_STEPS, stride)
@@ -256,9 +259,11 @@ def evaluate_windows(
                     errors = window_errors(pred[:, is_moving], prob, truth[is_moving])
                     moving.add(errors)
                     tally.add(errors)
+                    log_tally.add(errors)
     out = moving.summary()
     out["all"] = everyone.summary()
     out["per_dataset"] = {name: t.summary() for name, t in sorted(per_dataset.items())}
+    out["per_log"] = {name: t.summary() for name, t in sorted(per_log.items())}
     return out
 
 
