@@ -27,11 +27,19 @@ from tpp.prediction.learned import (
 from tpp.prediction.model import (
     BehaviorModel,
     ModelConfig,
+    current_yaw_rate,
     integrate,
     lane_features,
     leader_features,
 )
-from tpp.prediction.training import TrainConfig, WeightAverage, evaluate_loss, train
+from tpp.prediction.training import (
+    TrainConfig,
+    WeightAverage,
+    WindowBatch,
+    evaluate_loss,
+    forward_tree,
+    train,
+)
 from tpp.prediction.windows import (
     NUM_HIST,
     Windows,
@@ -154,6 +162,49 @@ def test_every_mode_offsets_the_base_motion(scene):
     states = tree.stages[0].states  # (ego nodes, modes, agents, steps, 4)
     np.testing.assert_allclose(states, np.broadcast_to(states[:, :1], states.shape), atol=1e-5)
     assert np.abs(np.diff(states[..., 2], axis=-1)).max() > 1e-3  # the base itself is not cv
+
+
+def test_current_yaw_rate_reads_the_last_steps_and_wraps():
+    times = np.arange(NUM_HIST) * DT
+    yaw = np.pi - 0.05 + 0.3 * times  # crosses +pi
+    hist = np.zeros((1, 2, NUM_HIST, 4))
+    hist[..., 3] = np.arctan2(np.sin(yaw), np.cos(yaw))
+    valid = np.ones((1, 2, NUM_HIST), dtype=bool)
+    valid[0, 1, -2] = False  # a gap in the last steps: no rate
+    rate = current_yaw_rate(torch.tensor(hist), torch.tensor(valid), DT)
+    np.testing.assert_allclose(rate.numpy(), [[0.3, 0.0]], atol=1e-9)
+
+
+@pytest.mark.parametrize("share", [0.0, 1.0])
+def test_the_turn_prior_holds_a_share_of_the_yaw_rate_now(share):
+    """With the decoders silenced, every mode turns at the share (set by the gate's bias) of
+    each agent's yaw rate now, and at constant speed."""
+    model = small_model(config=dataclasses.replace(SMALL, turn_prior=True))
+    with torch.no_grad():
+        for decoder in (model.decoder, model.base_decoder):
+            decoder[-1].weight.zero_()
+            decoder[-1].bias.zero_()
+        model.turn_gate[-1].weight.zero_()
+        model.turn_gate[-1].bias.fill_(30.0 if share else -30.0)
+    windows = _tiny_windows(2)
+    hist = windows.agent_hist.copy()
+    hist[..., 3] += 0.2 * (np.arange(NUM_HIST) - (NUM_HIST - 1)) * DT  # turning at 0.2 rad/s
+    windows = dataclasses.replace(windows, agent_hist=hist)
+    batch = WindowBatch.from_windows(windows)
+    with torch.no_grad():
+        states = forward_tree(model, batch).states.numpy()  # (N, L, A, 2T, 4)
+    moving = windows.agent_valid & windows.agent_hist_valid.all(-1) & (windows.agent_kind == 0)
+    assert moving.sum() >= 4
+    per_agent = states.transpose(0, 2, 1, 3, 4)[moving]  # (agents, L, 2T, 4)
+    turned = per_agent[..., 3] - hist[..., -1, 3][moving][:, None, None]
+    expected = share * 0.2 * DT * np.arange(1, per_agent.shape[2] + 1)
+    np.testing.assert_allclose(
+        turned, np.broadcast_to(expected, turned.shape), rtol=0.03, atol=1e-6
+    )
+    speed_now = hist[..., -1, 2][moving][:, None, None]
+    np.testing.assert_allclose(
+        per_agent[..., 2], np.broadcast_to(speed_now, turned.shape), atol=1e-5
+    )
 
 
 def test_checkpoints_from_before_the_base_head_still_load(tmp_path):

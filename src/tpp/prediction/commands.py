@@ -58,6 +58,7 @@ def _train(args: argparse.Namespace) -> int:
         latent_posterior=is_posterior,
         base_head=is_vector,
         leader_features=is_vector,
+        turn_prior=args.turn_prior,
     )
     weights = {
         name: getattr(args, name)
@@ -150,6 +151,11 @@ def add_learning_commands(commands) -> None:
     )
     train.add_argument("--max-steps", type=int, help="stop after this many steps")
     train.add_argument("--batch-size", type=int, default=32)
+    train.add_argument(
+        "--turn-prior",
+        action="store_true",
+        help="yaw rates hold a learnt share of each agent's yaw rate now (ModelConfig.turn_prior)",
+    )
     train.add_argument(
         "--ema-decay",
         type=float,

@@ -259,12 +259,14 @@ def load_model(path: str | Path, **expected) -> StageModel:
     unknown = sorted(set(expected) - known)
     if unknown:
         raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(known)}")
-    # older checkpoints name no architecture and predate the base head, leader and lane features
+    # older checkpoints name no architecture and predate the base head, the leader and lane
+    # features and the turn prior
     legacy = {
         "architecture": "behavior",
         "base_head": False,
         "leader_features": False,
         "lane_features": False,
+        "turn_prior": False,
     }
     stored = {**legacy, **payload["model_config"]}
     if payload.get("version") != MODEL_VERSION or stored.get("version") != MODEL_VERSION:

@@ -23,7 +23,9 @@ scenario node left it), so identical work is done once:
    (accel, yaw rate) per step, bounded by `tanh`, integrated through the unicycle (`integrate`,
    speed >= 0), so every predicted motion is dynamically feasible. With `ModelConfig.base_head`
    the per-mode outputs are offsets added to one base output per agent, whose own motion
-   (`StageOutput.base`) training fits to every agent's truth. The Gaussian-latent variant
+   (`StageOutput.base`) training fits to every agent's truth. With `ModelConfig.turn_prior`
+   (off by default) the yaw rates also hold a learnt share of each agent's own yaw rate now
+   (`turn_shift`): between constant velocity and a constant turn. The Gaussian-latent variant
    feeds `B` samples of a continuous latent instead of the mode embeddings (equal
    probabilities).
 4. `advance`: the next stage's contexts, one per (pair, mode): the history window moved forward
@@ -79,6 +81,7 @@ class ModelConfig:
     base_head: bool = True  # a per-agent base motion that every mode offsets (`decode`)
     leader_features: bool = True  # each token reads the gap and speed of the road user ahead
     lane_features: bool = False  # each token reads where the lanes run ahead (`lane_features`)
+    turn_prior: bool = False  # yaw rates hold a learnt share of the agent's own now (`turn_shift`)
     version: int = MODEL_VERSION
 
     def __post_init__(self) -> None:
@@ -172,6 +175,21 @@ def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
         yaw = yaw + controls[..., t, 1] * dt
         out.append(torch.stack([x, y, v, yaw], -1))
     return torch.stack(out, -2)
+
+
+TURN_RATE_STEPS = 3  # steps of history the yaw rate now is read over
+LATERAL_SCALE = 3.0  # [m/s^2]
+
+
+def current_yaw_rate(hist: Tensor, hist_valid: Tensor, dt: float) -> Tensor:
+    """`(..., A)` each agent's yaw rate now [rad/s] from its heading over the last
+    `TURN_RATE_STEPS` steps of `hist` `(..., A, H, 4)`, 0 where those are not all recorded
+    (`hist_valid` `(..., A, H)`), clipped to `MAX_YAW_RATE`."""
+    k = TURN_RATE_STEPS
+    change = hist[..., -1, 3] - hist[..., -1 - k, 3]
+    change = torch.atan2(torch.sin(change), torch.cos(change))
+    seen = hist_valid[..., -1 - k :].all(-1)
+    return (change / (k * dt)).clamp(-MAX_YAW_RATE, MAX_YAW_RATE) * seen
 
 
 def bound_controls(raw: Tensor) -> Tensor:
@@ -289,6 +307,8 @@ class StageModel(nn.Module):
         if config.base_head:
             self.base_decoder = _mlp([d, d, 2 * steps])
             decoders.append(self.base_decoder)
+        if config.turn_prior:
+            self.turn_gate = _mlp([d + 2, 32, 1])
         with torch.no_grad():  # start near constant velocity
             for decoder in decoders:
                 decoder[-1].weight.mul_(0.1)
@@ -380,15 +400,33 @@ class StageModel(nn.Module):
         base = None
         if config.base_head:  # the modes are offsets of one base motion per agent
             base_raw = self.base_decoder(x).view(*x.shape[:2], config.stage_steps, 2)
+            if config.turn_prior:
+                base_raw = base_raw + self.turn_shift(x, ctx, index)
             raw = raw + base_raw.unsqueeze(1)
             base_controls = bound_controls(base_raw).masked_fill(is_static[:, 0], 0.0)
             base = integrate(begin, base_controls, config.dt)  # (Q, A, T, 4)
+        elif config.turn_prior:
+            raw = raw + self.turn_shift(x, ctx, index).unsqueeze(1)
         controls = bound_controls(raw).masked_fill(is_static, 0.0)
         begin = begin.unsqueeze(1).expand(-1, latent.shape[1], -1, -1)
         states = integrate(begin, controls, config.dt)  # (Q, B, A, T, 4)
         return StageOutput(
             states=states, logits=logits, controls=controls, context=pooled, base=base
         )
+
+    def turn_shift(self, x: Tensor, ctx: ContextBatch, index: Tensor) -> Tensor:
+        """`(Q, A, 1, 2)` raw controls to add at every step: zero acceleration and a share in
+        (0, 1) of each agent's yaw rate now (`current_yaw_rate`), the share read by a small head
+        from its fused token `x` `(Q, A, d)`, its yaw rate and lateral acceleration. Share 0 is
+        constant velocity, 1 a constant turn: turning cars in town keep turning, where on a
+        highway the yaw rate of a smoothed track is mostly noise."""
+        hist, valid = ctx.hist[index], ctx.hist_valid[index]
+        yaw_rate = current_yaw_rate(hist, valid, self.config.dt)  # (Q, A)
+        speed = hist[..., -1, 2]
+        cues = torch.stack([yaw_rate / MAX_YAW_RATE, yaw_rate * speed / LATERAL_SCALE], -1)
+        share = torch.sigmoid(self.turn_gate(torch.cat([x, cues], -1)))  # (Q, A, 1)
+        shift = torch.cat([torch.zeros_like(share), share * yaw_rate.unsqueeze(-1)], -1)
+        return shift.unsqueeze(-2)
 
     # -- 4. advance ----------------------------------------------------------------------------
     def advance(
