@@ -68,15 +68,19 @@ def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
 
 
 def main() -> None:
+    from tpp.prediction.training import TrainConfig
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="../shared/data")
     parser.add_argument("--name", required=True, help="the run's key in --out")
     parser.add_argument("--minutes", type=float, default=24.0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--ema-decay", type=float, default=0.0)
-    parser.add_argument("--other-leaves-weight", type=float, default=0.02)
-    parser.add_argument("--weight-decay", type=float, default=1e-4)
+    parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    parser.add_argument("--ema-decay", type=float, default=TrainConfig.ema_decay)
+    parser.add_argument(
+        "--other-leaves-weight", type=float, default=TrainConfig.other_leaves_weight
+    )
+    parser.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay)
     parser.add_argument("--every", type=int, default=1000, help="steps between checkpoints")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--snapshots", default="results/training_curve_checkpoints")

@@ -48,6 +48,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from tpp.prediction.kinematic import TURN_RATE_STEPS  # the "ctr" predictor's, in numpy
+
 MODEL_VERSION = 1
 POS_SCALE = 20.0  # [m]
 SPEED_SCALE = 10.0  # [m/s]
@@ -177,7 +179,6 @@ def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
     return torch.stack(out, -2)
 
 
-TURN_RATE_STEPS = 3  # steps of history the yaw rate now is read over
 LATERAL_SCALE = 3.0  # [m/s^2]
 
 
