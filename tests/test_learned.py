@@ -542,3 +542,31 @@ def test_agents_beyond_the_nearest_max_agents_are_predicted_by_the_model_in_tile
     # every agent's first predicted step starts next to where it is now
     first = scenarios.stages[0].states[0, :, :, 0, :2]
     assert np.abs(first - scene.agents.current[None, :, :2]).max() < 5.0
+
+
+def test_integrate_gradients_match_the_step_by_step_unicycle():
+    def step_by_step(start, controls):
+        x, y, v, yaw = start.unbind(-1)
+        out = []
+        for t in range(controls.shape[-2]):
+            x = x + v * torch.cos(yaw) * DT
+            y = y + v * torch.sin(yaw) * DT
+            v = torch.clamp(v + controls[..., t, 0] * DT, min=0.0)
+            yaw = yaw + controls[..., t, 1] * DT
+            out.append(torch.stack([x, y, v, yaw], -1))
+        return torch.stack(out, -2)
+
+    rng = np.random.default_rng(1)
+    start = np.column_stack([rng.normal(size=(8, 2)), rng.uniform(0, 3, 8), rng.normal(size=8)])
+    controls = np.stack([rng.uniform(-9, 5, (8, 10)), rng.uniform(-1, 1, (8, 10))], -1)
+    weights = torch.as_tensor(rng.normal(size=(8, 10, 4)))
+    grads = []
+    for function in (integrate, step_by_step):
+        s = torch.tensor(start, requires_grad=True)
+        c = torch.tensor(controls, requires_grad=True)
+        states = integrate(s, c, DT) if function is integrate else function(s, c)
+        assert (states[..., 2] == 0).any() and (states[..., 2] > 0).any()  # the clip is exercised
+        (states * weights).sum().backward()
+        grads.append((s.grad.numpy(), c.grad.numpy()))
+    np.testing.assert_allclose(grads[0][0], grads[1][0], atol=1e-9)
+    np.testing.assert_allclose(grads[0][1], grads[1][1], atol=1e-9)

@@ -167,16 +167,22 @@ class StageOutput:
 
 def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
     """The unicycle as in `tpp.dynamics.rollout`, differentiable: `start` `(..., 4)`, `controls`
-    `(..., T, 2)` -> states `(..., T, 4)` after each step (speed clipped at 0)."""
-    x, y, v, yaw = start.unbind(-1)
-    out = []
-    for t in range(controls.shape[-2]):
-        x = x + v * torch.cos(yaw) * dt
-        y = y + v * torch.sin(yaw) * dt
-        v = torch.clamp(v + controls[..., t, 0] * dt, min=0.0)
-        yaw = yaw + controls[..., t, 1] * dt
-        out.append(torch.stack([x, y, v, yaw], -1))
-    return torch.stack(out, -2)
+    `(..., T, 2)` -> states `(..., T, 4)` after each step (speed clipped at 0).
+
+    Without a loop over steps: the clipped speed `v[t] = max(v[t-1] + a[t] dt, 0)` is Lindley's
+    recursion, `v[t] = s[t] - min(0, min over u <= t of s[u])` with `s` the unclipped running sum
+    from `v[0]`; yaw and position are running sums."""
+    x0, y0, v0, yaw0 = start.unbind(-1)
+    accel, yaw_rate = controls.unbind(-1)
+    unclipped = v0.unsqueeze(-1) + torch.cumsum(accel * dt, -1)  # (..., T)
+    speed = unclipped - torch.cummin(unclipped, -1).values.clamp(max=0.0)
+    yaw = yaw0.unsqueeze(-1) + torch.cumsum(yaw_rate * dt, -1)
+    speed_before = torch.cat([v0.unsqueeze(-1), speed[..., :-1]], -1)
+    yaw_before = torch.cat([yaw0.unsqueeze(-1), yaw[..., :-1]], -1)
+    step = speed_before * dt
+    x = x0.unsqueeze(-1) + torch.cumsum(step * torch.cos(yaw_before), -1)
+    y = y0.unsqueeze(-1) + torch.cumsum(step * torch.sin(yaw_before), -1)
+    return torch.stack([x, y, speed, yaw], -1)
 
 
 LATERAL_SCALE = 3.0  # [m/s^2]
