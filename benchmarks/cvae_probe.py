@@ -26,13 +26,7 @@ import torch
 from tpp.io import write_json
 from tpp.prediction.model import ModelConfig
 from tpp.prediction.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
-from tpp.prediction.windows import (
-    WindowConfig,
-    cached_windows,
-    data_files,
-    default_cache_dir,
-    split_files,
-)
+from tpp.prediction.windows import WindowConfig, split_windows
 
 OBJECTIVES = {  # name -> (wta_weight, kl_weight, posterior_winner_weight)
     "elbo": (0.0, 1.0, 0.0),
@@ -90,11 +84,7 @@ def main() -> None:
         "--checkpoint", nargs="+", default=[], help="only the figures of trained checkpoints"
     )
     args = parser.parse_args()
-    files = data_files(args.data)
-    window_config = WindowConfig()
-    cache = default_cache_dir()
-    train_windows = cached_windows(split_files(files, "train"), window_config, cache)
-    val_windows = cached_windows(split_files(files, "val"), window_config, cache)
+    train_windows, val_windows = split_windows(args.data, WindowConfig())
     pick = np.sort(np.random.default_rng(1).choice(len(val_windows), 256, replace=False))
     val_windows = val_windows.take(pick)
     if args.checkpoint:

@@ -24,14 +24,7 @@ import torch
 from tpp.io import write_json
 from tpp.prediction.model import ModelConfig, StageModel
 from tpp.prediction.training import TrainConfig, WindowBatch, forward_tree, train
-from tpp.prediction.windows import (
-    WindowConfig,
-    Windows,
-    cached_windows,
-    data_files,
-    default_cache_dir,
-    split_files,
-)
+from tpp.prediction.windows import WindowConfig, Windows, split_windows
 
 VARIANTS = {  # name -> the ModelConfig options it sets
     "neither": {"leader_features": False, "base_head": False},
@@ -112,10 +105,9 @@ def main() -> None:
     unknown = sorted(set(names) - set(VARIANTS))
     if unknown:
         raise SystemExit(f"unknown variant(s) {unknown}; known: {list(VARIANTS)}")
-    files = data_files(args.data)
-    config = WindowConfig(seed=args.seed)
-    train_windows = cached_windows(split_files(files, "train"), config, default_cache_dir(), True)
-    val_windows = cached_windows(split_files(files, "val"), config, default_cache_dir(), True)
+    train_windows, val_windows = split_windows(
+        args.data, WindowConfig(seed=args.seed), progress=True
+    )
     val_windows = val_windows.take(np.flatnonzero(~val_windows.is_counterfactual))
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.is_file() else {}

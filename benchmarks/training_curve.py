@@ -36,18 +36,9 @@ def scores(predictor, data: str) -> dict:
 def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
     from tpp.prediction.learned import save_checkpoint
     from tpp.prediction.training import TrainConfig, train
-    from tpp.prediction.windows import (
-        WindowConfig,
-        cached_windows,
-        data_files,
-        default_cache_dir,
-        split_files,
-    )
+    from tpp.prediction.windows import WindowConfig, split_windows
 
-    files = data_files(args.data)
-    windows = cached_windows(
-        split_files(files, "train"), WindowConfig(seed=args.seed), default_cache_dir(), True
-    )
+    windows, _ = split_windows(args.data, WindowConfig(seed=args.seed), progress=True)
     config = TrainConfig(
         minutes=args.minutes,
         batch_size=args.batch_size,

@@ -570,3 +570,14 @@ def test_integrate_gradients_match_the_step_by_step_unicycle():
         grads.append((s.grad.numpy(), c.grad.numpy()))
     np.testing.assert_allclose(grads[0][0], grads[1][0], atol=1e-9)
     np.testing.assert_allclose(grads[0][1], grads[1][1], atol=1e-9)
+
+
+def test_split_windows_needs_a_training_log(tmp_path, shared_data):
+    from tpp.prediction.windows import WindowConfig, split_windows
+
+    held_out = next(
+        p for p in sorted((shared_data / "commonroad_ngsim").glob("*.xml.gz")) if is_validation(p)
+    )
+    shutil.copy(held_out, tmp_path / held_out.name)
+    with pytest.raises(ValueError, match="no training logs under"):
+        split_windows(tmp_path, WindowConfig(), cache_dir=None)

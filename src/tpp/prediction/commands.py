@@ -15,37 +15,24 @@ def _train(args: argparse.Namespace) -> int:
 
     from tpp.prediction.model import ModelConfig
     from tpp.prediction.training import TrainConfig, train_and_save
-    from tpp.prediction.windows import (
-        WindowConfig,
-        cached_windows,
-        data_files,
-        default_cache_dir,
-        split_files,
-    )
+    from tpp.prediction.windows import DEFAULT_CACHE_DIR, WindowConfig, split_windows
 
     started = time.perf_counter()
-    files = data_files(args.data)
-    if args.limit_files:
-        files = files[: args.limit_files]
     window_config = WindowConfig(
         stride=args.stride,
         egos_per_step=args.egos_per_step,
         counterfactual_per_log=args.counterfactual_per_log,
         seed=args.seed,
     )
-    cache = None if args.cache == "none" else (args.cache or default_cache_dir())
-    train_files = split_files(files, "train")
-    val_files = split_files(files, "val")
-    if not train_files:
-        raise ValueError(f"no training logs under {args.data}")
-    train_windows = cached_windows(train_files, window_config, cache, progress=True)
-    val_windows = (
-        cached_windows(val_files, window_config, cache, progress=True) if val_files else None
+    cache = None if args.cache == "none" else (args.cache or DEFAULT_CACHE_DIR)
+    train_windows, val_windows = split_windows(
+        args.data, window_config, cache, progress=True, limit_files=args.limit_files or None
     )
     print(
-        f"{len(train_windows)} training windows from {len(train_files)} logs, "
+        f"{len(train_windows)} training windows from {len(train_windows.sources)} logs, "
         f"{0 if val_windows is None else len(val_windows)} validation windows from "
-        f"{len(val_files)} logs ({time.perf_counter() - started:.0f} s)"
+        f"{0 if val_windows is None else len(val_windows.sources)} logs "
+        f"({time.perf_counter() - started:.0f} s)"
     )
     is_posterior = (
         args.model != "behavior" if args.latent_posterior is None else args.latent_posterior
@@ -75,6 +62,7 @@ def _train(args: argparse.Namespace) -> int:
         **weights,
     )
     command = "tpp " + " ".join(sys.argv[1:])
+    logs = train_windows.sources + (() if val_windows is None else val_windows.sources)
     result = train_and_save(
         args.out,
         train_windows,
@@ -82,7 +70,7 @@ def _train(args: argparse.Namespace) -> int:
         model_config,
         config,
         progress=True,
-        metadata={"command": command, "data_files": [Path(f).name for f in files]},
+        metadata={"command": command, "data_files": sorted(Path(f).name for f in logs)},
     )
     print(
         f"trained {result.steps} steps in {result.seconds / 60:.1f} min; "

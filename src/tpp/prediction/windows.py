@@ -580,5 +580,24 @@ def cached_windows(
     return windows
 
 
-def default_cache_dir() -> Path:
-    return Path("~/.cache/tpp").expanduser()
+DEFAULT_CACHE_DIR = "~/.cache/tpp"
+
+
+def split_windows(
+    data_dir: str | Path,
+    config: WindowConfig,
+    cache_dir: str | Path | None = DEFAULT_CACHE_DIR,
+    progress: bool = False,
+    limit_files: int | None = None,
+) -> tuple[Windows, Windows | None]:
+    """The training and validation windows of the logs under `data_dir` (`data_files`, split
+    by `is_validation`; the first `limit_files` only when given), through `cached_windows`;
+    validation None when no log is held out."""
+    files = data_files(data_dir)[:limit_files]
+    train_files, val_files = split_files(files, "train"), split_files(files, "val")
+    if not train_files:
+        raise ValueError(f"no training logs under {data_dir}")
+    train = cached_windows(train_files, config, cache_dir, progress)
+    val = cached_windows(val_files, config, cache_dir, progress) if val_files else None
+    return train, val
+
