@@ -43,12 +43,12 @@ from tpp.prediction.training import (
 from tpp.prediction.windows import (
     NUM_HIST,
     Windows,
-    _stack,
     counterfactual_log,
     from_frame,
     is_validation,
     lane_segments,
     split_files,
+    stack_windows,
     to_frame,
     window_at,
 )
@@ -325,7 +325,7 @@ def _tiny_windows(num_logs: int = 3) -> Windows:
         rng = np.random.default_rng(seed)
         counterfactual = counterfactual_log(scene_log, 0, NUM_HIST - 1, rng)
         samples.append(window_at(counterfactual, NUM_HIST, 0, max_agents=8, is_counterfactual=True))
-    windows = _stack(samples, ("synthetic",))
+    windows = stack_windows(samples, ("synthetic",))
     assert windows.agent_hist.shape[1:] == (8, NUM_HIST, 4)
     assert windows.is_target.any()
     return windows

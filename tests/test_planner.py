@@ -235,7 +235,8 @@ def test_cli_bench_writes_the_standard_keys(tmp_path, monkeypatch):
     out = tmp_path / "bench.json"
     assert main(["bench", "--out", str(out), "--repeats", "2"]) == 0
     data = json.loads(out.read_text())
-    for key in ("sample_ms", "cost_ms", "solve_ms", "plan_kinematic_ms", "sim_realtime_factor"):
+    keys = ("sample_ms", "cost_ms", "solve_ms", "plan_kinematic_ms", "sim_realtime_factor")
+    for key in (*keys, "train_step_ms"):
         assert data[key] > 0
     assert data["ego_nodes"] <= 110 and data["scenario_leaves"] == 16 and data["agents"] == 12
 

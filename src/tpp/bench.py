@@ -79,6 +79,36 @@ def _learned_ms(scene, tree, config, repeats: int) -> dict[str, float]:
     }
 
 
+def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
+    """Median time [ms] of one training step of the default learned model (forward over both
+    stages, the losses, backward, the optimiser) on `batch_size` windows of the synthetic
+    highway, padded to `MAX_AGENTS` agents as in training; nan without torch."""
+    try:
+        import torch
+    except ImportError:
+        return float("nan")
+    from tpp.prediction.evaluation import synthetic_log
+    from tpp.prediction.model import make_model
+    from tpp.prediction.training import TrainConfig, WindowBatch, forward_tree, tree_losses
+    from tpp.prediction.windows import FUTURE_STEPS, log_windows, stack_windows
+
+    scene_log = synthetic_log("synthetic:highway?seed=0&num_agents=20", FUTURE_STEPS + 8)
+    samples = log_windows(scene_log, stride=1, egos_per_step=4)[:batch_size]
+    batch = WindowBatch.from_windows(stack_windows(samples, ("synthetic",)))
+    torch.manual_seed(0)
+    model = make_model()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    config = TrainConfig()
+
+    def step() -> None:
+        terms = tree_losses(forward_tree(model, batch), batch, config)
+        optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        optimizer.step()
+
+    return median_ms(step, repeats)
+
+
 def predictor_ms(names, repeats: int = 20) -> dict[str, float]:
     """Median time [ms] of each named predictor for the standard tree (all ego nodes, 16
     scenario leaves, 12 agents)."""
@@ -114,6 +144,7 @@ def run_benchmarks(repeats: int = 50) -> dict[str, float]:
         "plan_kinematic_ms": median_ms(lambda: kinematic.plan(scene), repeats),
         "plan_reactive_ms": median_ms(lambda: reactive.plan(scene), max(5, repeats // 5)),
         **learned_ms,
+        "train_step_ms": train_step_ms(max(3, repeats // 5)),
         "sim_realtime_factor": sim_realtime_factor(),
         "ego_nodes": int(sum(stage.num_nodes for stage in tree.stages)),
         "scenario_leaves": int(scenarios.stages[-1].num_modes),

@@ -249,7 +249,7 @@ class Windows(SceneFeatures):
         return Windows(**{k: np.concatenate(v) for k, v in arrays.items()}, sources=tuple(sources))
 
 
-def _stack(samples: list[dict], sources: tuple[str, ...]) -> Windows:
+def stack_windows(samples: list[dict], sources: tuple[str, ...]) -> Windows:
     names = [f.name for f in fields(Windows) if f.name != "sources"]
     if not samples:
         empty = _empty_sample()
@@ -552,7 +552,7 @@ def build_windows(files: list[str], config: WindowConfig, progress: bool = False
             samples += counterfactual_windows(
                 scene_log, config.counterfactual_per_log, seed, source=0
             )
-        parts.append(_stack(samples, (str(path),)))
+        parts.append(stack_windows(samples, (str(path),)))
     return Windows.concat(parts)
 
 
@@ -600,4 +600,3 @@ def split_windows(
     train = cached_windows(train_files, config, cache_dir, progress)
     val = cached_windows(val_files, config, cache_dir, progress) if val_files else None
     return train, val
-
