@@ -581,3 +581,20 @@ def test_split_windows_needs_a_training_log(tmp_path, shared_data):
     shutil.copy(held_out, tmp_path / held_out.name)
     with pytest.raises(ValueError, match="no training logs under"):
         split_windows(tmp_path, WindowConfig(), cache_dir=None)
+
+
+def test_dropout_acts_in_training_only():
+    with pytest.raises(ValueError, match="dropout"):
+        ModelConfig(dropout=1.0)
+    windows = _tiny_windows()
+    batch = WindowBatch.from_windows(windows)
+    model = small_model(config=dataclasses.replace(SMALL, dropout=0.3))
+    with torch.no_grad():
+        first, again = (forward_tree(model, batch).states for _ in range(2))
+        torch.testing.assert_close(first, again)  # eval mode: deterministic
+        model.train()
+        noisy = forward_tree(model, batch).states
+    assert not torch.allclose(noisy, first)
+    plain = small_model(config=SMALL)  # same seed and weights: dropout 0 is the plain model
+    with torch.no_grad():
+        torch.testing.assert_close(forward_tree(plain, batch).states, first)

@@ -46,6 +46,7 @@ def _train(args: argparse.Namespace) -> int:
         base_head=is_vector,
         leader_features=is_vector,
         turn_prior=args.turn_prior,
+        dropout=args.dropout,
     )
     weights = {
         name: getattr(args, name)
@@ -143,6 +144,12 @@ def add_learning_commands(commands) -> None:
         "--turn-prior",
         action="store_true",
         help="yaw rates hold a learnt share of each agent's yaw rate now (ModelConfig.turn_prior)",
+    )
+    train.add_argument(
+        "--dropout",
+        type=float,
+        default=0.0,
+        help="dropout on the attention layers and agent tokens in training (ModelConfig.dropout)",
     )
     train.add_argument(
         "--ema-decay",

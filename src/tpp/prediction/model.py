@@ -84,6 +84,7 @@ class ModelConfig:
     leader_features: bool = True  # each token reads the gap and speed of the road user ahead
     lane_features: bool = False  # each token reads where the lanes run ahead (`lane_features`)
     turn_prior: bool = False  # yaw rates hold a learnt share of the agent's own now (`turn_shift`)
+    dropout: float = 0.0  # on the attention layers' residual branches and the agent tokens
     version: int = MODEL_VERSION
 
     def __post_init__(self) -> None:
@@ -98,6 +99,8 @@ class ModelConfig:
             )
         if self.num_modes < 1:
             raise ValueError(f"ModelConfig.num_modes must be >= 1, got {self.num_modes}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
         if self.stage_steps < max(EGO_SAMPLES):
             raise ValueError(f"ModelConfig.stage_steps must be >= {max(EGO_SAMPLES)}")
 
@@ -244,11 +247,13 @@ class RelativeAttention(nn.Module):
     shared by all queries or `(C, N, M, 2d)` per query (`project` them from tokens first), with
     the relative encoding `rel` `(C, N, M, r)` (the key's pose in the query's frame) as a
     per-head logit bias and, pooled by the attention weights, as an extra value; `mask`
-    `(C, N, M)` true where a key may be read. Residual, layer norm and feed-forward."""
+    `(C, N, M)` true where a key may be read. Residual, layer norm and feed-forward; `dropout`
+    on both residual branches in training."""
 
-    def __init__(self, hidden: int, rel_dim: int, heads: int) -> None:
+    def __init__(self, hidden: int, rel_dim: int, heads: int, dropout: float = 0.0) -> None:
         super().__init__()
         self.heads = heads
+        self.dropout = nn.Dropout(dropout)
         self.q = nn.Linear(hidden, hidden)
         self.kv = nn.Linear(hidden, 2 * hidden)
         self.bias = _mlp([rel_dim, 16, heads])
@@ -282,8 +287,8 @@ class RelativeAttention(nn.Module):
             pooled = torch.einsum("cnmh,cnmhe->cnhe", weight, v)
         rel_pooled = torch.einsum("cnmh,cnmr->cnhr", weight, rel)
         update = self.out(pooled.reshape(c, n, d)) + self.rel_out(rel_pooled.reshape(c, n, -1))
-        x = self.norm1(x + update)
-        return self.norm2(x + self.ffn(x))
+        x = self.norm1(x + self.dropout(update))
+        return self.norm2(x + self.dropout(self.ffn(x)))
 
 
 class StageModel(nn.Module):
@@ -512,10 +517,14 @@ class BehaviorModel(StageModel):
         self.time_out = nn.Linear(d, d)
         self.time_norm = nn.LayerNorm(d)
         self.stage_embedding = nn.Embedding(8, d)
-        self.map_attention = RelativeAttention(d, MAP_REL_FEATURES, config.num_heads)
-        self.social = nn.ModuleList(
-            RelativeAttention(d, 6, config.num_heads) for _ in range(config.num_social_layers)
+        self.map_attention = RelativeAttention(
+            d, MAP_REL_FEATURES, config.num_heads, config.dropout
         )
+        self.social = nn.ModuleList(
+            RelativeAttention(d, 6, config.num_heads, config.dropout)
+            for _ in range(config.num_social_layers)
+        )
+        self.token_dropout = nn.Dropout(config.dropout)
         self.build_heads()
 
     # -- 1. map --------------------------------------------------------------------------------
@@ -539,7 +548,7 @@ class BehaviorModel(StageModel):
         c, n, num_hist = hist_valid.shape
         d = self.config.hidden
         token = self.agent_encoder(torch.cat([static, steps.flatten(-2)], -1))
-        token = token + self.stage_embedding.weight[ctx.stage]
+        token = self.token_dropout(token) + self.stage_embedding.weight[ctx.stage]
         # attention across time: step tokens pooled by a query from the agent's token
         position = torch.eye(num_hist, dtype=steps.dtype).expand(c, n, num_hist, num_hist)
         step_tokens = F.relu(self.step_encoder(torch.cat([steps, position], -1)))  # (C,A+1,H,d)

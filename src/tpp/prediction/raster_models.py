@@ -138,7 +138,8 @@ class RasterModel(StageModel):
         self.fuse_norm = nn.LayerNorm(d)
         self.stage_embedding = nn.Embedding(8, d)
         self.social = nn.ModuleList(
-            RelativeAttention(d, 6, config.num_heads) for _ in range(config.num_social_layers)
+            RelativeAttention(d, 6, config.num_heads, config.dropout)
+            for _ in range(config.num_social_layers)
         )
         self.build_heads()
 
