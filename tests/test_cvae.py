@@ -222,3 +222,13 @@ def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, mo
         assert seen[-1][0].latent_posterior is expected
     assert seen[-1][1].wta_weight == 0.5
     assert commands.MODEL_CHOICES == ARCHITECTURES
+    # the turn prior and dropout: the behaviour model's defaults, off for the raster models
+    for model, extra, expected in [
+        ("behavior", [], (True, 0.2)),
+        ("raster", [], (False, 0.0)),
+        ("behavior", ["--no-turn-prior", "--dropout", "0"], (False, 0.0)),
+        ("raster", ["--turn-prior", "--dropout", "0.1"], (True, 0.1)),
+    ]:
+        with pytest.raises(SystemExit):
+            main(["train", "--model", model, "--out", str(tmp_path / "m.pt"), *extra])
+        assert (seen[-1][0].turn_prior, seen[-1][0].dropout) == expected

@@ -595,6 +595,6 @@ def test_dropout_acts_in_training_only():
         model.train()
         noisy = forward_tree(model, batch).states
     assert not torch.allclose(noisy, first)
-    plain = small_model(config=SMALL)  # same seed and weights: dropout 0 is the plain model
+    plain = small_model(config=dataclasses.replace(SMALL, dropout=0.0))  # same seed, weights
     with torch.no_grad():
         torch.testing.assert_close(forward_tree(plain, batch).states, first)

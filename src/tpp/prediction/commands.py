@@ -45,8 +45,10 @@ def _train(args: argparse.Namespace) -> int:
         latent_posterior=is_posterior,
         base_head=is_vector,
         leader_features=is_vector,
-        turn_prior=args.turn_prior,
-        dropout=args.dropout,
+        turn_prior=is_vector if args.turn_prior is None else args.turn_prior,
+        dropout=(ModelConfig.dropout if is_vector else 0.0)
+        if args.dropout is None
+        else args.dropout,
     )
     weights = {
         name: getattr(args, name)
@@ -142,14 +144,16 @@ def add_learning_commands(commands) -> None:
     train.add_argument("--batch-size", type=int, default=32)
     train.add_argument(
         "--turn-prior",
-        action="store_true",
-        help="yaw rates hold a learnt share of each agent's yaw rate now (ModelConfig.turn_prior)",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="yaw rates hold a learnt share of each agent's yaw rate now (ModelConfig.turn_prior;"
+        " default: on for the behaviour model, off for the raster models)",
     )
     train.add_argument(
         "--dropout",
         type=float,
-        default=0.0,
-        help="dropout on the attention layers and agent tokens in training (ModelConfig.dropout)",
+        help="dropout on the attention layers and agent tokens in training (ModelConfig.dropout;"
+        " default: the behaviour model's 0.2, 0 for the raster models)",
     )
     train.add_argument(
         "--ema-decay",

@@ -260,13 +260,14 @@ def load_model(path: str | Path, **expected) -> StageModel:
     if unknown:
         raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(known)}")
     # older checkpoints name no architecture and predate the base head, the leader and lane
-    # features and the turn prior
+    # features, the turn prior and dropout
     legacy = {
         "architecture": "behavior",
         "base_head": False,
         "leader_features": False,
         "lane_features": False,
         "turn_prior": False,
+        "dropout": 0.0,
     }
     stored = {**legacy, **payload["model_config"]}
     if payload.get("version") != MODEL_VERSION or stored.get("version") != MODEL_VERSION:

@@ -83,8 +83,8 @@ class ModelConfig:
     base_head: bool = True  # a per-agent base motion that every mode offsets (`decode`)
     leader_features: bool = True  # each token reads the gap and speed of the road user ahead
     lane_features: bool = False  # each token reads where the lanes run ahead (`lane_features`)
-    turn_prior: bool = False  # yaw rates hold a learnt share of the agent's own now (`turn_shift`)
-    dropout: float = 0.0  # on the attention layers' residual branches and the agent tokens
+    turn_prior: bool = True  # yaw rates hold a learnt share of the agent's own now (`turn_shift`)
+    dropout: float = 0.2  # on the attention layers' residual branches and the agent tokens
     version: int = MODEL_VERSION
 
     def __post_init__(self) -> None:
