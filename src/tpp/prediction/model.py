@@ -24,8 +24,9 @@ scenario node left it), so identical work is done once:
    speed >= 0), so every predicted motion is dynamically feasible. With `ModelConfig.base_head`
    the per-mode outputs are offsets added to one base output per agent, whose own motion
    (`StageOutput.base`) training fits to every agent's truth. With `ModelConfig.turn_prior`
-   (off by default) the yaw rates also hold a learnt share of each agent's own yaw rate now
-   (`turn_shift`): between constant velocity and a constant turn. The Gaussian-latent variant
+   (on by default) the yaw rates also hold a learnt share of each agent's own yaw rate now
+   (`turn_shift`): between constant velocity and a constant turn; `ModelConfig.dropout` acts in
+   training only. The Gaussian-latent variant
    feeds `B` samples of a continuous latent instead of the mode embeddings (equal
    probabilities).
 4. `advance`: the next stage's contexts, one per (pair, mode): the history window moved forward
