@@ -80,7 +80,7 @@ def _learned_ms(scene, tree, config, repeats: int) -> dict[str, float]:
 
 
 def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
-    """Median time [ms] of one training step of the default learned model (forward over both
+    """Median time [ms] of one `training_step` of the default learned model (forward over both
     stages, the losses, backward, the optimiser) on `batch_size` windows of the synthetic
     highway, padded to `MAX_AGENTS` agents as in training; nan without torch."""
     try:
@@ -89,7 +89,7 @@ def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
         return float("nan")
     from tpp.prediction.evaluation import synthetic_log
     from tpp.prediction.model import make_model
-    from tpp.prediction.training import TrainConfig, WindowBatch, forward_tree, tree_losses
+    from tpp.prediction.training import TrainConfig, WindowBatch, training_step
     from tpp.prediction.windows import FUTURE_STEPS, log_windows, stack_windows
 
     scene_log = synthetic_log("synthetic:highway?seed=0&num_agents=20", FUTURE_STEPS + 8)
@@ -99,14 +99,7 @@ def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
     model = make_model()
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     config = TrainConfig()
-
-    def step() -> None:
-        terms = tree_losses(forward_tree(model, batch), batch, config)
-        optimizer.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        optimizer.step()
-
-    return median_ms(step, repeats)
+    return median_ms(lambda: training_step(model, optimizer, batch, config), repeats)
 
 
 def predictor_ms(names, repeats: int = 20) -> dict[str, float]:

@@ -450,6 +450,24 @@ class WeightAverage:
             mine.copy_(theirs)
 
 
+def training_step(
+    model: StageModel,
+    optimizer: torch.optim.Optimizer,
+    batch: WindowBatch,
+    config: TrainConfig,
+    latent: str = "discrete",
+    generator: torch.Generator | None = None,
+) -> dict[str, torch.Tensor]:
+    """One optimisation step on `batch`: both stages' tree, the losses (`tree_losses`, returned),
+    backward, gradients clipped to norm 5, the optimiser's step."""
+    terms = tree_losses(forward_tree(model, batch, latent, generator), batch, config, latent)
+    optimizer.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    optimizer.step()
+    return terms
+
+
 Snapshot = Callable[[int, StageModel], None]
 
 
@@ -546,11 +564,7 @@ def _train(
         mirror = rng.random(size) < config.mirror_fraction
         batch = WindowBatch.from_windows(part, is_conditioned, mirror)
         latent = "gaussian" if rng.random() < config.gaussian_fraction else "discrete"
-        terms = tree_losses(forward_tree(model, batch, latent, generator), batch, config, latent)
-        optimizer.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-        optimizer.step()
+        terms = training_step(model, optimizer, batch, config, latent, generator)
         if average is not None:
             average.update(model)
         value = float(terms["total"].detach())
