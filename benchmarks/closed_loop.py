@@ -3,7 +3,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1] [--headway 0]
+        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--brake-rate 0]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
 is written to `OUT/tables.md`.
@@ -41,6 +41,12 @@ def main() -> None:
     parser.add_argument(
         "--headway", type=float, default=0.0, help="weight of the following-distance cost term"
     )
+    parser.add_argument(
+        "--brake-rate",
+        type=float,
+        default=0.0,
+        help="unprompted braking events per reactive agent and second (SimConfig.brake_rate)",
+    )
     args = parser.parse_args()
     planners = args.planners.split(",")
     out = Path(args.out)
@@ -53,6 +59,7 @@ def main() -> None:
                 replan_interval=args.replan,
                 spawn=args.spawn,
                 follow_policy=not args.no_policy,
+                brake_rate=args.brake_rate,
             )
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
             cost = CostWeights(headway=args.headway)
@@ -74,7 +81,8 @@ def main() -> None:
     heading = (
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
-        f"{f', headway cost weight {args.headway}' if args.headway else ''}\n\n"
+        f"{f', headway cost weight {args.headway}' if args.headway else ''}"
+        f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}\n\n"
     )
     text = heading + closed_loop_markdown(table) + "\n" + closed_loop_verdicts(paired)
     (out / "tables.md").write_text(text)

@@ -14,7 +14,7 @@ from tpp.dynamics import IDMParams, idm_accel
 from tpp.evaluation import EvalConfig, evaluate, read_records, summarize
 from tpp.metrics.rollout import collision_steps, coverage, episode_metrics, offroad_steps
 from tpp.planner.tpp import make_planner
-from tpp.sim.closed_loop import SimConfig, Simulation, log_from_scene, rollout
+from tpp.sim.closed_loop import SimConfig, Simulation, braking_events, log_from_scene, rollout
 from tpp.types import Rollout, State
 
 
@@ -346,3 +346,40 @@ def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
     np.testing.assert_array_equal(
         extended.reference[-10:], plan.ego_tree.stages[1].states[chosen, 1:]
     )
+
+
+def test_braking_events_are_seeded_and_last_as_configured():
+    config = SimConfig(duration=20.0, brake_rate=0.2, brake_seconds=(1.0, 1.0), seed=3)
+    events = braking_events(50, 200, 0.1, config)
+    np.testing.assert_array_equal(events, braking_events(50, 200, 0.1, config))
+    assert not np.array_equal(events, braking_events(50, 200, 0.1, replace(config, seed=4)))
+    starts = (events[:, 1:] & ~events[:, :-1]).sum() + events[:, 0].sum()
+    # 0.2 events a second over 20 s for 50 agents: about 200 (overlaps merge a few)
+    assert 140 < starts < 230
+    assert not braking_events(50, 200, 0.1, replace(config, brake_rate=0.0)).any()
+
+
+def test_an_agent_in_a_braking_event_brakes_and_then_resumes():
+    calm = Simulation.create(log_from_scene(make_scene("highway")), SimConfig(duration=4.0))
+    state = calm.reset()
+    moving = int(np.argmax(state.agents[:, State.V]))
+    braking = np.zeros((len(calm.tracks), calm.num_steps), bool)
+    braking[moving, :10] = True  # the first second
+    surprised = replace(calm, braking=braking)
+    calm_state, surprised_state = state, state
+    for _ in range(20):
+        calm_state = calm.step(calm_state, np.zeros(2))
+        surprised_state = surprised.step(surprised_state, np.zeros(2))
+        if surprised_state.step - surprised.start == 10:
+            speed_after_event = surprised_state.agents[moving, State.V]
+    start_speed = state.agents[moving, State.V]
+    assert speed_after_event <= max(start_speed - 4.0 * 1.0, 0.0) + 1e-9
+    assert surprised_state.agents[moving, State.V] > speed_after_event  # IDM speeds it up again
+    assert calm_state.agents[moving, State.V] > surprised_state.agents[moving, State.V]
+
+
+def test_braking_events_need_reactive_agents():
+    with pytest.raises(ValueError, match="brake_rate needs reactive agents"):
+        SimConfig(agents="log", brake_rate=0.1)
+    with pytest.raises(ValueError, match="brake_seconds"):
+        SimConfig(brake_seconds=(2.0, 1.0))

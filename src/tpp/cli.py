@@ -69,6 +69,7 @@ def _sim_config(args: argparse.Namespace, keep_plans: bool = False):
         follow_policy=not args.no_policy,
         spawn=_spawn(args),
         seed=args.seed,
+        brake_rate=args.brake_rate,
         keep_plans=keep_plans,
     )
 
@@ -219,7 +220,14 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="extra agents spawned near the ego (reactive agents; default 4, none with --sim sumo)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed for spawning")
+    parser.add_argument(
+        "--brake-rate",
+        type=float,
+        default=0.0,
+        help="braking events per reactive agent and second: it brakes at >= 4 m/s^2 for 1-3 s "
+        "unprompted (default 0: never)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed for spawning and braking events")
     parser.add_argument(
         "--ego", default="", help="track id to drive (default: the logged ego); eval: 'all'"
     )

@@ -505,6 +505,8 @@ def episode_config(sim_config: object) -> SumoEpisodeConfig:
         raise ValueError("--sim sumo re-simulates the recorded vehicles in SUMO: no --agents log")
     if sim_config.spawn:
         raise ValueError("--sim sumo spawns no extra agents: use --spawn 0")
+    if sim_config.brake_rate:
+        raise ValueError("--sim sumo drives the recorded vehicles by SUMO: no --brake-rate")
     return replace(
         SumoEpisodeConfig(),
         duration=sim_config.duration,

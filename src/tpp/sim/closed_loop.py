@@ -37,7 +37,10 @@ class SimConfig:
     # last valid step before it (a CommonRoad ego exists at step 0 only)
     keep_plans: bool = False  # keep every plan in the rollout (for animations)
     spawn: int = 0  # extra agents spawned around the ego at the start (reactive agents only)
-    seed: int = 0  # for spawning
+    seed: int = 0  # for spawning and braking events
+    brake_rate: float = 0.0  # [1/s] how often each reactive agent brakes hard unprompted (0: never)
+    brake_decel: float = 4.0  # [m/s^2] at least this hard during a braking event
+    brake_seconds: tuple[float, float] = (1.0, 3.0)  # [s] a braking event's length, drawn uniformly
     idm: IDMParams = field(default_factory=IDMParams)
 
     def __post_init__(self) -> None:
@@ -45,6 +48,18 @@ class SimConfig:
             raise ValueError(f"SimConfig.agents must be one of {AGENT_MODELS}, got {self.agents!r}")
         if not (self.duration > 0 and self.replan_interval > 0):
             raise ValueError("SimConfig.duration and replan_interval must be > 0")
+        if self.brake_rate < 0 or self.brake_decel <= 0:
+            raise ValueError(
+                f"SimConfig.brake_rate must be >= 0 and brake_decel > 0, got {self.brake_rate} "
+                f"and {self.brake_decel}"
+            )
+        shortest, longest = self.brake_seconds
+        if not 0 < shortest <= longest:
+            raise ValueError(
+                f"SimConfig.brake_seconds must be 0 < low <= high, got {self.brake_seconds}"
+            )
+        if self.brake_rate and self.agents != "reactive":
+            raise ValueError("SimConfig.brake_rate needs reactive agents (agents='reactive')")
 
 
 @dataclass(frozen=True)
@@ -85,6 +100,7 @@ class Simulation:
     route: np.ndarray | None
     start: int
     num_steps: int
+    braking: np.ndarray | None = None  # (A, num_steps) agents in a braking event (None: none)
 
     @staticmethod
     def create(log: SceneLog, config: SimConfig) -> Simulation:
@@ -121,8 +137,11 @@ class Simulation:
         speeds = np.where(log.valid[tracks], log.states[tracks, :, State.V], 0.0)
         desired_speed = speeds.max(axis=1) if len(tracks) else np.zeros(0)
         route = ego_route(log, log.ego_index, start, log.goal)
+        braking = (
+            braking_events(len(tracks), num_steps, log.dt, config) if config.brake_rate else None
+        )
         return Simulation(
-            log, config, tracks, first_step, paths, desired_speed, route, start, num_steps
+            log, config, tracks, first_step, paths, desired_speed, route, start, num_steps, braking
         )
 
     def reset(self) -> SimState:
@@ -306,6 +325,9 @@ class Simulation:
         gap = gap - extent[:, 0] / 2
         closing = speed - others_speed[leader]
         accel = idm_accel(speed, self.desired_speed, gap, closing, self.config.idm)
+        if self.braking is not None and state.step - self.start < self.braking.shape[1]:
+            is_braking = self.braking[:, state.step - self.start]
+            accel = np.where(is_braking, np.minimum(accel, -self.config.brake_decel), accel)
         new_speed = np.maximum(speed + accel * dt, 0.0)
         agent_s = np.where(state.agent_valid, state.agent_s + (speed + new_speed) / 2 * dt, 0.0)
         xy, heading = self.paths.pose(agent_s)
@@ -317,6 +339,20 @@ class Simulation:
         agents[waiting] = state.agents[waiting]
         valid = state.agent_valid | appearing
         return agents, valid, agent_s
+
+
+def braking_events(num_agents: int, num_steps: int, dt: float, config: SimConfig) -> np.ndarray:
+    """`(num_agents, num_steps)`: which agent brakes at which simulated step. Events start as a
+    Poisson process of `config.brake_rate` per agent and second and last `config.brake_seconds`;
+    drawn from `config.seed` alone, so every planner meets the same events in an episode."""
+    rng = np.random.default_rng([config.seed, 1])  # a stream apart from spawning's
+    counts = rng.poisson(config.brake_rate * num_steps * dt, num_agents)
+    most = int(counts.max(initial=0))
+    start = rng.uniform(0, num_steps, (num_agents, most, 1))
+    end = start + rng.uniform(*config.brake_seconds, (num_agents, most, 1)) / dt
+    is_event = (np.arange(most) < counts[:, None])[..., None]
+    steps = np.arange(num_steps)
+    return (is_event & (steps >= start) & (steps < end)).any(axis=1)
 
 
 def log_from_scene(scene: Scene) -> SceneLog:
