@@ -383,3 +383,9 @@ def test_braking_events_need_reactive_agents():
         SimConfig(agents="log", brake_rate=0.1)
     with pytest.raises(ValueError, match="brake_seconds"):
         SimConfig(brake_seconds=(2.0, 1.0))
+
+
+def test_cli_sim_refuses_a_negative_brake_rate(capsys):
+    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--brake-rate", "-1"])
+    assert code == 2
+    assert "brake_rate must be >= 0" in capsys.readouterr().err
