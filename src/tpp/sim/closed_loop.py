@@ -3,7 +3,9 @@
 The ego follows its latest plan through the unicycle (the plan's own acceleration and yaw rate at
 each step). Replanning happens every `replan_interval`; when a stage boundary of the plan comes
 before the next replan, the ego's next segment is chosen by the **policy** from the scenario branch
-that was observed (the predicted scenario node closest to what the agents did).
+that was observed (the predicted scenario node closest to what the agents did). Reactive agents
+may also brake hard unprompted (`SimConfig.brake_rate`, `braking_events`), so that what the
+traffic does is not fixed by the ego's motion alone.
 """
 
 from __future__ import annotations
