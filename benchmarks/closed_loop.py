@@ -4,6 +4,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
         [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--brake-rate 0]
+        [--kinematic-brake 3.0]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
 is written to `OUT/tables.md`.
@@ -14,7 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tpp.config import CostWeights, PlannerConfig
+from tpp.config import CostWeights, PlannerConfig, PredictorConfig
 from tpp.evaluation import EvalConfig, _latest, evaluate, read_records
 from tpp.experiment import (
     DATASETS,
@@ -47,6 +48,12 @@ def main() -> None:
         default=0.0,
         help="unprompted braking events per reactive agent and second (SimConfig.brake_rate)",
     )
+    parser.add_argument(
+        "--kinematic-brake",
+        type=float,
+        default=PredictorConfig().brake_decel,
+        help="deceleration [m/s^2] of the kinematic predictor's braking mode",
+    )
     args = parser.parse_args()
     planners = args.planners.split(",")
     out = Path(args.out)
@@ -64,7 +71,12 @@ def main() -> None:
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
             cost = CostWeights(headway=args.headway)
             config = EvalConfig(
-                sim=sim, planner=PlannerConfig(cost=cost), all_egos=all_egos, seeds=seeds
+                sim=sim,
+                planner=PlannerConfig(
+                    cost=cost, predictor=PredictorConfig(brake_decel=args.kinematic_brake)
+                ),
+                all_egos=all_egos,
+                seeds=seeds,
             )
             summary = evaluate(
                 [str(Path(args.data) / folder)],
@@ -82,7 +94,8 @@ def main() -> None:
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
-        f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}\n\n"
+        f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
+        f", kinematic braking mode {args.kinematic_brake} m/s^2\n\n"
     )
     text = heading + closed_loop_markdown(table) + "\n" + closed_loop_verdicts(paired)
     (out / "tables.md").write_text(text)
