@@ -90,12 +90,13 @@ def main() -> None:
             records = _latest(read_records(out / f"{folder}_{predictor}" / "episodes.jsonl"))
             paired.setdefault(dataset, {})[predictor] = tpp_against_baselines(records, planners)
             print(closed_loop_markdown({dataset: {predictor: summary}}), flush=True)
+    custom_brake = args.kinematic_brake != PredictorConfig().brake_decel
     heading = (
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
-        f", kinematic braking mode {args.kinematic_brake} m/s^2\n\n"
+        f"{f', kinematic braking mode {args.kinematic_brake} m/s^2' if custom_brake else ''}\n\n"
     )
     text = heading + closed_loop_markdown(table) + "\n" + closed_loop_verdicts(paired)
     (out / "tables.md").write_text(text)
