@@ -4,7 +4,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
         [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--brake-rate 0]
-        [--kinematic-brake 3.0]
+        [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
 is written to `OUT/tables.md`.
@@ -54,6 +54,11 @@ def main() -> None:
         default=PredictorConfig().brake_decel,
         help="deceleration [m/s^2] of the kinematic predictor's braking mode",
     )
+    parser.add_argument(
+        "--kinematic-carry-braking",
+        action="store_true",
+        help="the kinematic predictor carries an agent's braking under way on for 1 s in both modes",
+    )
     args = parser.parse_args()
     planners = args.planners.split(",")
     out = Path(args.out)
@@ -73,7 +78,11 @@ def main() -> None:
             config = EvalConfig(
                 sim=sim,
                 planner=PlannerConfig(
-                    cost=cost, predictor=PredictorConfig(brake_decel=args.kinematic_brake)
+                    cost=cost,
+                    predictor=PredictorConfig(
+                        brake_decel=args.kinematic_brake,
+                        carry_braking=args.kinematic_carry_braking,
+                    ),
                 ),
                 all_egos=all_egos,
                 seeds=seeds,
@@ -91,12 +100,16 @@ def main() -> None:
             paired.setdefault(dataset, {})[predictor] = tpp_against_baselines(records, planners)
             print(closed_loop_markdown({dataset: {predictor: summary}}), flush=True)
     custom_brake = args.kinematic_brake != PredictorConfig().brake_decel
+    kinematic_options = [f"braking mode {args.kinematic_brake} m/s^2"] if custom_brake else []
+    if args.kinematic_carry_braking:
+        kinematic_options.append("braking under way carried on for 1 s")
     heading = (
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
-        f"{f', kinematic braking mode {args.kinematic_brake} m/s^2' if custom_brake else ''}\n\n"
+        f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"
+        "\n\n"
     )
     text = heading + closed_loop_markdown(table) + "\n" + closed_loop_verdicts(paired)
     (out / "tables.md").write_text(text)

@@ -268,6 +268,44 @@ def test_kinematic_braking_stops_and_never_reverses():
     np.testing.assert_allclose(tree.stages[1].prob, [[0.6, 0.4, 0.6, 0.4]])
 
 
+def braking_agent_scene() -> Scene:
+    """An agent that braked at 6 m/s^2 over its last 0.4 s (10 m/s now), the ego beside it."""
+    speed = 12.0 - 0.6 * np.arange(5)
+    x = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) / 2 * DT)]) - 20.0
+    history = np.stack([x, np.zeros(5), speed, np.zeros(5)], axis=-1)[None]
+    agents = Agents(
+        states=history,
+        valid=np.ones((1, 5), bool),
+        extent=np.array([[4.5, 2.0]]),
+        kind=np.array([AgentType.VEHICLE]),
+    )
+    return Scene(ego=EgoState(x=0.0, y=20.0, speed=10.0, yaw=0.0), agents=agents)
+
+
+def test_kinematic_carries_on_braking_under_way():
+    scene = braking_agent_scene()
+    carrying = KinematicPredictor(PredictorConfig(carry_braking=True))
+    tree = carrying.predict(scene, random_tree(0, (3, 6)))
+    speed_now = scene.agents.current[0, State.V]
+    first = tree.stages[0].states[0, :, 0, :, State.V]  # (modes, T): 1 s
+    # both modes brake at the 6 m/s^2 under way (harder than the braking mode's 3) for 1 s
+    np.testing.assert_allclose(first[:, -1], speed_now - 6.0, atol=1e-6)
+    second_keep = tree.stages[1].states[0, 0, 0, :, State.V]
+    np.testing.assert_allclose(second_keep, speed_now - 6.0, atol=1e-6)  # then keeps speed
+    plain = KinematicPredictor().predict(scene, random_tree(0, (3, 6)))
+    np.testing.assert_allclose(plain.stages[0].states[0, 0, 0, :, State.V], speed_now)
+    # an agent at a steady speed: carrying changes nothing
+    steady_states = np.repeat(scene.agents.states[:, -1:], 5, axis=1)
+    steady = dataclasses.replace(
+        scene, agents=dataclasses.replace(scene.agents, states=steady_states)
+    )
+    for a, b in zip(
+        carrying.predict(steady, random_tree(0, (3, 6))).stages,
+        KinematicPredictor().predict(steady, random_tree(0, (3, 6))).stages,
+    ):
+        np.testing.assert_array_equal(a.states, b.states)
+
+
 def braking_ego_tree(start_x: float, speed: float, accels: list[float]) -> EgoTree:
     root = np.array([start_x, 0.0, speed, 0.0])
     num = len(accels)
@@ -325,21 +363,12 @@ def test_reactive_yields_to_ego_merging_in():
 
 
 def test_reactive_carries_on_braking_under_way():
-    # an agent that braked at 6 m/s^2 over its last 0.4 s, with nothing ahead of it on the map
-    speed = 12.0 - 0.6 * np.arange(5)
-    x = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) / 2 * DT)]) - 20.0
-    history = np.stack([x, np.zeros(5), speed, np.zeros(5)], axis=-1)[None]
-    agents = Agents(
-        states=history,
-        valid=np.ones((1, 5), bool),
-        extent=np.array([[4.5, 2.0]]),
-        kind=np.array([AgentType.VEHICLE]),
-    )
-    scene = Scene(ego=EgoState(x=0.0, y=20.0, speed=10.0, yaw=0.0), agents=agents)
+    scene = braking_agent_scene()
+    agents, speed = scene.agents, scene.agents.states[0, :, State.V]
     tree = ReactivePredictor().predict(scene, random_tree(0, (3, 6)))
     first = tree.stages[0].states[:, Mode.YIELD, 0, -1, State.V]
     assert (first < speed[-1] - 5.0).all()  # the yield mode keeps braking for a second
-    constant = np.repeat(history[:, -1:], 5, axis=1)
+    constant = np.repeat(agents.states[:, -1:], 5, axis=1)
     steady = dataclasses.replace(scene, agents=dataclasses.replace(agents, states=constant))
     cruising = ReactivePredictor().predict(steady, random_tree(0, (3, 6)))
     no_yield = cruising.stages[0].states[:, Mode.NO_YIELD, 0, -1, State.V]

@@ -118,6 +118,8 @@ class PredictorConfig:
     is_ego_conditioned: bool = True
     brake_decel: float = 3.0  # [m/s^2] the kinematic model's braking mode
     keep_prob: float = 0.6  # kinematic model: probability of the keep-speed mode
+    # kinematic model: an agent braking under way keeps braking, in both modes, for the first second
+    carry_braking: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -17,7 +17,11 @@ from typing import Protocol
 import numpy as np
 
 from tpp.config import PredictorConfig
-from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene
+from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
+
+BRAKING_WINDOW = 0.3  # [s] of history over which an agent's deceleration is measured
+BRAKING_THRESHOLD = -2.0  # [m/s^2] decelerating harder than this is braking under way
+BRAKING_CARRY = 1.0  # [s] after the prediction time that braking under way is carried on
 
 
 class Predictor(Protocol):
@@ -79,6 +83,18 @@ def present_agents(scene: Scene) -> Agents:
     if agents.is_present.all():
         return agents
     return agents.select(agents.is_present)
+
+
+def braking_under_way(agents: Agents, dt: float) -> np.ndarray:
+    """Each agent's deceleration [m/s^2] over the last `BRAKING_WINDOW` of its history where it
+    is braking harder than `BRAKING_THRESHOLD`, else inf (no bound on its acceleration)."""
+    steps = max(round(BRAKING_WINDOW / dt), 1)
+    if agents.states.shape[1] <= steps:
+        return np.full(agents.num_agents, np.inf)
+    speed = agents.states[:, :, State.V]
+    seen = agents.valid[:, -1] & agents.valid[:, -1 - steps]
+    accel = (speed[:, -1] - speed[:, -1 - steps]) / (steps * dt)
+    return np.where(seen & (accel < BRAKING_THRESHOLD), accel, np.inf)
 
 
 def stage_start(

@@ -3,6 +3,10 @@
 `ConstantVelocityPredictor` ("cv"): one mode per stage, everyone keeps speed.
 `KinematicPredictor` ("kinematic", the paper's 2-mode model): per stage, joint mode 0 everyone
 keeps speed (probability `keep_prob`), joint mode 1 everyone brakes at `brake_decel` to a stop.
+With `config.carry_braking`, an agent that decelerated harder than 2 m/s^2 over the last 0.3 s
+of its history keeps braking at least that hard for the first second in both modes (as the
+reactive predictor's yield mode does): a keep-speed mode that restarts from a braking car's speed
+now would have it stop braking the instant it is predicted.
 `ConstantTurnPredictor` ("ctr"): one mode, everyone keeps speed and its yaw rate now (a
 reference for the learned models: it is what turning cars mostly do over 2 s).
 Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
@@ -16,21 +20,33 @@ import numpy as np
 from tpp.config import PredictorConfig
 from tpp.dynamics import rollout
 from tpp.geometry import wrap_angle
-from tpp.prediction.base import PREDICTORS, make_tree, present_agents, stage_start, tile_mode_prob
+from tpp.prediction.base import (
+    BRAKING_CARRY,
+    PREDICTORS,
+    braking_under_way,
+    make_tree,
+    present_agents,
+    stage_start,
+    tile_mode_prob,
+)
 from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 
 class _ConstantAccelPredictor:
     """Joint modes of constant longitudinal acceleration for all agents, zero yaw rate.
 
-    `mode_accels`: `(B,)` [m/s^2] per joint mode; `mode_prob`: `(B,)`, sums to 1.
+    `mode_accels`: `(B,)` [m/s^2] per joint mode; `mode_prob`: `(B,)`, sums to 1;
+    `carry_braking`: braking under way bounds every mode's acceleration for `BRAKING_CARRY`.
     """
 
     name = "constant_accel"
 
-    def __init__(self, mode_accels: np.ndarray, mode_prob: np.ndarray) -> None:
+    def __init__(
+        self, mode_accels: np.ndarray, mode_prob: np.ndarray, carry_braking: bool = False
+    ) -> None:
         self.mode_accels = np.asarray(mode_accels, dtype=float)
         self.mode_prob = np.asarray(mode_prob, dtype=float)
+        self.carry_braking = carry_braking
 
     def yaw_rates(self, agents: Agents, dt: float) -> np.ndarray:
         """`(A,)` [rad/s] every agent's yaw rate over the prediction (here 0), from its history
@@ -41,16 +57,25 @@ class _ConstantAccelPredictor:
         agents = present_agents(scene)
         current = agents.current  # (A, 4)
         yaw_rates = self.yaw_rates(agents, scene.dt)
+        braking = np.full(agents.num_agents, np.inf)
+        if self.carry_braking:
+            braking = braking_under_way(agents, scene.dt)  # (A,), inf where none
         num_modes = len(self.mode_accels)
         stages = []
         end = None
+        steps_before = 0
         for stage in ego_tree.stages:
             start = stage_start(end, current, stage.parent, num_modes, 1)  # (1, M, A, 4)
             num_scen = start.shape[1]
             accel = self.mode_accels[np.arange(num_scen) % num_modes]  # (M,)
             controls = np.zeros((*start.shape[:3], stage.num_steps, 2))
             controls[..., 0] = accel[None, :, None, None]
+            # the control of step t acts from time (steps_before + t) * dt on
+            times = (steps_before + np.arange(stage.num_steps)) * ego_tree.dt
+            carried = np.where(times < BRAKING_CARRY - 1e-9, braking[:, None], np.inf)
+            np.minimum(controls[..., 0], carried, out=controls[..., 0])
             controls[..., 1] = yaw_rates[None, None, :, None]
+            steps_before += stage.num_steps
             states = rollout(start, controls, ego_tree.dt)[..., 1:, :]  # (1, M, A, T, 4)
             end = states[..., -1, :]
             prob = tile_mode_prob(self.mode_prob, num_scen // num_modes)
@@ -68,7 +93,8 @@ class ConstantVelocityPredictor(_ConstantAccelPredictor):
 
 
 class KinematicPredictor(_ConstantAccelPredictor):
-    """Two joint modes per stage: keep speed (`config.keep_prob`) or brake at `config.brake_decel`."""
+    """Two joint modes per stage: keep speed (`config.keep_prob`) or brake at `config.brake_decel`
+    (each carrying braking under way for the first second with `config.carry_braking`)."""
 
     name = "kinematic"
 
@@ -77,6 +103,7 @@ class KinematicPredictor(_ConstantAccelPredictor):
         super().__init__(
             mode_accels=np.array([0.0, -config.brake_decel]),
             mode_prob=np.array([config.keep_prob, 1.0 - config.keep_prob]),
+            carry_braking=config.carry_braking,
         )
 
 

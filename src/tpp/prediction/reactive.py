@@ -43,7 +43,15 @@ import numpy as np
 
 from tpp.config import PredictorConfig
 from tpp.dynamics import IDMParams
-from tpp.prediction.base import PREDICTORS, make_tree, present_agents, stage_start, tile_mode_prob
+from tpp.prediction.base import (
+    BRAKING_CARRY,
+    PREDICTORS,
+    braking_under_way,
+    make_tree,
+    present_agents,
+    stage_start,
+    tile_mode_prob,
+)
 from tpp.types import (
     Agents,
     AgentType,
@@ -94,9 +102,6 @@ HURRY_PROB = 0.1
 HURRY_SPEED_SCALE = 1.2
 HURRY_HEADWAY_SCALE = 0.7
 YIELD_TAU_SCALE = 2.0  # [s]
-BRAKING_WINDOW = 0.3  # [s] of history over which an agent's deceleration is measured
-BRAKING_THRESHOLD = -2.0  # [m/s^2] decelerating harder than this is braking under way
-BRAKING_CARRY = 1.0  # [s] after the prediction time that braking under way is carried on
 
 
 @dataclass(frozen=True)
@@ -340,18 +345,6 @@ def _replace_rows(proj, rows: np.ndarray, other):
     return type(proj)(**fields)
 
 
-def _braking_under_way(agents: Agents, dt: float) -> np.ndarray:
-    """Each agent's deceleration [m/s^2] over the last `BRAKING_WINDOW` of its history where it
-    is braking harder than `BRAKING_THRESHOLD`, else inf (no bound on its acceleration)."""
-    steps = max(round(BRAKING_WINDOW / dt), 1)
-    if agents.states.shape[1] <= steps:
-        return np.full(agents.num_agents, np.inf)
-    speed = agents.states[:, :, State.V]
-    seen = agents.valid[:, -1] & agents.valid[:, -1 - steps]
-    accel = (speed[:, -1] - speed[:, -1 - steps]) / (steps * dt)
-    return np.where(seen & (accel < BRAKING_THRESHOLD), accel, np.inf)
-
-
 def _build_context(
     scene: Scene, agents: Agents, ego: EgoState, horizon: float, idm: IDMParams
 ) -> _Context:
@@ -437,7 +430,7 @@ def _build_context(
         leader_length=0.5 * (length + length[leader]),
         lateral_target=lateral_target,
         ego_lateral_tol=0.5 * (ego.width + agents.extent[:, 1]) + EGO_LATERAL_MARGIN,
-        braking=_braking_under_way(agents, scene.dt),
+        braking=braking_under_way(agents, scene.dt),
         ego_length=0.5 * (ego.length + length),
     )
 
