@@ -3,7 +3,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--brake-rate 0]
+        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0] [--brake-rate 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
@@ -43,6 +43,12 @@ def main() -> None:
         "--headway", type=float, default=0.0, help="weight of the following-distance cost term"
     )
     parser.add_argument(
+        "--route-heading",
+        type=float,
+        default=0.0,
+        help="weight of the heading error against the route's direction (CostWeights.route_heading)",
+    )
+    parser.add_argument(
         "--brake-rate",
         type=float,
         default=0.0,
@@ -74,7 +80,7 @@ def main() -> None:
                 brake_rate=args.brake_rate,
             )
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
-            cost = CostWeights(headway=args.headway)
+            cost = CostWeights(headway=args.headway, route_heading=args.route_heading)
             config = EvalConfig(
                 sim=sim,
                 planner=PlannerConfig(
@@ -107,6 +113,7 @@ def main() -> None:
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
+        f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"
         "\n\n"

@@ -120,6 +120,25 @@ def test_headway_term_is_off_by_default_and_slows_a_close_follower():
     assert careful.trajectory[-1, State.V] < plain.trajectory[-1, State.V]
 
 
+def test_route_heading_term_is_off_by_default_and_grows_with_the_turn_off_the_route():
+    route = np.array([[-10.0, 0.0], [200.0, 0.0]])
+    scene = Scene(ego=EgoState(0.0, 0.0, 10.0, 0.0), agents=Agents.empty(), route=route)
+    tree = sample_scene_tree(scene, SamplerConfig())
+    scenarios = make_predictor("cv").predict(scene, tree)
+
+    def term(scene: Scene, weights: CostWeights) -> np.ndarray:
+        return stage_costs(scene, tree, scenarios, weights).terms["route_heading"][0][:, 0]
+
+    assert (term(scene, CostWeights()) == 0.0).all()
+    assert (
+        term(Scene(ego=scene.ego, agents=scene.agents), CostWeights(route_heading=1.0)) == 0.0
+    ).all()
+    used = term(scene, CostWeights(route_heading=1.0))
+    assert used[0] == pytest.approx(0.0, abs=1e-12)  # the constant-velocity child runs along it
+    turn = np.abs(tree.stages[0].states[:, -1, State.YAW])
+    assert used.max() > 0.0 and np.argmax(used) == np.argmax(turn)
+
+
 def test_planner_avoids_a_stopped_car_ahead():
     scene = make_scene("highway", seed=0)
     ego = scene.ego

@@ -13,7 +13,13 @@ from tpp.config import DynamicLimits, SamplerConfig
 from tpp.dynamics import rollout
 from tpp.maps import LaneMap
 from tpp.sampler import cubic_coefficients, evaluate, sample_scene_tree, sample_tree
-from tpp.sampler.tree import REVERSE_TOLERANCE, _tables, grid_terminals
+from tpp.sampler.tree import (
+    REVERSE_TOLERANCE,
+    _follow_successors,
+    _tables,
+    grid_terminals,
+    route_successor,
+)
 from tpp.types import Agents, EgoState, EgoTree, Scene, State
 
 TOL = 1e-9
@@ -332,6 +338,44 @@ def test_lane_terminals_continue_onto_successor_lanes():
     # a lane terminal past the first lane's end lies on the second lane, bent upwards
     end = tree.stages[0].states[:, -1]
     assert ((end[:, State.X] > 20.5) & (end[:, State.Y] > 0.05)).any()
+
+
+def fork_map() -> LaneMap:
+    """Lane 0 along x to x = 20, then lane 1 straight on or lane 2 bending to the right."""
+    first = np.array([[0.0, 0.0], [20.0, 0.0]])
+    straight = np.array([[20.0, 0.0], [60.0, 0.0]])
+    right = np.array([[20.0, 0.0], [25.0, 0.0], [60.0, -12.0]])
+    return LaneMap.from_centerlines([first, right, straight], LANE_WIDTH)
+
+
+def test_lane_terminals_keep_to_the_route_at_a_fork():
+    lane_map = fork_map()
+    assert set(lane_map.successors[0]) == {1, 2}
+    route_right = np.array([[0.0, 0.0], [20.0, 0.0], [25.0, 0.0], [60.0, -12.0]])
+    route_straight = np.array([[0.0, 0.0], [60.0, 0.0]])
+    assert route_successor(lane_map, 0, route_right) == 1
+    assert route_successor(lane_map, 0, route_straight) == 2
+    lanes, arc = np.zeros((1, 2), np.intp), np.array([[10.0, 30.0]])  # before and past the fork
+    for route, expected in ((route_right, 1), (route_straight, 2), (None, 2)):  # None: straightest
+        lane, s = _follow_successors(lane_map, lanes, arc, route)
+        assert lane.tolist() == [[0, expected]]
+        np.testing.assert_allclose(s, [[10.0, 10.0]])
+    # through the scene: the tree's lane terminals past the fork lie on the route's branch
+    config = SamplerConfig(num_stages=1, max_children=80, use_neighbour_lanes=False)
+    scene = Scene(
+        ego=EgoState(15.0, 0.0, 14.0, 0.0),
+        agents=Agents.empty(),
+        lane_map=lane_map,
+        route=route_right,
+    )
+    right_heading = np.arctan2(-12.0, 35.0)  # no grid terminal ends with this heading
+
+    def ends_on_the_right(scene: Scene) -> bool:
+        end = sample_scene_tree(scene, config).stages[0].states[:, -1]
+        return bool((np.abs(end[:, State.YAW] - right_heading) < 1e-3).any())
+
+    assert ends_on_the_right(scene)
+    assert not ends_on_the_right(dataclasses.replace(scene, route=route_straight))
 
 
 def test_scene_input():

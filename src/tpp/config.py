@@ -94,6 +94,7 @@ class CostWeights:
     offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
+    route_heading: float = 0.0  # off by default: heading against the route's direction
     progress: float = 1.0
     speed: float = 0.5
     accel: float = 0.05

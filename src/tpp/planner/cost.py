@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import box_corners, circle_gaps, circle_reach
+from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
 from tpp.types import EgoTree, ScenarioTree, Scene, StageCosts, State
 
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
@@ -22,6 +22,7 @@ TERM_NAMES = (
     "offroad",
     "lane_distance",
     "lane_heading",
+    "route_heading",
     "progress",
     "speed",
     "accel",
@@ -90,6 +91,7 @@ def _node_terms(
 
     flat = {
         **_map_terms(scene, ego, dt, weights.offroad_margin),
+        "route_heading": _route_heading(scene, ego, dt, weights.route_heading > 0),
         "progress": -_progress(scene, ego_tree),
         "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
         "accel": integral("accel"),
@@ -217,6 +219,23 @@ def _map_terms(
         "lane_distance": per_node(np.square(projection.offset), lane_dt),
         "lane_heading": per_node(np.square(projection.heading_error), lane_dt),
     }
+
+
+def _route_heading(scene: Scene, ego: np.ndarray, dt: float, is_used: bool) -> np.ndarray:
+    """Squared heading error [rad^2 s] against the route's direction where each state projects
+    onto it, per ego node (zero without a route or when the term is unused): a lane change keeps
+    it small, a turn off the route does not (the nearest lane cannot tell, at an intersection where
+    the lanes of every turn overlap)."""
+    num_nodes, num_steps = ego.shape[:2]
+    if scene.route is None or not is_used:
+        return np.zeros(num_nodes)
+    from tpp.maps.polyline import project
+
+    sampled = ego[:, ::-1][:, ::LANE_STRIDE].reshape(-1, 4)
+    _, _, heading = project(sampled[:, :2], _route_near(scene.route, sampled[:, :2]))
+    error = wrap_angle(sampled[:, State.YAW] - heading)
+    step_dt = dt * num_steps / (len(sampled) // num_nodes)
+    return np.square(error).reshape(num_nodes, -1).sum(-1) * step_dt
 
 
 def _footprint_outline(states: np.ndarray, extent: np.ndarray, spacing: float) -> np.ndarray:

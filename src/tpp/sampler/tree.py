@@ -9,6 +9,10 @@ break a limit are dropped, and at most `max_children` children survive per node.
 Children of a node come out contiguous and in candidate order: constant velocity first, then
 maximum braking (absent when the node stands still, where it would repeat the first), then the
 grid terminals, then the lane terminals.
+
+Lane terminals past a lane's end continue on one successor: at a fork, the one that stays with the
+ego's route when the scene has one (the successor whose first `ROUTE_FORK_LENGTH` metres lie
+nearest to it), else the straightest.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from functools import lru_cache
 import numpy as np
 
 from tpp.config import SamplerConfig
+from tpp.maps.polyline import arc_length, segment_projection
 from tpp.sampler.spline import hermite_basis
 from tpp.types import EgoStage, EgoTree, State
 
@@ -32,19 +37,26 @@ DUPLICATE_DISTANCE = 0.05  # [m, m/s] a terminal this close to a straight child'
 SPREAD_SPEED_WEIGHT = 1.0  # [s] weight of speed against position in 'spread' selection
 NUM_STRAIGHT = 2  # candidates 0 (constant velocity) and 1 (maximum braking) of every node
 _LANE_OWN, _LANE_LEFT, _LANE_RIGHT = 0, 1, 2
+ROUTE_FORK_LENGTH = 20.0  # [m] of each successor lane compared with the route at a fork
 
 
-def sample_tree(scene_or_root, config: SamplerConfig, lane_map=None) -> EgoTree:
+def sample_tree(
+    scene_or_root, config: SamplerConfig, lane_map=None, route: np.ndarray | None = None
+) -> EgoTree:
     """Sample the ego trajectory tree.
 
-    `scene_or_root`: a `tpp.types.Scene` (its ego state and, unless `lane_map` is given, its lane
-    map) or a packed root state `(4,)` `[x, y, v, yaw]`. `lane_map`: a `tpp.maps.LaneMap` or None
-    (grid terminals only). The same inputs and `config.seed` give the same tree.
+    `scene_or_root`: a `tpp.types.Scene` (its ego state and, unless `lane_map` or `route` is
+    given, its lane map and route) or a packed root state `(4,)` `[x, y, v, yaw]`. `lane_map`: a
+    `tpp.maps.LaneMap` or None (grid terminals only). `route`: `(P, 2)` the ego's intended path,
+    which lane terminals keep to at forks, or None. The same inputs and `config.seed` give the
+    same tree.
     """
     if hasattr(scene_or_root, "ego"):
         root = np.asarray(scene_or_root.ego.array, dtype=float)
         if lane_map is None:
             lane_map = getattr(scene_or_root, "lane_map", None)
+        if route is None:
+            route = getattr(scene_or_root, "route", None)
     else:
         root = np.array(scene_or_root, dtype=float)
     _check_root(root)
@@ -53,15 +65,15 @@ def sample_tree(scene_or_root, config: SamplerConfig, lane_map=None) -> EgoTree:
     parents = root[None]
     stages = []
     for k in range(config.num_stages):
-        stage = _sample_stage(parents, k, config, tables, lane_map, rng)
+        stage = _sample_stage(parents, k, config, tables, lane_map, route, rng)
         stages.append(stage)
         parents = stage.states[:, -1]
     return EgoTree(root=root, stages=tuple(stages), dt=config.dt)
 
 
 def sample_scene_tree(scene, config: SamplerConfig) -> EgoTree:
-    """`sample_tree` from `scene.ego` with `scene.lane_map`."""
-    return sample_tree(scene, config, scene.lane_map)
+    """`sample_tree` from `scene.ego` with `scene.lane_map` and `scene.route`."""
+    return sample_tree(scene, config, scene.lane_map, scene.route)
 
 
 def _check_root(root: np.ndarray) -> None:
@@ -147,6 +159,7 @@ def _sample_stage(
     config: SamplerConfig,
     tables: _Tables,
     lane_map,
+    route: np.ndarray | None,
     rng: np.random.Generator,
 ) -> EgoStage:
     """Children of all `parents` `(P, 4)` at once.
@@ -165,7 +178,9 @@ def _sample_stage(
 
     terminals, is_candidate = grid_terminals(parents, tables)
     if lane_map is not None:
-        lane_terminals, is_lane_candidate = _lane_terminals(parents, config, tables, lane_map)
+        lane_terminals, is_lane_candidate = _lane_terminals(
+            parents, config, tables, lane_map, route
+        )
         terminals = np.concatenate([terminals, lane_terminals], axis=1)
         is_candidate = np.concatenate([is_candidate, is_lane_candidate], axis=1)
     dx, dy = terminals[..., State.X] - x0[:, None], terminals[..., State.Y] - y0[:, None]
@@ -266,7 +281,11 @@ def grid_terminals(parents: np.ndarray, tables: _Tables) -> tuple[np.ndarray, np
 
 
 def _lane_terminals(
-    parents: np.ndarray, config: SamplerConfig, tables: _Tables, lane_map
+    parents: np.ndarray,
+    config: SamplerConfig,
+    tables: _Tables,
+    lane_map,
+    route: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """`(P, L, 4)` terminals on and beside lane centrelines and `(P, L)` whether each is valid.
 
@@ -295,7 +314,7 @@ def _lane_terminals(
     speed0 = parents[:, State.V, None]
     target = np.minimum(np.maximum(speed0 + tables.lane_delta, 0.0), config.limits.max_speed)
     arc = np.asarray(proj.s)[:, None] + 0.5 * (speed0 + target) * tables.duration
-    lanes, arc = _follow_successors(lane_map, lanes, arc)
+    lanes, arc = _follow_successors(lane_map, lanes, arc, route)
     offsets = np.zeros(lanes.shape) + tables.lane_offset
     xy, heading = lane_map.pose_at(lanes.ravel(), arc.ravel(), offsets.ravel())
     terminals = np.empty((*lanes.shape, 4))
@@ -309,23 +328,43 @@ def _lane_terminals(
 
 
 def _follow_successors(
-    lane_map, lane: np.ndarray, s: np.ndarray, max_hops: int = 8
+    lane_map, lane: np.ndarray, s: np.ndarray, route: np.ndarray | None, max_hops: int = 8
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Arc lengths past a lane's end moved onto its first successor (as `path_from` continues)."""
+    """Arc lengths past a lane's end moved onto its successor, lane after lane: at a fork the
+    one along `route` (`route_successor`), without a route the straightest."""
     lengths = np.asarray(lane_map.lengths)
     is_past = s > lengths[lane]
     if not is_past.any():
         return lane, s
-    successor = np.array([nexts[0] if nexts else -1 for nexts in lane_map.successors], np.intp)
+    successor = np.array([nexts[0] if nexts else -1 for nexts in lane_map.successors_by_turn])
     lane, s = lane.copy(), s.copy()
     for _ in range(max_hops):
         hop = is_past & (successor[lane] >= 0)
         if not hop.any():
             break
+        if route is not None:
+            for fork in np.unique(lane[hop]):  # the few lanes left here, not tree nodes
+                if len(lane_map.successors[fork]) > 1:
+                    successor[fork] = route_successor(lane_map, int(fork), route)
         s[hop] -= lengths[lane[hop]]
         lane[hop] = successor[lane[hop]]
         is_past = s > lengths[lane]
     return lane, s
+
+
+def route_successor(lane_map, lane: int, route: np.ndarray) -> int:
+    """The successor of `lane` whose first `ROUTE_FORK_LENGTH` metres lie nearest to `route`
+    `(P, 2)` on average (ties: the straightest)."""
+    route = np.asarray(route, dtype=float)
+    best, best_distance = -1, np.inf
+    for candidate in lane_map.successors_by_turn[lane]:
+        line = lane_map.centerlines[candidate]
+        points = line[arc_length(line) <= ROUTE_FORK_LENGTH]
+        _, distance, _ = segment_projection(points[:, None], route[None, :-1], route[None, 1:])
+        mean = distance.min(axis=1).mean()
+        if mean < best_distance - 1e-9:
+            best, best_distance = candidate, mean
+    return best
 
 
 @dataclass(frozen=True)
