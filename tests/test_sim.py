@@ -389,3 +389,19 @@ def test_cli_sim_refuses_a_negative_brake_rate(capsys):
     code = main(["sim", "--scene", "synthetic:highway?seed=0", "--brake-rate", "-1"])
     assert code == 2
     assert "brake_rate must be >= 0" in capsys.readouterr().err
+
+
+def test_cli_passes_the_route_heading_and_carry_braking_settings(capsys):
+    from tpp.cli import _planner_config, build_parser
+
+    args = build_parser().parse_args(["eval", "--scenes", "x", "--out", "y"])
+    config = _planner_config(args)
+    assert config.cost.route_heading == 0.0 and not config.predictor.carry_braking
+    args = build_parser().parse_args(
+        ["sim", "--route-heading", "10", "--carry-braking", "--predictor", "kinematic"]
+    )
+    config = _planner_config(args)
+    assert config.cost.route_heading == 10.0 and config.predictor.carry_braking
+    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--route-heading", "-1"])
+    assert code == 2
+    assert "CostWeights.route_heading must be >= 0" in capsys.readouterr().err

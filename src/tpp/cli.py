@@ -51,11 +51,15 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _planner_config(args: argparse.Namespace, seed: int = 0):
-    from tpp.config import PlannerConfig, PredictorConfig, SamplerConfig
+    from tpp.config import CostWeights, PlannerConfig, PredictorConfig, SamplerConfig
 
     return PlannerConfig(
         sampler=SamplerConfig(seed=seed),
-        predictor=PredictorConfig(is_ego_conditioned=not args.unconditioned),
+        cost=CostWeights(route_heading=getattr(args, "route_heading", 0.0)),
+        predictor=PredictorConfig(
+            is_ego_conditioned=not args.unconditioned,
+            carry_braking=getattr(args, "carry_braking", False),
+        ),
     )
 
 
@@ -235,6 +239,17 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-policy",
         action="store_true",
         help="follow the most likely branch past a stage boundary",
+    )
+    parser.add_argument(
+        "--route-heading",
+        type=float,
+        default=0.0,
+        help="cost weight of the heading error against the route's direction (default 0: off)",
+    )
+    parser.add_argument(
+        "--carry-braking",
+        action="store_true",
+        help="the kinematic predictor carries an agent's braking under way on for 1 s",
     )
 
 
