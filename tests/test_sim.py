@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tpp.cli import main
+from tpp.config import CostWeights, PlannerConfig
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import IDMParams, idm_accel
 from tpp.evaluation import EvalConfig, evaluate, read_records, summarize
@@ -140,6 +141,29 @@ def test_eval_appends_resumes_and_summarizes(tmp_path):
     assert (tmp_path / "bar_collision_rate.png").exists()
     evaluate(sources, ["tpp", "ncg"], "kinematic", tmp_path, config)  # nothing left to do
     assert len(read_records(tmp_path / "episodes.jsonl")) == 4
+
+
+def test_eval_refuses_to_resume_with_other_settings(tmp_path):
+    config = EvalConfig(sim=SimConfig(duration=0.5))
+    sources = ["synthetic:highway?seed=1"]
+    evaluate(sources, ["ncg"], "cv", tmp_path, config)
+    recorded = json.loads((tmp_path / "settings.json").read_text())
+    assert recorded["sim"]["duration"] == 0.5 and "seed" not in recorded["sim"]
+    other = replace(config, planner=PlannerConfig(cost=CostWeights(route_heading=10.0)))
+    with pytest.raises(ValueError, match=r"planner\.cost\.route_heading 0\.0 -> 10\.0"):
+        evaluate(sources, ["ncg"], "cv", tmp_path, other)
+    with pytest.raises(ValueError, match=r"sim\.duration 0\.5 -> 1\.0"):
+        evaluate(sources, ["ncg"], "cv", tmp_path, EvalConfig(sim=SimConfig(duration=1.0)))
+    assert len(read_records(tmp_path / "episodes.jsonl")) == 1  # nothing lost or mixed in
+    # more seeds (and planners) with the same settings resume
+    evaluate(sources, ["ncg", "tpp"], "cv", tmp_path, replace(config, seeds=(0, 1)))
+    assert len(read_records(tmp_path / "episodes.jsonl")) == 4
+    # a setting added since the record was written counts as its default
+    del recorded["planner"]["cost"]["route_heading"]
+    (tmp_path / "settings.json").write_text(json.dumps(recorded))
+    evaluate(sources, ["ncg"], "cv", tmp_path, config)
+    with pytest.raises(ValueError, match="route_heading"):
+        evaluate(sources, ["ncg"], "cv", tmp_path, other)
 
 
 def test_eval_reports_a_bad_scene_and_goes_on(tmp_path):

@@ -369,6 +369,7 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     episodes_path = out / "episodes.jsonl"
+    check_settings(out, config, has_episodes=episodes_path.exists())
     done = {r["key"] for r in read_records(episodes_path) if "error" not in r}
     episodes = plan_episodes(
         expand_sources(sources),
@@ -407,6 +408,56 @@ def evaluate(
     if summary:
         save_bar_charts(summary, out)
     return summary
+
+
+SETTINGS_FILE = "settings.json"
+
+
+def episode_settings(config: EvalConfig) -> dict:
+    """What an episode's result depends on beyond its key (source, ego, planner, predictor, seed,
+    simulator): the simulation and planner settings, as JSON values."""
+    sim = asdict(config.sim)
+    for name in ("seed", "keep_plans"):  # the seed is each episode's; plans are not recorded
+        sim.pop(name)
+    return json.loads(json.dumps({"sim": sim, "planner": asdict(config.planner)}))
+
+
+def check_settings(out: Path, config: EvalConfig, has_episodes: bool) -> None:
+    """Refuse to resume `out` with other settings than its episodes were run with (their keys
+    would match and the results mix); record the settings on the first run. More seeds, planners
+    or egos may be added to a directory: each is a key of its own."""
+    from tpp.io import write_json
+
+    path = out / SETTINGS_FILE
+    settings = episode_settings(config)
+    if not path.exists():
+        if has_episodes:
+            log.warning("%s: no %s; its episodes' settings cannot be checked", out, SETTINGS_FILE)
+        write_json(path, settings)
+        return
+    recorded = json.loads(path.read_text())
+    changed = [
+        f"{name} {before!r} -> {after!r}"
+        for name, before, after in _differences(recorded, settings, episode_settings(EvalConfig()))
+    ]
+    if changed:
+        raise ValueError(
+            f"{out} holds episodes run with other settings ({'; '.join(changed)}); "
+            f"write to another directory, or rerun with the settings in {path}"
+        )
+
+
+def _differences(before, after, default, prefix: str = "") -> Iterator[tuple[str, object, object]]:
+    """The settings that differ, by dotted name. One missing from `before` (added since it was
+    written) counts as its `default` then, the value that keeps the earlier behaviour."""
+    if isinstance(after, dict):
+        before = before if isinstance(before, dict) else {}
+        default = default if isinstance(default, dict) else {}
+        for name in sorted(after):
+            was = before.get(name, default.get(name))
+            yield from _differences(was, after[name], default.get(name), f"{prefix}{name}.")
+    elif before != after:
+        yield prefix.rstrip("."), before, after
 
 
 def _latest(records: list[dict]) -> list[dict]:
