@@ -369,7 +369,7 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     episodes_path = out / "episodes.jsonl"
-    check_settings(out, config, has_episodes=episodes_path.exists())
+    check_settings(out, config)
     done = {r["key"] for r in read_records(episodes_path) if "error" not in r}
     episodes = plan_episodes(
         expand_sources(sources),
@@ -422,7 +422,7 @@ def episode_settings(config: EvalConfig) -> dict:
     return json.loads(json.dumps({"sim": sim, "planner": asdict(config.planner)}))
 
 
-def check_settings(out: Path, config: EvalConfig, has_episodes: bool) -> None:
+def check_settings(out: Path, config: EvalConfig) -> None:
     """Refuse to resume `out` with other settings than its episodes were run with (their keys
     would match and the results mix); record the settings on the first run. More seeds, planners
     or egos may be added to a directory: each is a key of its own."""
@@ -431,7 +431,7 @@ def check_settings(out: Path, config: EvalConfig, has_episodes: bool) -> None:
     path = out / SETTINGS_FILE
     settings = episode_settings(config)
     if not path.exists():
-        if has_episodes:
+        if (out / "episodes.jsonl").exists():
             log.warning("%s: no %s; its episodes' settings cannot be checked", out, SETTINGS_FILE)
         write_json(path, settings)
         return

@@ -97,6 +97,18 @@ def segment_projection(
     return t, distance, lateral
 
 
+def stretch_near(poly: np.ndarray, points: np.ndarray, margin: float) -> np.ndarray:
+    """The stretch of `poly` whose points lie within `margin` [m] of the bounding box of `points`
+    `(N, 2)`, one point beyond at either end (the whole polyline when none does, or when that
+    leaves fewer than two points): keeps projection onto a long route cheap."""
+    low, high = points.min(0) - margin, points.max(0) + margin
+    near = np.flatnonzero(((poly >= low) & (poly <= high)).all(1))
+    if len(near) == 0:
+        return poly
+    first, last = max(near[0] - 1, 0), min(near[-1] + 2, len(poly))
+    return poly[first:last] if last - first >= 2 else poly
+
+
 def project(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact projection of `points (N, 2)` onto the closest segment of `poly`.
 

@@ -15,6 +15,8 @@ from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
 from tpp.types import EgoTree, ScenarioTree, Scene, StageCosts, State
 
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
+ROUTE_MARGIN = 20.0  # [m] the route is projected onto within this of the states (progress only
+# takes differences of arc length, so where the stretch starts does not matter)
 
 TERM_NAMES = (
     "collision",
@@ -194,7 +196,7 @@ def _map_terms(
 ) -> dict[str, np.ndarray]:
     """Off-road (the footprint's outline against the drivable area's signed distance field) and
     lane keeping (distance and heading to the closest lane centreline), per ego node."""
-    num_nodes, num_steps = ego.shape[:2]
+    num_nodes = ego.shape[0]
     lane_map = scene.lane_map
     if lane_map is None:
         zeros = np.zeros(num_nodes)
@@ -205,11 +207,8 @@ def _map_terms(
     signed = signed.reshape(outline.shape[:2])
     depth = np.maximum(offroad_margin - signed, 0.0)  # [m] past the margin, per outline point
     offroad = (depth + depth**2).sum(-1)  # linear so that small violations already count
-    # lane keeping is smooth along a segment: every LANE_STRIDE-th step (ending at the stage's
-    # end), each standing for LANE_STRIDE steps, halves the projection work
-    sampled = ego[:, ::-1][:, ::LANE_STRIDE].reshape(-1, 4)
+    sampled, lane_dt = _lane_samples(ego, dt)
     projection = lane_map.project(sampled[:, :2], sampled[:, State.YAW])
-    lane_dt = dt * num_steps / (len(sampled) // num_nodes)
 
     def per_node(values: np.ndarray, step_dt: float) -> np.ndarray:
         return values.reshape(num_nodes, -1).sum(-1) * step_dt
@@ -226,16 +225,24 @@ def _route_heading(scene: Scene, ego: np.ndarray, dt: float, is_used: bool) -> n
     onto it, per ego node (zero without a route or when the term is unused): a lane change keeps
     it small, a turn off the route does not (the nearest lane cannot tell, at an intersection where
     the lanes of every turn overlap)."""
-    num_nodes, num_steps = ego.shape[:2]
+    num_nodes = ego.shape[0]
     if scene.route is None or not is_used:
         return np.zeros(num_nodes)
-    from tpp.maps.polyline import project
+    from tpp.maps.polyline import project, stretch_near
 
-    sampled = ego[:, ::-1][:, ::LANE_STRIDE].reshape(-1, 4)
-    _, _, heading = project(sampled[:, :2], _route_near(scene.route, sampled[:, :2]))
+    sampled, step_dt = _lane_samples(ego, dt)
+    _, _, heading = project(sampled[:, :2], stretch_near(scene.route, sampled[:, :2], ROUTE_MARGIN))
     error = wrap_angle(sampled[:, State.YAW] - heading)
-    step_dt = dt * num_steps / (len(sampled) // num_nodes)
     return np.square(error).reshape(num_nodes, -1).sum(-1) * step_dt
+
+
+def _lane_samples(ego: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
+    """The states `(n * K, 4)` the lane and route terms are evaluated at, and the time [s] each
+    stands for. Lane keeping is smooth along a segment: every LANE_STRIDE-th step (ending at the
+    stage's end), each standing for LANE_STRIDE steps, halves the projection work."""
+    num_nodes, num_steps = ego.shape[:2]
+    sampled = ego[:, ::-1][:, ::LANE_STRIDE].reshape(-1, 4)
+    return sampled, dt * num_steps / (len(sampled) // num_nodes)
 
 
 def _footprint_outline(states: np.ndarray, extent: np.ndarray, spacing: float) -> np.ndarray:
@@ -264,9 +271,9 @@ def _progress(scene: Scene, ego_tree: EgoTree) -> np.ndarray:
         )
     ends = np.concatenate([ego_tree.root[None, :2]] + [s.states[:, -1, :2] for s in stages])
     if scene.route is not None:
-        from tpp.maps.polyline import project
+        from tpp.maps.polyline import project, stretch_near
 
-        along, _, _ = project(ends, _route_near(scene.route, ends))
+        along, _, _ = project(ends, stretch_near(scene.route, ends, ROUTE_MARGIN))
     else:
         along = -np.linalg.norm(ends - scene.goal, axis=-1)
     first = np.cumsum([0, 1] + [s.num_nodes for s in stages])  # where each stage starts in `ends`
@@ -276,14 +283,3 @@ def _progress(scene: Scene, ego_tree: EgoTree) -> np.ndarray:
             for k, s in enumerate(stages)
         ]
     )
-
-
-def _route_near(route: np.ndarray, points: np.ndarray, margin: float = 20.0) -> np.ndarray:
-    """The stretch of `route` within reach of `points` (progress only takes differences of arc
-    length, so where the stretch starts does not matter); keeps projection cheap on long routes."""
-    low, high = points.min(0) - margin, points.max(0) + margin
-    near = np.flatnonzero(((route >= low) & (route <= high)).all(1))
-    if len(near) == 0:
-        return route
-    first, last = max(near[0] - 1, 0), min(near[-1] + 2, len(route))
-    return route[first:last] if last - first >= 2 else route

@@ -57,7 +57,6 @@ class _ConstantAccelPredictor:
         agents = present_agents(scene)
         current = agents.current  # (A, 4)
         yaw_rates = self.yaw_rates(agents, scene.dt)
-        braking = np.full(agents.num_agents, np.inf)
         if self.carry_braking:
             braking = braking_under_way(agents, scene.dt)  # (A,), inf where none
         num_modes = len(self.mode_accels)
@@ -70,10 +69,10 @@ class _ConstantAccelPredictor:
             accel = self.mode_accels[np.arange(num_scen) % num_modes]  # (M,)
             controls = np.zeros((*start.shape[:3], stage.num_steps, 2))
             controls[..., 0] = accel[None, :, None, None]
-            # the control of step t acts from time (steps_before + t) * dt on
-            times = (steps_before + np.arange(stage.num_steps)) * ego_tree.dt
-            carried = np.where(times < BRAKING_CARRY - 1e-9, braking[:, None], np.inf)
-            np.minimum(controls[..., 0], carried, out=controls[..., 0])
+            if self.carry_braking:  # the control of step t acts from (steps_before + t) * dt on
+                times = (steps_before + np.arange(stage.num_steps)) * ego_tree.dt
+                carried = np.where(times < BRAKING_CARRY - 1e-9, braking[:, None], np.inf)
+                np.minimum(controls[..., 0], carried, out=controls[..., 0])
             controls[..., 1] = yaw_rates[None, None, :, None]
             steps_before += stage.num_steps
             states = rollout(start, controls, ego_tree.dt)[..., 1:, :]  # (1, M, A, T, 4)

@@ -23,7 +23,7 @@ from functools import lru_cache
 import numpy as np
 
 from tpp.config import SamplerConfig
-from tpp.maps.polyline import arc_length, segment_projection
+from tpp.maps.polyline import arc_length, segment_projection, stretch_near
 from tpp.sampler.spline import hermite_basis
 from tpp.types import EgoStage, EgoTree, State
 
@@ -355,11 +355,8 @@ def _follow_successors(
 def route_successor(lane_map, lane: int, route: np.ndarray) -> int:
     """The successor of `lane` whose first `ROUTE_FORK_LENGTH` metres lie nearest to `route`
     `(P, 2)` on average (ties: the straightest)."""
-    route = np.asarray(route, dtype=float)
-    fork = lane_map.centerlines[lane][-1]
-    near = np.flatnonzero(np.linalg.norm(route - fork, axis=1) < 2.0 * ROUTE_FORK_LENGTH)
-    if len(near):  # the stretch of the route around the fork, one point beyond at either end
-        route = route[max(near[0] - 1, 0) : near[-1] + 2]
+    fork = lane_map.centerlines[lane][-1:]
+    route = stretch_near(np.asarray(route, dtype=float), fork, 2.0 * ROUTE_FORK_LENGTH)
     best, best_distance = -1, np.inf
     for candidate in lane_map.successors_by_turn[lane]:
         line = lane_map.centerlines[candidate]
