@@ -3,7 +3,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0] [--brake-rate 0]
+        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0] [--route-corridor 4] [--brake-rate 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
@@ -49,6 +49,12 @@ def main() -> None:
         help="weight of the heading error against the route's direction (CostWeights.route_heading)",
     )
     parser.add_argument(
+        "--route-corridor",
+        type=float,
+        default=CostWeights().route_corridor,
+        help="distance [m] from the route at which the route heading term has faded to nothing",
+    )
+    parser.add_argument(
         "--brake-rate",
         type=float,
         default=0.0,
@@ -80,7 +86,11 @@ def main() -> None:
                 brake_rate=args.brake_rate,
             )
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
-            cost = CostWeights(headway=args.headway, route_heading=args.route_heading)
+            cost = CostWeights(
+                headway=args.headway,
+                route_heading=args.route_heading,
+                route_corridor=args.route_corridor,
+            )
             config = EvalConfig(
                 sim=sim,
                 planner=PlannerConfig(
@@ -114,6 +124,7 @@ def main() -> None:
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
         f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
+        f"{f' (fading over {args.route_corridor} m from the route)' if args.route_heading else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"
         "\n\n"

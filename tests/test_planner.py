@@ -8,7 +8,13 @@ from hypothesis import strategies as st
 from tpp.cli import main
 from tpp.config import CostWeights, DynamicLimits, PlannerConfig, SamplerConfig
 from tpp.data.synthetic import make_scene
-from tpp.planner.cost import TERM_NAMES, collision_penalty, headway_penalty, stage_costs
+from tpp.planner.cost import (
+    TERM_NAMES,
+    _route_heading,
+    collision_penalty,
+    headway_penalty,
+    stage_costs,
+)
 from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice, make_planner
 from tpp.prediction.base import make_predictor
 from tpp.sampler.tree import sample_scene_tree
@@ -135,8 +141,25 @@ def test_route_heading_term_is_off_by_default_and_grows_with_the_turn_off_the_ro
     ).all()
     used = term(scene, CostWeights(route_heading=1.0))
     assert used[0] == pytest.approx(0.0, abs=1e-12)  # the constant-velocity child runs along it
-    turn = np.abs(tree.stages[0].states[:, -1, State.YAW])
-    assert used.max() > 0.0 and np.argmax(used) == np.argmax(turn)
+    turn = np.round(np.abs(tree.stages[0].states[:, -1, State.YAW]), 6)
+    sharp, mild = turn == turn.max(), (turn > 0) & (turn < turn.max())
+    assert sharp.any() and mild.any() and used[sharp].min() > used[mild].max() > 0.0
+
+
+def test_route_heading_fades_to_nothing_at_the_route_corridor():
+    route = np.array([[-10.0, 0.0], [200.0, 0.0]])
+    scene = Scene(ego=EgoState(0.0, 0.0, 10.0, 0.0), agents=Agents.empty(), route=route)
+    num_steps, yaw = 6, 0.2
+    ego = np.zeros((4, num_steps, 4))  # nodes on lines parallel to the route, all 0.2 rad off it
+    ego[..., State.X] = np.arange(num_steps)
+    ego[..., State.Y] = np.array([0.0, -2.0, 2.0, 5.0])[:, None]
+    ego[..., State.YAW] = yaw
+    term = _route_heading(scene, ego, 0.1, CostWeights(route_heading=1.0, route_corridor=4.0))
+    assert term[0] == pytest.approx(yaw**2 * num_steps * 0.1)
+    assert term[1] == pytest.approx(term[0] / 2) and term[2] == pytest.approx(term[0] / 2)
+    assert term[3] == 0.0
+    with pytest.raises(ValueError, match="route_corridor must be > 0"):
+        CostWeights(route_corridor=0.0)
 
 
 def test_planner_avoids_a_stopped_car_ahead():

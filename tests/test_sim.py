@@ -422,10 +422,14 @@ def test_cli_passes_the_route_heading_and_carry_braking_settings(capsys):
     config = _planner_config(args)
     assert config.cost.route_heading == 0.0 and not config.predictor.carry_braking
     args = build_parser().parse_args(
-        ["sim", "--route-heading", "10", "--carry-braking", "--predictor", "kinematic"]
+        ["sim", "--route-heading", "10", "--route-corridor", "6", "--carry-braking"]
     )
     config = _planner_config(args)
     assert config.cost.route_heading == 10.0 and config.predictor.carry_braking
+    assert config.cost.route_corridor == 6.0
     code = main(["sim", "--scene", "synthetic:highway?seed=0", "--route-heading", "-1"])
     assert code == 2
     assert "CostWeights.route_heading must be >= 0" in capsys.readouterr().err
+    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--route-corridor", "0"])
+    assert code == 2
+    assert "CostWeights.route_corridor must be > 0" in capsys.readouterr().err

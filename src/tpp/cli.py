@@ -53,9 +53,13 @@ def _bench(args: argparse.Namespace) -> int:
 def _planner_config(args: argparse.Namespace, seed: int = 0):
     from tpp.config import CostWeights, PlannerConfig, PredictorConfig, SamplerConfig
 
+    corridor = getattr(args, "route_corridor", None)
     return PlannerConfig(
         sampler=SamplerConfig(seed=seed),
-        cost=CostWeights(route_heading=getattr(args, "route_heading", 0.0)),
+        cost=CostWeights(
+            route_heading=getattr(args, "route_heading", 0.0),
+            route_corridor=CostWeights().route_corridor if corridor is None else corridor,
+        ),
         predictor=PredictorConfig(
             is_ego_conditioned=not args.unconditioned,
             carry_braking=getattr(args, "carry_braking", False),
@@ -245,6 +249,11 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=0.0,
         help="cost weight of the heading error against the route's direction (default 0: off)",
+    )
+    parser.add_argument(
+        "--route-corridor",
+        type=float,
+        help="distance [m] from the route at which the route heading cost has faded out (default 4)",
     )
     parser.add_argument(
         "--carry-braking",

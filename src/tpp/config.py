@@ -104,12 +104,19 @@ class CostWeights:
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
     headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises
+    # [m] `route_heading` fades linearly to nothing at this distance from the route: away from it
+    # (beside it in another lane, or past a swerve) the route's direction is no guide
+    route_corridor: float = 4.0
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
             _require(
                 math.isfinite(value) and value >= 0, f"CostWeights.{name} must be >= 0, got {value}"
             )
+        _require(
+            self.route_corridor > 0,
+            f"CostWeights.route_corridor must be > 0, got {self.route_corridor}",
+        )
 
 
 @dataclass(frozen=True)

@@ -93,7 +93,7 @@ def _node_terms(
 
     flat = {
         **_map_terms(scene, ego, dt, weights.offroad_margin),
-        "route_heading": _route_heading(scene, ego, dt, weights.route_heading > 0),
+        "route_heading": _route_heading(scene, ego, dt, weights),
         "progress": -_progress(scene, ego_tree),
         "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
         "accel": integral("accel"),
@@ -220,20 +220,24 @@ def _map_terms(
     }
 
 
-def _route_heading(scene: Scene, ego: np.ndarray, dt: float, is_used: bool) -> np.ndarray:
+def _route_heading(scene: Scene, ego: np.ndarray, dt: float, weights: CostWeights) -> np.ndarray:
     """Squared heading error [rad^2 s] against the route's direction where each state projects
-    onto it, per ego node (zero without a route or when the term is unused): a lane change keeps
-    it small, a turn off the route does not (the nearest lane cannot tell, at an intersection where
-    the lanes of every turn overlap)."""
+    onto it, per ego node (zero without a route or when the term is unused): a turn off the route
+    costs, where the nearest lane cannot tell (at an intersection the lanes of every turn overlap).
+    It fades linearly with the distance from the route, to nothing at `weights.route_corridor`:
+    in a lane beside the route, or after a swerve, steering to the route's direction would cut
+    across the road instead of following it."""
     num_nodes = ego.shape[0]
-    if scene.route is None or not is_used:
+    if scene.route is None or weights.route_heading == 0:
         return np.zeros(num_nodes)
     from tpp.maps.polyline import project, stretch_near
 
     sampled, step_dt = _lane_samples(ego, dt)
-    _, _, heading = project(sampled[:, :2], stretch_near(scene.route, sampled[:, :2], ROUTE_MARGIN))
+    route = stretch_near(scene.route, sampled[:, :2], ROUTE_MARGIN)
+    _, offset, heading = project(sampled[:, :2], route)
+    nearness = np.clip(1.0 - np.abs(offset) / weights.route_corridor, 0.0, 1.0)
     error = wrap_angle(sampled[:, State.YAW] - heading)
-    return np.square(error).reshape(num_nodes, -1).sum(-1) * step_dt
+    return (nearness * np.square(error)).reshape(num_nodes, -1).sum(-1) * step_dt
 
 
 def _lane_samples(ego: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
