@@ -444,6 +444,11 @@ class LaneMap:
             for i, nexts in enumerate(self.successors)
         )
 
+    @cached_property
+    def straightest_successor(self) -> np.ndarray:
+        """`(num_lanes,)` each lane's straightest successor (`successors_by_turn`), -1 where none."""
+        return np.array([nexts[0] if nexts else -1 for nexts in self.successors_by_turn], dtype=int)
+
     def path_from(
         self, lane: int, s: float, length: float, choose: int = 0, by_turn: bool = False
     ) -> np.ndarray:

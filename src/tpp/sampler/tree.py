@@ -336,7 +336,7 @@ def _follow_successors(
     is_past = s > lengths[lane]
     if not is_past.any():
         return lane, s
-    successor = np.array([nexts[0] if nexts else -1 for nexts in lane_map.successors_by_turn])
+    successor = lane_map.straightest_successor.copy()  # forks along the route are set below
     lane, s = lane.copy(), s.copy()
     for _ in range(max_hops):
         hop = is_past & (successor[lane] >= 0)
