@@ -350,7 +350,7 @@ def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
 @pytest.mark.parametrize("mode", [0, 1])
 def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
     # on this scene the policy takes a different second stage in the two branches
-    simulation = _short_sim("merge", seed=1, replan_interval=2.0)
+    simulation = _short_sim("merge", seed=5, replan_interval=2.0)
     state = simulation.reset()
     plan = make_planner("tpp", "kinematic").plan(simulation.observe(state))
     state = simulation.with_plan(state, plan)

@@ -115,9 +115,11 @@ def collision_penalty(
     """Smooth penalty on the clearance between the ego's and each agent's box, per step.
 
     ego: `(n, T, 4)`; agents: `(n or 1, M, A, T, 4)`; agent_extent: `(A, 2)`. Both boxes are covered
-    by circles; each circle pair closer than `margin` adds `(1 - gap / margin)^2`, averaged over the
-    circles, so the penalty starts at `margin` clearance and keeps growing as the boxes overlap
-    more deeply. Summed over agents; returns `(n, M, T)`.
+    by circles and the gap is the closest pair's: `(1 - gap / margin)^2` where it is under
+    `margin`, so the penalty starts at `margin` clearance and keeps growing as the boxes overlap
+    more deeply, however many circle pairs are that close: a corner grazed in passing costs what
+    a flank touched alongside does (summing the pairs made a graze a third as dear, and often
+    cheaper than braking). Summed over agents; returns `(n, M, T)`.
     """
     num_nodes, num_steps = ego.shape[0], ego.shape[1]
     num_modes, num_agents = agents.shape[1], agents.shape[2]
@@ -143,8 +145,8 @@ def collision_penalty(
         agent_state[:, State.YAW],
         agent_extent[agent],
     )
-    penalty = np.square(np.maximum(0.0, 1.0 - gaps / max(margin, 1e-6))).sum((-1, -2))
-    np.add.at(out, (node, mode, step), penalty / gaps.shape[-1])
+    closest = gaps.min((-1, -2))
+    np.add.at(out, (node, mode, step), np.square(np.maximum(0.0, 1.0 - closest / max(margin, 1e-6))))
     return out
 
 
