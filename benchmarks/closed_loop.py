@@ -3,7 +3,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0] [--route-corridor 4] [--brake-rate 0]
+        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0] [--route-corridor 4] [--collision-closest-pair] [--brake-rate 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
@@ -55,6 +55,11 @@ def main() -> None:
         help="distance [m] from the route at which the route heading term has faded to nothing",
     )
     parser.add_argument(
+        "--collision-closest-pair",
+        action="store_true",
+        help="collision cost from the closest circle pair (CostWeights.collision_closest_pair)",
+    )
+    parser.add_argument(
         "--brake-rate",
         type=float,
         default=0.0,
@@ -90,6 +95,7 @@ def main() -> None:
                 headway=args.headway,
                 route_heading=args.route_heading,
                 route_corridor=args.route_corridor,
+                collision_closest_pair=args.collision_closest_pair,
             )
             config = EvalConfig(
                 sim=sim,
@@ -125,6 +131,7 @@ def main() -> None:
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
         f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
         f"{f' (fading over {args.route_corridor} m from the route)' if args.route_heading else ''}"
+        f"{', collision cost from the closest circle pair' if args.collision_closest_pair else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"
         "\n\n"

@@ -91,15 +91,20 @@ def test_collision_penalty_is_zero_far_and_grows_with_overlap():
     assert np.all(np.diff(penalty) > 0)
 
 
-def test_collision_penalty_depends_on_the_closest_approach_only():
+def test_collision_penalty_with_closest_pair_depends_on_the_closest_approach_only():
     ego = np.zeros((1, 1, 4))
     extent = np.array([4.5, 2.0])  # covered by circles of radius 1.25 at -1.5, 0 and 1.5 m
     gap = 0.3  # [m] between the closest circles
     agents = np.zeros((1, 2, 1, 1, 4))
     agents[0, 0, 0, 0, State.X] = 3.0 + 2.5 + gap  # ahead: one circle pair that close
     agents[0, 1, 0, 0, State.Y] = 2.5 + gap  # alongside: three pairs that close
-    ahead, alongside = collision_penalty(ego, extent, agents, extent[None], margin=1.0)[0, :, 0]
+    ahead, alongside = collision_penalty(
+        ego, extent, agents, extent[None], margin=1.0, closest_pair=True
+    )[0, :, 0]
     assert ahead == pytest.approx((1 - gap) ** 2) and alongside == pytest.approx(ahead)
+    # by default the pairs are summed (divided by the circles): alongside, three pairs and more
+    ahead, alongside = collision_penalty(ego, extent, agents, extent[None], margin=1.0)[0, :, 0]
+    assert ahead == pytest.approx((1 - gap) ** 2 / 3) and alongside > 3 * ahead
 
 
 @pytest.mark.parametrize("yaw", [0.0, 2.0])

@@ -59,6 +59,7 @@ def _planner_config(args: argparse.Namespace, seed: int = 0):
         cost=CostWeights(
             route_heading=getattr(args, "route_heading", 0.0),
             route_corridor=CostWeights().route_corridor if corridor is None else corridor,
+            collision_closest_pair=getattr(args, "collision_closest_pair", False),
         ),
         predictor=PredictorConfig(
             is_ego_conditioned=not args.unconditioned,
@@ -254,6 +255,11 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         "--route-corridor",
         type=float,
         help="distance [m] from the route at which the route heading cost has faded out (default 4)",
+    )
+    parser.add_argument(
+        "--collision-closest-pair",
+        action="store_true",
+        help="collision cost from the closest circle pair of two boxes (default: their sum)",
     )
     parser.add_argument(
         "--carry-braking",

@@ -107,6 +107,9 @@ class CostWeights:
     # [m] `route_heading` fades linearly to nothing at this distance from the route: away from it
     # (beside it in another lane, or past a swerve) the route's direction is no guide
     route_corridor: float = 4.0
+    # collision from the closest circle pair of the two boxes only (off: the sum over the pairs
+    # divided by the circles, as measured in the closed-loop tables unless they say otherwise)
+    collision_closest_pair: bool = False
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():

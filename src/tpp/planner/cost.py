@@ -60,6 +60,7 @@ def stage_costs(
             scenario_stage.states,
             scenario_tree.agent_extent,
             weights.collision_margin,
+            weights.collision_closest_pair,
         )
         stage_terms["collision"] = collision.sum(-1) * ego_tree.dt
         if weights.headway > 0:
@@ -111,15 +112,16 @@ def collision_penalty(
     agents: np.ndarray,
     agent_extent: np.ndarray,
     margin: float,
+    closest_pair: bool = False,
 ) -> np.ndarray:
     """Smooth penalty on the clearance between the ego's and each agent's box, per step.
 
     ego: `(n, T, 4)`; agents: `(n or 1, M, A, T, 4)`; agent_extent: `(A, 2)`. Both boxes are covered
-    by circles and the gap is the closest pair's: `(1 - gap / margin)^2` where it is under
-    `margin`, so the penalty starts at `margin` clearance and keeps growing as the boxes overlap
-    more deeply, however many circle pairs are that close: a corner grazed in passing costs what
-    a flank touched alongside does (summing the pairs made a graze a third as dear, and often
-    cheaper than braking). Summed over agents; returns `(n, M, T)`.
+    by circles; each circle pair closer than `margin` adds `(1 - gap / margin)^2`, divided by the
+    number of circles, so the penalty starts at `margin` clearance and keeps growing as the boxes
+    overlap more deeply. With `closest_pair` only the closest pair counts, so a corner grazed in
+    passing costs what a flank touched alongside does (summed, a graze is a third as dear, and can
+    come out cheaper than braking). Summed over agents; returns `(n, M, T)`.
     """
     num_nodes, num_steps = ego.shape[0], ego.shape[1]
     num_modes, num_agents = agents.shape[1], agents.shape[2]
@@ -145,8 +147,12 @@ def collision_penalty(
         agent_state[:, State.YAW],
         agent_extent[agent],
     )
-    closest = gaps.min((-1, -2))
-    np.add.at(out, (node, mode, step), np.square(np.maximum(0.0, 1.0 - closest / max(margin, 1e-6))))
+    margin = max(margin, 1e-6)
+    if closest_pair:
+        penalty = np.square(np.maximum(0.0, 1.0 - gaps.min((-1, -2)) / margin))
+    else:
+        penalty = np.square(np.maximum(0.0, 1.0 - gaps / margin)).sum((-1, -2)) / gaps.shape[-1]
+    np.add.at(out, (node, mode, step), penalty)
     return out
 
 
