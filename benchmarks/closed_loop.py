@@ -3,7 +3,8 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0] [--route-corridor 4] [--collision-closest-pair] [--brake-rate 0]
+        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0]
+        [--route-corridor 4] [--collision-closest-pair] [--selection random] [--brake-rate 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
@@ -15,7 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tpp.config import CostWeights, PlannerConfig, PredictorConfig
+from tpp.config import CostWeights, PlannerConfig, PredictorConfig, SamplerConfig
 from tpp.evaluation import EvalConfig, _latest, evaluate, read_records
 from tpp.experiment import (
     DATASETS,
@@ -60,6 +61,12 @@ def main() -> None:
         help="collision cost from the closest circle pair (CostWeights.collision_closest_pair)",
     )
     parser.add_argument(
+        "--selection",
+        choices=["random", "spread"],
+        default=SamplerConfig().selection,
+        help="how the sampler picks each node's children (SamplerConfig.selection)",
+    )
+    parser.add_argument(
         "--brake-rate",
         type=float,
         default=0.0,
@@ -100,6 +107,7 @@ def main() -> None:
             config = EvalConfig(
                 sim=sim,
                 planner=PlannerConfig(
+                    sampler=SamplerConfig(selection=args.selection),
                     cost=cost,
                     predictor=PredictorConfig(
                         brake_decel=args.kinematic_brake,
@@ -132,6 +140,7 @@ def main() -> None:
         f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
         f"{f' (fading over {args.route_corridor} m from the route)' if args.route_heading else ''}"
         f"{', collision cost from the closest circle pair' if args.collision_closest_pair else ''}"
+        f"{f', {args.selection} child selection' if args.selection != 'random' else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"
         "\n\n"
