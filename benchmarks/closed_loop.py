@@ -53,7 +53,7 @@ def main() -> None:
         "--route-corridor",
         type=float,
         default=CostWeights().route_corridor,
-        help="distance [m] from the route at which the route heading term has faded to nothing",
+        help="the ego's distance [m] from its route at which the route heading term is off",
     )
     parser.add_argument(
         "--collision-closest-pair",
@@ -138,7 +138,7 @@ def main() -> None:
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
         f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
-        f"{f' (fading over {args.route_corridor} m from the route)' if args.route_heading else ''}"
+        f"{f' (off {args.route_corridor} m from the route)' if args.route_heading else ''}"
         f"{', collision cost from the closest circle pair' if args.collision_closest_pair else ''}"
         f"{f', {args.selection} child selection' if args.selection != 'random' else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"

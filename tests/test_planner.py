@@ -162,18 +162,24 @@ def test_route_heading_term_is_off_by_default_and_grows_with_the_turn_off_the_ro
     assert sharp.any() and mild.any() and used[sharp].min() > used[mild].max() > 0.0
 
 
-def test_route_heading_fades_to_nothing_at_the_route_corridor():
+def test_route_heading_fades_with_the_egos_distance_from_the_route():
     route = np.array([[-10.0, 0.0], [200.0, 0.0]])
-    scene = Scene(ego=EgoState(0.0, 0.0, 10.0, 0.0), agents=Agents.empty(), route=route)
     num_steps, yaw = 6, 0.2
-    ego = np.zeros((4, num_steps, 4))  # nodes on lines parallel to the route, all 0.2 rad off it
-    ego[..., State.X] = np.arange(num_steps)
-    ego[..., State.Y] = np.array([0.0, -2.0, 2.0, 5.0])[:, None]
-    ego[..., State.YAW] = yaw
-    term = _route_heading(scene, ego, 0.1, CostWeights(route_heading=1.0, route_corridor=4.0))
-    assert term[0] == pytest.approx(yaw**2 * num_steps * 0.1)
-    assert term[1] == pytest.approx(term[0] / 2) and term[2] == pytest.approx(term[0] / 2)
-    assert term[3] == 0.0
+    weights = CostWeights(route_heading=1.0, route_corridor=4.0)
+
+    def term(ego_y: float) -> np.ndarray:
+        scene = Scene(ego=EgoState(0.0, ego_y, 10.0, 0.0), agents=Agents.empty(), route=route)
+        ego = np.zeros((2, num_steps, 4))  # two nodes 0.2 rad off the route, one drifting away
+        ego[..., State.X] = np.arange(num_steps)
+        ego[..., State.Y] = ego_y + np.array([0.0, 1.0])[:, None] * np.arange(num_steps)
+        ego[..., State.YAW] = yaw
+        return _route_heading(scene, ego, 0.1, weights)
+
+    full = yaw**2 * num_steps * 0.1
+    # on the route: in full, however far a node leads from it
+    np.testing.assert_allclose(term(0.0), [full, full])
+    np.testing.assert_allclose(term(-2.0), [full / 2, full / 2])  # half-way to the corridor
+    np.testing.assert_array_equal(term(5.0), [0.0, 0.0])  # beyond it: off
     with pytest.raises(ValueError, match="route_corridor must be > 0"):
         CostWeights(route_corridor=0.0)
 

@@ -254,7 +254,7 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--route-corridor",
         type=float,
-        help="distance [m] from the route at which the route heading cost has faded out (default 4)",
+        help="the ego's distance [m] from its route at which the route heading cost is off (default 4)",
     )
     parser.add_argument(
         "--collision-closest-pair",

@@ -104,8 +104,8 @@ class CostWeights:
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
     headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises
-    # [m] `route_heading` fades linearly to nothing at this distance from the route: away from it
-    # (beside it in another lane, or past a swerve) the route's direction is no guide
+    # [m] `route_heading` fades linearly to nothing as the ego gets this far from its route: away
+    # from it (in a lane beside it, or past a swerve) the route's direction is no guide
     route_corridor: float = 4.0
     # collision from the closest circle pair of the two boxes only (off: the sum over the pairs
     # divided by the circles, as measured in the closed-loop tables unless they say otherwise)

@@ -232,20 +232,24 @@ def _route_heading(scene: Scene, ego: np.ndarray, dt: float, weights: CostWeight
     """Squared heading error [rad^2 s] against the route's direction where each state projects
     onto it, per ego node (zero without a route or when the term is unused): a turn off the route
     costs, where the nearest lane cannot tell (at an intersection the lanes of every turn overlap).
-    It fades linearly with the distance from the route, to nothing at `weights.route_corridor`:
-    in a lane beside the route, or after a swerve, steering to the route's direction would cut
-    across the road instead of following it."""
+    It fades linearly with the ego's distance from the route now, to nothing at
+    `weights.route_corridor`: from a lane beside the route, or after a swerve, steering to the
+    route's direction would cut across the road instead of following it. (The distance is the
+    ego's, not each state's: a turn off the route costs in full however far it leads.)"""
     num_nodes = ego.shape[0]
     if scene.route is None or weights.route_heading == 0:
         return np.zeros(num_nodes)
     from tpp.maps.polyline import project, stretch_near
 
+    here = np.array([[scene.ego.x, scene.ego.y]])
+    _, offset, _ = project(here, stretch_near(scene.route, here, ROUTE_MARGIN))
+    nearness = max(0.0, 1.0 - abs(float(offset[0])) / weights.route_corridor)
+    if nearness == 0.0:
+        return np.zeros(num_nodes)
     sampled, step_dt = _lane_samples(ego, dt)
-    route = stretch_near(scene.route, sampled[:, :2], ROUTE_MARGIN)
-    _, offset, heading = project(sampled[:, :2], route)
-    nearness = np.clip(1.0 - np.abs(offset) / weights.route_corridor, 0.0, 1.0)
+    _, _, heading = project(sampled[:, :2], stretch_near(scene.route, sampled[:, :2], ROUTE_MARGIN))
     error = wrap_angle(sampled[:, State.YAW] - heading)
-    return (nearness * np.square(error)).reshape(num_nodes, -1).sum(-1) * step_dt
+    return nearness * np.square(error).reshape(num_nodes, -1).sum(-1) * step_dt
 
 
 def _lane_samples(ego: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
