@@ -3,7 +3,8 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1] [--headway 0] [--route-heading 0]
+        [--no-policy] [--spawn 4] [--workers 1] [--collision-weight 500] [--headway 0]
+        [--route-heading 0]
         [--route-corridor 4] [--collision-closest-pair] [--selection random] [--brake-rate 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
@@ -40,6 +41,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--planners", default=",".join(PLANNERS))
     parser.add_argument("--seeds", default="0,1", help="spawning seeds: episodes per ego")
+    parser.add_argument(
+        "--collision-weight",
+        type=float,
+        default=CostWeights().collision,
+        help="weight of the collision cost term (CostWeights.collision)",
+    )
     parser.add_argument(
         "--headway", type=float, default=0.0, help="weight of the following-distance cost term"
     )
@@ -99,6 +106,7 @@ def main() -> None:
             )
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
             cost = CostWeights(
+                collision=args.collision_weight,
                 headway=args.headway,
                 route_heading=args.route_heading,
                 route_corridor=args.route_corridor,
@@ -129,6 +137,7 @@ def main() -> None:
             records = _latest(read_records(out / f"{folder}_{predictor}" / "episodes.jsonl"))
             paired.setdefault(dataset, {})[predictor] = tpp_against_baselines(records, planners)
             print(closed_loop_markdown({dataset: {predictor: summary}}), flush=True)
+    custom_collision = args.collision_weight != CostWeights().collision
     custom_brake = args.kinematic_brake != PredictorConfig().brake_decel
     kinematic_options = [f"braking mode {args.kinematic_brake} m/s^2"] if custom_brake else []
     if args.kinematic_carry_braking:
@@ -136,6 +145,7 @@ def main() -> None:
     heading = (
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
+        f"{f', collision cost weight {args.collision_weight}' if custom_collision else ''}"
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
         f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
         f"{f' (off {args.route_corridor} m from the route)' if args.route_heading else ''}"

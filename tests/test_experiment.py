@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from tpp import experiment
@@ -109,6 +110,31 @@ def test_paired_difference_and_its_interval():
     assert result["difference"] == pytest.approx(2.0)
     assert result["low"] == pytest.approx(0.0) and result["high"] > 2.0
     assert paired_difference(records, "tpp", "ncg")["pairs"] == 0
+
+
+def test_at_equal_progress_reads_the_baseline_curve_at_tpps_progress():
+    from tpp.evaluation import at_equal_progress
+
+    def run(tpp_rate, tpp_progress, ncr_rate, ncr_progress):
+        records = []
+        for i in range(10):
+            records.append({**_record("tpp", i, tpp_rate), "progress_m": tpp_progress})
+            records.append({**_record("ncr", i, ncr_rate), "progress_m": ncr_progress})
+        return records
+
+    # the baseline trades collisions for progress: 1 % at 50 m, 3 % at 70 m; TPP 1 % at 60 m,
+    # where the baseline's line gives 2 %
+    runs = {500.0: run(1.0, 60.0, 3.0, 70.0), 1000.0: run(0.5, 55.0, 1.0, 50.0)}
+    result = at_equal_progress(runs, "tpp", "ncr", 500.0)
+    assert result["episodes"] == 10
+    assert result["progress_m"] == pytest.approx(60.0)
+    assert result["difference"] == pytest.approx(-1.0)
+    assert result["low"] == pytest.approx(-1.0) and result["high"] == pytest.approx(-1.0)
+    # TPP faster than the baseline ever gets: no figure, not an extrapolation
+    runs[500.0] = run(1.0, 80.0, 3.0, 70.0)
+    assert np.isnan(at_equal_progress(runs, "tpp", "ncr", 500.0)["difference"])
+    with pytest.raises(ValueError, match="no run at setting 250"):
+        at_equal_progress(runs, "tpp", "ncr", 250.0)
 
 
 def test_verdicts_mark_intervals_that_exclude_zero():
