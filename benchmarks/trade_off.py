@@ -2,7 +2,7 @@
 progress (`tpp.evaluation.at_equal_progress`).
 
     python benchmarks/trade_off.py --runs results/sweep_collision/w250 results/sweep_collision/w500 ...
-        [--weight collision] [--at 500] [--out results/sweep_collision]
+        [--weight collision] [--at 250,500,1000,2000] [--out results/sweep_collision]
 
 Each run is an output directory of `benchmarks/closed_loop.py` (one predictor); the weight of
 each is read from its `settings.json` (`planner.cost.<weight>`). Writes `OUT/trade_off.md`,
@@ -46,20 +46,24 @@ def read_sweep(runs: list[Path], weight: str) -> dict[str, dict[float, list[dict
     return sweep
 
 
-def trade_off(sweep: dict[str, dict[float, list[dict]]], at: float) -> dict:
-    """Per cell: every planner's summary at every weight, and TPP at weight `at` against each
-    baseline at equal progress in collision and off-road rate."""
+def trade_off(sweep: dict[str, dict[float, list[dict]]], at: list[float]) -> dict:
+    """Per cell: every planner's summary at every weight, and TPP at each weight of `at` against
+    each baseline at equal progress in collision and off-road rate."""
     out = {}
     for cell, runs in sweep.items():
         planners = sorted({r["planner"] for records in runs.values() for r in records})
         points = {value: summarize(records) for value, records in sorted(runs.items())}
         equal = {
-            baseline: {
-                metric: at_equal_progress(runs, "tpp", baseline, at, metric)
-                for metric in ("collision_rate", "offroad_rate")
+            value: {
+                baseline: {
+                    metric: at_equal_progress(runs, "tpp", baseline, value, metric)
+                    for metric in ("collision_rate", "offroad_rate")
+                }
+                for baseline in planners
+                if baseline != "tpp"
             }
-            for baseline in planners
-            if baseline != "tpp" and at in runs
+            for value in at
+            if value in runs
         }
         out[cell] = {"points": points, "equal_progress": equal}
     return out
@@ -72,7 +76,7 @@ def _dataset(cell: str) -> str:
     return cell
 
 
-def markdown(result: dict, weight: str, at: float) -> str:
+def markdown(result: dict, weight: str) -> str:
     lines = [
         f"| data | {weight} weight | planner | collision % | collision episodes | off-road % "
         "| progress [m] | episodes |",
@@ -89,20 +93,22 @@ def markdown(result: dict, weight: str, at: float) -> str:
                 )
     lines += [
         "",
-        f"TPP at {weight} weight {at:g} minus each baseline at the same progress (its curve "
-        "over the weights read at TPP's progress), 95 % bootstrap interval over the episodes:",
+        f"TPP at each {weight} weight minus each baseline at the same progress (the baseline's "
+        "curve over the weights read at TPP's progress), 95 % bootstrap interval over the episodes:",
         "",
-        "| data | baseline | TPP progress [m] | Δ collision % [95 % CI] | Δ off-road % [95 % CI] "
-        "| episodes |",
-        "| --- | --- | --- | --- | --- | --- |",
+        f"| data | TPP's {weight} weight | baseline | TPP progress [m] | Δ collision % [95 % CI] "
+        "| Δ off-road % [95 % CI] | episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for cell, part in result.items():
-        for baseline, metrics in sorted(part["equal_progress"].items(), key=lambda i: _order(i[0])):
-            collision, offroad = metrics["collision_rate"], metrics["offroad_rate"]
-            lines.append(
-                f"| {_dataset(cell)} | {baseline.upper()} | {collision['progress_m']:.2f} "
-                f"| {_interval(collision)} | {_interval(offroad)} | {collision['episodes']} |"
-            )
+        for value, by_baseline in part["equal_progress"].items():
+            for baseline, metrics in sorted(by_baseline.items(), key=lambda i: _order(i[0])):
+                collision, offroad = metrics["collision_rate"], metrics["offroad_rate"]
+                lines.append(
+                    f"| {_dataset(cell)} | {value:g} | {baseline.upper()} "
+                    f"| {collision['progress_m']:.2f} | {_interval(collision)} "
+                    f"| {_interval(offroad)} | {collision['episodes']} |"
+                )
     return "\n".join(lines) + "\n"
 
 
@@ -153,19 +159,31 @@ def save_chart(result: dict, weight: str, path: Path) -> None:
     plt.close(figure)
 
 
+def _json_keys(value):
+    """`value` with every dict key a string (JSON's): the weights are floats."""
+    if isinstance(value, dict):
+        return {str(key): _json_keys(item) for key, item in value.items()}
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", nargs="+", type=Path, required=True)
     parser.add_argument("--weight", default="collision", help="the CostWeights field swept")
-    parser.add_argument("--at", type=float, default=500.0, help="TPP's weight to compare at")
+    parser.add_argument(
+        "--at", default="", help="TPP's weights to compare at, comma-separated (default: all)"
+    )
     parser.add_argument("--out", type=Path, default=Path("results/sweep_collision"))
     args = parser.parse_args()
-    result = trade_off(read_sweep(args.runs, args.weight), args.at)
+    sweep = read_sweep(args.runs, args.weight)
+    every = sorted({value for runs in sweep.values() for value in runs})
+    at = [float(value) for value in args.at.split(",")] if args.at else every
+    result = trade_off(sweep, at)
     args.out.mkdir(parents=True, exist_ok=True)
-    text = markdown(result, args.weight, args.at)
+    text = markdown(result, args.weight)
     with atomic_path(args.out / "trade_off.md") as tmp:
         Path(tmp).write_text(text)
-    write_json(args.out / "trade_off.json", {str(k): v for k, v in result.items()})
+    write_json(args.out / "trade_off.json", _json_keys(result))
     save_chart(result, args.weight, args.out / "trade_off.png")
     print(text)
 
