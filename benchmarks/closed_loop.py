@@ -5,7 +5,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
         [--no-policy] [--spawn 4] [--workers 1] [--collision-weight 500] [--headway 0]
         [--route-heading 0]
-        [--route-corridor 4] [--collision-closest-pair] [--selection random] [--brake-rate 0]
+        [--route-corridor 4] [--no-collision-closest-pair] [--selection random] [--brake-rate 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
@@ -64,8 +64,10 @@ def main() -> None:
     )
     parser.add_argument(
         "--collision-closest-pair",
-        action="store_true",
-        help="collision cost from the closest circle pair (CostWeights.collision_closest_pair)",
+        action=argparse.BooleanOptionalAction,
+        default=CostWeights().collision_closest_pair,
+        help="collision cost from the closest circle pair (CostWeights.collision_closest_pair; "
+        "--no-collision-closest-pair: the sum over the circle pairs)",
     )
     parser.add_argument(
         "--selection",
@@ -149,7 +151,7 @@ def main() -> None:
         f"{f', headway cost weight {args.headway}' if args.headway else ''}"
         f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
         f"{f' (off {args.route_corridor} m from the route)' if args.route_heading else ''}"
-        f"{', collision cost from the closest circle pair' if args.collision_closest_pair else ''}"
+        f"{'' if args.collision_closest_pair else ', collision cost summed over the circle pairs'}"
         f"{f', {args.selection} child selection' if args.selection != 'random' else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"

@@ -350,7 +350,7 @@ def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
 @pytest.mark.parametrize("mode", [0, 1])
 def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
     # on this scene the policy takes a different second stage in the two branches
-    simulation = _short_sim("merge", seed=1, replan_interval=2.0)
+    simulation = _short_sim("merge", seed=5, replan_interval=2.0)
     state = simulation.reset()
     plan = make_planner("tpp", "kinematic").plan(simulation.observe(state))
     state = simulation.with_plan(state, plan)
@@ -426,9 +426,9 @@ def test_cli_passes_the_route_heading_and_carry_braking_settings(capsys):
     )
     config = _planner_config(args)
     assert config.cost.route_heading == 10.0 and config.predictor.carry_braking
-    assert config.cost.route_corridor == 6.0 and not config.cost.collision_closest_pair
-    config = _planner_config(build_parser().parse_args(["sim", "--collision-closest-pair"]))
-    assert config.cost.collision_closest_pair
+    assert config.cost.route_corridor == 6.0 and config.cost.collision_closest_pair
+    config = _planner_config(build_parser().parse_args(["sim", "--no-collision-closest-pair"]))
+    assert not config.cost.collision_closest_pair
     code = main(["sim", "--scene", "synthetic:highway?seed=0", "--route-heading", "-1"])
     assert code == 2
     assert "CostWeights.route_heading must be >= 0" in capsys.readouterr().err

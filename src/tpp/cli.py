@@ -53,13 +53,15 @@ def _bench(args: argparse.Namespace) -> int:
 def _planner_config(args: argparse.Namespace, seed: int = 0):
     from tpp.config import CostWeights, PlannerConfig, PredictorConfig, SamplerConfig
 
+    defaults = CostWeights()
     corridor = getattr(args, "route_corridor", None)
+    closest = getattr(args, "collision_closest_pair", None)
     return PlannerConfig(
         sampler=SamplerConfig(seed=seed),
         cost=CostWeights(
             route_heading=getattr(args, "route_heading", 0.0),
-            route_corridor=CostWeights().route_corridor if corridor is None else corridor,
-            collision_closest_pair=getattr(args, "collision_closest_pair", False),
+            route_corridor=defaults.route_corridor if corridor is None else corridor,
+            collision_closest_pair=defaults.collision_closest_pair if closest is None else closest,
         ),
         predictor=PredictorConfig(
             is_ego_conditioned=not args.unconditioned,
@@ -258,8 +260,9 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--collision-closest-pair",
-        action="store_true",
-        help="collision cost from the closest circle pair of two boxes (default: their sum)",
+        action=argparse.BooleanOptionalAction,
+        help="collision cost from the closest circle pair of two boxes (default; "
+        "--no-collision-closest-pair: their sum over the circles)",
     )
     parser.add_argument(
         "--carry-braking",

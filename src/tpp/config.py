@@ -108,8 +108,8 @@ class CostWeights:
     # from it (in a lane beside it, or past a swerve) the route's direction is no guide
     route_corridor: float = 4.0
     # collision from the closest circle pair of the two boxes only (off: the sum over the pairs
-    # divided by the circles, as measured in the closed-loop tables unless they say otherwise)
-    collision_closest_pair: bool = False
+    # divided by the circles, under which a corner grazed in passing costs a third of a flank)
+    collision_closest_pair: bool = True
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
