@@ -112,6 +112,21 @@ def test_paired_difference_and_its_interval():
     assert paired_difference(records, "tpp", "ncg")["pairs"] == 0
 
 
+def test_paired_progress_is_the_mean_of_the_episodes_differences():
+    from tpp.evaluation import paired_difference
+
+    # a long and a short episode: progress is not weighted by steps, as rates are
+    records = [
+        {**_record("tpp", 0, 0.0, steps=300), "progress_m": 90.0},
+        {**_record("ncr", 0, 0.0, steps=300), "progress_m": 80.0},
+        {**_record("tpp", 1, 0.0, steps=50), "progress_m": 20.0},
+        {**_record("ncr", 1, 0.0, steps=50), "progress_m": 20.0},
+    ]
+    result = paired_difference(records, "tpp", "ncr", "progress_m")
+    assert result["difference"] == pytest.approx(5.0)
+    assert result["low"] == pytest.approx(0.0) and result["high"] == pytest.approx(10.0)
+
+
 def test_at_equal_progress_reads_the_baseline_curve_at_tpps_progress():
     from tpp.evaluation import at_equal_progress
 
@@ -144,6 +159,15 @@ def test_verdicts_mark_intervals_that_exclude_zero():
     text = experiment.closed_loop_verdicts(paired)
     assert "**-1.00 [-1.50, -0.50]**" in text
     assert "| -1.00 [-2.00, +0.50] |" in text
+    assert "progress" not in text  # results paired before progress was: no column
+    paired["d"]["p"]["ncr"]["progress_m"] = {
+        "difference": 2.0,
+        "low": 1.0,
+        "high": 3.0,
+        "pairs": 30,
+    }
+    text = experiment.closed_loop_verdicts(paired)
+    assert "Δ progress [m] [95 % CI]" in text and "**+2.00 [+1.00, +3.00]**" in text
 
 
 def test_paired_table_counts_only_this_configurations_episodes(quick_report):

@@ -233,21 +233,26 @@ def paired_difference(
     resamples: int = 2000,
     seed: int = 0,
 ) -> dict[str, float]:
-    """`planner`'s step-weighted `metric` (a percent of steps) minus `baseline`'s over the
-    episodes both finished (same scene, ego and seed), with a 95 % bootstrap interval over those
-    episode pairs: `{"difference", "low", "high", "pairs"}` (NaN without pairs). An interval that
-    excludes 0 is a difference the episodes bear out."""
+    """`planner`'s `metric` minus `baseline`'s over the episodes both finished (same scene, ego
+    and seed), with a 95 % bootstrap interval over those episode pairs: `{"difference", "low",
+    "high", "pairs"}` (NaN without pairs). A rate (a percent of steps, `*_rate`) is weighted by
+    the episodes' steps; any other metric (`progress_m`) is the mean of the episodes' differences.
+    An interval that excludes 0 is a difference the episodes bear out."""
     by_key = _by_episode(records, (planner, baseline))
     pairs = [(row[planner], row[baseline]) for row in by_key.values()]
     if not pairs:
         return {"difference": float("nan"), "low": float("nan"), "high": float("nan"), "pairs": 0}
-    steps = np.array([a["steps"] for a, _ in pairs], dtype=float)
-    delta = np.array([a[metric] * a["steps"] - b[metric] * b["steps"] for a, b in pairs]) / 100
+    if metric.endswith("_rate"):  # percent of the steps: weighted by the episodes' steps
+        weight = np.array([a["steps"] for a, _ in pairs], dtype=float)
+        delta = np.array([a[metric] * a["steps"] - b[metric] * b["steps"] for a, b in pairs])
+    else:  # every episode counts once
+        weight = np.ones(len(pairs))
+        delta = np.array([a[metric] - b[metric] for a, b in pairs], dtype=float)
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, len(pairs), size=(resamples, len(pairs)))
-    boot = 100 * delta[picks].sum(1) / steps[picks].sum(1)
+    boot = delta[picks].sum(1) / weight[picks].sum(1)
     return {
-        "difference": float(100 * delta.sum() / steps.sum()),
+        "difference": float(delta.sum() / weight.sum()),
         "low": float(np.percentile(boot, 2.5)),
         "high": float(np.percentile(boot, 97.5)),
         "pairs": len(pairs),

@@ -30,6 +30,7 @@ DATASETS = {
     "NGSIM": ("commonroad_ngsim", False, 8.0),
 }
 PLANNERS = ("tpp", "ncr", "ncg", "nce")
+PAIRED_METRICS = ("collision_rate", "offroad_rate", "progress_m")  # TPP minus each baseline
 PREDICTION_METRICS = ("minADE", "minFDE", "meanADE", "meanFDE")
 # The paper's figures that DESIGN sections 6 and 7 quote (BITS on 100 nuScenes scenes; RTX 3090).
 PAPER_CLOSED_LOOP = {
@@ -226,13 +227,13 @@ def paired_table(config: ExperimentConfig, out: Path) -> dict[str, dict[str, dic
 
 def tpp_against_baselines(records: list[dict], planners) -> dict[str, dict[str, dict]]:
     """`{baseline: {metric: tpp.evaluation.paired_difference}}`: TPP minus every other planner
-    of `planners` in collision and off-road rate, over the episodes of `records`."""
+    of `planners` in collision and off-road rate and in progress, over the episodes of
+    `records`."""
     from tpp.evaluation import paired_difference
 
     return {
         baseline: {
-            metric: paired_difference(records, "tpp", baseline, metric)
-            for metric in ("collision_rate", "offroad_rate")
+            metric: paired_difference(records, "tpp", baseline, metric) for metric in PAIRED_METRICS
         }
         for baseline in planners
         if baseline != "tpp"
@@ -370,24 +371,29 @@ def closed_loop_markdown(table: dict[str, dict[str, dict]]) -> str:
 
 def closed_loop_verdicts(paired: dict[str, dict[str, dict]]) -> str:
     """TPP minus each baseline with its 95 % bootstrap interval over the paired episodes, as a
-    table; a bold entry is one whose interval excludes zero."""
+    table; a bold entry is one whose interval excludes zero. The progress column shows where
+    every entry has it (results paired before it was measured have not)."""
+    entries = [
+        metrics
+        for by_predictor in paired.values()
+        for by_baseline in by_predictor.values()
+        for metrics in by_baseline.values()
+    ]
+    names = [m for m in PAIRED_METRICS if entries and all(m in e for e in entries)]
+    names = names or ["collision_rate", "offroad_rate"]
+    headers = {
+        "collision_rate": "Δ collision % [95 % CI]",
+        "offroad_rate": "Δ off-road % [95 % CI]",
+        "progress_m": "Δ progress [m] [95 % CI]",
+    }
     lines = [
-        _cells(
-            [
-                "data",
-                "predictor",
-                "baseline",
-                "Δ collision % [95 % CI]",
-                "Δ off-road % [95 % CI]",
-                "pairs",
-            ]
-        ),
-        _cells(["---"] * 6),
+        _cells(["data", "predictor", "baseline", *(headers[m] for m in names), "pairs"]),
+        _cells(["---"] * (len(names) + 4)),
     ]
     for dataset, by_predictor in paired.items():
         for predictor, by_baseline in by_predictor.items():
             for baseline, metrics in by_baseline.items():
-                cells = [_interval(metrics[m]) for m in ("collision_rate", "offroad_rate")]
+                cells = [_interval(metrics[m]) for m in names]
                 pairs = str(metrics["collision_rate"]["pairs"])
                 lines.append(_cells([dataset, predictor, baseline.upper(), *cells, pairs]))
     return "\n".join(lines) + "\n"
