@@ -276,8 +276,9 @@ def at_equal_progress(
     straight lines, and read at the progress `planner` makes at `setting`. The episodes (scene,
     ego, seed) that every run finished for both planners are resampled together, so each
     resample redraws both curves. Returns `{"difference", "low", "high", "progress_m",
-    "episodes", "resamples_inside"}` (the share of resamples in the baseline's range); NaN where `planner`'s progress lies outside the baseline's range (no
-    extrapolation), or in resamples where it does."""
+    "episodes", "resamples_inside"}` (the last: the share of resamples within the baseline's
+    range). NaN where `planner`'s progress lies outside the baseline's range (no extrapolation);
+    the resamples where it does are left out of the interval."""
     if setting not in runs:
         raise ValueError(f"no run at setting {setting}; runs: {sorted(runs)}")
     names = (planner, baseline)
@@ -285,7 +286,8 @@ def at_equal_progress(
     keys = sorted(set.intersection(*(set(table) for table in tables.values())))
     nan = float("nan")
     if not keys:
-        return {"difference": nan, "low": nan, "high": nan, "progress_m": nan, "episodes": 0}
+        empty = {"difference": nan, "low": nan, "high": nan, "progress_m": nan}
+        return {**empty, "episodes": 0, "resamples_inside": 0.0}
     values = sorted(runs)
     # (setting, planner, episode) arrays: metric steps, steps, progress
     rows = [[[tables[v][k][name] for k in keys] for name in names] for v in values]
