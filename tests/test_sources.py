@@ -296,3 +296,16 @@ def _check_ngsim(path: Path) -> None:
         assert index != log.ego_index
         scene = scene_at(log, 10, ego_index=index)
         assert np.linalg.norm(scene.route[-1] - scene.route[0]) > 5.0
+
+
+def test_episodes_of_one_scene_read_it_once_and_cannot_change_it(shared_data: Path) -> None:
+    from tpp.evaluation import load_episode_log
+
+    source = str(shared_data / "nuscenes_mini" / "scene-0061.pkl")
+    first, second = load_episode_log(source), load_episode_log(source)
+    assert first.states is second.states  # read once per process
+    other = next(name for name in first.ids if name != first.ids[first.ego_index])
+    as_other = load_episode_log(source, other)
+    assert as_other.ids[as_other.ego_index] == other and as_other.states is first.states
+    with pytest.raises(ValueError, match="read-only"):
+        first.states[0, 0, State.X] += 1.0

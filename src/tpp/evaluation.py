@@ -8,6 +8,7 @@ planning time percentiles.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -91,13 +92,24 @@ def load_episode_log(source: str, ego: str = ""):
 
         scene_log = log_from_scene(parse_source(source))
     else:
-        from tpp.data.logs import load_log
-
-        scene_log = load_log(source)
+        scene_log = _recorded_log(source)
     if ego:
         if ego not in scene_log.ids:
             raise ValueError(f"{source}: no track {ego!r} to use as the ego")
         scene_log = replace(scene_log, ego_index=scene_log.ids.index(ego), goal=None, route=None)
+    return scene_log
+
+
+@functools.lru_cache(maxsize=4)
+def _recorded_log(source: str):
+    """A recorded source's `SceneLog`, read once per process for the episodes that share it (its
+    planners, seeds and egos: reading and parsing a scene costs more than simulating it). Its
+    arrays are made read-only, so that no episode can change what the next one reads."""
+    from tpp.data.logs import load_log
+
+    scene_log = load_log(source)
+    for array in (scene_log.states, scene_log.valid, scene_log.extent, scene_log.kind):
+        array.setflags(write=False)
     return scene_log
 
 
