@@ -22,7 +22,8 @@ from tpp.evaluation import (
     read_records,
     summarize,
 )
-from tpp.experiment import DATASETS, PLANNERS
+from tpp.experiment import DATASETS
+from tpp.experiment import _planner_order as _order
 from tpp.io import atomic_path, write_json
 
 
@@ -119,10 +120,6 @@ def _interval(result: dict) -> str:
     if result["resamples_inside"] < 0.95:
         text += f" ({100 * result['resamples_inside']:.0f} % of resamples in range)"
     return f"**{text}**" if result["low"] > 0 or result["high"] < 0 else text
-
-
-def _order(planner: str) -> int:
-    return PLANNERS.index(planner) if planner in PLANNERS else len(PLANNERS)
 
 
 def save_chart(result: dict, weight: str, path: Path) -> None:

@@ -379,8 +379,7 @@ def closed_loop_verdicts(paired: dict[str, dict[str, dict]]) -> str:
         for by_baseline in by_predictor.values()
         for metrics in by_baseline.values()
     ]
-    names = [m for m in PAIRED_METRICS if entries and all(m in e for e in entries)]
-    names = names or ["collision_rate", "offroad_rate"]
+    names = [m for m in PAIRED_METRICS if all(m in e for e in entries)]
     headers = {
         "collision_rate": "Δ collision % [95 % CI]",
         "offroad_rate": "Δ off-road % [95 % CI]",
