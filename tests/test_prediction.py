@@ -18,6 +18,7 @@ from tpp.prediction import (
     ReactivePredictor,
     make_predictor,
 )
+from tpp.prediction.kinematic import SingleBrakePredictor
 from tpp.prediction.reactive import Mode
 from tpp.types import Agents, AgentType, EgoState, EgoTree, ScenarioTree, Scene, State
 from trees import make_stage
@@ -104,13 +105,15 @@ def lane_map_or_none():
     return LaneMap.from_centerlines(lines, 3.5, speed_limits=15.0)
 
 
-ALL = ["cv", "ctr", "kinematic", "reactive"]
+ALL = ["cv", "ctr", "kinematic", "kinematic-single", "reactive"]
 
 
 def predictors() -> list:
     return [
         ConstantVelocityPredictor(),
         KinematicPredictor(),
+        SingleBrakePredictor(),
+        SingleBrakePredictor(PredictorConfig(single_brake_agents=1, carry_braking=True)),
         ReactivePredictor(num_modes=1),
         ReactivePredictor(num_modes=2),
         ReactivePredictor(),
@@ -266,6 +269,45 @@ def test_kinematic_braking_stops_and_never_reverses():
     np.testing.assert_allclose(keep[:, State.V], 2.0)
     np.testing.assert_allclose(tree.stages[0].prob, [[0.6, 0.4]])
     np.testing.assert_allclose(tree.stages[1].prob, [[0.6, 0.4, 0.6, 0.4]])
+
+
+def test_single_brake_modes_brake_one_agent_ahead_each():
+    # ahead of the ego at 30, 10 and 50 m (moving), 5 m ahead but parked, 8 m behind (moving)
+    agents = np.array(
+        [
+            [30.0, 0.0, 8.0, 0.0],
+            [10.0, 3.5, 8.0, 0.0],
+            [50.0, 0.0, 8.0, 0.0],
+            [5.0, -3.5, 0.0, 0.0],
+            [-8.0, 0.0, 12.0, 0.0],
+        ]
+    )
+    config = PredictorConfig(single_brake_agents=2, keep_prob=0.5, brake_decel=3.0)
+    tree = SingleBrakePredictor(config).predict(make_scene_(agents), random_tree(0, (2, 3)))
+    assert [s.branching for s in tree.stages] == [3, 3]
+    np.testing.assert_allclose(tree.stages[0].prob, [[0.5, 0.25, 0.25]])
+    speed_end = tree.stages[0].states[0, :, :, -1, State.V]  # (modes, agents) after 1 s
+    expected = np.tile(agents[:, State.V], (3, 1))
+    expected[1, 1] = 8.0 - 3.0  # mode 1: the nearest moving agent ahead brakes alone
+    expected[2, 0] = 8.0 - 3.0  # mode 2: the next one
+    np.testing.assert_allclose(speed_end, expected, atol=1e-9)
+    # stage 2 continues each parent: leaf (1, 1) has agent 1 brake on, (1, 0) keeps its speed
+    second = tree.stages[1].states[0, :, :, -1, State.V]
+    np.testing.assert_allclose(second[4, 1], 8.0 - 6.0, atol=1e-9)
+    np.testing.assert_allclose(second[3, 1], 8.0 - 3.0, atol=1e-9)
+    np.testing.assert_allclose(second[0], agents[:, State.V], atol=1e-9)
+
+
+def test_single_brake_without_agents_ahead_is_constant_velocity():
+    behind = np.array([[-10.0, 0.0, 9.0, 0.0], [-30.0, 3.5, 12.0, 0.1]])
+    scene, ego_tree = make_scene_(behind), random_tree(0, (2, 3))
+    tree = SingleBrakePredictor().predict(scene, ego_tree)
+    assert [s.branching for s in tree.stages] == [1, 1]
+    for a, b in zip(tree.stages, ConstantVelocityPredictor().predict(scene, ego_tree).stages):
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.prob, b.prob)
+    with pytest.raises(ValueError, match="single_brake_agents"):
+        PredictorConfig(single_brake_agents=0)
 
 
 def braking_agent_scene() -> Scene:

@@ -131,6 +131,7 @@ class PredictorConfig:
     keep_prob: float = 0.6  # kinematic model: probability of the keep-speed mode
     # kinematic model: an agent braking under way keeps braking, in both modes, for the first second
     carry_braking: bool = False
+    single_brake_agents: int = 3  # "kinematic-single": agents ahead with a braking mode each
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -140,6 +141,10 @@ class PredictorConfig:
         _require(
             0 < self.keep_prob < 1,
             f"PredictorConfig.keep_prob must be in (0, 1), got {self.keep_prob}",
+        )
+        _require(
+            self.single_brake_agents >= 1,
+            f"PredictorConfig.single_brake_agents must be >= 1, got {self.single_brake_agents}",
         )
 
 

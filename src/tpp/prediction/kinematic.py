@@ -7,6 +7,10 @@ With `config.carry_braking`, an agent that decelerated harder than 2 m/s^2 over 
 of its history keeps braking at least that hard for the first second in both modes (as the
 reactive predictor's yield mode does): a keep-speed mode that restarts from a braking car's speed
 now would have it stop braking the instant it is predicted.
+`SingleBrakePredictor` ("kinematic-single"): joint mode 0 everyone keeps speed; mode `j` the
+`j`-th nearest moving agent ahead of the ego brakes at `brake_decel` while everyone else keeps
+speed (`config.single_brake_agents` such modes): one car braking on its own, which the joint
+braking mode cannot hold and which recorded and simulated traffic does most often.
 `ConstantTurnPredictor` ("ctr"): one mode, everyone keeps speed and its yaw rate now (a
 reference for the learned models: it is what turning cars mostly do over 2 s).
 Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
@@ -33,10 +37,11 @@ from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 
 class _ConstantAccelPredictor:
-    """Joint modes of constant longitudinal acceleration for all agents, zero yaw rate.
+    """Joint modes of constant longitudinal acceleration, zero yaw rate.
 
-    `mode_accels`: `(B,)` [m/s^2] per joint mode; `mode_prob`: `(B,)`, sums to 1;
-    `carry_braking`: braking under way bounds every mode's acceleration for `BRAKING_CARRY`.
+    `mode_accels`: `(B,)` [m/s^2] per joint mode for every agent (`mode_accel_table` may give
+    each agent its own); `mode_prob`: `(B,)`, sums to 1; `carry_braking`: braking under way
+    bounds every mode's acceleration for `BRAKING_CARRY`.
     """
 
     name = "constant_accel"
@@ -53,22 +58,29 @@ class _ConstantAccelPredictor:
         sampled every `dt` [s]."""
         return np.zeros(agents.num_agents)
 
+    def mode_accel_table(self, scene: Scene, agents: Agents) -> tuple[np.ndarray, np.ndarray]:
+        """`(B, A)` [m/s^2] each agent's acceleration in each joint mode, and the modes'
+        probabilities `(B,)`."""
+        table = np.repeat(self.mode_accels[:, None], agents.num_agents, axis=1)
+        return table, self.mode_prob
+
     def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
         agents = present_agents(scene)
         current = agents.current  # (A, 4)
         yaw_rates = self.yaw_rates(agents, scene.dt)
+        accel_table, mode_prob = self.mode_accel_table(scene, agents)
         if self.carry_braking:
             braking = braking_under_way(agents, scene.dt)  # (A,), inf where none
-        num_modes = len(self.mode_accels)
+        num_modes = len(mode_prob)
         stages = []
         end = None
         steps_before = 0
         for stage in ego_tree.stages:
             start = stage_start(end, current, stage.parent, num_modes, 1)  # (1, M, A, 4)
             num_scen = start.shape[1]
-            accel = self.mode_accels[np.arange(num_scen) % num_modes]  # (M,)
+            accel = accel_table[np.arange(num_scen) % num_modes]  # (M, A)
             controls = np.zeros((*start.shape[:3], stage.num_steps, 2))
-            controls[..., 0] = accel[None, :, None, None]
+            controls[..., 0] = accel[None, :, :, None]
             if self.carry_braking:  # the control of step t acts from (steps_before + t) * dt on
                 times = (steps_before + np.arange(stage.num_steps)) * ego_tree.dt
                 carried = np.where(times < BRAKING_CARRY - 1e-9, braking[:, None], np.inf)
@@ -77,7 +89,7 @@ class _ConstantAccelPredictor:
             steps_before += stage.num_steps
             states = rollout(start, controls, ego_tree.dt)[..., 1:, :]  # (1, M, A, T, 4)
             end = states[..., -1, :]
-            prob = tile_mode_prob(self.mode_prob, num_scen // num_modes)
+            prob = tile_mode_prob(mode_prob, num_scen // num_modes)
             stages.append(ScenarioStage(branching=num_modes, states=states, prob=prob))
         return make_tree(stages, agents, is_ego_conditioned=False)
 
@@ -106,6 +118,47 @@ class KinematicPredictor(_ConstantAccelPredictor):
         )
 
 
+MOVING_SPEED = 1.0  # [m/s] an agent slower than this does not get a braking mode of its own
+
+
+def nearest_moving_ahead(scene: Scene, agents: Agents, count: int) -> np.ndarray:
+    """Indices of the (at most) `count` agents nearest to the ego whose centre lies ahead of the
+    ego's and that move at `MOVING_SPEED` or more, nearest first."""
+    ego = scene.ego
+    offset = agents.current[:, :2] - np.array([ego.x, ego.y])
+    ahead = offset @ np.array([np.cos(ego.yaw), np.sin(ego.yaw)])
+    candidate = (ahead > 0.0) & (agents.current[:, State.V] >= MOVING_SPEED)
+    distance = np.where(candidate, np.hypot(offset[:, 0], offset[:, 1]), np.inf)
+    order = np.argsort(distance, kind="stable")[:count]
+    return order[np.isfinite(distance[order])]
+
+
+class SingleBrakePredictor(_ConstantAccelPredictor):
+    """Joint mode 0: everyone keeps speed (`config.keep_prob`); modes 1..K: the K nearest moving
+    agents ahead of the ego, K at most `config.single_brake_agents`, each braking alone at
+    `config.brake_decel` (sharing the rest of the probability equally). Fewer modes where fewer
+    agents qualify (one, keep speed, where none does)."""
+
+    name = "kinematic-single"
+
+    def __init__(self, config: PredictorConfig | None = None) -> None:
+        config = PredictorConfig() if config is None else config
+        super().__init__(
+            mode_accels=np.zeros(1), mode_prob=np.ones(1), carry_braking=config.carry_braking
+        )
+        self.config = config
+
+    def mode_accel_table(self, scene: Scene, agents: Agents) -> tuple[np.ndarray, np.ndarray]:
+        braking = nearest_moving_ahead(scene, agents, self.config.single_brake_agents)
+        num_brake = len(braking)
+        table = np.zeros((1 + num_brake, agents.num_agents))
+        table[1 + np.arange(num_brake), braking] = -self.config.brake_decel
+        if num_brake == 0:
+            return table, np.ones(1)
+        keep = self.config.keep_prob
+        return table, np.array([keep] + [(1.0 - keep) / num_brake] * num_brake)
+
+
 TURN_RATE_STEPS = 3  # steps of history the yaw rate now is read over
 MAX_TURN_RATE = 1.0  # [rad/s]
 
@@ -132,3 +185,4 @@ class ConstantTurnPredictor(_ConstantAccelPredictor):
 PREDICTORS["cv"] = ConstantVelocityPredictor
 PREDICTORS["kinematic"] = KinematicPredictor
 PREDICTORS["ctr"] = ConstantTurnPredictor
+PREDICTORS["kinematic-single"] = SingleBrakePredictor
