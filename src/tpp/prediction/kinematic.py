@@ -10,7 +10,8 @@ now would have it stop braking the instant it is predicted.
 `SingleBrakePredictor` ("kinematic-single"): joint mode 0 everyone keeps speed; mode `j` the
 `j`-th nearest moving agent ahead of the ego brakes at `brake_decel` while everyone else keeps
 speed (`config.single_brake_agents` such modes): one car braking on its own, which the joint
-braking mode cannot hold and which recorded and simulated traffic does most often.
+braking mode cannot hold (the simulator's braking events are each agent's own). In closed loop
+it is no better than "kinematic" (README, "Single cars braking").
 `ConstantTurnPredictor` ("ctr"): one mode, everyone keeps speed and its yaw rate now (a
 reference for the learned models: it is what turning cars mostly do over 2 s).
 Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
