@@ -4,8 +4,8 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
         [--no-policy] [--spawn 4] [--workers 1] [--collision-weight 500] [--headway 0]
-        [--route-heading 0] [--route-corridor 4] [--no-collision-closest-pair]
-        [--offroad-from-now] [--selection random] [--brake-rate 0]
+        [--route-heading 0]
+        [--route-corridor 4] [--no-collision-closest-pair] [--selection random] [--brake-rate 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
@@ -70,13 +70,6 @@ def main() -> None:
         "--no-collision-closest-pair: the sum over the circle pairs)",
     )
     parser.add_argument(
-        "--offroad-from-now",
-        action=argparse.BooleanOptionalAction,
-        default=CostWeights().offroad_from_now,
-        help="an ego off the drivable area pays for off-road states only beyond its depth now "
-        "(CostWeights.offroad_from_now)",
-    )
-    parser.add_argument(
         "--selection",
         choices=["random", "spread"],
         default=SamplerConfig().selection,
@@ -120,7 +113,6 @@ def main() -> None:
                 route_heading=args.route_heading,
                 route_corridor=args.route_corridor,
                 collision_closest_pair=args.collision_closest_pair,
-                offroad_from_now=args.offroad_from_now,
             )
             config = EvalConfig(
                 sim=sim,
@@ -160,7 +152,6 @@ def main() -> None:
         f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
         f"{f' (off {args.route_corridor} m from the route)' if args.route_heading else ''}"
         f"{'' if args.collision_closest_pair else ', collision cost summed over the circle pairs'}"
-        f"{', off-road counted beyond the depth now' if args.offroad_from_now else ''}"
         f"{f', {args.selection} child selection' if args.selection != 'random' else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"

@@ -332,31 +332,3 @@ def test_offroad_cost_sees_a_notch_between_the_footprints_corners():
         corners = box_corners(states[0, :1, :2], states[0, :1, 3], extent)
         assert bool(lane_map.covers_footprints(corners)[0]) == is_covered
         assert (terms["offroad"][0] > 0) == (not is_covered), left_edge
-
-
-def test_offroad_from_now_counts_only_beyond_the_depth_the_ego_is_at():
-    import shapely
-
-    from tpp.config import CostWeights
-    from tpp.maps.lanes import LaneMap
-    from tpp.planner.cost import _map_terms
-
-    road = shapely.box(-50.0, -3.0, 50.0, 3.0)
-    lane_map = LaneMap.from_centerlines([np.array([[-50.0, 0.0], [50.0, 0.0]])], 6.0, drivable=road)
-    margin = CostWeights().offroad_margin
-    agents = make_scene("highway", seed=0, num_agents=0).agents
-
-    def offroad(ego_y: float, state_y: float, from_now: bool) -> float:
-        ego = EgoState(0.0, ego_y, 0.0, 0.0, length=4.5, width=2.0)
-        scene = Scene(ego=ego, agents=agents, lane_map=lane_map, name="kerb")
-        states = np.array([[[0.0, state_y, 0.0, 0.0]] * 3])
-        return float(_map_terms(scene, states, 0.1, margin, from_now)["offroad"][0])
-
-    # on the road now: the same cost either way, on the road and past the edge
-    for y in (0.0, 2.5, 3.5):
-        assert offroad(0.0, y, True) == offroad(0.0, y, False)
-    # 0.5 m over the edge now (its side at y = 3.5): standing there costs what the margin does,
-    # back on the road nothing, deeper still more
-    assert 0.0 < offroad(2.5, 2.5, True) < offroad(2.5, 2.5, False)
-    assert offroad(2.5, 0.0, True) == 0.0
-    assert offroad(2.5, 3.5, True) > offroad(2.5, 2.5, True)

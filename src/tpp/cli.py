@@ -56,14 +56,12 @@ def _planner_config(args: argparse.Namespace, seed: int = 0):
     defaults = CostWeights()
     corridor = getattr(args, "route_corridor", None)
     closest = getattr(args, "collision_closest_pair", None)
-    from_now = getattr(args, "offroad_from_now", None)
     return PlannerConfig(
         sampler=SamplerConfig(seed=seed),
         cost=CostWeights(
             route_heading=getattr(args, "route_heading", 0.0),
             route_corridor=defaults.route_corridor if corridor is None else corridor,
             collision_closest_pair=defaults.collision_closest_pair if closest is None else closest,
-            offroad_from_now=defaults.offroad_from_now if from_now is None else from_now,
         ),
         predictor=PredictorConfig(
             is_ego_conditioned=not args.unconditioned,
@@ -266,12 +264,6 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         help="collision cost from the closest circle pair of two boxes (default; "
         "--no-collision-closest-pair: their sum over the circles)",
-    )
-    parser.add_argument(
-        "--offroad-from-now",
-        action=argparse.BooleanOptionalAction,
-        help="an ego off the drivable area pays for off-road states only beyond its depth now "
-        "(default: off)",
     )
     parser.add_argument(
         "--carry-braking",

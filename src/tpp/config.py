@@ -110,10 +110,6 @@ class CostWeights:
     # collision from the closest circle pair of the two boxes only (off: the sum over the pairs
     # divided by the circles, under which a corner grazed in passing costs a third of a flank)
     collision_closest_pair: bool = True
-    # an ego whose footprint is off the drivable area now pays for off-road states only beyond
-    # the depth it is at now (as if the edge lay there), so that it can drive back on instead of
-    # standing still, every way out costing more than staying
-    offroad_from_now: bool = False
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():

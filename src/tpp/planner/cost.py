@@ -93,7 +93,7 @@ def _node_terms(
         return (values**2).sum(-1) * dt
 
     flat = {
-        **_map_terms(scene, ego, dt, weights.offroad_margin, weights.offroad_from_now),
+        **_map_terms(scene, ego, dt, weights.offroad_margin),
         "route_heading": _route_heading(scene, ego, dt, weights),
         "progress": -_progress(scene, ego_tree),
         "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
@@ -200,11 +200,10 @@ def headway_penalty(
 
 
 def _map_terms(
-    scene: Scene, ego: np.ndarray, dt: float, offroad_margin: float, from_now: bool = False
+    scene: Scene, ego: np.ndarray, dt: float, offroad_margin: float
 ) -> dict[str, np.ndarray]:
     """Off-road (the footprint's outline against the drivable area's signed distance field) and
-    lane keeping (distance and heading to the closest lane centreline), per ego node. With
-    `from_now`, the off-road depth counts beyond the deepest point of the ego's footprint now."""
+    lane keeping (distance and heading to the closest lane centreline), per ego node."""
     num_nodes = ego.shape[0]
     lane_map = scene.lane_map
     if lane_map is None:
@@ -215,8 +214,6 @@ def _map_terms(
     signed = lane_map.drivable_field.signed_distance(outline.reshape(-1, 2))
     signed = signed.reshape(outline.shape[:2])
     depth = np.maximum(offroad_margin - signed, 0.0)  # [m] past the margin, per outline point
-    if from_now:
-        depth = np.maximum(depth - _offroad_depth_now(scene, offroad_margin), 0.0)
     offroad = (depth + depth**2).sum(-1)  # linear so that small violations already count
     sampled, lane_dt = _lane_samples(ego, dt)
     projection = lane_map.project(sampled[:, :2], sampled[:, State.YAW])
@@ -229,13 +226,6 @@ def _map_terms(
         "lane_distance": per_node(np.square(projection.offset), lane_dt),
         "lane_heading": per_node(np.square(projection.heading_error), lane_dt),
     }
-
-
-def _offroad_depth_now(scene: Scene, offroad_margin: float) -> float:
-    """How far [m] the ego's footprint now reaches outside the drivable area (0 when inside)."""
-    outline = _footprint_outline(scene.ego.array[None], scene.ego.extent, 2 * offroad_margin)
-    signed = scene.lane_map.drivable_field.signed_distance(outline.reshape(-1, 2))
-    return max(-float(np.min(signed)), 0.0)
 
 
 def _route_heading(scene: Scene, ego: np.ndarray, dt: float, weights: CostWeights) -> np.ndarray:
