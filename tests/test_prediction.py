@@ -105,7 +105,7 @@ def lane_map_or_none():
     return LaneMap.from_centerlines(lines, 3.5, speed_limits=15.0)
 
 
-ALL = ["cv", "ctr", "kinematic", "kinematic-single", "reactive"]
+ALL = ["cv", "ctr", "kinematic", "kinematic-single", "reactive", "reactive-brake"]
 
 
 def predictors() -> list:
@@ -118,6 +118,7 @@ def predictors() -> list:
         ReactivePredictor(num_modes=2),
         ReactivePredictor(),
         ReactivePredictor(num_modes=4),
+        make_predictor("reactive-brake"),
         ReactivePredictor(PredictorConfig(is_ego_conditioned=False)),
     ]
 
@@ -415,6 +416,27 @@ def test_reactive_carries_on_braking_under_way():
     cruising = ReactivePredictor().predict(steady, random_tree(0, (3, 6)))
     no_yield = cruising.stages[0].states[:, Mode.NO_YIELD, 0, -1, State.V]
     assert (no_yield > speed[-1]).all()  # the same agent at a steady speed: IDM speeds it up
+
+
+def test_reactive_brake_mode_brakes_every_agent_to_a_stop():
+    scene = traffic_scene(2)
+    ego_tree = random_tree(0, (3, 6))
+    braking = make_predictor("reactive-brake", PredictorConfig(brake_decel=3.0))
+    tree = braking.predict(scene, ego_tree)
+    plain = ReactivePredictor(num_modes=4).predict(scene, ego_tree)
+    speed = scene.agents.current[:, State.V]
+    for k, (stage, plain_stage) in enumerate(zip(tree.stages, plain.stages)):
+        # paths of the other modes are reactive's; the fourth brakes instead of hurrying
+        path = np.arange(stage.num_modes)[:, None] // 4 ** np.arange(k + 1) % 4
+        other = (path != 3).all(axis=1)
+        np.testing.assert_allclose(stage.states[:, other], plain_stage.states[:, other])
+        groups = stage.prob.reshape(stage.prob.shape[0], -1, 4)
+        np.testing.assert_allclose(groups[..., 3], 0.2)
+    first = tree.stages[0].states[:, 3, :, -1, State.V]  # (ego nodes, agents) after 1 s
+    assert (first <= np.maximum(speed - 3.0, 0.0) + 1e-9).all()
+    brake_brake = tree.stages[1].states[:, 3 * 4 + 3, :, -1, State.V]
+    assert (brake_brake <= np.maximum(speed - 6.0, 0.0) + 1e-9).all()
+    assert (brake_brake >= 0.0).all()
 
 
 def test_reactive_unconditioned_ignores_ego():

@@ -217,8 +217,8 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--predictor",
         default="reactive",
-        help="cv, ctr, kinematic, kinematic-single, reactive, learned, raster, predictionnet or a "
-        "checkpoint path",
+        help="cv, ctr, kinematic, kinematic-single, reactive, reactive-brake, learned, raster, "
+        "predictionnet or a checkpoint path",
     )
     parser.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
     parser.add_argument(
@@ -284,8 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument(
         "--predictor",
         default="reactive",
-        help="cv, ctr, kinematic, kinematic-single, reactive, learned, raster, predictionnet or a "
-        "checkpoint path",
+        help="cv, ctr, kinematic, kinematic-single, reactive, reactive-brake, learned, raster, "
+        "predictionnet or a checkpoint path",
     )
     plan.add_argument("--seed", type=int, default=0, help="sampler seed")
     plan.add_argument(
@@ -353,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     highway.add_argument(
         "--predictor",
         default="reactive",
-        help="cv, ctr, kinematic, kinematic-single, reactive, learned or a path",
+        help="cv, ctr, kinematic, kinematic-single, reactive, reactive-brake, learned or a path",
     )
     highway.add_argument(
         "--duration", type=float, help="episode limit [s] (default: the environment's)"

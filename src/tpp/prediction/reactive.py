@@ -26,10 +26,13 @@ Joint modes per stage (the first `num_modes` of these, all agents at once):
      A vehicle whose lateral motion would take it out of its lane within 2 s is changing lanes:
      its path is the neighbour lane's in every mode, and its `DEVIATE` turns back.
   3 `HURRY`: ignoring the ego, IDM with a 20 % higher desired speed and a 30 % shorter headway.
+     With `brake_mode` (the predictor "reactive-brake", four modes) mode 3 is `BRAKE` instead:
+     ignoring the ego, every agent brakes at least at `PredictorConfig.brake_decel` for the whole
+     stage (to a stop), as a car may for what the map does not show.
 Probabilities depend on the ego node: with `tau` the smallest time gap [s], over the stage's rows,
 from an agent (kept at its start speed) to the ego node where the ego is on the agent's path ahead
 of it, `P(yield | yield or not) = 0.5 + 0.45 exp(-tau / 2 s)` (0.5 without interaction);
-`DEVIATE` and `HURRY` get 0.1 each. Causal consistency holds by construction: stage `k` reads only
+`DEVIATE` and `HURRY` get 0.1 each, `BRAKE` 0.2. Causal consistency holds by construction: stage `k` reads only
 the ego node's own stage-`k` states and its parent scenario node's end state, itself computed from
 the ancestors.
 """
@@ -99,6 +102,7 @@ MIN_LANE_CHANGE_SPEED = 0.3  # [m/s] lateral speed below which no lane change is
 DRIFT_SIDE_TOL = 0.3  # [m] an offset (after the lookahead) this far right makes DEVIATE go right
 DEVIATE_PROB = 0.1
 HURRY_PROB = 0.1
+BRAKE_PROB = 0.2  # about one agent's chance of a hard braking over a 2 s horizon, set a priori
 HURRY_SPEED_SCALE = 1.2
 HURRY_HEADWAY_SCALE = 0.7
 YIELD_TAU_SCALE = 2.0  # [s]
@@ -488,11 +492,13 @@ class ReactivePredictor:
         config: PredictorConfig | None = None,
         num_modes: int = 3,
         idm: IDMParams | None = None,
+        brake_mode: bool = False,
     ) -> None:
         if num_modes not in (1, 2, 3, 4):
             raise ValueError(f"ReactivePredictor.num_modes must be 1, 2, 3 or 4, got {num_modes}")
         self.config = PredictorConfig() if config is None else config
         self.num_modes = num_modes
+        self.brake_mode = brake_mode  # mode 3 brakes (BRAKE) instead of hurrying (HURRY)
         self.idm = IDMParams() if idm is None else idm
 
     def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
@@ -531,7 +537,9 @@ class ReactivePredictor:
             # one job per distinct (start state, parameters, ego node it reacts to); many
             # (ego node, scenario node) pairs share one: a mode that ignores the ego, or an ego
             # node that is on no agent's path, does not depend on the ego node
-            is_hurry = np.broadcast_to(mode == Mode.HURRY, (num_ego, num_scen))
+            is_fourth = np.broadcast_to(mode == Mode.HURRY, (num_ego, num_scen))
+            is_hurry = is_fourth & (not self.brake_mode)
+            is_brake = is_fourth & self.brake_mode
             is_braking = np.isfinite(ctx.braking).any()
             keeps_braking = np.broadcast_to((mode == Mode.YIELD) & is_braking, is_hurry.shape)
             ego_index = np.full((num_ego, num_scen), -1)
@@ -545,6 +553,7 @@ class ReactivePredictor:
                 [
                     start.reshape(num_ego * num_scen, -1),
                     is_hurry.reshape(-1, 1),
+                    is_brake.reshape(-1, 1),
                     keeps_braking.reshape(-1, 1),
                     ego_index.reshape(-1, 1),
                 ],
@@ -555,6 +564,7 @@ class ReactivePredictor:
                 ctx,
                 start.reshape(num_ego * num_scen, num_agents, -1)[job],
                 is_hurry.reshape(-1)[job],
+                is_brake.reshape(-1)[job],
                 keeps_braking.reshape(-1)[job],
                 ego_index.reshape(-1)[job],
                 ego,
@@ -569,9 +579,10 @@ class ReactivePredictor:
 
     def _mode_prob(self, p_yield: np.ndarray) -> np.ndarray:
         """`(..., B)` joint mode probabilities from `P(yield | yield or not)` `(...)`."""
-        extra = {1: 0.0, 2: 0.0, 3: DEVIATE_PROB, 4: DEVIATE_PROB + HURRY_PROB}[self.num_modes]
+        fourth = BRAKE_PROB if self.brake_mode else HURRY_PROB
+        extra = {1: 0.0, 2: 0.0, 3: DEVIATE_PROB, 4: DEVIATE_PROB + fourth}[self.num_modes]
         weights = [(1.0 - extra) * p_yield, (1.0 - extra) * (1.0 - p_yield)]
-        weights += [np.full_like(p_yield, DEVIATE_PROB), np.full_like(p_yield, HURRY_PROB)]
+        weights += [np.full_like(p_yield, DEVIATE_PROB), np.full_like(p_yield, fourth)]
         if self.num_modes == 1:
             return np.ones((*p_yield.shape, 1))
         return np.stack(weights[: self.num_modes], axis=-1)
@@ -604,6 +615,7 @@ class ReactivePredictor:
         ctx: _Context,
         start: np.ndarray,
         is_hurry: np.ndarray,
+        is_brake: np.ndarray,
         keeps_braking: np.ndarray,
         ego_index: np.ndarray,
         ego: _EgoOnPaths | None,
@@ -613,7 +625,8 @@ class ReactivePredictor:
         """IDM along the path and lateral drift over one stage for `J` jobs.
 
         `start`: `(J, A, C)` carry (`Carry`) at the stage start; `is_hurry`: `(J,)` the `HURRY`
-        parameters; `keeps_braking`: `(J,)` braking under way is carried on (`YIELD`);
+        parameters; `is_brake`: `(J,)` every agent brakes (`BRAKE`); `keeps_braking`: `(J,)`
+        braking under way is carried on (`YIELD`);
         `ego_index`: `(J,)` the ego node a job reacts to, -1 for none; `times`:
         `(T,)` seconds from the prediction time at the end of each step. Returns the
         carry `(T, J, A, C)` (time first) and the heading offset `(T, J, A)` of the lateral motion.
@@ -632,6 +645,7 @@ class ReactivePredictor:
         leader = np.where(ctx.leader >= 0, ctx.leader, np.arange(len(ctx.leader)))
         leader_offset = ctx.leader_s - ctx.leader_length  # inf without a leader
         braking = np.where(keeps_braking[:, None], ctx.braking, np.inf)  # (J, A)
+        brake_bound = np.where(is_brake, -self.config.brake_decel, np.inf)[:, None]  # (J, 1)
         reacts = ego is not None and bool((ego_index >= 0).any())
         if reacts:
             rows = np.maximum(ego_index, 0)
@@ -662,6 +676,7 @@ class ReactivePredictor:
             accel = ctx.max_accel * (1.0 - free - interaction * interaction)
             if times[t] <= BRAKING_CARRY + 1e-9:
                 np.minimum(accel, braking, out=accel)
+            np.minimum(accel, brake_bound, out=accel)
             np.maximum(accel, -idm.max_decel, out=accel)
             v_next = v + accel * dt
             np.maximum(v_next, 0.0, out=v_next)
@@ -703,3 +718,13 @@ class ReactivePredictor:
 
 
 PREDICTORS["reactive"] = ReactivePredictor
+
+
+def reactive_brake(config: PredictorConfig | None = None) -> ReactivePredictor:
+    """ "reactive-brake": yield, no yield, deviate and brake (four joint modes per stage)."""
+    predictor = ReactivePredictor(config, num_modes=4, brake_mode=True)
+    predictor.name = "reactive-brake"
+    return predictor
+
+
+PREDICTORS["reactive-brake"] = reactive_brake
