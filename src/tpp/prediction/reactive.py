@@ -32,9 +32,9 @@ Joint modes per stage (the first `num_modes` of these, all agents at once):
 Probabilities depend on the ego node: with `tau` the smallest time gap [s], over the stage's rows,
 from an agent (kept at its start speed) to the ego node where the ego is on the agent's path ahead
 of it, `P(yield | yield or not) = 0.5 + 0.45 exp(-tau / 2 s)` (0.5 without interaction);
-`DEVIATE` and `HURRY` get 0.1 each, `BRAKE` 0.2. Causal consistency holds by construction: stage `k` reads only
-the ego node's own stage-`k` states and its parent scenario node's end state, itself computed from
-the ancestors.
+`DEVIATE` and `HURRY` get 0.1 each, `BRAKE` 0.2. Causal consistency holds by construction: stage
+`k` reads only the ego node's own stage-`k` states and its parent scenario node's end state, itself
+computed from the ancestors.
 """
 
 from __future__ import annotations
@@ -721,7 +721,7 @@ PREDICTORS["reactive"] = ReactivePredictor
 
 
 def reactive_brake(config: PredictorConfig | None = None) -> ReactivePredictor:
-    """ "reactive-brake": yield, no yield, deviate and brake (four joint modes per stage)."""
+    """The predictor "reactive-brake": yield, no yield, deviate and brake (four joint modes)."""
     predictor = ReactivePredictor(config, num_modes=4, brake_mode=True)
     predictor.name = "reactive-brake"
     return predictor
