@@ -219,3 +219,35 @@ def test_empty_projection_and_given_geometry():
     assert lane_map.project(np.zeros((0, 2))).lane.shape == (0,)
     assert lane_map.is_drivable(np.array([[5.0, 0.9]])).all()
     assert not lane_map.is_drivable(np.array([[5.0, 1.2]])).any()
+
+
+def test_drivable_field_puts_the_edge_where_the_polygons_do():
+    """Within the exact band the field is the distance to the boundary (to a few cm; the
+    bilinear lookup blurs only across corners), not to the nearest raster cell boundary."""
+    import shapely
+
+    from tpp.maps.drivable import OUTSIDE, DrivableField, boundary_distance
+
+    area = shapely.affinity.rotate(shapely.box(0.13, 0.07, 40.37, 7.41), 17.0, origin=(0, 0))
+    field = DrivableField.from_geometry(area)
+    rng = np.random.default_rng(0)
+    points = rng.uniform([-5.0, -5.0], [45.0, 25.0], (5000, 2))
+    inside = shapely.contains_xy(area, points[:, 0], points[:, 1])
+    exact = np.where(inside, 1.0, -1.0) * boundary_distance(area, points)
+    near_edge = np.abs(exact) < 1.0
+    error = np.abs(field.signed_distance(points) - exact)[near_edge]
+    assert near_edge.sum() > 500
+    assert np.quantile(error, 0.99) < 0.05 and error.max() < 0.2
+    assert field.signed_distance(np.array([[500.0, 500.0]]))[0] == OUTSIDE
+
+
+def test_drivable_field_is_of_the_area_footprints_are_tested_against():
+    """A 0.2 m sliver between two lanes' polygons is closed for the off-road metric, so the
+    cost's field sees road there too."""
+    import shapely
+
+    road = shapely.box(0.0, -2.0, 60.0, 1.9).union(shapely.box(0.0, 2.1, 60.0, 6.0))
+    lines = [np.array([[0.0, 0.0], [60.0, 0.0]]), np.array([[0.0, 4.0], [60.0, 4.0]])]
+    lane_map = LaneMap.from_centerlines(lines, 4.0, drivable=road)
+    assert not lane_map.is_drivable(np.array([[30.0, 2.0]]))[0]
+    assert lane_map.drivable_field.signed_distance(np.array([[30.0, 2.0]]))[0] > 1.0

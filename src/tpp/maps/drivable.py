@@ -1,7 +1,10 @@
 """A signed distance field of the drivable area on a grid, for fast off-road costs.
 
-Built once per map (rasterise with shapely, then two Euclidean distance transforms); a lookup is
-one array index per point, however many points the planner asks about.
+Built once per map: rasterise with shapely and take two Euclidean distance transforms, then replace
+the distances of the cells near the edge by the exact distance to the area's boundary (a nearest
+query over its segments), so that the edge lies where the polygons put it and not on a cell
+boundary. A lookup interpolates bilinearly between the four nearest cell centres: a few array
+indexings per point, however many points the planner asks about.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import numpy as np
 RESOLUTION = 0.5  # [m] grid cell size
 BORDER = 10.0  # [m] grid margin around the drivable area
 OUTSIDE = -BORDER  # [m] the signed distance reported beyond the grid
+EXACT_BAND = 2.0  # [m] cells whose rasterised distance is within this get the exact distance
 
 
 @dataclass(frozen=True)
@@ -40,16 +44,46 @@ class DrivableField:
         outer = distance_transform_edt(~inside, sampling=resolution)
         # a cell centre sits half a cell from the boundary between cells
         signed = np.where(inside, inner - resolution / 2, -(outer - resolution / 2))
+        near = np.abs(signed) <= EXACT_BAND
+        if near.any():
+            points = np.stack([grid_x[near], grid_y[near]], axis=1)
+            exact = boundary_distance(drivable, points)
+            signed[near] = np.where(inside[near], exact, -exact)
         return DrivableField(origin=origin, resolution=resolution, signed=signed.astype(np.float32))
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """`(N, 2)` points -> `(N,)` signed distance to the drivable edge [m] (nearest cell)."""
+        """`(N, 2)` points -> `(N,)` signed distance to the drivable edge [m], interpolated
+        bilinearly between cell centres; `OUTSIDE` beyond the grid."""
         points = np.asarray(points, dtype=float).reshape(-1, 2)
-        index = np.floor((points - self.origin) / self.resolution).astype(np.intp)
         nx, ny = self.signed.shape
+        cell = (points - self.origin) / self.resolution - 0.5  # in units of cell centres
+        low = np.floor(cell)
+        frac = cell - low
+        low = low.astype(np.intp)
         is_on_grid = (
-            (index[:, 0] >= 0) & (index[:, 0] < nx) & (index[:, 1] >= 0) & (index[:, 1] < ny)
+            (low[:, 0] >= 0) & (low[:, 0] < nx - 1) & (low[:, 1] >= 0) & (low[:, 1] < ny - 1)
         )
-        out = np.full(len(points), OUTSIDE, dtype=float)
-        out[is_on_grid] = self.signed[index[is_on_grid, 0], index[is_on_grid, 1]]
-        return out
+        corner = np.where(is_on_grid, low[:, 0] * ny + low[:, 1], 0)  # flat index of (i, j)
+        flat = self.signed.ravel()
+        fx, fy = frac[:, 0], frac[:, 1]
+        bottom = flat[corner] * (1 - fx) + flat[corner + ny] * fx
+        top = flat[corner + 1] * (1 - fx) + flat[corner + ny + 1] * fx
+        return np.where(is_on_grid, bottom * (1 - fy) + top * fy, OUTSIDE)
+
+
+def boundary_distance(area, points: np.ndarray) -> np.ndarray:
+    """`(N,)` distance [m] from each point `(N, 2)` to the nearest edge of the (multi)polygon
+    `area`: a nearest query over the segments of its rings."""
+    import shapely
+
+    rings = shapely.get_parts(shapely.boundary(area))
+    coords, ring = shapely.get_coordinates(rings, return_index=True)
+    same_ring = ring[1:] == ring[:-1]
+    segments = shapely.linestrings(
+        np.stack([coords[:-1][same_ring], coords[1:][same_ring]], axis=1)
+    )
+    tree = shapely.STRtree(segments)
+    _, distance = tree.query_nearest(
+        shapely.points(points), return_distance=True, all_matches=False
+    )
+    return distance

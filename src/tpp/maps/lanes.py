@@ -399,11 +399,11 @@ class LaneMap:
 
     @cached_property
     def drivable_field(self):
-        """The drivable area's signed distance field (`tpp.maps.drivable.DrivableField`), built on
-        first use and kept."""
+        """The signed distance field (`tpp.maps.drivable.DrivableField`) of the area footprints
+        are tested against (`drivable_closed`), built on first use and kept."""
         from tpp.maps.drivable import DrivableField
 
-        return DrivableField.from_geometry(self.drivable)
+        return DrivableField.from_geometry(self.drivable_closed)
 
     def prepare(self) -> LaneMap:
         """Build the lazily computed lookups (drivable distance field, closed drivable area,
