@@ -435,3 +435,56 @@ def test_cli_passes_the_route_heading_and_carry_braking_settings(capsys):
     code = main(["sim", "--scene", "synthetic:highway?seed=0", "--route-corridor", "0"])
     assert code == 2
     assert "CostWeights.route_corridor must be > 0" in capsys.readouterr().err
+
+
+def _contact_rollout(agent_track: np.ndarray, agent_valid: np.ndarray, ego_speed: float = 5.0):
+    """The ego drives along +x at `ego_speed` for 10 steps beside one other road user."""
+    steps = len(agent_track)
+    times = np.arange(steps) * 0.1
+    ego = np.stack(
+        [ego_speed * times, np.zeros(steps), np.full(steps, ego_speed), np.zeros(steps)], 1
+    )
+    return Rollout(
+        ego=ego,
+        ego_extent=np.array([4.5, 2.0]),
+        ego_accel=np.zeros(steps - 1),
+        ego_yaw_rate=np.zeros(steps - 1),
+        agents=agent_track[:, None],
+        agent_valid=agent_valid[:, None],
+        agent_extent=np.array([[4.5, 2.0]]),
+        agent_kind=np.zeros(1, dtype=int),
+        dt=0.1,
+        lane_map=None,
+        route=None,
+        plan_ms=np.zeros(1),
+    )
+
+
+def test_first_contact_tells_where_the_other_road_user_touched():
+    from tpp.metrics.rollout import first_contact
+
+    steps = 11
+    times = np.arange(steps) * 0.1
+    present = np.ones(steps, dtype=bool)
+    # a faster car from behind: 8 m back at 10 m/s against the ego's 5 m/s
+    behind = np.stack(
+        [-8.0 + 10.0 * times, np.zeros(steps), np.full(steps, 10.0), np.zeros(steps)], 1
+    )
+    # a car standing 8 m ahead
+    ahead = np.tile([8.0, 0.0, 0.0, 0.0], (steps, 1))
+    # a car drifting in from the left, level with the ego
+    beside = np.stack([5.0 * times, 4.0 - 3.0 * times, np.full(steps, 5.0), np.zeros(steps)], 1)
+    late = present.copy()
+    late[:8] = False  # appears at step 8, standing where the ego gets to by then
+    cases = [
+        (behind, present, "rear-ended"),
+        (ahead, present, "front"),
+        (beside, present, "side"),
+        (np.tile([4.0, 0.0, 0.0, 0.0], (steps, 1)), late, "appeared"),
+    ]
+    for track, valid, kind in cases:
+        contact = first_contact(_contact_rollout(track, valid))
+        assert contact["kind"] == kind, (kind, contact)
+        assert collision_steps(_contact_rollout(track, valid))[contact["step"]]
+    far = np.tile([50.0, 20.0, 0.0, 0.0], (steps, 1))
+    assert first_contact(_contact_rollout(far, present)) == {"kind": "none"}

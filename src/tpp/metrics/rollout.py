@@ -24,6 +24,57 @@ def collision_steps(rollout: Rollout) -> np.ndarray:
     return (overlap & rollout.agent_valid).any(axis=1)
 
 
+APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
+
+
+def first_contact(rollout: Rollout) -> dict:
+    """Where the ego first touches another road user, classed by the other's place in the ego's
+    frame at that step: `appeared` (in the scene for less than `APPEARED_S`, a recorded track that
+    starts beside the ego), `rear-ended` (behind the ego more than beside it, and faster),
+    `front` (ahead more than beside it: the ego drives into it, or it cuts in close ahead) or
+    `side`. Also the step, the other's offset [m] ahead and to the left, both speeds [m/s] and
+    how long the other had been present [s]. `{"kind": "none"}` without a collision."""
+    steps = np.flatnonzero(collision_steps(rollout))
+    if not len(steps):
+        return {"kind": "none"}
+    step = int(steps[0])
+    ego = rollout.ego[step]
+    overlap = boxes_overlap(
+        ego[None, None, :2],
+        ego[None, None, State.YAW],
+        rollout.ego_extent,
+        rollout.agents[step][None, :, :2],
+        rollout.agents[step][None, :, State.YAW],
+        rollout.agent_extent[None],
+    )[0]
+    other = int(np.flatnonzero(overlap & rollout.agent_valid[step])[0])
+    heading = np.array([np.cos(ego[State.YAW]), np.sin(ego[State.YAW])])
+    offset = rollout.agents[step, other, :2] - ego[:2]
+    ahead = float(offset @ heading)
+    left = float(offset @ np.array([-heading[1], heading[0]]))
+    absent = np.flatnonzero(~rollout.agent_valid[: step + 1, other])
+    present_s = (step - int(absent[-1]) - 1 if len(absent) else step) * rollout.dt
+    other_state = rollout.agents[step, other]
+    speed_along = other_state[State.V] * np.cos(other_state[State.YAW] - ego[State.YAW])
+    if len(absent) and present_s < APPEARED_S:
+        kind = "appeared"
+    elif -ahead >= abs(left) and speed_along > ego[State.V]:
+        kind = "rear-ended"
+    elif ahead >= abs(left):
+        kind = "front"
+    else:
+        kind = "side"
+    return {
+        "kind": kind,
+        "step": step,
+        "ahead_m": round(ahead, 2),
+        "left_m": round(left, 2),
+        "ego_speed": round(float(ego[State.V]), 2),
+        "other_speed": round(float(other_state[State.V]), 2),
+        "other_present_s": round(present_s, 1),
+    }
+
+
 def offroad_steps(rollout: Rollout) -> np.ndarray:
     """`(num_steps + 1,)` bool: the ego's footprint is not wholly inside the drivable area (a box
     test, so a footprint that spans a traffic island with its corners on the road counts too)."""
