@@ -37,21 +37,14 @@ from tpp.prediction.base import (
 from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 
-class _ConstantAccelPredictor:
-    """Joint modes of constant longitudinal acceleration, zero yaw rate.
+class _AccelModePredictor:
+    """Joint modes in which each agent holds a longitudinal acceleration of its own (the table of
+    `mode_accel_table`, which a subclass provides), zero yaw rate but where `yaw_rates` says;
+    `carry_braking`: braking under way bounds every mode's acceleration for `BRAKING_CARRY`."""
 
-    `mode_accels`: `(B,)` [m/s^2] per joint mode for every agent (`mode_accel_table` may give
-    each agent its own); `mode_prob`: `(B,)`, sums to 1; `carry_braking`: braking under way
-    bounds every mode's acceleration for `BRAKING_CARRY`.
-    """
+    name = "accel_modes"
 
-    name = "constant_accel"
-
-    def __init__(
-        self, mode_accels: np.ndarray, mode_prob: np.ndarray, carry_braking: bool = False
-    ) -> None:
-        self.mode_accels = np.asarray(mode_accels, dtype=float)
-        self.mode_prob = np.asarray(mode_prob, dtype=float)
+    def __init__(self, carry_braking: bool = False) -> None:
         self.carry_braking = carry_braking
 
     def yaw_rates(self, agents: Agents, dt: float) -> np.ndarray:
@@ -62,8 +55,7 @@ class _ConstantAccelPredictor:
     def mode_accel_table(self, scene: Scene, agents: Agents) -> tuple[np.ndarray, np.ndarray]:
         """`(B, A)` [m/s^2] each agent's acceleration in each joint mode, and the modes'
         probabilities `(B,)`."""
-        table = np.repeat(self.mode_accels[:, None], agents.num_agents, axis=1)
-        return table, self.mode_prob
+        raise NotImplementedError
 
     def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
         agents = present_agents(scene)
@@ -93,6 +85,24 @@ class _ConstantAccelPredictor:
             prob = tile_mode_prob(mode_prob, num_scen // num_modes)
             stages.append(ScenarioStage(branching=num_modes, states=states, prob=prob))
         return make_tree(stages, agents, is_ego_conditioned=False)
+
+
+class _ConstantAccelPredictor(_AccelModePredictor):
+    """Joint modes of one constant acceleration for every agent: `mode_accels` `(B,)` [m/s^2],
+    `mode_prob` `(B,)` summing to 1."""
+
+    name = "constant_accel"
+
+    def __init__(
+        self, mode_accels: np.ndarray, mode_prob: np.ndarray, carry_braking: bool = False
+    ) -> None:
+        super().__init__(carry_braking)
+        self.mode_accels = np.asarray(mode_accels, dtype=float)
+        self.mode_prob = np.asarray(mode_prob, dtype=float)
+
+    def mode_accel_table(self, scene: Scene, agents: Agents) -> tuple[np.ndarray, np.ndarray]:
+        table = np.repeat(self.mode_accels[:, None], agents.num_agents, axis=1)
+        return table, self.mode_prob
 
 
 class ConstantVelocityPredictor(_ConstantAccelPredictor):
@@ -134,7 +144,7 @@ def nearest_moving_ahead(scene: Scene, agents: Agents, count: int) -> np.ndarray
     return order[np.isfinite(distance[order])]
 
 
-class SingleBrakePredictor(_ConstantAccelPredictor):
+class SingleBrakePredictor(_AccelModePredictor):
     """Joint mode 0: everyone keeps speed (`config.keep_prob`); modes 1..K: the K nearest moving
     agents ahead of the ego, K at most `config.single_brake_agents`, each braking alone at
     `config.brake_decel` (sharing the rest of the probability equally). Fewer modes where fewer
@@ -144,9 +154,7 @@ class SingleBrakePredictor(_ConstantAccelPredictor):
 
     def __init__(self, config: PredictorConfig | None = None) -> None:
         config = PredictorConfig() if config is None else config
-        super().__init__(
-            mode_accels=np.zeros(1), mode_prob=np.ones(1), carry_braking=config.carry_braking
-        )
+        super().__init__(carry_braking=config.carry_braking)
         self.config = config
 
     def mode_accel_table(self, scene: Scene, agents: Agents) -> tuple[np.ndarray, np.ndarray]:
