@@ -7,6 +7,8 @@ import numpy as np
 from tpp.geometry import box_corners, boxes_overlap
 from tpp.types import Rollout, State
 
+APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
+
 
 def collision_steps(rollout: Rollout) -> np.ndarray:
     """`(num_steps + 1,)` bool: the ego's box overlaps any valid agent's box (symmetric SAT test)."""
@@ -22,9 +24,6 @@ def collision_steps(rollout: Rollout) -> np.ndarray:
         rollout.agent_extent[None],
     )
     return (overlap & rollout.agent_valid).any(axis=1)
-
-
-APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
 
 
 def first_contact(rollout: Rollout) -> dict:
