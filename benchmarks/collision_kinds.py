@@ -6,8 +6,8 @@
 `benchmarks/closed_loop.py` writes them per dataset and predictor). Every episode with a
 collision is simulated again with the recorded settings (results are deterministic), and its
 first contact is classed as `appeared`, `rear-ended`, `front` or `side` by where the other road
-user is in the ego's frame at that step (`tpp.metrics.rollout.first_contact`). An episode that no longer collides when simulated again (the code changed since the run) is
-`none`. Prints a table of counts per planner and writes the episodes' classes to `--out`.
+user is in the ego's frame at that step (`tpp.metrics.rollout.first_contact`). An episode that
+no longer collides when simulated again (the code changed since the run) is `none`. Prints a table of counts per planner and writes the episodes' classes to `--out`.
 """
 
 from __future__ import annotations

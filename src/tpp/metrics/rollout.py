@@ -10,10 +10,11 @@ from tpp.types import Rollout, State
 APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
 
 
-def collision_steps(rollout: Rollout) -> np.ndarray:
-    """`(num_steps + 1,)` bool: the ego's box overlaps any valid agent's box (symmetric SAT test)."""
+def contacts(rollout: Rollout) -> np.ndarray:
+    """`(num_steps + 1, num_agents)` bool: the ego's box overlaps each valid agent's box
+    (symmetric SAT test)."""
     if rollout.agents.shape[1] == 0:
-        return np.zeros(rollout.num_steps + 1, dtype=bool)
+        return np.zeros((rollout.num_steps + 1, 0), dtype=bool)
     ego = rollout.ego[:, None]  # (T+1, 1, 4)
     overlap = boxes_overlap(
         ego[..., :2],
@@ -23,7 +24,12 @@ def collision_steps(rollout: Rollout) -> np.ndarray:
         rollout.agents[..., State.YAW],
         rollout.agent_extent[None],
     )
-    return (overlap & rollout.agent_valid).any(axis=1)
+    return overlap & rollout.agent_valid
+
+
+def collision_steps(rollout: Rollout) -> np.ndarray:
+    """`(num_steps + 1,)` bool: the ego touches any valid agent (`contacts`)."""
+    return contacts(rollout).any(axis=1)
 
 
 def first_contact(rollout: Rollout) -> dict:
@@ -33,20 +39,13 @@ def first_contact(rollout: Rollout) -> dict:
     `front` (ahead more than beside it: the ego drives into it, or it cuts in close ahead) or
     `side`. Also the step, the other's offset [m] ahead and to the left, both speeds [m/s] and
     how long the other had been present [s]. `{"kind": "none"}` without a collision."""
-    steps = np.flatnonzero(collision_steps(rollout))
+    touching = contacts(rollout)
+    steps = np.flatnonzero(touching.any(axis=1))
     if not len(steps):
         return {"kind": "none"}
     step = int(steps[0])
     ego = rollout.ego[step]
-    overlap = boxes_overlap(
-        ego[None, None, :2],
-        ego[None, None, State.YAW],
-        rollout.ego_extent,
-        rollout.agents[step][None, :, :2],
-        rollout.agents[step][None, :, State.YAW],
-        rollout.agent_extent[None],
-    )[0]
-    other = int(np.flatnonzero(overlap & rollout.agent_valid[step])[0])
+    other = int(np.flatnonzero(touching[step])[0])
     heading = np.array([np.cos(ego[State.YAW]), np.sin(ego[State.YAW])])
     offset = rollout.agents[step, other, :2] - ego[:2]
     ahead = float(offset @ heading)
