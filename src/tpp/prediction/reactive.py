@@ -252,36 +252,65 @@ class _EgoOnPaths:
 
 def _polyline_to_grid(
     poly: np.ndarray,
-    s_start: float,
+    s_start: np.ndarray,
     start: np.ndarray,
-    direction: np.ndarray,
     num_points: int,
     spacing: float,
-    blend: float,
+    blend: np.ndarray,
 ) -> np.ndarray:
-    """`(num_points, 2)` uniform resampling of `poly` from its arc length `s_start` [m] on,
-    extended straight past its end, shifted so it starts at `start` with the shift fading out
-    (raised cosine) over `blend` [m]. A degenerate `poly` (no length) becomes the straight line
-    from `start` along the unit `direction`."""
+    """`(N, num_points, 2)` uniform resamplings of one `poly` `(M, 2)` with some length, for `N`
+    agents on it: from each one's arc length `s_start` `(N,)` [m] on, extended straight past the
+    polyline's end, shifted so it starts at `start` `(N, 2)` with the shift fading out (raised
+    cosine) over `blend` `(N,)` [m]."""
     seg = np.diff(poly, axis=0)
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
-    if not (seg_len > 1e-9).any():
-        poly, s_start = np.stack([start, start + direction]), 0.0
-        seg, seg_len = direction[None], np.ones(1)
     keep = np.concatenate([[True], seg_len > 1e-9])
     poly = poly[keep]
     seg, seg_len = seg[keep[1:]], seg_len[keep[1:]]
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    need = s_start + (num_points - 1) * spacing
-    end_direction = seg[-1] / seg_len[-1]
+    need = float(np.max(s_start)) + (num_points - 1) * spacing
     far = max(need - cum[-1], 0.0) + spacing
-    poly = np.vstack([poly, poly[-1] + end_direction * far])
+    poly = np.vstack([poly, poly[-1] + seg[-1] / seg_len[-1] * far])
     cum = np.append(cum, cum[-1] + far)
     grid = np.arange(num_points) * spacing
-    at = s_start + grid
-    xy = np.stack([np.interp(at, cum, poly[:, 0]), np.interp(at, cum, poly[:, 1])], axis=1)
-    weight = 0.5 * (1.0 + np.cos(np.pi * np.clip(grid / blend, 0.0, 1.0)))
-    return xy + (start - xy[0]) * weight[:, None]
+    at = s_start[:, None] + grid  # (N, P)
+    xy = np.stack([np.interp(at, cum, poly[:, 0]), np.interp(at, cum, poly[:, 1])], axis=-1)
+    weight = 0.5 * (1.0 + np.cos(np.pi * np.clip(grid / blend[:, None], 0.0, 1.0)))
+    return xy + (start - xy[:, 0])[:, None] * weight[..., None]
+
+
+def _route_grids(
+    lane_map,
+    lane: np.ndarray,
+    s_start: np.ndarray,
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    speed: np.ndarray,
+    reach: np.ndarray,
+    num_points: int,
+) -> np.ndarray:
+    """`(NUM_ROUTES, A, num_points, 2)` every agent's routes resampled every `PATH_SPACING`:
+    along its lane `lane` `(A,)` from arc length `s_start` through successors (route `r` takes
+    the `r`-th straightest at every fork), blended in from its position `xy` over
+    `max(15 m, 3 s x speed)`; a straight line along its heading `yaw` where it has no lane
+    (-1) or the lane path has no length. `reach` `(A,)` [m]: how far each agent's path must
+    reach."""
+    direction = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    grid = np.arange(num_points) * PATH_SPACING
+    straight = xy[:, None] + direction[:, None] * grid[:, None]  # (A, P, 2)
+    out = np.repeat(straight[None], NUM_ROUTES, axis=0)
+    blend = np.maximum(15.0, 3.0 * speed)
+    for lane_index in np.unique(lane[lane >= 0]):
+        users = np.flatnonzero(lane == lane_index)
+        length = float((s_start[users] + reach[users]).max())
+        for route in range(NUM_ROUTES):
+            poly = lane_map.path_from(int(lane_index), 0.0, length, choose=route, by_turn=True)
+            seg_len = np.hypot(*np.diff(poly, axis=0).T)
+            if (seg_len > 1e-9).any():
+                out[route, users] = _polyline_to_grid(
+                    poly, s_start[users], xy[users], num_points, PATH_SPACING, blend[users]
+                )
+    return out
 
 
 def _lane_changes(
@@ -379,26 +408,8 @@ def _build_context(
 
     reach = HURRY_SPEED_SCALE * desired_speed * horizon + 0.5 * idm.max_accel * horizon**2 + 10.0
     num_points = int(np.ceil(reach.max() / PATH_SPACING)) + 2
-    xy_grid = np.empty((NUM_ROUTES, num_agents, num_points, 2))
-    lane_paths = {}  # centreline paths per (lane, route), from the lane's start, for its agents
-    for lane_index in np.unique(lane[lane >= 0]):
-        users = lane == lane_index
-        length = float((proj.s[users] + reach[users]).max())
-        for route in range(NUM_ROUTES):
-            lane_paths[lane_index, route] = lane_map.path_from(
-                int(lane_index), 0.0, length, choose=route, by_turn=True
-            )
-    for a in range(num_agents):
-        direction = np.array([np.cos(yaw[a]), np.sin(yaw[a])])
-        blend = max(15.0, 3.0 * speed[a])
-        for route in range(NUM_ROUTES):
-            if lane[a] >= 0:
-                poly, s_start = lane_paths[lane[a], route], float(proj.s[a])
-            else:
-                poly, s_start = np.stack([xy[a], xy[a] + direction * reach[a]]), 0.0
-            xy_grid[route, a] = _polyline_to_grid(
-                poly, s_start, xy[a], direction, num_points, PATH_SPACING, blend
-            )
+    s_start = proj.s if lane_map is not None else np.zeros(num_agents)
+    xy_grid = _route_grids(lane_map, lane, s_start, xy, yaw, speed, reach, num_points)
     paths = AgentPaths.from_vertices(xy_grid[0], PATH_SPACING)
     route_paths = AgentPaths.from_vertices(xy_grid.reshape(-1, num_points, 2), PATH_SPACING)
     apart = np.linalg.norm(xy_grid[1] - xy_grid[0], axis=-1) > FORK_TOL  # (A, P)
