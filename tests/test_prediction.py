@@ -559,3 +559,50 @@ def test_synthetic_scenes_with_sampled_trees(scene_name, name):
         st_ = tree.stages[-1].states[:, [0, 1]]
         dist = scene.lane_map.project(st_[..., :2].reshape(-1, 2)).distance
         assert dist.max() < 0.5
+
+
+@pytest.mark.parametrize("name", ["reactive", "reactive-brake"])
+@pytest.mark.parametrize("source", ["intersection?seed=0", "merge?seed=0"])
+def test_reactive_agents_the_ego_cannot_affect_solved_apart_give_the_same_tree(
+    monkeypatch, name, source
+):
+    from tpp.config import PlannerConfig
+    from tpp.data.synthetic import parse_source
+    from tpp.prediction import reactive
+    from tpp.sampler.tree import sample_scene_tree
+
+    scene = parse_source(f"synthetic:{source}")
+    ego_tree = sample_scene_tree(scene, PlannerConfig().sampler)
+    solved_agents = []
+    integrate = reactive.ReactivePredictor._integrate
+
+    def recording(self, ctx, start, *args):
+        solved_agents.append(start.shape[1])
+        return integrate(self, ctx, start, *args)
+
+    monkeypatch.setattr(reactive.ReactivePredictor, "_integrate", recording)
+    monkeypatch.setattr(reactive, "SPLIT_MIN_SAVED", 1)  # split wherever an agent is saved
+    split = make_predictor(name).predict(scene, ego_tree)
+    assert min(solved_agents) < scene.agents.num_agents
+    monkeypatch.setattr(reactive, "SPLIT_MIN_SAVED", 10**6)  # never
+    solved_agents.clear()
+    whole = make_predictor(name).predict(scene, ego_tree)
+    assert set(solved_agents) == {scene.agents.num_agents}
+    for a, b in zip(split.stages, whole.stages):
+        np.testing.assert_allclose(a.states, b.states, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(a.prob, b.prob)
+
+
+def test_reactive_ego_dependence_spreads_to_followers_and_solving_needs_their_leaders():
+    from types import SimpleNamespace
+
+    from tpp.prediction.reactive import _ego_dependent, _with_leaders
+
+    leader = np.array([-1, 0, 1, -1, 3, -1])  # chains 0 <- 1 <- 2 and 3 <- 4; 5 alone
+    entering = np.zeros((2, 6, 3), dtype=bool)
+    entering[1, 1, 2] = True  # one ego node enters agent 1's path
+    dependent = _ego_dependent(leader, SimpleNamespace(is_entering=entering))
+    assert dependent.tolist() == [False, True, True, False, False, False]
+    assert _with_leaders(leader, dependent).tolist() == [True, True, True, False, False, False]
+    assert not _ego_dependent(leader, None).any()
+    assert _with_leaders(leader, np.eye(6, dtype=bool)[4]).tolist() == [0, 0, 0, 1, 1, 0]

@@ -39,7 +39,7 @@ computed from the ancestors.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from enum import IntEnum
 
 import numpy as np
@@ -106,6 +106,7 @@ BRAKE_PROB = 0.2  # about one agent's chance of a hard braking over a 2 s horizo
 HURRY_SPEED_SCALE = 1.2
 HURRY_HEADWAY_SCALE = 0.7
 YIELD_TAU_SCALE = 2.0  # [s]
+SPLIT_MIN_SAVED = 16  # `ReactivePredictor._solve` splits off at least this many agents or none
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,12 @@ class AgentPaths:
             tx=np.cos(heading),
             ty=np.sin(heading),
             spacing=spacing,
+        )
+
+    def rows(self, index: np.ndarray) -> AgentPaths:
+        """The paths `index` alone, in that order."""
+        return replace(
+            self, **{f: getattr(self, f)[index] for f in ("x", "y", "heading", "tx", "ty")}
         )
 
     def _locate(
@@ -248,6 +255,57 @@ class _EgoOnPaths:
     is_entering: np.ndarray
     s: np.ndarray
     v: np.ndarray
+
+
+def _context_of(ctx: _Context, keep: np.ndarray) -> _Context:
+    """The context of the agents `keep` (indices, in order) alone; every leader of theirs must
+    be among them."""
+    num_agents = len(ctx.leader)
+    position = np.full(num_agents, -1)
+    position[keep] = np.arange(len(keep))
+    leader = ctx.leader[keep]
+    per_agent = {
+        f.name: getattr(ctx, f.name)[keep]
+        for f in fields(ctx)
+        if f.name not in ("paths", "route_paths", "leader")
+    }
+    route_rows = (np.arange(NUM_ROUTES)[:, None] * num_agents + keep).reshape(-1)
+    return _Context(
+        paths=ctx.paths.rows(keep),
+        route_paths=ctx.route_paths.rows(route_rows),
+        leader=np.where(leader >= 0, position[np.maximum(leader, 0)], -1),
+        **per_agent,
+    )
+
+
+def _ego_of(ego: _EgoOnPaths, keep: np.ndarray) -> _EgoOnPaths:
+    """`ego` against the paths of the agents `keep` alone."""
+    return _EgoOnPaths(**{f.name: getattr(ego, f.name)[:, keep] for f in fields(ego)})
+
+
+def _ego_dependent(leader: np.ndarray, ego: _EgoOnPaths | None) -> np.ndarray:
+    """`(A,)` the agents whose motion can depend on the ego: those whose path some ego node
+    enters, and whoever follows one of them (`leader` `(A,)`, -1 for none)."""
+    if ego is None:
+        return np.zeros(len(leader), dtype=bool)
+    dependent = ego.is_entering.any(axis=(0, 2))
+    has_leader = leader >= 0
+    while True:
+        grown = dependent | (has_leader & dependent[np.maximum(leader, 0)])
+        if (grown == dependent).all():
+            return dependent
+        dependent = grown
+
+
+def _with_leaders(leader: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """`(A,)` the agents `chosen` and every agent ahead of one of them along leader chains."""
+    closed = chosen.copy()
+    while True:
+        grown = closed.copy()
+        grown[leader[closed & (leader >= 0)]] = True
+        if (grown == closed).all():
+            return closed
+        closed = grown
 
 
 def _polyline_to_grid(
@@ -545,9 +603,10 @@ class ReactivePredictor:
                 is_deviate & (start[..., Carry.S] < ctx.fork_s), 1.0, start[..., Carry.ROUTE]
             )
             prob = self._stage_prob(ctx, start[:, ::num_modes], ego, dt)
-            # one job per distinct (start state, parameters, ego node it reacts to); many
-            # (ego node, scenario node) pairs share one: a mode that ignores the ego, or an ego
-            # node that is on no agent's path, does not depend on the ego node
+            # jobs per distinct (start state, parameters, ego node it reacts to) in `_solve`:
+            # many (ego node, scenario node) pairs share one, since a mode that ignores the ego,
+            # an ego node on no agent's path, or an agent the ego never meets does not depend on
+            # the ego node
             is_fourth = np.broadcast_to(mode == Mode.HURRY, (num_ego, num_scen))
             is_hurry = is_fourth & (not self.brake_mode)
             is_brake = is_fourth & self.brake_mode
@@ -560,33 +619,79 @@ class ReactivePredictor:
                 reacts = (ego_front[:, None, :] > start[..., Carry.S]).any(axis=-1)  # (E, M)
                 reacts &= mode == Mode.YIELD
                 ego_index = np.where(reacts, np.arange(num_ego)[:, None], -1)
-            key = np.concatenate(
-                [
-                    start.reshape(num_ego * num_scen, -1),
-                    is_hurry.reshape(-1, 1),
-                    is_brake.reshape(-1, 1),
-                    keeps_braking.reshape(-1, 1),
-                    ego_index.reshape(-1, 1),
-                ],
-                axis=1,
-            )
-            job, inverse = _unique_rows(key)
-            carry, yaw_offset = self._integrate(
+            states, end = self._solve(
                 ctx,
-                start.reshape(num_ego * num_scen, num_agents, -1)[job],
-                is_hurry.reshape(-1)[job],
-                is_brake.reshape(-1)[job],
-                keeps_braking.reshape(-1)[job],
-                ego_index.reshape(-1)[job],
+                start.reshape(num_ego * num_scen, num_agents, -1),
+                np.stack([is_hurry, is_brake, keeps_braking], -1).reshape(-1, 3),
+                ego_index.reshape(-1),
                 ego,
                 stage.times[1:],
                 dt,
-            )  # (T, J, A, 4), (T, J, A)
-            states = self._states(ctx, carry, yaw_offset)[inverse]  # (E * M, A, T, 4)
+            )
             shape = (num_ego, num_scen, num_agents, stage.num_steps, len(State))
             stages.append(ScenarioStage(num_modes, states.reshape(shape), prob))
-            end = carry[-1, inverse].reshape(num_ego, num_scen, num_agents, len(Carry))
+            end = end.reshape(num_ego, num_scen, num_agents, len(Carry))
         return make_tree(stages, agents, is_ego_conditioned=is_conditioned)
+
+    def _solve(
+        self,
+        ctx: _Context,
+        start: np.ndarray,
+        flags: np.ndarray,
+        ego_index: np.ndarray,
+        ego: _EgoOnPaths | None,
+        times: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """States `(R, A, T, 4)` and end carry `(R, A, C)` of `R` rows (ego node, scenario node)
+        from their start carry `(R, A, C)`, `flags` `(R, 3)` (hurry, brake, keeps braking) and
+        `ego_index` `(R,)` (the ego node a row reacts to, -1 for none).
+
+        One job per distinct row, in two groups of agents: those whose motion cannot depend
+        on the ego (`_ego_dependent`) are integrated without it, keyed by their own start states
+        only, so rows that differ elsewhere share them; the others, with the agents ahead of
+        them along leader chains, per distinct row and ego node. Where that would split off fewer
+        than `SPLIT_MIN_SAVED` agents, all agents are one group (in small scenes the
+        per-call cost of a second integration outweighs the saving)."""
+        num_rows, num_agents = start.shape[:2]
+        states = np.empty((num_rows, num_agents, len(times), len(State)))
+        end = np.empty((num_rows, num_agents, len(Carry)))
+        reacts = ego is not None and bool((ego_index >= 0).any())
+        dependent = _ego_dependent(ctx.leader, ego if reacts else None)
+        with_leaders = _with_leaders(ctx.leader, dependent)
+        if num_agents - with_leaders.sum() < SPLIT_MIN_SAVED:  # splitting would not pay
+            dependent = with_leaders = np.ones(num_agents, dtype=bool)
+        for group, with_ego in ((~dependent, False), (dependent, True)):
+            if not group.any():
+                continue
+            keep = np.flatnonzero(with_leaders if with_ego else group)
+            index = ego_index if with_ego else np.full(num_rows, -1)
+            if group.all():
+                part, sub, sub_ego = start, ctx, ego
+            else:
+                part, sub = start[:, keep], _context_of(ctx, keep)
+                sub_ego = _ego_of(ego, keep) if with_ego else None
+            key = np.concatenate([part.reshape(num_rows, -1), flags, index[:, None]], axis=1)
+            job, inverse = _unique_rows(key)
+            carry, yaw_offset = self._integrate(
+                sub,
+                part[job],
+                *(flags[job, c] for c in range(3)),
+                index[job],
+                sub_ego,
+                times,
+                dt,
+            )  # (T, J, K, C), (T, J, K)
+            written = group[keep]
+            job_states, job_end = self._states(sub, carry, yaw_offset), carry[-1]
+            if not written.all():
+                job_states, job_end = job_states[:, written], job_end[:, written]
+            if group.all():
+                return job_states[inverse], job_end[inverse]
+            columns = keep[written]
+            states[:, columns] = job_states[inverse]
+            end[:, columns] = job_end[inverse]
+        return states, end
 
     def _mode_prob(self, p_yield: np.ndarray) -> np.ndarray:
         """`(..., B)` joint mode probabilities from `P(yield | yield or not)` `(...)`."""
