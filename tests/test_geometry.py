@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tpp.dynamics import controls_from_states, rollout
-from tpp.geometry import box_clearance, box_corners, boxes_overlap, wrap_angle
+from tpp.geometry import box_clearance, box_corners, box_gap, boxes_overlap, wrap_angle
 
 coordinate = st.floats(-8, 8)
 angle = st.floats(-4, 4)
@@ -36,6 +36,25 @@ def test_overlap_matches_shapely_and_clearance_is_conservative(
     assert clearance <= true_distance + 1e-9
     if clearance > 0:
         assert not overlap
+
+
+@settings(max_examples=300, deadline=None)
+@given(coordinate, coordinate, angle, size, size, coordinate, coordinate, angle, size, size)
+def test_box_gap_is_the_distance_between_the_boxes(ax, ay, ayaw, al, aw, bx, by, byaw, bl, bw):
+    a = ((ax, ay), ayaw, (al, aw))
+    b = ((bx, by), byaw, (bl, bw))
+    args = [np.array(v, float) for v in (*a, *b)]
+    true_distance = _polygon(*a).distance(_polygon(*b))
+    assert float(box_gap(*args)) == pytest.approx(true_distance, abs=1e-9)
+    assert float(box_gap(*args[3:], *args[:3])) == pytest.approx(true_distance, abs=1e-9)
+
+
+def test_box_gap_broadcasts_over_steps_and_agents():
+    ego = np.array([[0.0, 0.0]]), np.array([0.0]), np.array([4.0, 2.0])
+    # beside (gap 1 m), ahead end to end (gap 3 m), overlapping
+    centers = np.array([[[0.0, 3.0], [7.0, 0.0], [1.0, 0.5]]])
+    gap = box_gap(ego[0][:, None], ego[1][:, None], ego[2], centers, np.zeros((1, 3)), ego[2])
+    np.testing.assert_allclose(gap, [[1.0, 3.0, 0.0]], atol=1e-12)
 
 
 def test_box_corners_of_axis_aligned_box():

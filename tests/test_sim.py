@@ -488,3 +488,25 @@ def test_first_contact_tells_where_the_other_road_user_touched():
         assert collision_steps(_contact_rollout(track, valid))[contact["step"]]
     far = np.tile([50.0, 20.0, 0.0, 0.0], (steps, 1))
     assert first_contact(_contact_rollout(far, present)) == {"kind": "none"}
+
+
+def test_clearance_and_close_calls_of_an_episode():
+    from tpp.metrics.rollout import CLOSE_GAP, GAP_CAP, clearance, episode_metrics
+
+    steps = 11
+    times = np.arange(steps) * 0.1
+    # a car alongside in the next lane, drifting from 2.0 m to 0.0 m between the boxes
+    drifting = np.stack(
+        [5.0 * times, 4.0 - 2.0 * times / times[-1], np.full(steps, 5.0), 0 * times], 1
+    )
+    rollout_ = _contact_rollout(drifting, np.ones(steps, dtype=bool))
+    gap = clearance(rollout_)
+    np.testing.assert_allclose(gap, 2.0 - 2.0 * times / times[-1], atol=1e-9)
+    metrics = episode_metrics(rollout_)
+    assert metrics["min_clearance_m"] == pytest.approx(0.0, abs=1e-9)
+    assert metrics["close_rate"] == pytest.approx(100.0 * (gap < CLOSE_GAP).mean())
+    assert metrics["close_rate"] == pytest.approx(100.0 * 3 / 11)  # 0.4, 0.2 and 0 m
+    # far away, then absent from the log: the cap
+    far = np.tile([50.0, 20.0, 0.0, 0.0], (steps, 1))
+    valid = np.arange(steps) < 5
+    assert (clearance(_contact_rollout(far, valid)) == GAP_CAP).all()

@@ -231,9 +231,13 @@ def summarize(records: list[dict]) -> dict[str, dict]:
             "plan_ms_p50": float(np.percentile(plan_ms, 50)),
             "plan_ms_p99": float(np.percentile(plan_ms, 99)),
         }
-        for key in OPTIONAL_RATES:
+        for key in (*OPTIONAL_RATES, "close_rate"):
             if all(key in r for r in rows):
                 summary[planner][key] = float(np.average([r[key] for r in rows], weights=steps))
+        if all("min_clearance_m" in r for r in rows):  # episodes measured before it lack it
+            summary[planner]["min_clearance_m"] = float(
+                np.mean([r["min_clearance_m"] for r in rows])
+            )
     return summary
 
 

@@ -30,7 +30,8 @@ DATASETS = {
     "NGSIM": ("commonroad_ngsim", False, 8.0),
 }
 PLANNERS = ("tpp", "ncr", "ncg", "nce")
-PAIRED_METRICS = ("collision_rate", "offroad_rate", "progress_m")  # TPP minus each baseline
+# TPP minus each baseline (the last two only where the episodes have them)
+PAIRED_METRICS = ("collision_rate", "offroad_rate", "progress_m", "close_rate", "min_clearance_m")
 PREDICTION_METRICS = ("minADE", "minFDE", "meanADE", "meanFDE")
 # The paper's figures that DESIGN sections 6 and 7 quote (BITS on 100 nuScenes scenes; RTX 3090).
 PAPER_CLOSED_LOOP = {
@@ -231,9 +232,11 @@ def tpp_against_baselines(records: list[dict], planners) -> dict[str, dict[str, 
     `records`."""
     from tpp.evaluation import paired_difference
 
+    done = [r for r in records if "error" not in r]
+    metrics = [m for m in PAIRED_METRICS if all(m in r for r in done)]
     return {
         baseline: {
-            metric: paired_difference(records, "tpp", baseline, metric) for metric in PAIRED_METRICS
+            metric: paired_difference(records, "tpp", baseline, metric) for metric in metrics
         }
         for baseline in planners
         if baseline != "tpp"
@@ -384,6 +387,8 @@ def closed_loop_verdicts(paired: dict[str, dict[str, dict]]) -> str:
         "collision_rate": "Δ collision % [95 % CI]",
         "offroad_rate": "Δ off-road % [95 % CI]",
         "progress_m": "Δ progress [m] [95 % CI]",
+        "close_rate": "Δ close calls % [95 % CI]",
+        "min_clearance_m": "Δ least gap [m] [95 % CI]",
     }
     lines = [
         _cells(["data", "predictor", "baseline", *(headers[m] for m in names), "pairs"]),

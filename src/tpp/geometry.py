@@ -109,6 +109,38 @@ def box_clearance(
     return gaps.min(axis=(-1, -2))
 
 
+def box_gap(
+    center_a: np.ndarray,
+    yaw_a: np.ndarray,
+    extent_a: np.ndarray,
+    center_b: np.ndarray,
+    yaw_b: np.ndarray,
+    extent_b: np.ndarray,
+) -> np.ndarray:
+    """The exact distance between oriented boxes [m], 0 where they overlap (touching counts),
+    elementwise over broadcast `...` (shapes as in `box_corners`): for boxes apart, the smallest
+    distance from a corner of either to an edge of the other."""
+    corners_a = box_corners(center_a, yaw_a, extent_a)
+    corners_b = box_corners(center_b, yaw_b, extent_b)
+    corners_a, corners_b = np.broadcast_arrays(corners_a, corners_b)
+    gap = np.minimum(
+        _corners_to_edges(corners_a, corners_b), _corners_to_edges(corners_b, corners_a)
+    )
+    overlap = boxes_overlap(center_a, yaw_a, extent_a, center_b, yaw_b, extent_b)
+    return np.where(overlap, 0.0, gap)
+
+
+def _corners_to_edges(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """`(...)` the smallest distance from `points` `(..., 4, 2)` to the edges of the quadrilateral
+    `corners` `(..., 4, 2)`."""
+    start = corners[..., None, :, :]  # (..., 1, 4 edges, 2)
+    edge = np.roll(corners, -1, axis=-2)[..., None, :, :] - start
+    offset = points[..., :, None, :] - start  # (..., 4 points, 4 edges, 2)
+    along = (offset * edge).sum(-1) / np.maximum((edge * edge).sum(-1), 1e-12)
+    nearest = np.clip(along, 0.0, 1.0)[..., None] * edge
+    return np.sqrt(((offset - nearest) ** 2).sum(-1)).min(axis=(-1, -2))
+
+
 def circle_reach(extent: np.ndarray, num_circles: int = 3) -> np.ndarray:
     """How far from a box's centre its covering circles reach [m]: `(..., 2)` -> `(...)`."""
     extent = np.asarray(extent)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from tpp.geometry import box_corners, boxes_overlap
+from tpp.geometry import box_corners, box_gap, boxes_overlap
 from tpp.types import Rollout, State
 
 APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
+CLOSE_GAP = 0.5  # [m] a step with another road user's box nearer than this is a close call
+GAP_CAP = 10.0  # [m] clearances are capped at this (and "no one near" reads as it)
 
 
 def contacts(rollout: Rollout) -> np.ndarray:
@@ -30,6 +32,25 @@ def contacts(rollout: Rollout) -> np.ndarray:
 def collision_steps(rollout: Rollout) -> np.ndarray:
     """`(num_steps + 1,)` bool: the ego touches any valid agent (`contacts`)."""
     return contacts(rollout).any(axis=1)
+
+
+def clearance(rollout: Rollout) -> np.ndarray:
+    """`(num_steps + 1,)` the gap [m] from the ego's box to the nearest valid agent's box
+    (`tpp.geometry.box_gap`; 0 in contact), at most `GAP_CAP`."""
+    out = np.full(rollout.num_steps + 1, GAP_CAP)
+    if rollout.agents.shape[1] == 0:
+        return out
+    ego = rollout.ego[:, None]  # (T+1, 1, 4)
+    gap = box_gap(
+        ego[..., :2],
+        ego[..., State.YAW],
+        rollout.ego_extent,
+        rollout.agents[..., :2],
+        rollout.agents[..., State.YAW],
+        rollout.agent_extent[None],
+    )
+    gap = np.where(rollout.agent_valid, gap, np.inf).min(axis=1)
+    return np.minimum(gap, GAP_CAP)
 
 
 def first_contact(rollout: Rollout) -> dict:
@@ -111,9 +132,12 @@ def route_progress(rollout: Rollout) -> float:
 
 
 def episode_metrics(rollout: Rollout) -> dict[str, float]:
-    """Named metrics of one episode. Rates are percent of simulated steps."""
+    """Named metrics of one episode. Rates are percent of simulated steps; `close_rate` counts
+    the steps with another road user's box nearer than `CLOSE_GAP` (contact included) and
+    `min_clearance_m` is the smallest gap to one (`clearance`)."""
     collided = collision_steps(rollout)
     offroad = offroad_steps(rollout)
+    gap = clearance(rollout)
     dt = rollout.dt
     speed = rollout.ego[:, State.V]
     jerk = np.diff(rollout.ego_accel) / dt if len(rollout.ego_accel) > 1 else np.zeros(1)
@@ -125,6 +149,8 @@ def episode_metrics(rollout: Rollout) -> dict[str, float]:
         "offroad_rate": float(offroad.mean() * 100),
         "has_collision": bool(collided.any()),
         "has_offroad": bool(offroad.any()),
+        "close_rate": float((gap < CLOSE_GAP).mean() * 100),
+        "min_clearance_m": float(gap.min()),
         "coverage": coverage(rollout.ego[:, :2]),
         "progress_m": route_progress(rollout),
         "mean_speed": float(speed.mean()),
