@@ -39,6 +39,13 @@ def boxes_overlap(
     """
     corners_a = box_corners(center_a, yaw_a, extent_a)
     corners_b = box_corners(center_b, yaw_b, extent_b)
+    return _corners_overlap(corners_a, yaw_a, corners_b, yaw_b)
+
+
+def _corners_overlap(
+    corners_a: np.ndarray, yaw_a: np.ndarray, corners_b: np.ndarray, yaw_b: np.ndarray
+) -> np.ndarray:
+    """`boxes_overlap` from the boxes' corners `(..., 4, 2)` and headings `(...)`."""
     corners_a, corners_b = np.broadcast_arrays(corners_a, corners_b)
     yaw_a, yaw_b = np.broadcast_arrays(np.asarray(yaw_a, float), np.asarray(yaw_b, float))
     separated = np.zeros(corners_a.shape[:-2], dtype=bool)
@@ -122,11 +129,11 @@ def box_gap(
     distance from a corner of either to an edge of the other."""
     corners_a = box_corners(center_a, yaw_a, extent_a)
     corners_b = box_corners(center_b, yaw_b, extent_b)
+    overlap = _corners_overlap(corners_a, yaw_a, corners_b, yaw_b)
     corners_a, corners_b = np.broadcast_arrays(corners_a, corners_b)
     gap = np.minimum(
         _corners_to_edges(corners_a, corners_b), _corners_to_edges(corners_b, corners_a)
     )
-    overlap = boxes_overlap(center_a, yaw_a, extent_a, center_b, yaw_b, extent_b)
     return np.where(overlap, 0.0, gap)
 
 

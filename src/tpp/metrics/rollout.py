@@ -17,8 +17,14 @@ def contacts(rollout: Rollout) -> np.ndarray:
     (symmetric SAT test)."""
     if rollout.agents.shape[1] == 0:
         return np.zeros((rollout.num_steps + 1, 0), dtype=bool)
+    return _ego_against_agents(boxes_overlap, rollout) & rollout.agent_valid
+
+
+def _ego_against_agents(pairwise, rollout: Rollout) -> np.ndarray:
+    """`pairwise(center, yaw, extent, other center, other yaw, other extent)` of the ego's box
+    against every agent's at every step: `(num_steps + 1, num_agents)`."""
     ego = rollout.ego[:, None]  # (T+1, 1, 4)
-    overlap = boxes_overlap(
+    return pairwise(
         ego[..., :2],
         ego[..., State.YAW],
         rollout.ego_extent,
@@ -26,7 +32,6 @@ def contacts(rollout: Rollout) -> np.ndarray:
         rollout.agents[..., State.YAW],
         rollout.agent_extent[None],
     )
-    return overlap & rollout.agent_valid
 
 
 def collision_steps(rollout: Rollout) -> np.ndarray:
@@ -40,16 +45,8 @@ def clearance(rollout: Rollout) -> np.ndarray:
     out = np.full(rollout.num_steps + 1, GAP_CAP)
     if rollout.agents.shape[1] == 0:
         return out
-    ego = rollout.ego[:, None]  # (T+1, 1, 4)
-    gap = box_gap(
-        ego[..., :2],
-        ego[..., State.YAW],
-        rollout.ego_extent,
-        rollout.agents[..., :2],
-        rollout.agents[..., State.YAW],
-        rollout.agent_extent[None],
-    )
-    gap = np.where(rollout.agent_valid, gap, np.inf).min(axis=1)
+    gap = np.where(rollout.agent_valid, _ego_against_agents(box_gap, rollout), np.inf)
+    gap = gap.min(axis=1)
     return np.minimum(gap, GAP_CAP)
 
 
