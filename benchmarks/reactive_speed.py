@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import argparse
 import functools
-import time
 from pathlib import Path
 
-from tpp.bench import median_ms
+import numpy as np
+
+from tpp.bench import call_times_ms
 from tpp.config import PlannerConfig
 from tpp.data.logs import scene_at
 from tpp.io import write_json
@@ -30,13 +31,6 @@ CASES = (  # (log under the data directory, step)
     ("commonroad_ngsim/USA_Peach-4_3_T-1.xml.gz", 29),
 )
 PREDICTORS = ("reactive", "reactive-brake")
-
-
-def timed(function, *args) -> None:
-    """`function(*args[:-1])`, its wall time [s] appended to the list `args[-1]`."""
-    start = time.perf_counter()
-    function(*args[:-1])
-    args[-1].append(time.perf_counter() - start)
 
 
 def main() -> None:
@@ -56,10 +50,10 @@ def main() -> None:
         row["ego_nodes"] = [stage.num_nodes for stage in tree.stages]
         for predictor_name in PREDICTORS:
             predictor = make_predictor(predictor_name, config.predictor)
-            times = []
-            predict = functools.partial(timed, predictor.predict, scene, tree, times)
-            row[f"{predictor_name}_ms"] = median_ms(predict, args.repeats)
-            row[f"{predictor_name}_min_ms"] = 1e3 * min(times[1:])
+            predict = functools.partial(predictor.predict, scene, tree)
+            times = call_times_ms(predict, args.repeats)
+            row[f"{predictor_name}_ms"] = float(np.median(times))
+            row[f"{predictor_name}_min_ms"] = float(times.min())
         rows.append(row)
         print(
             " ".join(f"{k}={v:.1f}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items())

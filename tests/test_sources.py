@@ -275,11 +275,11 @@ def test_ngsim_all_files(shared_data: Path) -> None:
     pytest.importorskip("commonroad")
     files = iter_sources(str(shared_data / "commonroad_ngsim"))
     assert len(files) == 61
-    for path in files:  # the smoothed reading is checked on the few files above
-        _check_ngsim(Path(path), smoothed=False)
+    for path in files:
+        _check_ngsim(Path(path))
 
 
-def _check_ngsim(path: Path, smoothed: bool = True) -> None:
+def _check_ngsim(path: Path) -> None:
     log = load_log(path)
     assert log.dt == pytest.approx(0.1)
     assert log.ids[log.ego_index] == "ego"
@@ -290,8 +290,8 @@ def _check_ngsim(path: Path, smoothed: bool = True) -> None:
     scene = scene_at(log, 0)
     assert scene.agents.num_agents == log.num_tracks - 1
     assert len(scene.route) >= 2
-    if smoothed:
-        assert load_log(path, smooth=True).states.shape == log.states.shape
+    smoothed = load_log(path, smooth=True)
+    assert smoothed.states.shape == log.states.shape
     for index in candidate_egos(log, min_length_s=3.0)[:3]:
         assert index != log.ego_index
         scene = scene_at(log, 10, ego_index=index)

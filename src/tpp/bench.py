@@ -23,14 +23,19 @@ TARGETS_MS = {
 }
 
 
-def median_ms(function: Callable[[], object], repeats: int) -> float:
-    function()  # warm caches
+def call_times_ms(function: Callable[[], object], repeats: int) -> np.ndarray:
+    """`(repeats,)` wall times [ms] of `repeats` calls of `function`, after one to warm caches."""
+    function()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         function()
         times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3)
+    return np.array(times) * 1e3
+
+
+def median_ms(function: Callable[[], object], repeats: int) -> float:
+    return float(np.median(call_times_ms(function, repeats)))
 
 
 def standard_inputs():

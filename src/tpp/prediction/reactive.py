@@ -667,7 +667,7 @@ class ReactivePredictor:
             keep = np.flatnonzero(with_leaders if with_ego else group)
             index = ego_index if with_ego else np.full(num_rows, -1)
             if group.all():
-                part, sub, sub_ego = start, ctx, ego
+                part, sub, sub_ego = start, ctx, ego if with_ego else None
             else:
                 part, sub = start[:, keep], _context_of(ctx, keep)
                 sub_ego = _ego_of(ego, keep) if with_ego else None
