@@ -6,6 +6,7 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
         [--no-policy] [--spawn 4] [--workers 1] [--collision-weight 500] [--headway 0]
         [--route-heading 0]
         [--route-corridor 4] [--no-collision-closest-pair] [--selection random] [--brake-rate 0]
+        [--inattentive 0]
         [--kinematic-brake 3.0] [--kinematic-carry-braking]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
@@ -82,6 +83,12 @@ def main() -> None:
         help="unprompted braking events per reactive agent and second (SimConfig.brake_rate)",
     )
     parser.add_argument(
+        "--inattentive",
+        type=float,
+        default=0.0,
+        help="share of the reactive agents that do not yield to the ego (SimConfig.inattentive)",
+    )
+    parser.add_argument(
         "--kinematic-brake",
         type=float,
         default=PredictorConfig().brake_decel,
@@ -105,6 +112,7 @@ def main() -> None:
                 spawn=args.spawn,
                 follow_policy=not args.no_policy,
                 brake_rate=args.brake_rate,
+                inattentive=args.inattentive,
             )
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
             cost = CostWeights(
@@ -154,6 +162,7 @@ def main() -> None:
         f"{'' if args.collision_closest_pair else ', collision cost summed over the circle pairs'}"
         f"{f', {args.selection} child selection' if args.selection != 'random' else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
+        f"{f', {args.inattentive:.0%} of the agents inattentive' if args.inattentive else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"
         "\n\n"
     )

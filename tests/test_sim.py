@@ -402,6 +402,53 @@ def test_an_agent_in_a_braking_event_brakes_and_then_resumes():
     assert calm_state.agents[moving, State.V] > surprised_state.agents[moving, State.V]
 
 
+def _crossing_scene():
+    """An agent driving east along the highway's lane and the ego heading north toward the same
+    point, both at 8 m/s and 24 m from it: on a collision course in 3 s."""
+    from tpp.types import Agents, EgoState, Scene
+
+    scene = make_scene("highway", seed=0)
+    cx, cy = scene.ego.x + 40.0, scene.ego.y
+    history = np.zeros((1, 10, 4))
+    history[0, :, State.X] = cx - 24.0 + np.arange(-9, 1) * 0.1 * 8.0
+    history[0, :, State.Y] = cy
+    history[0, :, State.V] = 8.0
+    agents = Agents(
+        states=history, valid=np.ones((1, 10), bool), extent=np.array([[4.5, 1.9]]), kind=np.zeros(1)
+    )
+    ego = EgoState(x=cx, y=cy - 24.0, speed=8.0, yaw=np.pi / 2)
+    return Scene(ego=ego, agents=agents, lane_map=scene.lane_map, route=None, speed_limit=25.0)
+
+
+def test_an_inattentive_agent_does_not_yield_to_the_ego_cutting_in():
+    log = log_from_scene(_crossing_scene())
+    speeds = {}
+    for share in (0.0, 1.0):
+        simulation = Simulation.create(log, SimConfig(duration=3.0, inattentive=share))
+        state = simulation.reset()
+        for _ in range(22):  # the ego keeps its speed and heading
+            state = simulation.step(state, np.zeros(2))
+        speeds[share] = state.agents[0, State.V]
+    # the attentive agent brakes once the ego 1 s ahead enters its path (~1.8 s); the inattentive
+    # one only for the ego's own box, which is not on its path yet at 2.2 s
+    assert speeds[0.0] < 6.5
+    assert speeds[1.0] > 7.9
+
+
+def test_inattentive_agents_are_seeded_and_drawn_at_the_share():
+    from tpp.sim.closed_loop import inattentive_agents
+
+    config = SimConfig(inattentive=0.3, seed=5)
+    drawn = inattentive_agents(2000, config)
+    np.testing.assert_array_equal(drawn, inattentive_agents(2000, config))
+    assert not np.array_equal(drawn, inattentive_agents(2000, replace(config, seed=6)))
+    assert 0.26 < drawn.mean() < 0.34
+    with pytest.raises(ValueError, match="inattentive must be in"):
+        SimConfig(inattentive=1.5)
+    with pytest.raises(ValueError, match="inattentive needs reactive agents"):
+        SimConfig(agents="log", inattentive=0.5)
+
+
 def test_braking_events_need_reactive_agents():
     with pytest.raises(ValueError, match="brake_rate needs reactive agents"):
         SimConfig(agents="log", brake_rate=0.1)

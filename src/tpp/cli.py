@@ -81,6 +81,7 @@ def _sim_config(args: argparse.Namespace, keep_plans: bool = False):
         spawn=_spawn(args),
         seed=args.seed,
         brake_rate=args.brake_rate,
+        inattentive=args.inattentive,
         keep_plans=keep_plans,
     )
 
@@ -239,7 +240,16 @@ def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
         help="braking events per reactive agent and second: it brakes at >= 4 m/s^2 for 1-3 s "
         "unprompted (default 0: never)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed for spawning and braking events")
+    parser.add_argument(
+        "--inattentive",
+        type=float,
+        default=0.0,
+        help="share of the reactive agents that do not yield to the ego about to cut into their "
+        "path (they brake for its box only; default 0)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed for spawning, braking events and inattention"
+    )
     parser.add_argument(
         "--ego", default="", help="track id to drive (default: the logged ego); eval: 'all'"
     )

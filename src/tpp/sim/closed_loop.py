@@ -43,6 +43,9 @@ class SimConfig:
     brake_rate: float = 0.0  # [1/s] how often each reactive agent brakes hard unprompted (0: never)
     brake_decel: float = 4.0  # [m/s^2] at least this hard during a braking event
     brake_seconds: tuple[float, float] = (1.0, 3.0)  # [s] a braking event's length, drawn uniformly
+    # share of the reactive agents that do not yield to where the ego is going (they brake for the
+    # ego's box on their path only, not for it about to cut in), drawn per agent from the seed
+    inattentive: float = 0.0
     idm: IDMParams = field(default_factory=IDMParams)
 
     def __post_init__(self) -> None:
@@ -62,6 +65,10 @@ class SimConfig:
             )
         if self.brake_rate and self.agents != "reactive":
             raise ValueError("SimConfig.brake_rate needs reactive agents (agents='reactive')")
+        if not 0 <= self.inattentive <= 1:
+            raise ValueError(f"SimConfig.inattentive must be in [0, 1], got {self.inattentive}")
+        if self.inattentive and self.agents != "reactive":
+            raise ValueError("SimConfig.inattentive needs reactive agents (agents='reactive')")
 
 
 @dataclass(frozen=True)
@@ -103,6 +110,7 @@ class Simulation:
     start: int
     num_steps: int
     braking: np.ndarray | None = None  # (A, num_steps) agents in a braking event (None: none)
+    inattentive: np.ndarray | None = None  # (A,) agents that do not yield to the ego (None: none)
 
     @staticmethod
     def create(log: SceneLog, config: SimConfig) -> Simulation:
@@ -142,8 +150,19 @@ class Simulation:
         braking = (
             braking_events(len(tracks), num_steps, log.dt, config) if config.brake_rate else None
         )
+        inattentive = inattentive_agents(len(tracks), config) if config.inattentive else None
         return Simulation(
-            log, config, tracks, first_step, paths, desired_speed, route, start, num_steps, braking
+            log,
+            config,
+            tracks,
+            first_step,
+            paths,
+            desired_speed,
+            route,
+            start,
+            num_steps,
+            braking,
+            inattentive,
         )
 
     def reset(self) -> SimState:
@@ -319,7 +338,10 @@ class Simulation:
         # where the ego will be only matters to crossing or merging agents: one driving the
         # ego's way sees the ego itself (else an ego behind it would make it brake)
         same_way = np.abs(wrap_angle(state.agents[:, State.YAW] - state.ego[State.YAW])) < SAME_WAY
+        # and an inattentive agent sees only the ego itself: it does not yield to it cutting in
         is_self[:, num_agents + 1] = same_way
+        if self.inattentive is not None:
+            is_self[:, num_agents + 1] |= self.inattentive
         is_searching = state.agent_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
         gap, leader = self.paths.leaders(
             state.agent_s, others_pose, others_half_extent, extent[:, 1] / 2, is_self, is_searching
@@ -355,6 +377,13 @@ def braking_events(num_agents: int, num_steps: int, dt: float, config: SimConfig
     is_event = (np.arange(most) < counts[:, None])[..., None]
     steps = np.arange(num_steps)
     return (is_event & (steps >= start) & (steps < end)).any(axis=1)
+
+
+def inattentive_agents(num_agents: int, config: SimConfig) -> np.ndarray:
+    """`(num_agents,)`: which agents do not yield to where the ego is going, each with probability
+    `config.inattentive`, drawn from `config.seed` alone (every planner meets the same ones)."""
+    rng = np.random.default_rng([config.seed, 2])  # a stream apart from spawning's and braking's
+    return rng.random(num_agents) < config.inattentive
 
 
 def log_from_scene(scene: Scene) -> SceneLog:
