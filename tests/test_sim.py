@@ -414,7 +414,10 @@ def _crossing_scene():
     history[0, :, State.Y] = cy
     history[0, :, State.V] = 8.0
     agents = Agents(
-        states=history, valid=np.ones((1, 10), bool), extent=np.array([[4.5, 1.9]]), kind=np.zeros(1)
+        states=history,
+        valid=np.ones((1, 10), bool),
+        extent=np.array([[4.5, 1.9]]),
+        kind=np.zeros(1),
     )
     ego = EgoState(x=cx, y=cy - 24.0, speed=8.0, yaw=np.pi / 2)
     return Scene(ego=ego, agents=agents, lane_map=scene.lane_map, route=None, speed_limit=25.0)
