@@ -487,6 +487,18 @@ def test_cli_passes_the_route_heading_and_carry_braking_settings(capsys):
     assert "CostWeights.route_corridor must be > 0" in capsys.readouterr().err
 
 
+def test_cli_passes_the_inattentive_share(capsys):
+    from tpp.cli import _sim_config, build_parser
+
+    args = build_parser().parse_args(["eval", "--scenes", "x", "--out", "y"])
+    assert _sim_config(args).inattentive == 0.0
+    args = build_parser().parse_args(["sim", "--inattentive", "0.25"])
+    assert _sim_config(args).inattentive == 0.25
+    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--inattentive", "2"])
+    assert code == 2
+    assert "inattentive must be in [0, 1]" in capsys.readouterr().err
+
+
 def _contact_rollout(agent_track: np.ndarray, agent_valid: np.ndarray, ego_speed: float = 5.0):
     """The ego drives along +x at `ego_speed` for 10 steps beside one other road user."""
     steps = len(agent_track)
