@@ -507,6 +507,8 @@ def episode_config(sim_config: object) -> SumoEpisodeConfig:
         raise ValueError("--sim sumo spawns no extra agents: use --spawn 0")
     if sim_config.brake_rate:
         raise ValueError("--sim sumo drives the recorded vehicles by SUMO: no --brake-rate")
+    if sim_config.inattentive:
+        raise ValueError("--sim sumo drives the recorded vehicles by SUMO: no --inattentive")
     return replace(
         SumoEpisodeConfig(),
         duration=sim_config.duration,
