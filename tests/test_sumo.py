@@ -220,7 +220,12 @@ def test_dead_sumo_is_reported_for_its_scene_and_the_rest_go_on(
 
 @pytest.mark.parametrize(
     ("flags", "message"),
-    [(["--spawn", "4"], "--spawn 0"), (["--agents", "log"], "no --agents log")],
+    [
+        (["--spawn", "4"], "--spawn 0"),
+        (["--agents", "log"], "no --agents log"),
+        (["--brake-rate", "0.1"], "no --brake-rate"),
+        (["--inattentive", "0.5"], "no --inattentive"),
+    ],
 )
 def test_eval_refuses_settings_sumo_cannot_honour(
     flags: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture
@@ -231,21 +236,3 @@ def test_eval_refuses_settings_sumo_cannot_honour(
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "episodes.jsonl").exists()
-
-
-@pytest.mark.parametrize(
-    ("setting", "refusal"),
-    [
-        ({"agents": "log"}, "no --agents log"),
-        ({"spawn": 2}, "--spawn 0"),
-        ({"brake_rate": 0.1}, "no --brake-rate"),
-        ({"inattentive": 0.5}, "no --inattentive"),
-    ],
-)
-def test_sumo_episodes_refuse_what_only_the_builtin_simulator_models(setting, refusal):
-    from tpp.integrations.commonroad_sumo import episode_config
-    from tpp.sim.closed_loop import SimConfig
-
-    with pytest.raises(ValueError, match=refusal):
-        episode_config(SimConfig(**setting))
-    assert episode_config(SimConfig(duration=3.0, seed=4)).duration == 3.0
