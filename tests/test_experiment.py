@@ -112,6 +112,19 @@ def test_paired_difference_and_its_interval():
     assert paired_difference(records, "tpp", "ncg")["pairs"] == 0
 
 
+def test_bootstrap_difference_weights_the_pairs():
+    from tpp.evaluation import bootstrap_difference
+
+    # windows of 1 and 3 agents, summed differences -1 and -3 m: -1 m an agent in every resample
+    result = bootstrap_difference(np.array([-1.0, -3.0]), np.array([1.0, 3.0]))
+    assert result == {"difference": -1.0, "low": -1.0, "high": -1.0, "pairs": 2}
+    # -2 m over the lone agent: the mean is -5/4, resamples range from -2 to -1
+    result = bootstrap_difference(np.array([-2.0, -3.0]), np.array([1.0, 3.0]))
+    assert result["difference"] == pytest.approx(-1.25)
+    assert result["low"] == pytest.approx(-2.0) and result["high"] == pytest.approx(-1.0)
+    assert bootstrap_difference(np.zeros(0), np.zeros(0))["pairs"] == 0
+
+
 def test_paired_progress_is_the_mean_of_the_episodes_differences():
     from tpp.evaluation import paired_difference
 

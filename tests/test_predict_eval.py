@@ -11,14 +11,15 @@ from tpp.config import PredictorConfig
 from tpp.prediction.base import make_predictor
 from tpp.prediction.evaluation import (
     counterfactual_comparison,
+    ego_affected_ids,
     evaluate_windows,
     leaf_paths,
     log_ego_tree,
     synthetic_log,
     window_errors,
 )
-from tpp.prediction.windows import NUM_HIST
-from tpp.types import ScenarioStage, ScenarioTree
+from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
+from tpp.types import ScenarioStage, ScenarioTree, SceneLog
 
 SYNTHETIC = "synthetic:highway?seed=0&num_agents=8"
 
@@ -105,6 +106,34 @@ def test_predict_eval_on_a_real_scene(shared_data):
     assert weighted == pytest.approx(result["minADE"])
 
 
+def test_ego_affected_agents_are_those_the_perturbation_moved():
+    steps = NUM_HIST + FUTURE_STEPS + 1
+    lanes = np.zeros((4, steps, 4))
+    lanes[..., 1] = 10.0 * np.arange(4)[:, None]  # each track in its own lane
+    twin = SceneLog(
+        states=lanes,
+        valid=np.ones((4, steps), dtype=bool),
+        extent=np.ones((4, 2)),
+        kind=np.zeros(4, dtype=int),
+        ids=("ego", "moved", "nudged", "before"),
+        ego_index=0,
+        lane_map=None,
+    )
+    states = twin.states.copy()
+    states[0, :, 0] = 5.0  # the ego itself never counts
+    states[1, -1, 0] = 0.6  # beyond EGO_AFFECTED_M at the horizon's last step
+    states[2, NUM_HIST + 1 :, 1] += 0.4  # within it throughout
+    states[3, NUM_HIST, 0] = 3.0  # moved, but at the window step, before the horizon
+    order = [0, 3, 2, 1]  # tracks are matched by id, not by index
+    counterfactual = SceneLog(
+        **{**vars(twin), "states": states[order], "ids": tuple(twin.ids[i] for i in order)}
+    )
+    assert ego_affected_ids(counterfactual, twin, [NUM_HIST]) == {"moved"}
+    # a track the twin does not record over the horizon is not affected
+    hidden = SceneLog(**{**vars(twin), "valid": twin.valid & (np.arange(steps) <= NUM_HIST)})
+    assert ego_affected_ids(counterfactual, hidden, [NUM_HIST]) == frozenset()
+
+
 def test_counterfactual_comparison_runs():
     result = counterfactual_comparison(
         lambda conditioned: make_predictor(
@@ -118,6 +147,16 @@ def test_counterfactual_comparison_runs():
         assert figures["num_windows"] >= 1
         assert 0.0 <= figures["ego_collision_rate"] <= 100.0
         assert np.isfinite(figures["minADE"])
+        affected = figures["ego_affected"]
+        assert affected["num_samples"] <= figures["num_samples"]
+        assert set(affected) >= {"minADE", "ego_collision_rate", "true_collision_rate"}
+    assert set(result["ego_affected_difference"]) == {"minADE", "minFDE", "meanADE", "meanFDE"}
+    # a predictor that ignores the ego scores both variants alike, agent for agent
+    blind = counterfactual_comparison(
+        lambda conditioned: make_predictor("cv"), [SYNTHETIC], per_log=2
+    )
+    for delta in blind["ego_affected_difference"].values():
+        assert delta["pairs"] >= 1 and delta["difference"] == delta["low"] == delta["high"] == 0.0
 
 
 def test_predict_eval_command(tmp_path):

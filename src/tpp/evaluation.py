@@ -264,14 +264,28 @@ def paired_difference(
     else:  # every episode counts once
         weight = np.ones(len(pairs))
         delta = np.array([a[metric] - b[metric] for a, b in pairs], dtype=float)
+    return bootstrap_difference(delta, weight, resamples, seed)
+
+
+def bootstrap_difference(
+    delta: np.ndarray, weight: np.ndarray, resamples: int = 2000, seed: int = 0
+) -> dict[str, float]:
+    """`sum(delta) / sum(weight)` over pairs (a pair's summed difference and its weight: steps,
+    agents, or 1), with a 95 % bootstrap interval over the pairs: `{"difference", "low", "high",
+    "pairs"}` (NaN without pairs or weight)."""
+    delta, weight = np.asarray(delta, dtype=float), np.asarray(weight, dtype=float)
+    if not len(delta) or weight.sum() <= 0:
+        return {"difference": float("nan"), "low": float("nan"), "high": float("nan"), "pairs": 0}
     rng = np.random.default_rng(seed)
-    picks = rng.integers(0, len(pairs), size=(resamples, len(pairs)))
-    boot = delta[picks].sum(1) / weight[picks].sum(1)
+    picks = rng.integers(0, len(delta), size=(resamples, len(delta)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        boot = delta[picks].sum(1) / weight[picks].sum(1)
+    boot = boot[np.isfinite(boot)]
     return {
         "difference": float(delta.sum() / weight.sum()),
         "low": float(np.percentile(boot, 2.5)),
         "high": float(np.percentile(boot, 97.5)),
-        "pairs": len(pairs),
+        "pairs": len(delta),
     }
 
 

@@ -416,11 +416,20 @@ def conditioning_markdown(result: dict) -> str:
         _cells(["variant", *PREDICTION_METRICS, "ego collisions [% agent-windows]", "samples"]),
         _cells(["---"] * (len(PREDICTION_METRICS) + 3)),
     ]
-    for variant in ("conditioned", "unconditioned"):
-        row = open_loop[variant]
+    rows = [(variant, open_loop[variant]) for variant in ("conditioned", "unconditioned")]
+    rows += [
+        (f"{variant}, ego-affected", row["ego_affected"])
+        for variant, row in list(rows)
+        if "ego_affected" in row  # tables computed before it lack it
+    ]
+    for variant, row in rows:
         metrics = [f"{row[m]:.3f}" for m in PREDICTION_METRICS]
         collisions = f"{row.get('ego_collision_rate', float('nan')):.2f}"
         lines.append(_cells([variant, *metrics, collisions, str(row["num_samples"])]))
+    difference = open_loop.get("ego_affected_difference")
+    if difference:
+        cells = ", ".join(f"{m} {_interval(difference[m])}" for m in PREDICTION_METRICS)
+        lines += ["", f"Conditioned minus unconditioned, ego-affected agents [m]: {cells}."]
     lines += ["", "Closed loop, TPP:\n"]
     header = ["collision %", "off-road %", "coverage", "progress [m]", "episodes"]
     lines += [_cells(["data", "variant", *header]), _cells(["---"] * (len(header) + 2))]

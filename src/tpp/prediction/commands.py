@@ -107,7 +107,8 @@ def _predict_eval(args: argparse.Namespace) -> int:
         result = counterfactual_comparison(
             make, sources, per_log=args.per_log, seed=args.seed, progress=True
         )
-        rows = result.items()
+        rows = [(name, result[name]) for name in ("conditioned", "unconditioned")]
+        rows += [(f"{name}, ego-affected", figures["ego_affected"]) for name, figures in rows]
     else:
         result = evaluate_windows(make(True), sources, stride=args.stride, progress=True)
         rows = [("moving", result), ("all", result["all"])]
@@ -118,8 +119,13 @@ def _predict_eval(args: argparse.Namespace) -> int:
     print(" | ".join(header + extra))
     for name, figures in rows:
         cells = [f"{figures[m]:.3f}" for m in METRICS] + [str(figures["num_samples"])]
-        cells += [f"{figures[m]:.2f}" for m in extra]
+        cells += [f"{figures.get(m, float('nan')):.2f}" for m in extra]
         print(" | ".join([name, *cells]))
+    for name, delta in result.get("ego_affected_difference", {}).items():
+        print(
+            f"conditioned - unconditioned, ego-affected, {name}: {delta['difference']:+.3f} "
+            f"[{delta['low']:+.3f}, {delta['high']:+.3f}] ({delta['pairs']} windows)"
+        )
     print(f"wrote {args.out}")
     return 0
 

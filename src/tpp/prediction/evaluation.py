@@ -15,7 +15,9 @@ Figures are means over agent-windows (`num_samples`); the top level over vehicle
 `"per_log"` by the source's file name (moving vehicles likewise).
 `counterfactual_comparison` scores a predictor with and without ego conditioning on
 counterfactual windows (the ego's motion perturbed, the agents re-simulated), adding the rate of
-predicted collisions with the ego.
+predicted collisions with the ego. Its `"ego_affected"` figures keep the agents whose simulated
+future the perturbation moved by more than `EGO_AFFECTED_M` (against a twin simulation in which
+the ego drives its logged controls): the only ones ego conditioning can help with.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from tpp.types import (
 log = logging.getLogger(__name__)
 
 MOVING_SPEED = 1.0  # [m/s]
+EGO_AFFECTED_M = 0.5  # [m] a counterfactual agent is ego-affected beyond this displacement
 METRICS = ("minADE", "minFDE", "meanADE", "meanFDE")
 
 
@@ -130,6 +133,13 @@ class _Tally:
         first = next(iter(self.values.values()), [])
         out["num_samples"] = int(sum(len(v) for v in first))
         out["num_windows"] = self.windows
+        return out
+
+    def per_window(self) -> dict[str, list[float]]:
+        """Each window's agent count (`"agents"`) and summed errors, for paired comparisons."""
+        first = next(iter(self.values.values()), [])
+        out = {"agents": [float(len(v)) for v in first]}
+        out.update({name: [float(v.sum()) for v in arrays] for name, arrays in self.values.items()})
         return out
 
 
@@ -228,11 +238,13 @@ def evaluate_windows(
 ) -> dict:
     """The metrics (module docstring) of `predictor` over the windows of `sources`, every
     `stride` steps. `scene_logs` maps a source to `(log, window steps)` pairs (default: the
-    source's log and every `stride`-th step with a fit ego)."""
+    source's log and every `stride`-th step with a fit ego), or to `(log, window steps,
+    affected ids)` triples (`CounterfactualCase`), which add `"ego_affected"`: the moving agents
+    among those ids, scored under the same best joint leaf."""
     from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
 
     sources = list(sources)
-    moving, everyone = _Tally(), _Tally()
+    moving, everyone, affected = _Tally(), _Tally(), _Tally()
     per_dataset: dict[str, _Tally] = {}
     per_log: dict[str, _Tally] = {}
     iterator = sources
@@ -250,7 +262,8 @@ def evaluate_windows(
             pairs = [(scene_log, list(steps))]
         else:
             pairs = scene_logs(source)
-        for scene_log, steps in pairs:
+        for scene_log, steps, *rest in pairs:
+            affected_ids = rest[0] if rest else None
             for window in scored_windows(predictor, scene_log, steps):
                 pred, prob, truth = window.pred[..., :2], window.prob, window.truth
                 is_eval, is_moving = window.is_eval, window.is_moving
@@ -260,16 +273,64 @@ def evaluate_windows(
                     moving.add(errors)
                     tally.add(errors)
                     log_tally.add(errors)
+                    if affected_ids is not None:
+                        ids = np.array(window.agents.ids, dtype=object)[is_moving]
+                        keep = np.isin(ids, list(affected_ids))
+                        if keep.any():
+                            affected.add({name: v[keep] for name, v in errors.items()})
     out = moving.summary()
     out["all"] = everyone.summary()
+    if scene_logs is not None:
+        out["ego_affected"] = affected.summary()
+        out["ego_affected"]["per_window"] = affected.per_window()
     out["per_dataset"] = {name: t.summary() for name, t in sorted(per_dataset.items())}
     out["per_log"] = {name: t.summary() for name, t in sorted(per_log.items())}
     return out
 
 
-def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[tuple[SceneLog, list[int]]]:
+@dataclass(frozen=True)
+class CounterfactualCase:
+    """A counterfactual log (`windows.counterfactual_log`), its window `steps` and the ids of
+    the agents whose future in it lies more than `EGO_AFFECTED_M` from their future in the twin
+    simulation with the ego on its logged controls (`ego_affected_ids`)."""
+
+    log: SceneLog
+    steps: list[int]
+    affected_ids: frozenset[str]
+
+    def __iter__(self):  # unpacks as (log, steps, affected_ids), as `evaluate_windows` reads
+        return iter((self.log, self.steps, self.affected_ids))
+
+
+def ego_affected_ids(
+    counterfactual: SceneLog, twin: SceneLog, steps: Iterable[int]
+) -> frozenset[str]:
+    """Ids of the agents of `counterfactual` whose position over the 2 s after any of `steps`
+    lies more than `EGO_AFFECTED_M` from the same agent's in `twin` (steps where both record
+    it); the ego (track 0) excluded."""
+    from tpp.prediction.windows import FUTURE_STEPS
+
+    twin_track = {name: i for i, name in enumerate(twin.ids)}
+    out = set()
+    for track, name in enumerate(counterfactual.ids[1:], start=1):
+        other = twin_track.get(name)
+        if other is None:
+            continue
+        for step in steps:
+            window = slice(step + 1, step + 1 + FUTURE_STEPS)
+            both = counterfactual.valid[track, window] & twin.valid[other, window]
+            gap = np.hypot(
+                *(counterfactual.states[track, window, :2] - twin.states[other, window, :2]).T
+            )
+            if (gap[both] > EGO_AFFECTED_M).any():
+                out.add(name)
+                break
+    return frozenset(out)
+
+
+def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
     """`num` counterfactual logs of a source (`windows.counterfactual_log`), each with its one
-    window step."""
+    window step and its ego-affected agents."""
     from tpp.prediction.windows import NUM_HIST, conditioning_egos, counterfactual_log
 
     scene_log = load_eval_log(source)
@@ -283,24 +344,33 @@ def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[tuple[Scen
         egos = conditioning_egos(scene_log, start)
         ego = egos[0] if egos[0] == scene_log.ego_index else int(rng.choice(egos))
         try:
-            out.append((counterfactual_log(scene_log, ego, start, rng), [NUM_HIST]))
+            counterfactual = counterfactual_log(scene_log, ego, start, rng)
+            twin = counterfactual_log(
+                scene_log, ego, start, np.random.default_rng(0), accel_sigma=0.0, yaw_rate_sigma=0.0
+            )
         except ValueError as error:
             log.debug("counterfactual of %s at %s failed: %s", source, start, error)
+            continue
+        steps = [NUM_HIST]
+        out.append(
+            CounterfactualCase(counterfactual, steps, ego_affected_ids(counterfactual, twin, steps))
+        )
     return out
 
 
-def ego_collisions(predictor, cases: list[tuple[SceneLog, list[int]]]) -> dict[str, float]:
+def ego_collisions(predictor, cases: list[CounterfactualCase]) -> dict[str, float]:
     """Predicted collisions with the ego's true future over counterfactual windows (the ego is
     track 0 of every log): `ego_collision_rate` [%] of vehicle agent-windows, probability-weighted
     over leaves; `ego_collision_window_rate` [%] the probability that some agent collides, per
-    window; `true_collision_rate` [%] of agent-windows that collide in the simulation."""
+    window; `true_collision_rate` [%] of agent-windows that collide in the simulation; the same
+    two agent-window rates over the ego-affected vehicles (`..._affected`, nan without any)."""
     from tpp.data.logs import scene_at
     from tpp.geometry import boxes_overlap
     from tpp.prediction.base import present_agents
     from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
 
-    agent_rates, window_rates, true_rates = [], [], []
-    for scene_log, steps in cases:
+    agent_rates, window_rates, true_rates, is_affected = [], [], [], []
+    for scene_log, steps, affected_ids in cases:
         track_of = {name: i for i, name in enumerate(scene_log.ids)}
         for step in steps:
             scene = scene_at(scene_log, step, ego_index=0, num_hist=NUM_HIST)
@@ -335,12 +405,22 @@ def ego_collisions(predictor, cases: list[tuple[SceneLog, list[int]]]) -> dict[s
                 ego_extent,
             ).any(-1)[is_vehicle]
             true_rates.append(true_hit.astype(float))
+            ids = np.array(agents.ids, dtype=object)[is_vehicle]
+            is_affected.append(np.isin(ids, list(affected_ids)))
     if not agent_rates:
         return {"ego_collision_rate": float("nan"), "ego_collision_window_rate": float("nan")}
+    predicted, true = np.concatenate(agent_rates), np.concatenate(true_rates)
+    affected = np.concatenate(is_affected)
+
+    def percent(values: np.ndarray) -> float:
+        return 100.0 * float(values.mean()) if len(values) else float("nan")
+
     return {
-        "ego_collision_rate": 100.0 * float(np.concatenate(agent_rates).mean()),
+        "ego_collision_rate": percent(predicted),
         "ego_collision_window_rate": 100.0 * float(np.mean(window_rates)),
-        "true_collision_rate": 100.0 * float(np.concatenate(true_rates).mean()),
+        "true_collision_rate": percent(true),
+        "ego_collision_rate_affected": percent(predicted[affected]),
+        "true_collision_rate_affected": percent(true[affected]),
     }
 
 
@@ -352,7 +432,10 @@ def counterfactual_comparison(
     progress: bool = False,
 ) -> dict:
     """`make(is_ego_conditioned)` -> predictor, scored on the same counterfactual windows of
-    `sources` (`per_log` each): displacement metrics and `ego_collisions`, per variant."""
+    `sources` (`per_log` each): displacement metrics and `ego_collisions`, per variant, the
+    same over the ego-affected agents under `"ego_affected"`, and their paired difference
+    (`"ego_affected_difference"`: conditioned minus unconditioned, per metric, with a 95 %
+    bootstrap interval over the windows)."""
     sources = list(sources)
     cases = {
         source: counterfactual_logs(source, per_log, seed + i) for i, source in enumerate(sources)
@@ -363,9 +446,33 @@ def counterfactual_comparison(
         result = evaluate_windows(
             predictor, sources, progress=progress, scene_logs=lambda source: cases[source]
         )
-        result.update(ego_collisions(predictor, [c for s in sources for c in cases[s]]))
+        rates = ego_collisions(predictor, [c for s in sources for c in cases[s]])
+        for key in ("ego_collision_rate", "true_collision_rate"):
+            result["ego_affected"][key] = rates.pop(f"{key}_affected", float("nan"))
+        result.update(rates)
         out[name] = result
+    out["ego_affected_difference"] = _conditioning_difference(
+        out["conditioned"]["ego_affected"].pop("per_window"),
+        out["unconditioned"]["ego_affected"].pop("per_window"),
+    )
     return out
+
+
+def _conditioning_difference(conditioned: dict, unconditioned: dict) -> dict[str, dict]:
+    """Conditioned minus unconditioned error per metric over the ego-affected agents, with a 95 %
+    bootstrap interval over the windows (both variants score the same windows and agents)."""
+    from tpp.evaluation import bootstrap_difference
+
+    if conditioned["agents"] != unconditioned["agents"]:
+        raise ValueError("the two variants scored different ego-affected agents")
+    weight = np.array(conditioned["agents"])
+    return {
+        name: bootstrap_difference(
+            np.array(conditioned[name]) - np.array(unconditioned[name]), weight
+        )
+        for name in METRICS
+        if name in conditioned
+    }
 
 
 def expand_eval_sources(sources: Iterable[str], split: str = "all") -> list[str]:
