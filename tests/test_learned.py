@@ -39,11 +39,13 @@ from tpp.prediction.training import (
     evaluate_loss,
     forward_tree,
     train,
+    tree_losses,
 )
 from tpp.prediction.windows import (
     NUM_HIST,
     Windows,
-    counterfactual_log,
+    counterfactual_case,
+    counterfactual_windows,
     from_frame,
     is_validation,
     lane_segments,
@@ -323,12 +325,56 @@ def _tiny_windows(num_logs: int = 3) -> Windows:
         scene_log = synthetic_log(f"synthetic:highway?seed={seed}&num_agents=6")
         samples.append(window_at(scene_log, NUM_HIST - 1, 0, max_agents=8))
         rng = np.random.default_rng(seed)
-        counterfactual = counterfactual_log(scene_log, 0, NUM_HIST - 1, rng)
-        samples.append(window_at(counterfactual, NUM_HIST, 0, max_agents=8, is_counterfactual=True))
+        counterfactual, affected_ids = counterfactual_case(scene_log, 0, NUM_HIST - 1, rng)
+        samples.append(
+            window_at(
+                counterfactual,
+                NUM_HIST,
+                0,
+                max_agents=8,
+                is_counterfactual=True,
+                affected_ids=affected_ids,
+            )
+        )
     windows = stack_windows(samples, ("synthetic",))
     assert windows.agent_hist.shape[1:] == (8, NUM_HIST, 4)
     assert windows.is_target.any()
     return windows
+
+
+def test_counterfactual_windows_mark_the_agents_the_ego_moved():
+    scene_log = synthetic_log("synthetic:highway?seed=0&num_agents=6")
+    marked = 0
+    for window in counterfactual_windows(scene_log, 4, seed=0):
+        affected = window["agent_affected"]
+        assert not (affected & ~window["agent_valid"]).any()
+        marked += int(affected.sum())
+    assert marked >= 1  # the followers of the perturbed ego
+    # the same draw as `counterfactual_case` makes: a window marks the ids it returns
+    rng = np.random.default_rng(0)
+    counterfactual, affected_ids = counterfactual_case(scene_log, 0, NUM_HIST - 1, rng)
+    assert affected_ids
+    window = window_at(counterfactual, NUM_HIST, 0, affected_ids=affected_ids)
+    assert int(window["agent_affected"].sum()) == len(affected_ids)
+    assert not window_at(scene_log, NUM_HIST - 1, 0)["agent_affected"].any()
+
+
+def test_affected_weight_reweighs_conditioned_windows_only():
+    windows = _tiny_windows()
+    assert windows.agent_affected.any()
+    torch.manual_seed(0)
+    model = BehaviorModel(SMALL).eval()
+    heavy = dataclasses.replace(TrainConfig(), affected_weight=10.0)
+
+    def regression(config: TrainConfig, conditioned: float) -> float:
+        batch = WindowBatch.from_windows(windows, np.full(len(windows), conditioned))
+        with torch.no_grad():
+            return float(tree_losses(forward_tree(model, batch), batch, config)["base_regression"])
+
+    assert regression(heavy, 1.0) != pytest.approx(regression(TrainConfig(), 1.0))
+    assert regression(heavy, 0.0) == pytest.approx(regression(TrainConfig(), 0.0))
+    with pytest.raises(ValueError, match="affected_weight"):
+        TrainConfig(affected_weight=0.0)
 
 
 def tiny_train_config(max_steps: int) -> TrainConfig:

@@ -11,14 +11,13 @@ from tpp.config import PredictorConfig
 from tpp.prediction.base import make_predictor
 from tpp.prediction.evaluation import (
     counterfactual_comparison,
-    ego_affected_ids,
     evaluate_windows,
     leaf_paths,
     log_ego_tree,
     synthetic_log,
     window_errors,
 )
-from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
+from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST, ego_affected_ids
 from tpp.types import ScenarioStage, ScenarioTree, SceneLog
 
 SYNTHETIC = "synthetic:highway?seed=0&num_agents=8"

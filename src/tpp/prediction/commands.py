@@ -52,7 +52,7 @@ def _train(args: argparse.Namespace) -> int:
     )
     weights = {
         name: getattr(args, name)
-        for name in ("wta_weight", "kl_weight")
+        for name in ("wta_weight", "kl_weight", "affected_weight")
         if getattr(args, name) is not None
     }
     config = TrainConfig(
@@ -182,6 +182,11 @@ def add_learning_commands(commands) -> None:
     )
     train.add_argument("--wta-weight", type=float, help="CVAE: winner-takes-all term weight")
     train.add_argument("--kl-weight", type=float, help="CVAE: KL term weight")
+    train.add_argument(
+        "--affected-weight",
+        type=float,
+        help="regression weight of the agents a counterfactual ego moved (default 1)",
+    )
     train.set_defaults(run=_train)
 
     evaluate = commands.add_parser("predict-eval", help="open-loop prediction metrics")

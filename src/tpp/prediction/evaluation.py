@@ -16,8 +16,8 @@ Figures are means over agent-windows (`num_samples`); the top level over vehicle
 `counterfactual_comparison` scores a predictor with and without ego conditioning on
 counterfactual windows (the ego's motion perturbed, the agents re-simulated), adding the rate of
 predicted collisions with the ego. Its `"ego_affected"` figures keep the agents whose simulated
-future the perturbation moved by more than `EGO_AFFECTED_M` (against a twin simulation in which
-the ego drives its logged controls): the only ones ego conditioning can help with.
+future the perturbation moved by more than `windows.EGO_AFFECTED_M` (against a twin simulation
+in which the ego drives its logged controls): the only ones ego conditioning can help with.
 """
 
 from __future__ import annotations
@@ -43,7 +43,6 @@ from tpp.types import (
 log = logging.getLogger(__name__)
 
 MOVING_SPEED = 1.0  # [m/s]
-EGO_AFFECTED_M = 0.5  # [m] a counterfactual agent is ego-affected beyond this displacement
 METRICS = ("minADE", "minFDE", "meanADE", "meanFDE")
 
 
@@ -290,9 +289,8 @@ def evaluate_windows(
 
 @dataclass(frozen=True)
 class CounterfactualCase:
-    """A counterfactual log (`windows.counterfactual_log`), its window `steps` and the ids of
-    the agents whose future in it lies more than `EGO_AFFECTED_M` from their future in the twin
-    simulation with the ego on its logged controls (`ego_affected_ids`)."""
+    """A counterfactual log, its window `steps` and the ids of the agents that the ego's
+    perturbation moved (`windows.counterfactual_case`)."""
 
     log: SceneLog
     steps: list[int]
@@ -302,36 +300,10 @@ class CounterfactualCase:
         return iter((self.log, self.steps, self.affected_ids))
 
 
-def ego_affected_ids(
-    counterfactual: SceneLog, twin: SceneLog, steps: Iterable[int]
-) -> frozenset[str]:
-    """Ids of the agents of `counterfactual` whose position over the 2 s after any of `steps`
-    lies more than `EGO_AFFECTED_M` from the same agent's in `twin` (steps where both record
-    it); the ego (track 0) excluded."""
-    from tpp.prediction.windows import FUTURE_STEPS
-
-    twin_track = {name: i for i, name in enumerate(twin.ids)}
-    out = set()
-    for track, name in enumerate(counterfactual.ids[1:], start=1):
-        other = twin_track.get(name)
-        if other is None:
-            continue
-        for step in steps:
-            window = slice(step + 1, step + 1 + FUTURE_STEPS)
-            both = counterfactual.valid[track, window] & twin.valid[other, window]
-            gap = np.hypot(
-                *(counterfactual.states[track, window, :2] - twin.states[other, window, :2]).T
-            )
-            if (gap[both] > EGO_AFFECTED_M).any():
-                out.add(name)
-                break
-    return frozenset(out)
-
-
 def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
     """`num` counterfactual logs of a source (`windows.counterfactual_log`), each with its one
     window step and its ego-affected agents."""
-    from tpp.prediction.windows import NUM_HIST, conditioning_egos, counterfactual_log
+    from tpp.prediction.windows import NUM_HIST, conditioning_egos, counterfactual_case
 
     scene_log = load_eval_log(source)
     rng = np.random.default_rng(seed)
@@ -344,17 +316,11 @@ def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[Counterfac
         egos = conditioning_egos(scene_log, start)
         ego = egos[0] if egos[0] == scene_log.ego_index else int(rng.choice(egos))
         try:
-            counterfactual = counterfactual_log(scene_log, ego, start, rng)
-            twin = counterfactual_log(
-                scene_log, ego, start, np.random.default_rng(0), accel_sigma=0.0, yaw_rate_sigma=0.0
-            )
+            counterfactual, affected_ids = counterfactual_case(scene_log, ego, start, rng)
         except ValueError as error:
             log.debug("counterfactual of %s at %s failed: %s", source, start, error)
             continue
-        steps = [NUM_HIST]
-        out.append(
-            CounterfactualCase(counterfactual, steps, ego_affected_ids(counterfactual, twin, steps))
-        )
+        out.append(CounterfactualCase(counterfactual, [NUM_HIST], affected_ids))
     return out
 
 

@@ -82,6 +82,8 @@ class TrainConfig:
     posterior_winner_weight: float = 0.5  # cross-entropy of the posterior toward the winner
     ego_collision_weight: float = 1.0
     agent_collision_weight: float = 0.5
+    affected_weight: float = 1.0  # regression weight of a counterfactual window's agents that
+    # the ego's perturbation moved (`Windows.agent_affected`) against every other agent's 1
     ema_decay: float = 0.0  # the model returned is an exponential moving average of the
     # weights with this decay per step (0: the last weights)
     val_every: int = 250  # steps between validation losses
@@ -91,6 +93,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if not self.affected_weight > 0.0:
+            raise ValueError(f"TrainConfig.affected_weight must be > 0, got {self.affected_weight}")
 
 
 @dataclass
@@ -110,6 +114,7 @@ class WindowBatch:
     future_valid: torch.Tensor
     ego_future: torch.Tensor
     is_conditioned: torch.Tensor  # (N,) float
+    agent_affected: torch.Tensor  # (N, A) bool
 
     @staticmethod
     def from_windows(
@@ -146,6 +151,7 @@ class WindowBatch:
             future_valid=torch.as_tensor(windows.future_valid),
             ego_future=f32(ego_future),
             is_conditioned=f32(cond),
+            agent_affected=torch.as_tensor(windows.agent_affected),
         )
 
 
@@ -298,6 +304,9 @@ def tree_losses(
     num_modes = output.log_prob1.shape[1]
     target = batch.agent_valid & (batch.agent_kind == 0)
     mask = (target.unsqueeze(-1) & batch.future_valid).float()  # (N, A, T)
+    if config.affected_weight != 1.0:  # an unconditioned window cannot know what moved them
+        affected = batch.agent_affected & (batch.is_conditioned > 0).unsqueeze(-1)
+        mask = mask * (1.0 + (config.affected_weight - 1.0) * affected.float()).unsqueeze(-1)
     truth = batch.agent_future[..., :2]
     disp = (states[..., :2] - truth.unsqueeze(1)).norm(dim=-1)  # (N, L, A, T)
     count = mask.sum((1, 2))  # (N,)

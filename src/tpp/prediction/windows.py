@@ -44,10 +44,11 @@ SEGMENT_SPACING = 2.0  # [m] between segment points
 MAP_RADIUS = 80.0  # [m] lane segments farther from the ego are left out
 AGENT_RADIUS = 80.0  # [m] training windows leave out agents farther from the ego
 SIM_RADIUS = 60.0  # [m] counterfactual simulation: tracks farther from the ego are left out
+EGO_AFFECTED_M = 0.5  # [m] a counterfactual agent is ego-affected beyond this displacement
 VAL_NUSCENES = ("scene-0916", "scene-1100")
 VAL_NGSIM_MODULUS = 5  # about one NGSIM file in this many is held out
 VAL_NGSIM_SALT = "v1"  # prefix of the file stem hashed for the NGSIM split
-CACHE_VERSION = 3
+CACHE_VERSION = 4
 
 
 def to_frame(states: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -193,13 +194,16 @@ class Windows(SceneFeatures):
 
     `agent_future`: `(N, A, FUTURE_STEPS, 4)` the agents' states after now, scene frame;
     `future_valid`: `(N, A, FUTURE_STEPS)`; `ego_future`: `(N, FUTURE_STEPS, 4)` the
-    conditioning ego's; `is_counterfactual`: `(N,)`; `source`: `(N,)` index into `sources`.
+    conditioning ego's; `is_counterfactual`: `(N,)`; `agent_affected`: `(N, A)` the agents of
+    a counterfactual window that the ego's perturbation moved (`ego_affected_ids`); `source`:
+    `(N,)` index into `sources`.
     """
 
     agent_future: np.ndarray
     future_valid: np.ndarray
     ego_future: np.ndarray
     is_counterfactual: np.ndarray
+    agent_affected: np.ndarray
     source: np.ndarray
     sources: tuple[str, ...] = ()
 
@@ -276,6 +280,7 @@ def _empty_sample() -> dict:
         "future_valid": np.zeros((MAX_AGENTS, FUTURE_STEPS), bool),
         "ego_future": np.zeros((FUTURE_STEPS, 4)),
         "is_counterfactual": False,
+        "agent_affected": np.zeros(MAX_AGENTS, bool),
         "source": 0,
     }
 
@@ -293,9 +298,11 @@ def window_at(
     max_agents: int = MAX_AGENTS,
     is_counterfactual: bool = False,
     source: int = 0,
+    affected_ids: frozenset[str] = frozenset(),
 ) -> dict:
     """One window (a dict of the `Windows` fields without the leading axis) at log index `step`
-    with track `ego_index` as the conditioning ego; agents nearest to the ego first."""
+    with track `ego_index` as the conditioning ego; agents nearest to the ego first; the agents
+    named in `affected_ids` marked `agent_affected`."""
     from tpp.data.logs import scene_at
     from tpp.prediction.base import present_agents
 
@@ -316,12 +323,15 @@ def window_at(
         future[: len(tracks)] = to_frame(scene_log.states[tracks, steps], features.origin)
         future_valid[: len(tracks)] = scene_log.valid[tracks, steps]
     future[~future_valid] = 0.0
+    affected = np.zeros(max_agents, bool)
+    affected[: len(tracks)] = np.isin(np.array(agents.ids, dtype=object), list(affected_ids))
     sample = {f.name: getattr(features, f.name) for f in fields(SceneFeatures)}
     sample.update(
         agent_future=future,
         future_valid=future_valid,
         ego_future=to_frame(scene_log.states[ego_index, steps], features.origin),
         is_counterfactual=is_counterfactual,
+        agent_affected=affected,
         source=source,
     )
     return sample
@@ -466,6 +476,48 @@ def counterfactual_log(
     )
 
 
+def ego_affected_ids(
+    counterfactual: SceneLog, twin: SceneLog, steps: Iterable[int]
+) -> frozenset[str]:
+    """Ids of the agents of `counterfactual` whose position over the 2 s after any of `steps`
+    lies more than `EGO_AFFECTED_M` from the same agent's in `twin` (steps where both record
+    it); the ego (track 0) excluded."""
+    twin_track = {name: i for i, name in enumerate(twin.ids)}
+    out = set()
+    for track, name in enumerate(counterfactual.ids[1:], start=1):
+        other = twin_track.get(name)
+        if other is None:
+            continue
+        for step in steps:
+            window = slice(step + 1, step + 1 + FUTURE_STEPS)
+            both = counterfactual.valid[track, window] & twin.valid[other, window]
+            gap = np.hypot(
+                *(counterfactual.states[track, window, :2] - twin.states[other, window, :2]).T
+            )
+            if (gap[both] > EGO_AFFECTED_M).any():
+                out.add(name)
+                break
+    return frozenset(out)
+
+
+def counterfactual_case(
+    scene_log: SceneLog, ego_index: int, start: int, rng: np.random.Generator
+) -> tuple[SceneLog, frozenset[str]]:
+    """`counterfactual_log` and the ids of its agents that the ego's perturbation moved at its
+    window step `NUM_HIST`: against a twin simulation with the ego on its logged controls, no
+    noise (`ego_affected_ids`). Draws from `rng` only what `counterfactual_log` draws."""
+    counterfactual = counterfactual_log(scene_log, ego_index, start, rng)
+    twin = counterfactual_log(
+        scene_log,
+        ego_index,
+        start,
+        np.random.default_rng(0),
+        accel_sigma=0.0,
+        yaw_rate_sigma=0.0,
+    )
+    return counterfactual, ego_affected_ids(counterfactual, twin, [NUM_HIST])
+
+
 def counterfactual_windows(
     scene_log: SceneLog, num: int, seed: int = 0, source: int = 0
 ) -> list[dict]:
@@ -481,11 +533,20 @@ def counterfactual_windows(
         egos = conditioning_egos(scene_log, start)
         ego = egos[0] if egos[0] == scene_log.ego_index else int(rng.choice(egos))
         try:
-            sim_log = counterfactual_log(scene_log, ego, start, rng)
+            sim_log, affected_ids = counterfactual_case(scene_log, ego, start, rng)
         except ValueError as error:
             log.debug("counterfactual at %s failed: %s", start, error)
             continue
-        out.append(window_at(sim_log, NUM_HIST, 0, is_counterfactual=True, source=source))
+        out.append(
+            window_at(
+                sim_log,
+                NUM_HIST,
+                0,
+                is_counterfactual=True,
+                source=source,
+                affected_ids=affected_ids,
+            )
+        )
     return out
 
 
