@@ -301,7 +301,7 @@ class CounterfactualCase:
 
 
 def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
-    """`num` counterfactual logs of a source (`windows.counterfactual_log`), each with its one
+    """`num` counterfactual logs of a source (`windows.counterfactual_case`), each with its one
     window step and its ego-affected agents."""
     from tpp.prediction.windows import NUM_HIST, conditioning_egos, counterfactual_case
 
