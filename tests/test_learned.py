@@ -377,6 +377,15 @@ def test_affected_weight_reweighs_conditioned_windows_only():
         TrainConfig(affected_weight=0.0)
 
 
+def test_train_refuses_a_bad_setting_before_building_windows(tmp_path, capsys):
+    from tpp.cli import main
+
+    # the data directory does not exist: the setting is what is reported, at once
+    args = ["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m.pt")]
+    assert main([*args, "--affected-weight", "0"]) == 2
+    assert "affected_weight must be > 0" in capsys.readouterr().err
+
+
 def tiny_train_config(max_steps: int) -> TrainConfig:
     """A few plain steps (no augmentation, no warm-up) on the tiny windows."""
     return TrainConfig(

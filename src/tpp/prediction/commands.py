@@ -17,6 +17,20 @@ def _train(args: argparse.Namespace) -> int:
     from tpp.prediction.training import TrainConfig, train_and_save
     from tpp.prediction.windows import DEFAULT_CACHE_DIR, WindowConfig, split_windows
 
+    weights = {
+        name: getattr(args, name)
+        for name in ("wta_weight", "kl_weight", "affected_weight")
+        if getattr(args, name) is not None
+    }
+    config = TrainConfig(  # checked before the windows are built
+        minutes=args.minutes,
+        max_steps=args.max_steps,
+        batch_size=args.batch_size,
+        ema_decay=args.ema_decay,
+        seed=args.seed,
+        num_threads=args.threads,
+        **weights,
+    )
     started = time.perf_counter()
     window_config = WindowConfig(
         stride=args.stride,
@@ -49,20 +63,6 @@ def _train(args: argparse.Namespace) -> int:
         dropout=(ModelConfig.dropout if is_vector else 0.0)
         if args.dropout is None
         else args.dropout,
-    )
-    weights = {
-        name: getattr(args, name)
-        for name in ("wta_weight", "kl_weight", "affected_weight")
-        if getattr(args, name) is not None
-    }
-    config = TrainConfig(
-        minutes=args.minutes,
-        max_steps=args.max_steps,
-        batch_size=args.batch_size,
-        ema_decay=args.ema_decay,
-        seed=args.seed,
-        num_threads=args.threads,
-        **weights,
     )
     command = "tpp " + " ".join(sys.argv[1:])
     logs = train_windows.sources + (() if val_windows is None else val_windows.sources)
