@@ -158,6 +158,19 @@ def test_counterfactual_comparison_runs():
         assert delta["pairs"] >= 1 and delta["difference"] == delta["low"] == delta["high"] == 0.0
 
 
+def test_predict_eval_counterfactual_command(tmp_path, capsys):
+    from tpp.cli import main
+
+    out = tmp_path / "conditioning.json"
+    args = ["predict-eval", "--scenes", SYNTHETIC, "--predictor", "kinematic", "--out", str(out)]
+    assert main([*args, "--counterfactual", "--per-log", "2"]) == 0
+    data = json.loads(out.read_text())
+    assert {"conditioned", "unconditioned", "ego_affected_difference"} <= set(data)
+    printed = capsys.readouterr().out
+    assert "conditioned, ego-affected |" in printed
+    assert "conditioned - unconditioned, ego-affected, minADE:" in printed
+
+
 def test_predict_eval_command(tmp_path):
     from tpp.cli import main
 

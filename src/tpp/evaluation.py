@@ -278,9 +278,7 @@ def bootstrap_difference(
         return {"difference": float("nan"), "low": float("nan"), "high": float("nan"), "pairs": 0}
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, len(delta), size=(resamples, len(delta)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        boot = delta[picks].sum(1) / weight[picks].sum(1)
-    boot = boot[np.isfinite(boot)]
+    boot = delta[picks].sum(1) / weight[picks].sum(1)
     return {
         "difference": float(delta.sum() / weight.sum()),
         "low": float(np.percentile(boot, 2.5)),

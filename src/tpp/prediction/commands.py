@@ -119,7 +119,7 @@ def _predict_eval(args: argparse.Namespace) -> int:
     print(" | ".join(header + extra))
     for name, figures in rows:
         cells = [f"{figures[m]:.3f}" for m in METRICS] + [str(figures["num_samples"])]
-        cells += [f"{figures.get(m, float('nan')):.2f}" for m in extra]
+        cells += [f"{figures[m]:.2f}" for m in extra]
         print(" | ".join([name, *cells]))
     for name, delta in result.get("ego_affected_difference", {}).items():
         print(

@@ -26,6 +26,7 @@ import logging
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -233,13 +234,13 @@ def evaluate_windows(
     sources: Iterable[str],
     stride: int = 5,
     progress: bool = False,
-    scene_logs: Callable[[str], list[tuple[SceneLog, list[int]]]] | None = None,
+    scene_logs: Callable[[str], list[CounterfactualCase]] | None = None,
 ) -> dict:
     """The metrics (module docstring) of `predictor` over the windows of `sources`, every
-    `stride` steps. `scene_logs` maps a source to `(log, window steps)` pairs (default: the
-    source's log and every `stride`-th step with a fit ego), or to `(log, window steps,
-    affected ids)` triples (`CounterfactualCase`), which add `"ego_affected"`: the moving agents
-    among those ids, scored under the same best joint leaf."""
+    `stride` steps (default: the source's log and every `stride`-th step with a fit ego), or
+    over the `(log, window steps, affected ids)` cases that `scene_logs` maps a source to
+    (`CounterfactualCase`), which add `"ego_affected"`: the moving agents among those ids,
+    scored under the same best joint leaf."""
     from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
 
     sources = list(sources)
@@ -258,11 +259,10 @@ def evaluate_windows(
         if scene_logs is None:
             scene_log = load_eval_log(source)
             steps = range(NUM_HIST - 1, scene_log.num_steps - FUTURE_STEPS, stride)
-            pairs = [(scene_log, list(steps))]
+            cases = [(scene_log, list(steps), None)]
         else:
-            pairs = scene_logs(source)
-        for scene_log, steps, *rest in pairs:
-            affected_ids = rest[0] if rest else None
+            cases = scene_logs(source)
+        for scene_log, steps, affected_ids in cases:
             for window in scored_windows(predictor, scene_log, steps):
                 pred, prob, truth = window.pred[..., :2], window.prob, window.truth
                 is_eval, is_moving = window.is_eval, window.is_moving
@@ -287,17 +287,13 @@ def evaluate_windows(
     return out
 
 
-@dataclass(frozen=True)
-class CounterfactualCase:
+class CounterfactualCase(NamedTuple):
     """A counterfactual log, its window `steps` and the ids of the agents that the ego's
     perturbation moved (`windows.counterfactual_case`)."""
 
     log: SceneLog
     steps: list[int]
     affected_ids: frozenset[str]
-
-    def __iter__(self):  # unpacks as (log, steps, affected_ids), as `evaluate_windows` reads
-        return iter((self.log, self.steps, self.affected_ids))
 
 
 def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
