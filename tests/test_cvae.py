@@ -73,15 +73,7 @@ def test_the_posterior_reads_the_future_and_the_prior_does_not(architecture):
 
 def _tree(log_prob1, log_prob2, log_post1, log_post2) -> TreeOutput:
     n, b = log_prob1.shape
-    return TreeOutput(
-        states=torch.zeros(n, b * b, 1, 2, 4),
-        stage1=torch.zeros(n, b, 1, 1, 4),
-        branch_mode=torch.arange(b).expand(n, -1),
-        log_prob1=log_prob1,
-        log_prob2=log_prob2,
-        log_post1=log_post1,
-        log_post2=log_post2,
-    )
+    return TreeOutput(torch.zeros(n, b * b, 1, 2, 4), log_prob1, log_prob2, log_post1, log_post2)
 
 
 def test_kl_is_zero_when_posterior_equals_prior_and_positive_otherwise():

@@ -38,7 +38,6 @@ from tpp.prediction.training import (
     WindowBatch,
     evaluate_loss,
     forward_tree,
-    target_mask,
     train,
     tree_losses,
 )
@@ -423,52 +422,6 @@ def test_short_training_lowers_the_loss(tmp_path):
         np.testing.assert_array_equal(x.states, y.states)
         np.testing.assert_array_equal(x.prob, y.prob)
     assert loaded.config == SMALL
-
-
-def test_stage2_from_best_is_the_full_trees_branch_nearest_the_truth():
-    windows = _tiny_windows()
-    batch = WindowBatch.from_windows(windows)
-    torch.manual_seed(0)
-    model = BehaviorModel(SMALL).eval()
-    b = SMALL.num_modes
-    with torch.no_grad():
-        full = forward_tree(model, batch)
-        best = forward_tree(model, batch, stage2_from="best")
-    n, _, num_agents, num_steps, _ = full.states.shape
-    assert best.states.shape == (n, b, num_agents, num_steps, 4)
-    # the nearest stage-1 mode, by hand: mean displacement over the first stage's target steps
-    half = num_steps // 2
-    mask = target_mask(batch)[..., :half]
-    disp = (full.stage1[..., :2] - batch.agent_future[:, None, :, :half, :2]).norm(dim=-1)
-    count = mask.sum((1, 2)).clamp(min=1.0)[:, None]
-    nearest = ((disp * mask[:, None]).sum((2, 3)) / count).argmin(1)
-    torch.testing.assert_close(best.branch_mode[:, 0], nearest)
-    # its B leaves are the full tree's leaves under that mode, and so are its probabilities
-    rows = torch.arange(n)
-    leaves = full.states.view(n, b, b, num_agents, num_steps, 4)[rows, nearest]
-    torch.testing.assert_close(best.states, leaves)
-    torch.testing.assert_close(best.log_prob2[:, 0], full.log_prob2[rows, nearest])
-    # the losses read each leaf's own stage-1 mode: at this model's loss the winner among
-    # fewer leaves can only be as good or worse
-    config = TrainConfig()
-    with torch.no_grad():
-        a, c = tree_losses(full, batch, config), tree_losses(best, batch, config)
-    assert float(c["regression"]) >= float(a["regression"]) - 1e-6
-    torch.testing.assert_close(c["stage1_regression"], a["stage1_regression"])
-    with pytest.raises(ValueError, match="stage2_from"):
-        TrainConfig(stage2_from="some")
-    cvae = BehaviorModel(dataclasses.replace(SMALL, latent_posterior=True))
-    with pytest.raises(ValueError, match="CVAE"):
-        forward_tree(cvae, batch, stage2_from="best")
-
-
-def test_short_training_from_the_best_stage1_mode_lowers_the_loss():
-    windows = _tiny_windows()
-    config = dataclasses.replace(tiny_train_config(60), stage2_from="best")
-    torch.manual_seed(0)
-    before = evaluate_loss(BehaviorModel(SMALL), windows, config)
-    after = evaluate_loss(train(windows, windows, SMALL, config).model, windows, config)
-    assert after < 0.8 * before
 
 
 def test_weight_average_follows_the_weights_and_is_what_training_returns():

@@ -27,7 +27,6 @@ def _train(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         batch_size=args.batch_size,
         ema_decay=args.ema_decay,
-        stage2_from=args.stage2_from,
         seed=args.seed,
         num_threads=args.threads,
         **weights,
@@ -167,13 +166,6 @@ def add_learning_commands(commands) -> None:
         type=float,
         default=0.0,
         help="keep a moving average of the weights with this decay per step and save it (0: off)",
-    )
-    train.add_argument(
-        "--stage2-from",
-        choices=("all", "best"),
-        default="all",
-        help="stage 2 continues every stage-1 mode (all) or only the one nearest the truth "
-        "(best: a step about half as long)",
     )
     train.add_argument("--hidden", type=int, default=64)
     train.add_argument("--num-modes", type=int, default=4)

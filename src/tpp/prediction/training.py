@@ -1,10 +1,7 @@
 """Training the behaviour model on windows (`tpp.prediction.windows`): losses, loop, curves.
 
 Each window is predicted as the full two-stage scenario tree under the window's ego future
-(stage 2 from every stage-1 mode), `B^2` joint leaves of the whole horizon; or, with
-`TrainConfig.stage2_from="best"`, stage 2 from the one stage-1 mode nearest the truth only, `B`
-leaves, a step about half as long (the full tree's stage 2 reads `B` times the contexts of
-stage 1). Losses:
+(stage 2 from every stage-1 mode), `B^2` joint leaves of the whole horizon. Losses:
 
 - winner-takes-all joint displacement: the leaf with the smallest mean displacement over all
   target agents and steps gets the regression loss (mean displacement [m]); likewise the best
@@ -59,7 +56,6 @@ from tpp.prediction.windows import NUM_HIST, STAGE_STEPS, Windows
 log = logging.getLogger(__name__)
 
 COLLISION_KINDS = (0, 2)  # vehicles and cyclists
-STAGE2_FROM = ("all", "best")  # which stage-1 modes stage 2 continues in training
 
 
 @dataclass(frozen=True)
@@ -88,8 +84,6 @@ class TrainConfig:
     agent_collision_weight: float = 0.5
     affected_weight: float = 1.0  # regression weight of a counterfactual window's agents that
     # the ego's perturbation moved (`Windows.agent_affected`) against every other agent's 1
-    stage2_from: str = "all"  # one of STAGE2_FROM: stage 2 from every stage-1 mode, or from
-    # the one nearest the truth only (not for a CVAE, whose ELBO enumerates all leaves)
     ema_decay: float = 0.0  # the model returned is an exponential moving average of the
     # weights with this decay per step (0: the last weights)
     val_every: int = 250  # steps between validation losses
@@ -101,10 +95,6 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if not self.affected_weight > 0.0:
             raise ValueError(f"TrainConfig.affected_weight must be > 0, got {self.affected_weight}")
-        if self.stage2_from not in STAGE2_FROM:
-            raise ValueError(
-                f"TrainConfig.stage2_from must be one of {STAGE2_FROM}, got {self.stage2_from!r}"
-            )
 
 
 @dataclass
@@ -167,38 +157,18 @@ class WindowBatch:
 
 @dataclass
 class TreeOutput:
-    """The tree of `K` stage-1 branches continued by stage 2 (`K = B`, or 1 with
-    `stage2_from="best"`). `states`: `(N, K * B, A, 2T, 4)` the leaves over the horizon, leaf
-    `k * B + b2`; `stage1`: `(N, B, A, T, 4)` every stage-1 mode; `branch_mode`: `(N, K)` the
-    stage-1 mode of each branch; `log_prob1`: `(N, B)` the prior; `log_prob2`: `(N, K, B)`
-    stage 2's given the branch; `log_post1`, `log_post2`: the posterior's likewise, given the
-    true future (None: the model has none, or the latent is Gaussian)."""
+    """`states`: `(N, B^2, A, 2T, 4)` the leaves over the horizon; `log_prob1`: `(N, B)` the
+    prior; `log_prob2`: `(N, B, B)` stage 2's given stage 1's mode; `log_post1`, `log_post2`:
+    the posterior's likewise, given the true future (None: the model has none, or the latent
+    is Gaussian)."""
 
     states: torch.Tensor
-    stage1: torch.Tensor
-    branch_mode: torch.Tensor
     log_prob1: torch.Tensor
     log_prob2: torch.Tensor
     log_post1: torch.Tensor | None = None
     log_post2: torch.Tensor | None = None
-    base: torch.Tensor | None = None  # (N, K, A, 2T, 4): stage 1's base, then stage 2's
-    # under each branch (None: the model has no base head)
-
-
-def target_mask(batch: WindowBatch) -> torch.Tensor:
-    """`(N, A, T)` 1 where an agent's future step is fitted: valid vehicles' recorded steps."""
-    target = batch.agent_valid & (batch.agent_kind == 0)
-    return (target.unsqueeze(-1) & batch.future_valid).float()
-
-
-def nearest_mode(stage1: torch.Tensor, batch: WindowBatch) -> torch.Tensor:
-    """`(N,)` the stage-1 mode of `stage1` `(N, B, A, T, 4)` with the smallest mean
-    displacement from the truth over the window's target agents (0 where it has none)."""
-    steps = stage1.shape[3]
-    mask = target_mask(batch)[..., :steps]  # (N, A, T)
-    with torch.no_grad():
-        disp = (stage1[..., :2] - batch.agent_future[:, None, :, :steps, :2]).norm(dim=-1)
-        return (disp * mask.unsqueeze(1)).sum((2, 3)).argmin(1)
+    base: torch.Tensor | None = None  # (N, B, A, 2T, 4): stage 1's base, then stage 2's
+    # under each stage-1 mode (None: the model has no base head)
 
 
 def forward_tree(
@@ -206,17 +176,8 @@ def forward_tree(
     batch: WindowBatch,
     latent: str = "discrete",
     generator: torch.Generator | None = None,
-    stage2_from: str = "all",
 ) -> TreeOutput:
-    """Both stages of every window's scenario tree under its ego future, stage 2 from every
-    stage-1 mode or (`stage2_from="best"`) from the one nearest the truth (`nearest_mode`)."""
-    if stage2_from not in STAGE2_FROM:
-        raise ValueError(f"stage2_from must be one of {STAGE2_FROM}, got {stage2_from!r}")
-    if stage2_from == "best" and model.config.latent_posterior:
-        raise ValueError(
-            "stage2_from='best' does not train a CVAE (ModelConfig.latent_posterior): its ELBO "
-            "enumerates every leaf"
-        )
+    """Both stages of every window's scenario tree under its ego future."""
     n = batch.agent_hist.shape[0]
     steps = model.config.stage_steps
     num_modes = model.config.num_modes
@@ -246,31 +207,23 @@ def forward_tree(
     out1 = model.stage(
         ctx, pairs1, maps, map_tokens, model.latent(latent, n, generator)
     )  # (N, B, A, T, 4)
-    if stage2_from == "all":
-        branch_mode = torch.arange(num_modes).expand(n, -1)  # (N, K = B)
-    else:
-        branch_mode = nearest_mode(out1.states, batch).unsqueeze(1)  # (N, K = 1)
-    num_branches = branch_mode.shape[1]
-    continued = out1.states[torch.arange(n).unsqueeze(1), branch_mode]  # (N, K, A, T, 4)
-    ctx2 = model.advance(ctx, pairs1, continued, out1.features)
+    ctx2 = model.advance(ctx, pairs1, out1.states, out1.features)
     pairs2 = PairBatch(
-        torch.arange(n * num_branches),
-        (segment2 * mask).repeat_interleave(num_branches, 0),
-        cond.repeat_interleave(num_branches),
+        torch.arange(n * num_modes),
+        (segment2 * mask).repeat_interleave(num_modes, 0),
+        cond.repeat_interleave(num_modes),
     )
     out2 = model.stage(
-        ctx2, pairs2, maps, map_tokens, model.latent(latent, n * num_branches, generator)
+        ctx2, pairs2, maps, map_tokens, model.latent(latent, n * num_modes, generator)
     )
     num_agents = batch.agent_hist.shape[1]
-    first = continued.unsqueeze(2).expand(-1, -1, num_modes, -1, -1, -1)
-    second = out2.states.view(n, num_branches, num_modes, num_agents, steps, 4)
-    states = torch.cat([first, second], -2).reshape(
-        n, num_branches * num_modes, num_agents, 2 * steps, 4
-    )
+    first = out1.states.unsqueeze(2).expand(-1, -1, num_modes, -1, -1, -1)
+    second = out2.states.view(n, num_modes, num_modes, num_agents, steps, 4)
+    states = torch.cat([first, second], -2).reshape(n, num_modes**2, num_agents, 2 * steps, 4)
     base = None
     if out1.base is not None:
-        base2 = out2.base.view(n, num_branches, num_agents, steps, 4)
-        base1 = out1.base.unsqueeze(1).expand(-1, num_branches, -1, -1, -1)
+        base2 = out2.base.view(n, num_modes, num_agents, steps, 4)
+        base1 = out1.base.unsqueeze(1).expand(-1, num_modes, -1, -1, -1)
         base = torch.cat([base1, base2], -2)
     log_post1 = log_post2 = None
     if model.config.latent_posterior and latent == "discrete":
@@ -295,10 +248,8 @@ def forward_tree(
         log_post2 = F.log_softmax(post2, -1).view(n, num_modes, num_modes)
     return TreeOutput(
         states=states,
-        stage1=out1.states,
-        branch_mode=branch_mode,
         log_prob1=F.log_softmax(out1.logits, -1),
-        log_prob2=F.log_softmax(out2.logits, -1).view(n, num_branches, num_modes),
+        log_prob2=F.log_softmax(out2.logits, -1).view(n, num_modes, num_modes),
         log_post1=log_post1,
         log_post2=log_post2,
         base=base,
@@ -348,10 +299,11 @@ def tree_losses(
     output: TreeOutput, batch: WindowBatch, config: TrainConfig, latent: str = "discrete"
 ) -> dict[str, torch.Tensor]:
     """The loss terms by name and their weighted `total`."""
-    states = output.states  # (N, L = K * B, A, T, 4)
+    states = output.states  # (N, L, A, T, 4)
     n, num_leaves, num_agents, num_steps, _ = states.shape
     num_modes = output.log_prob1.shape[1]
-    mask = target_mask(batch)  # (N, A, T)
+    target = batch.agent_valid & (batch.agent_kind == 0)
+    mask = (target.unsqueeze(-1) & batch.future_valid).float()  # (N, A, T)
     if config.affected_weight != 1.0:  # an unconditioned window cannot know what moved them
         affected = batch.agent_affected & (batch.is_conditioned > 0).unsqueeze(-1)
         mask = mask * (1.0 + (config.affected_weight - 1.0) * affected.float()).unsqueeze(-1)
@@ -362,8 +314,6 @@ def tree_losses(
     per_leaf = (disp * mask.unsqueeze(1)).sum((2, 3)) / count.clamp(min=1.0).unsqueeze(1)
     winner = per_leaf.detach().argmin(1)  # (N,)
     rows = torch.arange(n)
-    branch, second = winner // num_modes, winner % num_modes  # the winner's branch, stage-2 mode
-    first = output.branch_mode[rows, branch]  # and its stage-1 mode
     best = per_leaf[rows, winner]
     weight = has.float() / has.float().sum().clamp(min=1.0)
     regression = (best * weight).sum()
@@ -371,21 +321,22 @@ def tree_losses(
     # stage 1 on its own: the best of its B modes over the first stage's steps
     steps1 = num_steps // 2
     mask1 = mask[..., :steps1]
-    stage1 = output.stage1[..., :2]  # (N, B, A, T/2, 2)
+    stage1 = states[:, ::num_modes, :, :steps1, :2]  # (N, B, A, T/2, 2), leaves j * B
     disp1 = (stage1 - truth[:, None, :, :steps1]).norm(dim=-1)
     per_mode1 = (disp1 * mask1.unsqueeze(1)).sum((2, 3)) / mask1.sum((1, 2)).clamp(min=1.0)[:, None]
     regression1 = (per_mode1.min(1).values * weight).sum()
     terms = {"regression": regression, "other_leaves": others, "stage1_regression": regression1}
     if output.base is not None:  # every agent's base motion (under the winner's first mode)
-        base = output.base[rows, branch, :, :, :2]  # (N, A, 2T, 2)
+        base = output.base[rows, winner // num_modes, :, :, :2]  # (N, A, 2T, 2)
         base_disp = (base - truth).norm(dim=-1)
         per_window = (base_disp * mask).sum((1, 2)) / count.clamp(min=1.0)
         terms["base_regression"] = (per_window * weight).sum()
     else:
         terms["base_regression"] = torch.zeros(())
     if latent == "discrete":
+        first, second = winner // num_modes, winner % num_modes
         ce1 = -output.log_prob1[rows, first]
-        ce2 = -output.log_prob2[rows, branch, second]
+        ce2 = -output.log_prob2[rows, first, second]
         terms["classification"] = ((ce1 + ce2) * weight).sum()
     else:
         terms["classification"] = torch.zeros(())
@@ -394,6 +345,7 @@ def tree_losses(
         expected, kl = elbo_terms(output, per_leaf)
         terms["expected_regression"] = (expected * weight).sum()
         terms["kl"] = (kl * weight).sum()
+        first, second = winner // num_modes, winner % num_modes
         ce = -output.log_post1[rows, first] - output.log_post2[rows, first, second]
         terms["posterior_classification"] = (ce * weight).sum()
     # collisions: inscribed circles of predicted road users against the ego and each other,
@@ -517,8 +469,7 @@ def training_step(
 ) -> dict[str, torch.Tensor]:
     """One optimisation step on `batch`: both stages' tree, the losses (`tree_losses`, returned),
     backward, gradients clipped to norm 5, the optimiser's step."""
-    output = forward_tree(model, batch, latent, generator, config.stage2_from)
-    terms = tree_losses(output, batch, config, latent)
+    terms = tree_losses(forward_tree(model, batch, latent, generator), batch, config, latent)
     optimizer.zero_grad(set_to_none=True)
     terms["total"].backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
