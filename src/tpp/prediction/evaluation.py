@@ -22,7 +22,6 @@ in which the ego drives its logged controls): the only ones ego conditioning can
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,8 +39,6 @@ from tpp.types import (
     SceneLog,
     State,
 )
-
-log = logging.getLogger(__name__)
 
 MOVING_SPEED = 1.0  # [m/s]
 METRICS = ("minADE", "minFDE", "meanADE", "meanFDE")
@@ -299,24 +296,16 @@ class CounterfactualCase(NamedTuple):
 def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
     """`num` counterfactual logs of a source (`windows.counterfactual_case`), each with its one
     window step and its ego-affected agents."""
-    from tpp.prediction.windows import NUM_HIST, conditioning_egos, counterfactual_case
+    from tpp.prediction.windows import NUM_HIST, counterfactual_starts, draw_counterfactual
 
     scene_log = load_eval_log(source)
     rng = np.random.default_rng(seed)
-    starts = [s for s in range(scene_log.num_steps) if conditioning_egos(scene_log, s)]
+    starts = counterfactual_starts(scene_log)
     out = []
-    for _ in range(num):
-        if not starts:
-            break
-        start = int(rng.choice(starts))
-        egos = conditioning_egos(scene_log, start)
-        ego = egos[0] if egos[0] == scene_log.ego_index else int(rng.choice(egos))
-        try:
-            counterfactual, affected_ids = counterfactual_case(scene_log, ego, start, rng)
-        except ValueError as error:
-            log.debug("counterfactual of %s at %s failed: %s", source, start, error)
-            continue
-        out.append(CounterfactualCase(counterfactual, [NUM_HIST], affected_ids))
+    for _ in range(num if starts else 0):
+        case = draw_counterfactual(scene_log, starts, rng)
+        if case is not None:
+            out.append(CounterfactualCase(case[0], [NUM_HIST], case[1]))
     return out
 
 

@@ -518,25 +518,41 @@ def counterfactual_case(
     return counterfactual, ego_affected_ids(counterfactual, twin, [NUM_HIST])
 
 
+def counterfactual_starts(scene_log: SceneLog) -> list[int]:
+    """The log steps a counterfactual may start from: those with a conditioning ego."""
+    return [s for s in range(scene_log.num_steps) if conditioning_egos(scene_log, s)]
+
+
+def draw_counterfactual(
+    scene_log: SceneLog, starts: list[int], rng: np.random.Generator
+) -> tuple[SceneLog, frozenset[str]] | None:
+    """One `counterfactual_case` from a random step of `starts` (`counterfactual_starts`) and
+    conditioning ego (the logged ego where it is recorded, else a random recorded vehicle), or
+    None where its simulation fails."""
+    start = int(rng.choice(starts))
+    egos = conditioning_egos(scene_log, start)
+    ego = egos[0] if egos[0] == scene_log.ego_index else int(rng.choice(egos))
+    try:
+        return counterfactual_case(scene_log, ego, start, rng)
+    except ValueError as error:
+        log.debug("counterfactual at step %s failed: %s", start, error)
+        return None
+
+
 def counterfactual_windows(
     scene_log: SceneLog, num: int, seed: int = 0, source: int = 0
 ) -> list[dict]:
-    """`num` counterfactual windows (`counterfactual_log`), each from a random start step and
-    conditioning ego (the logged ego where it is recorded, else a random recorded vehicle)."""
+    """`num` counterfactual windows (`draw_counterfactual`; up to `3 num` draws)."""
     rng = np.random.default_rng(seed)
-    starts = [s for s in range(scene_log.num_steps) if conditioning_egos(scene_log, s)]
+    starts = counterfactual_starts(scene_log)
     out = []
     for _ in range(num * 3):
         if len(out) >= num or not starts:
             break
-        start = int(rng.choice(starts))
-        egos = conditioning_egos(scene_log, start)
-        ego = egos[0] if egos[0] == scene_log.ego_index else int(rng.choice(egos))
-        try:
-            sim_log, affected_ids = counterfactual_case(scene_log, ego, start, rng)
-        except ValueError as error:
-            log.debug("counterfactual at %s failed: %s", start, error)
+        case = draw_counterfactual(scene_log, starts, rng)
+        if case is None:
             continue
+        sim_log, affected_ids = case
         out.append(
             window_at(
                 sim_log,
