@@ -19,13 +19,13 @@ import argparse
 from pathlib import Path
 
 from tpp.config import CostWeights, PlannerConfig, PredictorConfig, SamplerConfig
-from tpp.evaluation import EvalConfig, _latest, evaluate, read_records
-from tpp.experiment import (
+from tpp.eval.experiment import (
     DATASETS,
     closed_loop_markdown,
     closed_loop_verdicts,
     tpp_against_baselines,
 )
+from tpp.eval.runner import EvalConfig, evaluate, latest_records, read_records
 from tpp.sim.closed_loop import SimConfig
 
 PLANNERS = ["tpp", "nce", "ncr", "ncg"]
@@ -144,7 +144,7 @@ def main() -> None:
                 workers=args.workers,
             )
             table.setdefault(dataset, {})[predictor] = summary
-            records = _latest(read_records(out / f"{folder}_{predictor}" / "episodes.jsonl"))
+            records = latest_records(read_records(out / f"{folder}_{predictor}" / "episodes.jsonl"))
             paired.setdefault(dataset, {})[predictor] = tpp_against_baselines(records, planners)
             print(closed_loop_markdown({dataset: {predictor: summary}}), flush=True)
     custom_collision = args.collision_weight != CostWeights().collision

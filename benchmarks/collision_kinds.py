@@ -46,9 +46,9 @@ def configs_from_settings(settings: dict):
 
 def classify(job: tuple[dict, dict]) -> dict:
     record, settings = job
-    from tpp.evaluation import load_episode_log
+    from tpp.data.sources import load_episode_log
     from tpp.metrics.rollout import first_contact
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
     from tpp.sim.closed_loop import Simulation, rollout
 
     sim_config, planner_config = configs_from_settings(settings)
@@ -64,7 +64,7 @@ def classify(job: tuple[dict, dict]) -> dict:
 
 
 def main() -> None:
-    from tpp.evaluation import _latest, read_records
+    from tpp.eval.runner import latest_records, read_records
 
     parser = argparse.ArgumentParser()
     parser.add_argument("runs", nargs="+")
@@ -74,7 +74,7 @@ def main() -> None:
     jobs = []
     for run in args.runs:
         settings = json.loads((Path(run) / "settings.json").read_text())
-        records = _latest(read_records(Path(run) / "episodes.jsonl"))
+        records = latest_records(read_records(Path(run) / "episodes.jsonl"))
         jobs += [(r, settings) for r in records if r.get("has_collision")]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(classify, jobs))

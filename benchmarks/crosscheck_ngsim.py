@@ -29,9 +29,9 @@ AREA_EPS = 1e-6  # [m^2] less ego area than this outside a road counts as inside
 
 def run_scene(path: str) -> dict:
     """Every variant's `crosscheck` result for one scenario file (or the error that stopped it)."""
-    from tpp.data.logs import load_log
+    from tpp.data.sources import load_log
     from tpp.metrics.crosscheck import constant_velocity_rollout, crosscheck
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
     from tpp.sim.closed_loop import SimConfig, Simulation, rollout
     from tpp.types import State
 
@@ -138,7 +138,7 @@ def main() -> None:
     parser.add_argument("--out", default="crosscheck_ngsim.json")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     args = parser.parse_args()
-    from tpp.data.logs import iter_sources
+    from tpp.data.sources import iter_sources
     from tpp.io import write_json
 
     files = iter_sources(args.scenes)[: args.limit]

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 from tpp.io import write_json
-from tpp.prediction.model import ModelConfig
-from tpp.prediction.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
-from tpp.prediction.windows import WindowConfig, split_windows
+from tpp.learning.model import ModelConfig
+from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
+from tpp.learning.windows import WindowConfig, split_windows
 
 OBJECTIVES = {  # name -> (wta_weight, kl_weight, posterior_winner_weight)
     "elbo": (0.0, 1.0, 0.0),
@@ -88,7 +88,7 @@ def main() -> None:
     pick = np.sort(np.random.default_rng(1).choice(len(val_windows), 256, replace=False))
     val_windows = val_windows.take(pick)
     if args.checkpoint:
-        from tpp.prediction.learned import load_model
+        from tpp.learning.learned import load_model
 
         checkpoints = {}
         for path in args.checkpoint:

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from tpp.evaluation import expand_sources, load_episode_log
-from tpp.experiment import DATASETS
+from tpp.data.sources import expand_sources, load_episode_log
+from tpp.eval.experiment import DATASETS
 from tpp.io import write_json
-from tpp.planner.tpp import make_planner
+from tpp.registry import make_planner
 from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 from tpp.types import State
 

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from tpp.integrations.highway_env import ENV_IDS, HighwayConfig, evaluate, summarize
+from tpp.eval.highway import evaluate_highway
+from tpp.integrations.highway_env import ENV_IDS, HighwayConfig, summarize
 from tpp.io import atomic_path, write_json
 
 PLANNERS = ("tpp", "ncr", "ncg", "idm")
@@ -100,7 +101,7 @@ def main() -> None:
             for planner in planners:
                 bar.set_postfix_str(f"{env_id} {planner}")
                 config = HighwayConfig(env_id=env_id, planner=planner, predictor=args.predictor)
-                evaluate(
+                evaluate_highway(
                     config,
                     args.episodes,
                     args.seed,

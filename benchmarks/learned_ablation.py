@@ -22,9 +22,9 @@ import numpy as np
 import torch
 
 from tpp.io import write_json
-from tpp.prediction.model import ModelConfig, StageModel
-from tpp.prediction.training import TrainConfig, WindowBatch, forward_tree, train
-from tpp.prediction.windows import WindowConfig, Windows, split_windows
+from tpp.learning.model import ModelConfig, StageModel
+from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train
+from tpp.learning.windows import WindowConfig, Windows, split_windows
 
 VARIANTS = {  # name -> the ModelConfig options it sets
     "neither": {"leader_features": False, "base_head": False},

@@ -16,14 +16,14 @@ import json
 import numpy as np
 
 from tpp.io import write_json
-from tpp.prediction.base import make_predictor
-from tpp.prediction.evaluation import (
+from tpp.learning.predict_eval import (
     ScoredWindow,
     expand_eval_sources,
     load_eval_log,
     scored_windows,
 )
-from tpp.prediction.windows import FUTURE_STEPS, MAX_AGENTS, NUM_HIST
+from tpp.learning.windows import FUTURE_STEPS, MAX_AGENTS, NUM_HIST
+from tpp.registry import make_predictor
 from tpp.types import State
 
 COLUMNS = ("joint_min", "marginal_min", "mean", "cv", "along", "across")

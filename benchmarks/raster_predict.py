@@ -22,7 +22,7 @@ def main() -> None:
     from tpp.bench import median_ms, standard_inputs
     from tpp.io import write_json
     from tpp.planner.tpp import TreePlanner
-    from tpp.prediction.base import make_predictor
+    from tpp.registry import make_predictor
 
     scene, config, tree, _ = standard_inputs()
     results = {}

@@ -18,8 +18,8 @@ from tpp.bench import call_times_ms
 from tpp.config import PlannerConfig
 from tpp.data.logs import scene_at
 from tpp.io import write_json
-from tpp.prediction.base import make_predictor
-from tpp.prediction.windows import NUM_HIST, eval_ego, load_training_log
+from tpp.learning.windows import NUM_HIST, eval_ego, load_training_log
+from tpp.registry import make_predictor
 from tpp.sampler.tree import sample_scene_tree
 
 CASES = (  # (log under the data directory, step)

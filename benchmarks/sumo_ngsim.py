@@ -19,14 +19,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from tpp.evaluation import (
-    OPTIONAL_RATES,
-    SUMMARY_KEYS,
-    EvalConfig,
-    evaluate,
-    expand_sources,
-    read_records,
-)
+from tpp.data.sources import expand_sources
+from tpp.eval.runner import OPTIONAL_RATES, SUMMARY_KEYS, EvalConfig, evaluate, read_records
 from tpp.io import atomic_path
 from tpp.sim.closed_loop import SimConfig
 

@@ -1,5 +1,5 @@
 """Collisions against progress as one cost weight moves, and TPP against each baseline at equal
-progress (`tpp.evaluation.at_equal_progress`).
+progress (`tpp.eval.runner.at_equal_progress`).
 
     python benchmarks/trade_off.py --runs results/sweep_collision/w250 results/sweep_collision/w500 ...
         [--weight collision] [--at 250,500,1000,2000] [--out results/sweep_collision]
@@ -15,16 +15,11 @@ import argparse
 import json
 from pathlib import Path
 
-from tpp.evaluation import (
-    SETTINGS_FILE,
-    _latest,
-    at_equal_progress,
-    read_records,
-    summarize,
-)
-from tpp.experiment import DATASETS
-from tpp.experiment import _planner_order as _order
+from tpp.eval.experiment import DATASETS
+from tpp.eval.experiment import planner_order as _order
+from tpp.eval.runner import SETTINGS_FILE, latest_records, read_records, summarize
 from tpp.io import atomic_path, write_json
+from tpp.metrics.stats import at_equal_progress
 
 
 def read_sweep(runs: list[Path], weight: str) -> dict[str, dict[float, list[dict]]]:
@@ -42,7 +37,7 @@ def read_sweep(runs: list[Path], weight: str) -> dict[str, dict[float, list[dict
             if weight not in cost:
                 raise SystemExit(f"{path}: no cost weight {weight!r}; known: {', '.join(cost)}")
             value = float(cost[weight])
-            records = _latest(read_records(folder / "episodes.jsonl"))
+            records = latest_records(read_records(folder / "episodes.jsonl"))
             sweep.setdefault(folder.name, {})[value] = records
     return sweep
 

@@ -23,7 +23,7 @@ DATASETS = ("nuscenes_mini", "commonroad_ngsim")
 
 def scores(predictor, data: str) -> dict:
     """minADE / minFDE per dataset on the validation logs."""
-    from tpp.prediction.evaluation import evaluate_windows, expand_eval_sources
+    from tpp.learning.predict_eval import evaluate_windows, expand_eval_sources
 
     out = {}
     for dataset in DATASETS:
@@ -34,9 +34,9 @@ def scores(predictor, data: str) -> dict:
 
 
 def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
-    from tpp.prediction.learned import save_checkpoint
-    from tpp.prediction.training import TrainConfig, train
-    from tpp.prediction.windows import WindowConfig, split_windows
+    from tpp.learning.learned import save_checkpoint
+    from tpp.learning.training import TrainConfig, train
+    from tpp.learning.windows import WindowConfig, split_windows
 
     windows, _ = split_windows(args.data, WindowConfig(seed=args.seed), progress=True)
     config = TrainConfig(
@@ -59,7 +59,7 @@ def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
 
 
 def main() -> None:
-    from tpp.prediction.training import TrainConfig
+    from tpp.learning.training import TrainConfig
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="../shared/data")
@@ -77,7 +77,7 @@ def main() -> None:
     parser.add_argument("--snapshots", default="results/training_curve_checkpoints")
     parser.add_argument("--out", default="results/training_curve.json")
     args = parser.parse_args()
-    from tpp.prediction.base import make_predictor
+    from tpp.registry import make_predictor
 
     out = Path(args.out)
     snapshots = Path(args.snapshots) / args.name

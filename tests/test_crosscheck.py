@@ -25,7 +25,7 @@ def _ngsim(shared_data: Path, name: str) -> Path:
 
 
 def _cv_rollout(path: Path, speed_gain: float = 1.0, speed_offset: float = 0.0):
-    from tpp.data.logs import load_log
+    from tpp.data.sources import load_log
 
     log = load_log(path)
     speed = speed_gain * log.states[log.ego_index, 0, State.V] + speed_offset
@@ -107,11 +107,11 @@ def test_obvious_overlap_and_departure_are_found_by_both(shared_data: Path) -> N
 @pytest.mark.data
 def test_load_commonroad_keeps_the_scenario_frame(shared_data: Path) -> None:
     path = _ngsim(shared_data, "USA_US101-16_1_T-1.xml.gz")
-    from tpp.data.commonroad import _read
-    from tpp.data.logs import load_log
+    from tpp.data.commonroad import read_scenario
+    from tpp.data.sources import load_log
 
     log = load_log(path)
-    scenario, problems = _read(path)
+    scenario, problems = read_scenario(path)
     for obstacle in scenario.dynamic_obstacles[:5]:
         track = log.ids.index(str(obstacle.obstacle_id))
         for state in obstacle.prediction.trajectory.state_list[::10]:
@@ -121,8 +121,8 @@ def test_load_commonroad_keeps_the_scenario_frame(shared_data: Path) -> None:
 
 
 def test_constant_velocity_rollout_drives_straight() -> None:
+    from tpp.data.sources import log_from_scene
     from tpp.data.synthetic import make_scene
-    from tpp.sim.closed_loop import log_from_scene
 
     log = log_from_scene(make_scene("highway", seed=0))
     rollout = constant_velocity_rollout(log, num_steps=50, speed=10.0, yaw_offset=0.1)

@@ -13,15 +13,16 @@ import torch
 
 from test_learned import _tiny_windows, tiny_train_config
 from tpp.data.synthetic import make_scene
-from tpp.prediction.learned import (
+from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
     SHIPPED,
     LearnedPredictor,
     load_model,
     save_checkpoint,
 )
-from tpp.prediction.model import ModelConfig, make_model
-from tpp.prediction.training import (
+from tpp.learning.model import ModelConfig
+from tpp.learning.raster_models import make_model
+from tpp.learning.training import (
     TreeOutput,
     WindowBatch,
     discrete_kl,
@@ -195,7 +196,8 @@ def test_the_behaviour_checkpoint_loads_without_the_flag_and_the_raster_ones_wit
 
 
 def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, monkeypatch):
-    from tpp.prediction import commands, training
+    from tpp import commands_learning as commands
+    from tpp.learning import training
 
     seen = []
 
@@ -205,9 +207,9 @@ def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, mo
 
     windows = _tiny_windows()
     monkeypatch.setattr(training, "train_and_save", fake_train_and_save)
-    monkeypatch.setattr("tpp.prediction.windows.data_files", lambda data: ["a", "b"])
-    monkeypatch.setattr("tpp.prediction.windows.split_files", lambda files, split: files)
-    monkeypatch.setattr("tpp.prediction.windows.cached_windows", lambda *args, **kwargs: windows)
+    monkeypatch.setattr("tpp.learning.windows.data_files", lambda data: ["a", "b"])
+    monkeypatch.setattr("tpp.learning.windows.split_files", lambda files, split: files)
+    monkeypatch.setattr("tpp.learning.windows.cached_windows", lambda *args, **kwargs: windows)
     from tpp.cli import main
 
     for model, extra, expected in [

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from tpp import experiment
 from tpp.cli import main
-from tpp.experiment import ExperimentConfig, closed_loop_sources, quick_config, run_paper
+from tpp.eval import experiment
+from tpp.eval.experiment import ExperimentConfig, closed_loop_sources, quick_config, run_paper
 
 
 @pytest.fixture(scope="module")
@@ -39,10 +39,10 @@ def test_rerun_resumes_without_recomputing(quick_report, monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("recomputed a finished piece")
 
-    monkeypatch.setattr("tpp.prediction.evaluation.evaluate_windows", fail)
-    monkeypatch.setattr("tpp.prediction.evaluation.counterfactual_comparison", fail)
+    monkeypatch.setattr("tpp.learning.predict_eval.evaluate_windows", fail)
+    monkeypatch.setattr("tpp.learning.predict_eval.counterfactual_comparison", fail)
     monkeypatch.setattr("tpp.bench.run_benchmarks", fail)
-    monkeypatch.setattr("tpp.evaluation.run_episode", fail)
+    monkeypatch.setattr("tpp.eval.runner.run_episode", fail)
     run_paper(quick_config(), out)
     for path, text in before.items():
         if path.name != "summary.json":
@@ -93,7 +93,7 @@ def _record(planner: str, seed: int, collision_rate: float, steps: int = 100) ->
 
 
 def test_paired_difference_and_its_interval():
-    from tpp.evaluation import paired_difference
+    from tpp.metrics.stats import paired_difference
 
     # TPP collides in none of 20 episodes, the baseline in 10 % of the steps of every one
     records = [_record("tpp", i, 0.0) for i in range(20)]
@@ -113,7 +113,7 @@ def test_paired_difference_and_its_interval():
 
 
 def test_bootstrap_difference_weights_the_pairs():
-    from tpp.evaluation import bootstrap_difference
+    from tpp.metrics.stats import bootstrap_difference
 
     # windows of 1 and 3 agents, summed differences -1 and -3 m: -1 m an agent in every resample
     result = bootstrap_difference(np.array([-1.0, -3.0]), np.array([1.0, 3.0]))
@@ -126,7 +126,7 @@ def test_bootstrap_difference_weights_the_pairs():
 
 
 def test_paired_progress_is_the_mean_of_the_episodes_differences():
-    from tpp.evaluation import paired_difference
+    from tpp.metrics.stats import paired_difference
 
     # a long and a short episode: progress is not weighted by steps, as rates are
     records = [
@@ -141,7 +141,7 @@ def test_paired_progress_is_the_mean_of_the_episodes_differences():
 
 
 def test_at_equal_progress_reads_the_baseline_curve_at_tpps_progress():
-    from tpp.evaluation import at_equal_progress
+    from tpp.metrics.stats import at_equal_progress
 
     def run(tpp_rate, tpp_progress, ncr_rate, ncr_progress):
         records = []

@@ -14,6 +14,7 @@ pytest.importorskip(
 
 from tpp.cli import main
 from tpp.config import DynamicLimits
+from tpp.eval.highway import make_controller
 from tpp.integrations.highway_env import (
     AgentHistory,
     HighwayConfig,
@@ -23,7 +24,6 @@ from tpp.integrations.highway_env import (
     curve_speed,
     episode_duration,
     free_road_bound,
-    make_controller,
     make_env,
     normalized_action,
     resample_history,

@@ -15,16 +15,14 @@ from hypothesis import strategies as st
 from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import rollout
-from tpp.prediction.base import make_predictor
-from tpp.prediction.evaluation import synthetic_log
-from tpp.prediction.learned import (
+from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
     LearnedPredictor,
     from_checkpoint,
     load_model,
     save_checkpoint,
 )
-from tpp.prediction.model import (
+from tpp.learning.model import (
     BehaviorModel,
     ModelConfig,
     current_yaw_rate,
@@ -32,7 +30,8 @@ from tpp.prediction.model import (
     lane_features,
     leader_features,
 )
-from tpp.prediction.training import (
+from tpp.learning.predict_eval import synthetic_log
+from tpp.learning.training import (
     TrainConfig,
     WeightAverage,
     WindowBatch,
@@ -41,7 +40,7 @@ from tpp.prediction.training import (
     train,
     tree_losses,
 )
-from tpp.prediction.windows import (
+from tpp.learning.windows import (
     NUM_HIST,
     Windows,
     counterfactual_case,
@@ -54,6 +53,7 @@ from tpp.prediction.windows import (
     to_frame,
     window_at,
 )
+from tpp.registry import make_predictor
 from tpp.types import EgoTree
 from trees import make_stage, random_tree, regrown_after
 
@@ -473,7 +473,7 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
 
 
 def test_shipped_checkpoint_predicts_and_plans():
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
 
     assert DEFAULT_CHECKPOINT.is_file(), "the shipped model src/tpp/models/learned.pt is missing"
     scene = make_scene("highway")
@@ -489,8 +489,8 @@ def test_shipped_checkpoint_predicts_and_plans():
 
 
 def test_far_tiles_cover_every_far_agent_once():
-    from tpp.prediction.learned import far_tiles
-    from tpp.prediction.windows import MAX_AGENTS
+    from tpp.learning.learned import far_tiles
+    from tpp.learning.windows import MAX_AGENTS
     from tpp.types import Agents
 
     # 80 cars on 4 lanes, 15 m apart, 10 steps of history at 20 m/s
@@ -570,8 +570,8 @@ def test_train_command_end_to_end(tmp_path, shared_data):
 
 def test_agents_beyond_the_nearest_max_agents_are_predicted_by_the_model_in_tiles():
     from tpp.data.synthetic import make_scene
-    from tpp.prediction.learned import default_predictor
-    from tpp.prediction.windows import MAX_AGENTS
+    from tpp.learning.learned import default_predictor
+    from tpp.learning.windows import MAX_AGENTS
     from tpp.sampler.tree import sample_scene_tree
 
     scene = make_scene("highway", seed=1, num_agents=40, num_lanes=4, length=900.0)
@@ -628,7 +628,7 @@ def test_integrate_gradients_match_the_step_by_step_unicycle():
 
 
 def test_split_windows_needs_a_training_log(tmp_path, shared_data):
-    from tpp.prediction.windows import WindowConfig, split_windows
+    from tpp.learning.windows import WindowConfig, split_windows
 
     held_out = next(
         p for p in sorted((shared_data / "commonroad_ngsim").glob("*.xml.gz")) if is_validation(p)

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tpp.dynamics import wrap_angle
+from tpp.geometry import wrap_angle
 from tpp.maps import LaneMap, arc_length, interpolate, project, resample
 from tpp.maps.polyline import segment_projection
 

@@ -15,8 +15,8 @@ from tpp.planner.cost import (
     headway_penalty,
     stage_costs,
 )
-from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice, make_planner
-from tpp.prediction.base import make_predictor
+from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice
+from tpp.registry import make_planner, make_predictor
 from tpp.sampler.tree import sample_scene_tree
 from tpp.types import Agents, EgoState, Scene, State
 

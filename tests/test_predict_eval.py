@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from tpp.config import PredictorConfig
-from tpp.prediction.base import make_predictor
-from tpp.prediction.evaluation import (
+from tpp.learning.predict_eval import (
     counterfactual_comparison,
     evaluate_windows,
     leaf_paths,
@@ -17,7 +16,8 @@ from tpp.prediction.evaluation import (
     synthetic_log,
     window_errors,
 )
-from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST, ego_affected_ids
+from tpp.learning.windows import FUTURE_STEPS, NUM_HIST, ego_affected_ids
+from tpp.registry import make_predictor
 from tpp.types import ScenarioStage, ScenarioTree, SceneLog
 
 SYNTHETIC = "synthetic:highway?seed=0&num_agents=8"

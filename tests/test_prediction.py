@@ -16,10 +16,10 @@ from tpp.prediction import (
     ConstantVelocityPredictor,
     KinematicPredictor,
     ReactivePredictor,
-    make_predictor,
 )
 from tpp.prediction.kinematic import SingleBrakePredictor
 from tpp.prediction.reactive import Mode
+from tpp.registry import make_predictor
 from tpp.types import Agents, AgentType, EgoState, EgoTree, ScenarioTree, Scene, State
 from trees import make_stage
 
@@ -168,7 +168,7 @@ def test_registry_and_errors(tmp_path):
     checkpoint = tmp_path / "model.pt"
     checkpoint.write_bytes(b"")
     try:
-        import tpp.prediction.learned  # noqa: F401
+        import tpp.learning.learned  # noqa: F401
     except ImportError:
         with pytest.raises(ValueError, match="checkpoint"):
             make_predictor(str(checkpoint))

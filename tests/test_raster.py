@@ -12,13 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from test_learned import _tiny_windows, check_layout, tiny_train_config
+from tpp.commands_learning import MODEL_CHOICES
 from tpp.config import PredictorConfig
 from tpp.data.synthetic import make_scene
-from tpp.prediction.base import make_predictor
-from tpp.prediction.commands import MODEL_CHOICES
-from tpp.prediction.learned import SHIPPED, LearnedPredictor, from_checkpoint, save_checkpoint
-from tpp.prediction.model import ARCHITECTURES, ModelConfig, make_model
-from tpp.prediction.raster import (
+from tpp.learning.learned import SHIPPED, LearnedPredictor, from_checkpoint, save_checkpoint
+from tpp.learning.model import ARCHITECTURES, ModelConfig
+from tpp.learning.raster import (
     CHANNELS,
     RasterSpec,
     crop_patches,
@@ -26,8 +25,9 @@ from tpp.prediction.raster import (
     paint_boxes,
     sample_at,
 )
-from tpp.prediction.raster_models import PredictionNetModel, RasterModel
-from tpp.prediction.training import evaluate_loss, train
+from tpp.learning.raster_models import PredictionNetModel, RasterModel, make_model
+from tpp.learning.training import evaluate_loss, train
+from tpp.registry import make_predictor
 from trees import random_tree, regrown_after
 
 RASTERS = ("raster", "predictionnet")
@@ -209,7 +209,7 @@ def test_train_command_offers_every_architecture():
 
 @pytest.mark.parametrize("name", RASTERS)
 def test_shipped_checkpoints_predict_and_plan(name):
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
 
     path, architecture = SHIPPED[name]
     assert path.is_file(), f"the shipped model {path} is missing"

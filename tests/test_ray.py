@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from tpp.evaluation import EvalConfig, evaluate, read_records
+from tpp.eval.runner import EvalConfig, evaluate, read_records
 from tpp.sim.closed_loop import SimConfig
 
 ray = pytest.importorskip("ray")

@@ -10,12 +10,13 @@ import pytest
 
 from tpp.cli import main
 from tpp.config import CostWeights, PlannerConfig
+from tpp.data.sources import log_from_scene
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import IDMParams, idm_accel
-from tpp.evaluation import EvalConfig, evaluate, read_records, summarize
+from tpp.eval.runner import EvalConfig, evaluate, read_records, summarize
 from tpp.metrics.rollout import collision_steps, coverage, episode_metrics, offroad_steps
-from tpp.planner.tpp import make_planner
-from tpp.sim.closed_loop import SimConfig, Simulation, braking_events, log_from_scene, rollout
+from tpp.registry import make_planner
+from tpp.sim.closed_loop import SimConfig, Simulation, braking_events, rollout
 from tpp.types import Rollout, State
 
 

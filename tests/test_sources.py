@@ -11,15 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tpp.data.logs import (
-    candidate_egos,
-    iter_sources,
-    lane_route,
-    load_log,
-    scene_at,
-    smooth_tracks,
-)
+from tpp.data.logs import candidate_egos, lane_route, scene_at, smooth_tracks
 from tpp.data.scenarionet import UnsafePickleError, load_scenarionet, restricted_load
+from tpp.data.sources import iter_sources, load_log
 from tpp.maps.lanes import LaneMap
 from tpp.types import AgentType, SceneLog, State
 
@@ -299,7 +293,7 @@ def _check_ngsim(path: Path) -> None:
 
 
 def test_episodes_of_one_scene_read_it_once_and_cannot_change_it(shared_data: Path) -> None:
-    from tpp.evaluation import load_episode_log
+    from tpp.data.sources import load_episode_log
 
     source = str(shared_data / "nuscenes_mini" / "scene-0061.pkl")
     first, second = load_episode_log(source), load_episode_log(source)

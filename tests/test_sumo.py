@@ -110,7 +110,7 @@ def test_follow_plan_tracks_a_reference_through_the_unicycle() -> None:
 def test_sumo_episode_gives_the_built_in_summary_and_the_checkers(
     shared_data: Path, tmp_path: Path
 ) -> None:
-    from tpp.evaluation import SUMMARY_KEYS, EvalConfig, evaluate
+    from tpp.eval.runner import SUMMARY_KEYS, EvalConfig, evaluate
     from tpp.sim.closed_loop import SimConfig
 
     path = _scene(shared_data)
@@ -147,9 +147,9 @@ def test_sumo_episode_gives_the_built_in_summary_and_the_checkers(
 
 @pytest.mark.data
 def test_sumo_rollout_moves_ego_and_traffic(shared_data: Path) -> None:
-    from tpp.data.logs import load_log
+    from tpp.data.sources import load_log
     from tpp.integrations.commonroad_sumo import SumoEpisodeConfig, run_sumo_episode
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
 
     path = _scene(shared_data)
     episode = run_sumo_episode(
@@ -169,7 +169,7 @@ def test_sumo_rollout_moves_ego_and_traffic(shared_data: Path) -> None:
 def test_unreadable_scenario_is_reported_and_the_rest_go_on(
     shared_data: Path, tmp_path: Path
 ) -> None:
-    from tpp.evaluation import EvalConfig, evaluate
+    from tpp.eval.runner import EvalConfig, evaluate
     from tpp.sim.closed_loop import SimConfig
 
     good = _scene(shared_data, OTHER_SCENE)
@@ -189,8 +189,8 @@ def test_unreadable_scenario_is_reported_and_the_rest_go_on(
 def test_dead_sumo_is_reported_for_its_scene_and_the_rest_go_on(
     shared_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import tpp.planner.tpp as planners
-    from tpp.evaluation import EvalConfig, evaluate
+    import tpp.registry as planners
+    from tpp.eval.runner import EvalConfig, evaluate
     from tpp.sim.closed_loop import SimConfig
 
     make_planner = planners.make_planner

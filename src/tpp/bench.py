@@ -54,9 +54,10 @@ def standard_inputs():
 def sim_realtime_factor(duration: float = 8.0) -> float:
     """Simulated seconds per wall second, TPP with the kinematic predictor, replanning at 0.2 s."""
     from tpp.config import PlannerConfig
+    from tpp.data.sources import log_from_scene
     from tpp.data.synthetic import parse_source
-    from tpp.planner.tpp import make_planner
-    from tpp.sim.closed_loop import SimConfig, Simulation, log_from_scene, rollout
+    from tpp.registry import make_planner
+    from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 
     simulation = Simulation.create(
         log_from_scene(parse_source(STANDARD_SCENE)), SimConfig(duration=duration)
@@ -70,7 +71,7 @@ def sim_realtime_factor(duration: float = 8.0) -> float:
 def _learned_ms(scene, tree, config, repeats: int) -> dict[str, float]:
     """`predict_learned_ms` (the whole tree) and `plan_learned_ms`; empty without torch."""
     try:
-        from tpp.prediction.learned import default_predictor
+        from tpp.learning.learned import default_predictor
     except ImportError:
         return {}
     from tpp.planner.tpp import TreePlanner
@@ -92,10 +93,10 @@ def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
         import torch
     except ImportError:
         return float("nan")
-    from tpp.prediction.evaluation import synthetic_log
-    from tpp.prediction.model import make_model
-    from tpp.prediction.training import TrainConfig, WindowBatch, training_step
-    from tpp.prediction.windows import FUTURE_STEPS, log_windows, stack_windows
+    from tpp.learning.predict_eval import synthetic_log
+    from tpp.learning.raster_models import make_model
+    from tpp.learning.training import TrainConfig, WindowBatch, training_step
+    from tpp.learning.windows import FUTURE_STEPS, log_windows, stack_windows
 
     scene_log = synthetic_log("synthetic:highway?seed=0&num_agents=20", FUTURE_STEPS + 8)
     samples = log_windows(scene_log, stride=1, egos_per_step=4)[:batch_size]
@@ -110,7 +111,7 @@ def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
 def predictor_ms(names, repeats: int = 20) -> dict[str, float]:
     """Median time [ms] of each named predictor for the standard tree (all ego nodes, 16
     scenario leaves, 12 agents)."""
-    from tpp.prediction.base import make_predictor
+    from tpp.registry import make_predictor
 
     scene, config, tree, _ = standard_inputs()
     out = {}
@@ -124,7 +125,7 @@ def run_benchmarks(repeats: int = 50) -> dict[str, float]:
     """The keys of DESIGN section 4 that exist so far, in milliseconds (medians)."""
     from tpp.planner.cost import stage_costs
     from tpp.planner.dp import solve
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
     from tpp.sampler.tree import sample_scene_tree
 
     scene, config, tree, scenarios = standard_inputs()

@@ -9,8 +9,8 @@ import sys
 
 def _plan(args: argparse.Namespace) -> int:
     from tpp.data.sources import load_scene
-    from tpp.planner.tpp import make_planner
-    from tpp.report import plan_to_dict
+    from tpp.planner.export import plan_to_dict
+    from tpp.registry import make_planner
 
     scene = load_scene(args.scene)
     config = _planner_config(args, seed=args.seed)
@@ -94,9 +94,9 @@ def _spawn(args: argparse.Namespace) -> int:
 
 
 def _sim(args: argparse.Namespace) -> int:
-    from tpp.evaluation import load_episode_log
+    from tpp.data.sources import load_episode_log
     from tpp.metrics.rollout import episode_metrics
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
     from tpp.sim.closed_loop import Simulation, rollout
 
     simulation = Simulation.create(
@@ -120,7 +120,8 @@ def _sim(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from tpp.evaluation import EvalConfig, evaluate, expand_sources, markdown_table
+    from tpp.data.sources import expand_sources
+    from tpp.eval.runner import EvalConfig, evaluate, markdown_table
 
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
     from tpp.planner.tpp import PLANNER_NAMES
@@ -163,9 +164,10 @@ def _demo(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from tpp.config import PlannerConfig
-    from tpp.evaluation import load_episode_log, markdown_table, summarize
+    from tpp.data.sources import load_episode_log
+    from tpp.eval.runner import markdown_table, summarize
     from tpp.metrics.rollout import episode_metrics
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
     from tpp.sim.closed_loop import SimConfig, Simulation, rollout
     from tpp.viz.animate import save_rollout_gif
 
@@ -192,12 +194,13 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _highway(args: argparse.Namespace) -> int:
-    from tpp.integrations.highway_env import HighwayConfig, evaluate, summarize
+    from tpp.eval.highway import evaluate_highway
+    from tpp.integrations.highway_env import HighwayConfig, summarize
 
     config = HighwayConfig(
         env_id=args.env, planner=args.planner, predictor=args.predictor, duration=args.duration
     )
-    records = evaluate(config, args.episodes, args.seed)
+    records = evaluate_highway(config, args.episodes, args.seed)
     summary = {
         "env": args.env,
         "planner": args.planner,
@@ -370,10 +373,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     highway.set_defaults(run=_highway)
 
-    from tpp.prediction.commands import add_learning_commands
+    from tpp.commands_learning import add_learning_commands
 
     add_learning_commands(commands)
-    from tpp.experiment import add_experiment_command
+    from tpp.eval.experiment import add_experiment_command
 
     add_experiment_command(commands)
     return parser

@@ -52,7 +52,7 @@ def load_commonroad(path: str | Path, *, smooth: bool = False, smooth_window: in
     (`tpp.data.logs.smooth_tracks`), for the noisy NGSIM recordings.
     """
     path = Path(path)
-    scenario, problems = _read(path)
+    scenario, problems = read_scenario(path)
     lane_map = _lane_map(scenario.lanelet_network)
 
     obstacles = list(scenario.dynamic_obstacles)
@@ -131,7 +131,7 @@ def load_commonroad(path: str | Path, *, smooth: bool = False, smooth_window: in
     )
 
 
-def _read(path: Path) -> tuple[object, object]:
+def read_scenario(path: Path) -> tuple[object, object]:
     try:
         from commonroad.common.file_reader import CommonRoadFileReader
     except ImportError as error:

@@ -2,57 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-from pathlib import Path
-
 import numpy as np
 
 from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State
 
-LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
 FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
 MIN_ON_ROAD = 0.95  # share of an ego candidate's logged footprints inside the drivable area
 MIN_ROUTE_TRAVEL = 5.0  # [m] a logged future shorter than this does not make a route
 MIN_ROUTE_STEP = 0.1  # [m] route points closer than this to the previous one are dropped
-
-
-def load_log(path: str | Path, **kwargs) -> SceneLog:
-    """A `SceneLog` from a ScenarioNet `.pkl` or a CommonRoad `.xml` / `.xml.gz` file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"no such log file: {path}")
-    name = path.name.lower()
-    if name.endswith(".pkl"):
-        from tpp.data.scenarionet import load_scenarionet
-
-        log = load_scenarionet(path, **kwargs)
-    elif name.endswith((".xml", ".xml.gz")):
-        from tpp.data.commonroad import load_commonroad
-
-        log = load_commonroad(path, **kwargs)
-    else:
-        raise ValueError(f"cannot read {path}: expected a {', '.join(LOG_SUFFIXES)} file")
-    return replace(log, speed_limit=max(log.speed_limit, traffic_speed(log)))
-
-
-def traffic_speed(log: SceneLog, quantile: float = 85.0) -> float:
-    """The `quantile`-th percentile speed of the moving vehicles in a log [m/s] (0 when none move):
-    a stand-in for the speed limit where the data has none (NGSIM, nuScenes)."""
-    vehicles = log.kind == AgentType.VEHICLE
-    speed = log.states[vehicles][..., State.V][log.valid[vehicles]]
-    moving = speed[speed > 1.0]
-    return float(np.percentile(moving, quantile)) if moving.size else 0.0
-
-
-def iter_sources(src: str | Path) -> list[str]:
-    """The log files a source names: the file itself, or a directory's log files (sorted)."""
-    path = Path(src)
-    if path.is_dir():
-        files = [p for p in path.iterdir() if p.is_file() and p.name.lower().endswith(LOG_SUFFIXES)]
-        return sorted(str(p) for p in files)
-    if path.is_file():
-        return [str(path)]
-    raise ValueError(f"scene source {str(src)!r} does not exist")
 
 
 def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: int = 10) -> Scene:

@@ -1,23 +1,135 @@
-"""Scene sources: `SRC` strings of the CLI turned into scenes."""
+"""Scene sources: every `SRC` of the command line resolved in one place.
+
+`SRC` is `synthetic:NAME?seed=S`, a ScenarioNet `.pkl` or CommonRoad `.xml` / `.xml.gz` file, or a
+directory of such files.
+"""
 
 from __future__ import annotations
 
-from tpp.types import Scene
+import functools
+from collections.abc import Iterable
+from dataclasses import replace
+from pathlib import Path
 
+import numpy as np
+
+from tpp.data.commonroad import load_commonroad
+from tpp.data.logs import scene_at
+from tpp.data.scenarionet import load_scenarionet
+from tpp.data.synthetic import parse_source
+from tpp.types import AgentType, Scene, SceneLog, State
+
+LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
+SYNTHETIC_PREFIX = "synthetic:"
 DEFAULT_STEP = 9  # the log step a file source is planned at: 1 s of history at 10 Hz
+
+
+def is_synthetic(source: str) -> bool:
+    return source.startswith(SYNTHETIC_PREFIX)
 
 
 def load_scene(source: str, step: int | None = None) -> Scene:
     """One planning scene from `synthetic:NAME?seed=S`, or from a ScenarioNet `.pkl` / CommonRoad
     `.xml(.gz)` file at log step `step` (default: 1 s in, or the last step of a shorter log)."""
-    if source.startswith("synthetic:"):
-        from tpp.data.synthetic import parse_source
-
+    if is_synthetic(source):
         return parse_source(source)
-    from tpp.data.logs import load_log, scene_at
-
     log = load_log(source)
     ego_steps = log.valid[log.ego_index].nonzero()[0]
     if step is None:
         step = int(ego_steps[ego_steps <= DEFAULT_STEP].max(initial=ego_steps[0]))
     return scene_at(log, step)
+
+
+def load_log(path: str | Path, **kwargs) -> SceneLog:
+    """A `SceneLog` from a ScenarioNet `.pkl` or a CommonRoad `.xml` / `.xml.gz` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no such log file: {path}")
+    name = path.name.lower()
+    if name.endswith(".pkl"):
+        log = load_scenarionet(path, **kwargs)
+    elif name.endswith((".xml", ".xml.gz")):
+        log = load_commonroad(path, **kwargs)
+    else:
+        raise ValueError(f"cannot read {path}: expected a {', '.join(LOG_SUFFIXES)} file")
+    return replace(log, speed_limit=max(log.speed_limit, traffic_speed(log)))
+
+
+def traffic_speed(log: SceneLog, quantile: float = 85.0) -> float:
+    """The `quantile`-th percentile speed of the moving vehicles in a log [m/s] (0 when none move):
+    a stand-in for the speed limit where the data has none (NGSIM, nuScenes)."""
+    vehicles = log.kind == AgentType.VEHICLE
+    speed = log.states[vehicles][..., State.V][log.valid[vehicles]]
+    moving = speed[speed > 1.0]
+    return float(np.percentile(moving, quantile)) if moving.size else 0.0
+
+
+def iter_sources(src: str | Path) -> list[str]:
+    """The log files a source names: the file itself, or a directory's log files (sorted)."""
+    path = Path(src)
+    if path.is_dir():
+        files = [p for p in path.iterdir() if p.is_file() and p.name.lower().endswith(LOG_SUFFIXES)]
+        return sorted(str(p) for p in files)
+    if path.is_file():
+        return [str(path)]
+    raise ValueError(f"scene source {str(src)!r} does not exist")
+
+
+def expand_sources(sources: Iterable[str]) -> list[str]:
+    """Directories become their scene files; synthetic specs pass through."""
+    out: list[str] = []
+    for source in sources:
+        if is_synthetic(source):
+            out.append(source)
+            continue
+        out.extend(iter_sources(source))
+    return out
+
+
+def load_episode_log(source: str, ego: str = "") -> SceneLog:
+    """The `SceneLog` of a source with the requested ego track."""
+    if is_synthetic(source):
+        scene_log = log_from_scene(parse_source(source))
+    else:
+        scene_log = _recorded_log(source)
+    if ego:
+        if ego not in scene_log.ids:
+            raise ValueError(f"{source}: no track {ego!r} to use as the ego")
+        scene_log = replace(scene_log, ego_index=scene_log.ids.index(ego), goal=None, route=None)
+    return scene_log
+
+
+@functools.lru_cache(maxsize=4)
+def _recorded_log(source: str) -> SceneLog:
+    """A recorded source's `SceneLog`, read once per process for the episodes that share it (its
+    planners, seeds and egos: reading and parsing a scene costs more than simulating it). Its
+    arrays are made read-only, so that no episode can change what the next one reads."""
+    scene_log = load_log(source)
+    for array in (scene_log.states, scene_log.valid, scene_log.extent, scene_log.kind):
+        array.setflags(write=False)
+    return scene_log
+
+
+def log_from_scene(scene: Scene) -> SceneLog:
+    """A `SceneLog` holding a scene's history only (the ego at its current state), so a synthetic
+    scene can be simulated with reactive agents."""
+    agents = scene.agents
+    num_hist = max(agents.num_hist, 1)
+    ego_states = np.zeros((1, num_hist, 4))
+    ego_states[0, -1] = scene.ego.array
+    ego_valid = np.zeros((1, num_hist), bool)
+    ego_valid[0, -1] = True
+    return SceneLog(
+        states=np.concatenate([ego_states, agents.states.reshape(-1, num_hist, 4)]),
+        valid=np.concatenate([ego_valid, agents.valid.reshape(-1, num_hist)]),
+        extent=np.concatenate([scene.ego.extent[None], agents.extent]),
+        kind=np.concatenate([[0], agents.kind]).astype(int),
+        ids=("ego", *agents.ids),
+        ego_index=0,
+        lane_map=scene.lane_map,
+        dt=scene.dt,
+        name=scene.name,
+        goal=scene.goal,
+        speed_limit=scene.speed_limit,
+        route=scene.route,
+    )

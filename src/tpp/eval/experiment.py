@@ -1,9 +1,9 @@
 """`tpp experiment paper`: the paper's experiments on the data at hand, as one Markdown report.
 
 - Table II: open-loop prediction (minADE, minFDE, meanADE, meanFDE over 2 s) of every predictor on
-  the validation scenes of each dataset (`tpp.prediction.evaluation.evaluate_windows`).
+  the validation scenes of each dataset (`tpp.learning.predict_eval.evaluate_windows`).
 - Table III: closed loop, TPP / NCR / NCG / NCE x every closed-loop predictor, per dataset
-  (`tpp.evaluation.evaluate`: reactive agents with spawning, replanning every 0.2 s).
+  (`tpp.eval.runner.evaluate`: reactive agents with spawning, replanning every 0.2 s).
 - Table IV: ego-conditioning on and off: the learned model on counterfactual windows (open loop)
   and TPP driving with it in closed loop.
 - Table V: runtime of each component at the standard size (`tpp.bench`), ours next to the paper's.
@@ -107,7 +107,7 @@ def quick_config(**overrides) -> ExperimentConfig:
 
 def prediction_sources(config: ExperimentConfig, folder: str) -> list[str]:
     """The validation logs of one dataset (the quick run: the synthetic scene)."""
-    from tpp.prediction.evaluation import expand_eval_sources
+    from tpp.learning.predict_eval import expand_eval_sources
 
     if config.quick:
         return [QUICK_SCENE]
@@ -116,7 +116,7 @@ def prediction_sources(config: ExperimentConfig, folder: str) -> list[str]:
 
 def closed_loop_sources(config: ExperimentConfig, folder: str) -> list[str]:
     """The scenes one dataset drives: all of it, or `ngsim_scenes` NGSIM files spread evenly."""
-    from tpp.evaluation import expand_sources
+    from tpp.data.sources import expand_sources
 
     if config.quick:
         return [QUICK_SCENE]
@@ -152,8 +152,8 @@ def _cached_json(path: Path, compute: Callable[[], dict]) -> dict:
 def prediction_table(config: ExperimentConfig, out: Path) -> dict[str, dict[str, dict]]:
     """Table II: `{dataset: {predictor: metrics}}` on the validation scenes."""
     from tpp.config import PredictorConfig
-    from tpp.prediction.base import make_predictor
-    from tpp.prediction.evaluation import evaluate_windows
+    from tpp.learning.predict_eval import evaluate_windows
+    from tpp.registry import make_predictor
 
     table: dict[str, dict[str, dict]] = {}
     for dataset, (folder, _, _) in _datasets(config).items():
@@ -178,7 +178,7 @@ def closed_loop_table(
 ) -> dict[str, dict[str, dict]]:
     """Table III (and the closed-loop half of IV): `{dataset: {predictor: {planner: summary}}}`."""
     from tpp.config import PlannerConfig, PredictorConfig
-    from tpp.evaluation import EvalConfig, evaluate
+    from tpp.eval.runner import EvalConfig, evaluate
     from tpp.sim.closed_loop import SimConfig
 
     planner_config = PlannerConfig(predictor=PredictorConfig(is_ego_conditioned=is_ego_conditioned))
@@ -209,8 +209,8 @@ def _run_dir(out: Path, folder: str, predictor: str, suffix: str = "") -> Path:
 
 def paired_table(config: ExperimentConfig, out: Path) -> dict[str, dict[str, dict]]:
     """TPP minus each baseline, per (dataset, predictor) of Table III, over the same episodes:
-    `{dataset: {predictor: {baseline: {metric: tpp.evaluation.paired_difference}}}}`."""
-    from tpp.evaluation import _latest, plan_episodes, read_records
+    `{dataset: {predictor: {baseline: {metric: tpp.eval.runner.paired_difference}}}}`."""
+    from tpp.eval.runner import latest_records, plan_episodes, read_records
 
     table: dict[str, dict[str, dict]] = {}
     for dataset, (folder, all_egos, _) in _datasets(config).items():
@@ -220,17 +220,17 @@ def paired_table(config: ExperimentConfig, out: Path) -> dict[str, dict[str, dic
                 sources, list(config.planners), name, all_egos and config.all_egos, config.seeds
             )
             wanted = {episode.key for episode in episodes}  # the run dir may hold more
-            records = _latest(read_records(_run_dir(out, folder, name) / "episodes.jsonl"))
+            records = latest_records(read_records(_run_dir(out, folder, name) / "episodes.jsonl"))
             records = [record for record in records if record["key"] in wanted]
             table.setdefault(dataset, {})[name] = tpp_against_baselines(records, config.planners)
     return table
 
 
 def tpp_against_baselines(records: list[dict], planners) -> dict[str, dict[str, dict]]:
-    """`{baseline: {metric: tpp.evaluation.paired_difference}}`: TPP minus every other planner
+    """`{baseline: {metric: tpp.eval.runner.paired_difference}}`: TPP minus every other planner
     of `planners` in collision and off-road rate and in progress, over the episodes of
     `records`."""
-    from tpp.evaluation import paired_difference
+    from tpp.metrics.stats import paired_difference
 
     done = [r for r in records if "error" not in r]
     metrics = [m for m in PAIRED_METRICS if all(m in r for r in done)]
@@ -247,8 +247,8 @@ def conditioning_table(config: ExperimentConfig, out: Path) -> dict:
     """Table IV: open loop on counterfactual windows and TPP in closed loop, with and without
     ego-conditioning, for `config.conditioning_predictor`."""
     from tpp.config import PredictorConfig
-    from tpp.prediction.base import make_predictor
-    from tpp.prediction.evaluation import counterfactual_comparison
+    from tpp.learning.predict_eval import counterfactual_comparison
+    from tpp.registry import make_predictor
 
     name = config.conditioning_predictor
     sources = [
@@ -350,8 +350,8 @@ def prediction_markdown(table: dict[str, dict[str, dict]]) -> str:
 
 
 def _summary_cells(row: dict, with_plan_time: bool) -> list[str]:
-    """A `tpp eval` summary row's figures (`tpp.evaluation.SUMMARY_KEYS` up to the plan time)."""
-    from tpp.evaluation import SUMMARY_KEYS
+    """A `tpp eval` summary row's figures (`tpp.eval.runner.SUMMARY_KEYS` up to the plan time)."""
+    from tpp.eval.runner import SUMMARY_KEYS
 
     last = "plan_ms_p50" if with_plan_time else "episodes"
     columns = SUMMARY_KEYS[: SUMMARY_KEYS.index(last) + 1]
@@ -519,7 +519,7 @@ def save_closed_loop_chart(table: dict[str, dict[str, dict]], path: Path) -> Non
     from tpp.io import atomic_path
 
     groups = [(d, p, s) for d, by_predictor in table.items() for p, s in by_predictor.items()]
-    planners = sorted({planner for _, _, s in groups for planner in s}, key=_planner_order)
+    planners = sorted({planner for _, _, s in groups for planner in s}, key=planner_order)
     width = 0.8 / max(len(planners), 1)
     figure, axes = plt.subplots(figsize=(max(4.0, 1.4 * len(groups) + 1), 3.2))
     x = np.arange(len(groups))
@@ -535,7 +535,7 @@ def save_closed_loop_chart(table: dict[str, dict[str, dict]], path: Path) -> Non
     plt.close(figure)
 
 
-def _planner_order(name: str) -> int:
+def planner_order(name: str) -> int:
     return PLANNERS.index(name) if name in PLANNERS else len(PLANNERS)
 
 

@@ -8,17 +8,17 @@ planning time percentiles.
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from tpp.config import PlannerConfig
+from tpp.data.sources import expand_sources, is_synthetic, load_episode_log
 from tpp.sim.closed_loop import SimConfig
 
 log = logging.getLogger(__name__)
@@ -70,49 +70,6 @@ class EvalConfig:
             )
 
 
-def expand_sources(sources: Iterable[str]) -> list[str]:
-    """Directories become their scene files; synthetic specs pass through."""
-    out: list[str] = []
-    for source in sources:
-        if source.startswith("synthetic:"):
-            out.append(source)
-            continue
-        from tpp.data.logs import iter_sources
-
-        out.extend(iter_sources(source))
-    return out
-
-
-def load_episode_log(source: str, ego: str = ""):
-    """The `SceneLog` of a source with the requested ego track."""
-    from tpp.sim.closed_loop import log_from_scene
-
-    if source.startswith("synthetic:"):
-        from tpp.data.synthetic import parse_source
-
-        scene_log = log_from_scene(parse_source(source))
-    else:
-        scene_log = _recorded_log(source)
-    if ego:
-        if ego not in scene_log.ids:
-            raise ValueError(f"{source}: no track {ego!r} to use as the ego")
-        scene_log = replace(scene_log, ego_index=scene_log.ids.index(ego), goal=None, route=None)
-    return scene_log
-
-
-@functools.lru_cache(maxsize=4)
-def _recorded_log(source: str):
-    """A recorded source's `SceneLog`, read once per process for the episodes that share it (its
-    planners, seeds and egos: reading and parsing a scene costs more than simulating it). Its
-    arrays are made read-only, so that no episode can change what the next one reads."""
-    from tpp.data.logs import load_log
-
-    scene_log = load_log(source)
-    for array in (scene_log.states, scene_log.valid, scene_log.extent, scene_log.kind):
-        array.setflags(write=False)
-    return scene_log
-
-
 def plan_episodes(
     sources: list[str],
     planners: list[str],
@@ -124,7 +81,7 @@ def plan_episodes(
     episodes = []
     for source in sources:
         egos = [""]
-        if all_egos and not source.startswith("synthetic:"):
+        if all_egos and not is_synthetic(source):
             from tpp.data.logs import candidate_egos
 
             scene_log = load_episode_log(source)
@@ -143,7 +100,7 @@ def plan_episodes(
 def run_episode(episode: Episode, config: EvalConfig) -> dict:
     """Simulate one episode; returns its JSON record (metrics, or the error that stopped it)."""
     from tpp.metrics.rollout import episode_metrics
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
     from tpp.sim.closed_loop import Simulation, rollout
 
     record = {"key": episode.key, **asdict(episode)}
@@ -166,7 +123,7 @@ def _run_sumo_episode(episode: Episode, config: EvalConfig, record: dict) -> dic
     """`run_episode` in commonroad-sumo: the same metrics, plus the drivability checker's
     judgement and how many recorded vehicles SUMO took in."""
     from tpp.metrics.rollout import episode_metrics
-    from tpp.planner.tpp import make_planner
+    from tpp.registry import make_planner
 
     try:
         from tpp.integrations.commonroad_sumo import (
@@ -239,126 +196,6 @@ def summarize(records: list[dict]) -> dict[str, dict]:
                 np.mean([r["min_clearance_m"] for r in rows])
             )
     return summary
-
-
-def paired_difference(
-    records: list[dict],
-    planner: str,
-    baseline: str,
-    metric: str = "collision_rate",
-    resamples: int = 2000,
-    seed: int = 0,
-) -> dict[str, float]:
-    """`planner`'s `metric` minus `baseline`'s over the episodes both finished (same scene, ego
-    and seed), with a 95 % bootstrap interval over those episode pairs: `{"difference", "low",
-    "high", "pairs"}` (NaN without pairs). A rate (a percent of steps, `*_rate`) is weighted by
-    the episodes' steps; any other metric (`progress_m`) is the mean of the episodes' differences.
-    An interval that excludes 0 is a difference the episodes bear out."""
-    by_key = _by_episode(records, (planner, baseline))
-    pairs = [(row[planner], row[baseline]) for row in by_key.values()]
-    if not pairs:
-        return {"difference": float("nan"), "low": float("nan"), "high": float("nan"), "pairs": 0}
-    if metric.endswith("_rate"):  # percent of the steps: weighted by the episodes' steps
-        weight = np.array([a["steps"] for a, _ in pairs], dtype=float)
-        delta = np.array([a[metric] * a["steps"] - b[metric] * b["steps"] for a, b in pairs])
-    else:  # every episode counts once
-        weight = np.ones(len(pairs))
-        delta = np.array([a[metric] - b[metric] for a, b in pairs], dtype=float)
-    return bootstrap_difference(delta, weight, resamples, seed)
-
-
-def bootstrap_difference(
-    delta: np.ndarray, weight: np.ndarray, resamples: int = 2000, seed: int = 0
-) -> dict[str, float]:
-    """`sum(delta) / sum(weight)` over pairs (a pair's summed difference and its weight: steps,
-    agents, or 1), with a 95 % bootstrap interval over the pairs: `{"difference", "low", "high",
-    "pairs"}` (NaN without pairs or weight)."""
-    delta, weight = np.asarray(delta, dtype=float), np.asarray(weight, dtype=float)
-    if not len(delta) or weight.sum() <= 0:
-        return {"difference": float("nan"), "low": float("nan"), "high": float("nan"), "pairs": 0}
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, len(delta), size=(resamples, len(delta)))
-    boot = delta[picks].sum(1) / weight[picks].sum(1)
-    return {
-        "difference": float(delta.sum() / weight.sum()),
-        "low": float(np.percentile(boot, 2.5)),
-        "high": float(np.percentile(boot, 97.5)),
-        "pairs": len(delta),
-    }
-
-
-def at_equal_progress(
-    runs: dict[float, list[dict]],
-    planner: str,
-    baseline: str,
-    setting: float,
-    metric: str = "collision_rate",
-    resamples: int = 2000,
-    seed: int = 0,
-) -> dict[str, float]:
-    """`planner`'s step-weighted `metric` (a percent of steps) at `setting` minus `baseline`'s at
-    the same mean progress, with a 95 % bootstrap interval over the episodes.
-
-    `runs` maps a setting (e.g. the collision cost weight) to the episode records of one run of
-    both planners; the baseline's `(progress, metric)` points over the settings are joined by
-    straight lines, and read at the progress `planner` makes at `setting`. The episodes (scene,
-    ego, seed) that every run finished for both planners are resampled together, so each
-    resample redraws both curves. Returns `{"difference", "low", "high", "progress_m",
-    "episodes", "resamples_inside"}` (the last: the share of resamples within the baseline's
-    range). NaN where `planner`'s progress lies outside the baseline's range (no extrapolation);
-    the resamples where it does are left out of the interval."""
-    if setting not in runs:
-        raise ValueError(f"no run at setting {setting}; runs: {sorted(runs)}")
-    names = (planner, baseline)
-    tables = {value: _by_episode(records, names) for value, records in runs.items()}
-    keys = sorted(set.intersection(*(set(table) for table in tables.values())))
-    nan = float("nan")
-    if not keys:
-        empty = {"difference": nan, "low": nan, "high": nan, "progress_m": nan}
-        return {**empty, "episodes": 0, "resamples_inside": 0.0}
-    values = sorted(runs)
-    # (setting, planner, episode) arrays: metric steps, steps, progress
-    rows = [[[tables[v][k][name] for k in keys] for name in names] for v in values]
-    steps = np.array([[[r["steps"] for r in by] for by in row] for row in rows], dtype=float)
-    hits = np.array([[[r[metric] * r["steps"] for r in by] for by in row] for row in rows]) / 100
-    progress = np.array([[[r["progress_m"] for r in by] for by in row] for row in rows])
-    mine = values.index(setting)
-
-    def difference(picks: np.ndarray) -> tuple[float, float]:
-        rate = 100 * hits[..., picks].sum(-1) / steps[..., picks].sum(-1)  # (settings, 2)
-        reach = progress[..., picks].mean(-1)
-        order = np.argsort(reach[:, 1])
-        at, line = reach[mine, 0], reach[order, 1]
-        if not line[0] <= at <= line[-1]:
-            return nan, float(at)
-        return float(rate[mine, 0] - np.interp(at, line, rate[order, 1])), float(at)
-
-    value, reached = difference(np.arange(len(keys)))
-    rng = np.random.default_rng(seed)
-    boot = np.array(
-        [difference(rng.integers(0, len(keys), len(keys)))[0] for _ in range(resamples)]
-    )
-    inside = boot[np.isfinite(boot)]
-    low, high = np.percentile(inside, [2.5, 97.5]) if len(inside) else (nan, nan)
-    return {
-        "difference": value,
-        "low": float(low),
-        "high": float(high),
-        "progress_m": reached,
-        "episodes": len(keys),
-        "resamples_inside": len(inside) / resamples,
-    }
-
-
-def _by_episode(records: list[dict], planners: tuple[str, ...]) -> dict[tuple, dict[str, dict]]:
-    """`{(source, ego, seed): {planner: record}}` over the episodes every one of `planners`
-    finished without error."""
-    table: dict[tuple, dict[str, dict]] = {}
-    for record in records:
-        if "error" not in record and record["planner"] in planners:
-            key = (record["source"], record["ego"], record["seed"])
-            table.setdefault(key, {})[record["planner"]] = record
-    return {key: row for key, row in table.items() if len(row) == len(planners)}
 
 
 def markdown_table(summary: dict[str, dict]) -> str:
@@ -492,7 +329,7 @@ def evaluate(
             if on_result is not None:
                 on_result(record)
     wanted = {e.key for e in episodes}
-    records = [r for r in _latest(read_records(episodes_path)) if r["key"] in wanted]
+    records = [r for r in latest_records(read_records(episodes_path)) if r["key"] in wanted]
     summary = summarize(records)
     failures = [{"key": r["key"], "error": r["error"]} for r in records if "error" in r]
     write_json(
@@ -563,7 +400,7 @@ def _differences(before, after, default, prefix: str = "") -> Iterator[tuple[str
         yield prefix.rstrip("."), before, after
 
 
-def _latest(records: list[dict]) -> list[dict]:
+def latest_records(records: list[dict]) -> list[dict]:
     """One record per episode: a success beats an error, a later line beats an earlier one."""
     best: dict[str, dict] = {}
     for record in records:
@@ -580,9 +417,9 @@ def save_bar_charts(summary: dict[str, dict], out: Path) -> None:
     """One bar chart per metric (`bar_<metric>.png`, planners side by side) and all of them in
     one figure (`metrics.png`)."""
     from tpp.io import atomic_path
-    from tpp.viz.plot import _pyplot
+    from tpp.viz.plot import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     planners = list(summary)
     colors = ["tab:red", "tab:blue", "tab:green", "tab:orange"] * len(planners)
 

@@ -29,8 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tpp.dynamics import controls_from_states, wrap_angle
+from tpp.dynamics import controls_from_states
 from tpp.dynamics import step as unicycle_step
+from tpp.geometry import wrap_angle
 from tpp.types import Agents, EgoState, Rollout, Scene, SceneLog, State
 
 log = logging.getLogger(__name__)
@@ -104,13 +105,13 @@ def run_sumo_episode(
     Raises ValueError when the scenario cannot be read or has no planning problem (or the replan
     interval is not a whole number of its steps), `SumoDiedError` when SUMO exits early.
     """
-    from tpp.data.commonroad import _read
-    from tpp.data.logs import load_log
+    from tpp.data.commonroad import read_scenario
+    from tpp.data.sources import load_log
 
     config = config or SumoEpisodeConfig()
     path = Path(path)
     scene_log = load_log(path)  # ValueError for an unreadable scenario, before SUMO starts
-    scenario, problems = _read(path)
+    scenario, problems = read_scenario(path)
     if not getattr(problems, "planning_problem_dict", None):
         raise ValueError(f"{path}: no planning problem, so no ego to drive in SUMO")
     replan_steps = round(config.replan_interval / scenario.dt)

@@ -28,8 +28,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tpp.config import CostWeights, DynamicLimits, PlannerConfig, SamplerConfig
-from tpp.dynamics import wrap_angle
-from tpp.planner.tpp import PLANNER_NAMES
+from tpp.geometry import wrap_angle
+from tpp.planner.tpp import PLANNER_NAMES, Planner
 from tpp.types import Agents, AgentType, EgoState, Plan, Scene, State
 
 ENV_IDS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v1")
@@ -614,15 +614,6 @@ class EpisodeResult:
         }
 
 
-def make_controller(config: HighwayConfig):
-    """Our planner for `config` (None for `idm`)."""
-    if config.planner == "idm":
-        return None
-    from tpp.planner.tpp import make_planner
-
-    return make_planner(config.planner, config.predictor, config.planner_config)
-
-
 def episode_maps(env, env_id: str, maps: dict | None = None) -> tuple[object, RoadMap, list]:
     """For the episode `env` was just reset to: the whole road network's lane map (the traffic's),
     the ego's map (its route's lanes on the whole drivable road) and its route's lane keys.
@@ -680,7 +671,7 @@ def run_episode(
 ) -> EpisodeResult:
     """Drive one seeded episode of `env` with `config.planner` and measure it.
 
-    `planner`: our planner (from `make_controller`) or None for `idm`. `maps`: a cache of road maps
+    `planner`: our planner (`tpp.eval.highway.make_controller`) or None for `idm`. `maps`: a cache of road maps
     by geometry, shared across episodes. `on_plan` is called with every scene and plan.
     """
     if (planner is None) != (config.planner == "idm"):
@@ -784,16 +775,17 @@ def evaluate(
     config: HighwayConfig,
     num_episodes: int,
     seed: int = 0,
+    planner: Planner | None = None,
     on_result: Callable[[dict], None] | None = None,
     skip: Callable[[int], bool] | None = None,
 ) -> list[dict]:
-    """Episodes with seeds `seed .. seed + num_episodes - 1` (the same for every planner); one
+    """Episodes with seeds `seed .. seed + num_episodes - 1` (the same for every planner), driven
+    by `planner` (`tpp.eval.highway.make_controller`; None for `idm`); one
     record (`EpisodeResult.to_dict`) per episode, passed to `on_result` as it finishes. Seeds for
     which `skip(seed)` is true are not run (resuming)."""
     if num_episodes < 1:
         raise ValueError(f"the number of episodes must be >= 1, got {num_episodes}")
     env = make_env(config)
-    planner = make_controller(config)
     maps: dict = {}
     records = []
     try:

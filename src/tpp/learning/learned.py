@@ -1,6 +1,6 @@
 """The learned behaviour model as a scenario-tree `Predictor` ("learned", or a checkpoint path).
 
-`predict` featurises the scene once (`tpp.prediction.windows.featurize`: the scene frame at the
+`predict` featurises the scene once (`tpp.learning.windows.featurize`: the scene frame at the
 ego's pose now), encodes the lane map once, and then runs one batched model call per stage for all
 (ego node, parent scenario node) pairs of that stage, encoding each distinct history context once
 (stage 1: the scene; stage `k`: one per stage-`k-1` (ego node, scenario node)). Stage `k` reads
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import fields
 from pathlib import Path
 
@@ -28,17 +28,17 @@ import numpy as np
 import torch
 
 from tpp.config import PredictorConfig
-from tpp.prediction.base import PREDICTORS, make_tree, present_agents
-from tpp.prediction.model import (
+from tpp.learning.model import (
     MODEL_VERSION,
     ContextBatch,
     MapBatch,
     ModelConfig,
     PairBatch,
     StageModel,
-    make_model,
 )
-from tpp.prediction.windows import MAX_AGENTS, NUM_HIST, featurize, from_frame, to_frame
+from tpp.learning.raster_models import make_model
+from tpp.learning.windows import MAX_AGENTS, NUM_HIST, featurize, from_frame, to_frame
+from tpp.prediction.base import make_tree, present_agents
 from tpp.types import Agents, EgoState, EgoTree, ScenarioStage, ScenarioTree, Scene
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
@@ -342,6 +342,8 @@ def gaussian_predictor(config: PredictorConfig | None = None, **options) -> Lear
     return default_predictor(config, **{**options, "latent": "gaussian"})
 
 
-for _name in SHIPPED:
-    PREDICTORS[_name] = functools.partial(shipped_predictor, _name)
-PREDICTORS["learned-gaussian"] = gaussian_predictor
+LEARNED_PREDICTORS: dict[str, Callable[..., LearnedPredictor]] = {
+    **{name: functools.partial(shipped_predictor, name) for name in SHIPPED},
+    "learned-gaussian": gaussian_predictor,
+}
+"""The learned predictors' factories by name, as `tpp.prediction.PREDICTORS` for the numpy ones."""

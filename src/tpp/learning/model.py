@@ -19,7 +19,7 @@ scenario node left it), so identical work is done once:
    agents and the ego segment gives the probabilities of `B` joint modes (a discrete latent
    shared by all agents of the scene: its prior; with `ModelConfig.latent_posterior` a
    recognition head, `StageModel.posterior`, also reads the stage's true future and the model
-   trains as a discrete CVAE, see `tpp.prediction.training`); per mode and agent an MLP outputs
+   trains as a discrete CVAE, see `tpp.learning.training`); per mode and agent an MLP outputs
    (accel, yaw rate) per step, bounded by `tanh`, integrated through the unicycle (`integrate`,
    speed >= 0), so every predicted motion is dynamically feasible. With `ModelConfig.base_head`
    the per-mode outputs are offsets added to one base output per agent, whose own motion
@@ -32,7 +32,7 @@ scenario node left it), so identical work is done once:
 4. `advance`: the next stage's contexts, one per (pair, mode): the history window moved forward
    by the predicted states (the oldest steps dropped) and the ego's segment appended to its own.
 
-Steps 3 and 4 live in `StageModel`, which the raster encoders (`tpp.prediction.raster_models`)
+Steps 3 and 4 live in `StageModel`, which the raster encoders (`tpp.learning.raster_models`)
 share; `make_model` builds the architecture a `ModelConfig` names.
 
 Stage `k` reads the ego's segments up to stage `k` only, so causal consistency holds by
@@ -234,7 +234,7 @@ def relative_pose(states: Tensor, origin: Tensor) -> Tensor:
     )
 
 
-def _mlp(sizes: list[int]) -> nn.Sequential:
+def mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
@@ -257,11 +257,11 @@ class RelativeAttention(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.q = nn.Linear(hidden, hidden)
         self.kv = nn.Linear(hidden, 2 * hidden)
-        self.bias = _mlp([rel_dim, 16, heads])
+        self.bias = mlp([rel_dim, 16, heads])
         self.out = nn.Linear(hidden, hidden)
         self.rel_out = nn.Linear(heads * rel_dim, hidden)
         self.norm1 = nn.LayerNorm(hidden)
-        self.ffn = _mlp([hidden, 2 * hidden, hidden])
+        self.ffn = mlp([hidden, 2 * hidden, hidden])
         self.norm2 = nn.LayerNorm(hidden)
 
     def project(self, tokens: Tensor) -> Tensor:
@@ -308,27 +308,27 @@ class StageModel(nn.Module):
         config = self.config
         d, steps = config.hidden, config.stage_steps
         ego_dim = 5 * len(EGO_SAMPLES) + 1
-        self.condition = _mlp([d + ego_dim, d, d])
+        self.condition = mlp([d + ego_dim, d, d])
         self.condition_norm = nn.LayerNorm(d)
-        self.ego_global = _mlp([ego_dim, d, d])
-        self.mode_head = _mlp([4 * d, d, config.num_modes])
+        self.ego_global = mlp([ego_dim, d, d])
+        self.mode_head = mlp([4 * d, d, config.num_modes])
         self.mode_embedding = nn.Embedding(config.num_modes, d)
         self.gaussian = nn.Linear(config.gaussian_dim, d)
         self.decoder_in = nn.Linear(d, d)
-        self.decoder = _mlp([d, 32, 2 * steps])
+        self.decoder = mlp([d, 32, 2 * steps])
         decoders = [self.decoder]
         if config.base_head:
-            self.base_decoder = _mlp([d, d, 2 * steps])
+            self.base_decoder = mlp([d, d, 2 * steps])
             decoders.append(self.base_decoder)
         if config.turn_prior:
-            self.turn_gate = _mlp([d + 2, 32, 1])
+            self.turn_gate = mlp([d + 2, 32, 1])
         with torch.no_grad():  # start near constant velocity
             for decoder in decoders:
                 decoder[-1].weight.mul_(0.1)
                 decoder[-1].bias.zero_()
         if config.latent_posterior:  # built last: the other heads initialise as without it
-            self.future_encoder = _mlp([8 * steps, d, d])
-            self.posterior_head = _mlp([6 * d, d, config.num_modes])
+            self.future_encoder = mlp([8 * steps, d, d])
+            self.posterior_head = mlp([6 * d, d, config.num_modes])
 
     def posterior(
         self,
@@ -509,11 +509,11 @@ class BehaviorModel(StageModel):
         super().__init__(ModelConfig() if config is None else config)
         config = self.config
         d = config.hidden
-        self.map_encoder = _mlp([SEGMENT_FEATURES, d, d])
+        self.map_encoder = mlp([SEGMENT_FEATURES, d, d])
         self.step_encoder = nn.Linear(6 + config.num_hist, d)
         leader = LEADER_FEATURES if config.leader_features else 0
         lane = LANE_FEATURES if config.lane_features else 0
-        self.agent_encoder = _mlp([STATIC_FEATURES + leader + lane + 6 * config.num_hist, d, d])
+        self.agent_encoder = mlp([STATIC_FEATURES + leader + lane + 6 * config.num_hist, d, d])
         self.time_q = nn.Linear(d, d)
         self.time_out = nn.Linear(d, d)
         self.time_norm = nn.LayerNorm(d)
@@ -702,18 +702,6 @@ def social_attention(
     for layer in layers:
         token = layer(token, layer.project(token), rel, mask)
     return token
-
-
-def make_model(config: ModelConfig | None = None) -> StageModel:
-    """A fresh model of `config.architecture`: "behavior" (`BehaviorModel`, vector encoder),
-    "raster" (`tpp.prediction.raster_models.RasterModel`) or "predictionnet"
-    (`tpp.prediction.raster_models.PredictionNetModel`)."""
-    config = ModelConfig() if config is None else config
-    if config.architecture == "behavior":
-        return BehaviorModel(config)
-    from tpp.prediction.raster_models import PredictionNetModel, RasterModel
-
-    return {"raster": RasterModel, "predictionnet": PredictionNetModel}[config.architecture](config)
 
 
 SEGMENT_FEATURES = 8 * 4  # SEGMENT_POINTS x (x, y, direction)

@@ -144,7 +144,7 @@ def load_eval_log(source: str) -> SceneLog:
     """A log file (NGSIM smoothed) or a synthetic scene played forward (`synthetic_log`)."""
     if source.startswith("synthetic:"):
         return synthetic_log(source)
-    from tpp.prediction.windows import load_training_log
+    from tpp.learning.windows import load_training_log
 
     return load_training_log(source)
 
@@ -152,9 +152,10 @@ def load_eval_log(source: str) -> SceneLog:
 def synthetic_log(spec: str, future_steps: int | None = None) -> SceneLog:
     """A synthetic scene's history followed by `future_steps` simulated steps: the agents
     IDM-reactive, the ego at constant velocity."""
+    from tpp.data.sources import log_from_scene
     from tpp.data.synthetic import parse_source
-    from tpp.prediction.windows import FUTURE_STEPS
-    from tpp.sim.closed_loop import SimConfig, Simulation, log_from_scene
+    from tpp.learning.windows import FUTURE_STEPS
+    from tpp.sim.closed_loop import SimConfig, Simulation
 
     future_steps = FUTURE_STEPS if future_steps is None else future_steps
     scene = parse_source(spec)
@@ -202,8 +203,8 @@ def scored_windows(predictor, scene_log: SceneLog, steps: Iterable[int]) -> Iter
     """The windows of `scene_log` at `steps` that have a conditioning ego and an evaluated
     vehicle, each predicted by `predictor` (module docstring)."""
     from tpp.data.logs import scene_at
+    from tpp.learning.windows import FUTURE_STEPS, NUM_HIST, STAGE_STEPS, eval_ego
     from tpp.prediction.base import present_agents
-    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST, STAGE_STEPS, eval_ego
 
     track_of = {name: i for i, name in enumerate(scene_log.ids)}
     for step in steps:
@@ -238,7 +239,7 @@ def evaluate_windows(
     over the `(log, window steps, affected ids)` cases that `scene_logs` maps a source to
     (`CounterfactualCase`), which add `"ego_affected"`: the moving agents among those ids,
     scored under the same best joint leaf."""
-    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
+    from tpp.learning.windows import FUTURE_STEPS, NUM_HIST
 
     sources = list(sources)
     moving, everyone, affected = _Tally(), _Tally(), _Tally()
@@ -296,7 +297,7 @@ class CounterfactualCase(NamedTuple):
 def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
     """`num` counterfactual logs of a source (`windows.counterfactual_case`), each with its one
     window step and its ego-affected agents."""
-    from tpp.prediction.windows import NUM_HIST, counterfactual_starts, draw_counterfactual
+    from tpp.learning.windows import NUM_HIST, counterfactual_starts, draw_counterfactual
 
     scene_log = load_eval_log(source)
     rng = np.random.default_rng(seed)
@@ -317,8 +318,8 @@ def ego_collisions(predictor, cases: list[CounterfactualCase]) -> dict[str, floa
     two agent-window rates over the ego-affected vehicles (`..._affected`, nan without any)."""
     from tpp.data.logs import scene_at
     from tpp.geometry import boxes_overlap
+    from tpp.learning.windows import FUTURE_STEPS, NUM_HIST
     from tpp.prediction.base import present_agents
-    from tpp.prediction.windows import FUTURE_STEPS, NUM_HIST
 
     agent_rates, window_rates, true_rates, is_affected = [], [], [], []
     for scene_log, steps, affected_ids in cases:
@@ -412,7 +413,7 @@ def counterfactual_comparison(
 def _conditioning_difference(conditioned: dict, unconditioned: dict) -> dict[str, dict]:
     """Conditioned minus unconditioned error per metric over the ego-affected agents, with a 95 %
     bootstrap interval over the windows (both variants score the same windows and agents)."""
-    from tpp.evaluation import bootstrap_difference
+    from tpp.metrics.stats import bootstrap_difference
 
     if conditioned["agents"] != unconditioned["agents"]:
         raise ValueError("the two variants scored different ego-affected agents")
@@ -429,8 +430,8 @@ def _conditioning_difference(conditioned: dict, unconditioned: dict) -> dict[str
 def expand_eval_sources(sources: Iterable[str], split: str = "all") -> list[str]:
     """Log files and synthetic specs of `sources` (directories expanded), filtered to `split`
     ("train", "val", "all"; synthetic sources count as "all" only)."""
-    from tpp.data.logs import iter_sources
-    from tpp.prediction.windows import split_files
+    from tpp.data.sources import iter_sources
+    from tpp.learning.windows import split_files
 
     files: list[str] = []
     synthetic: list[str] = []

@@ -1,6 +1,6 @@
-"""Raster scene encoders on the shared heads of `tpp.prediction.model.StageModel`.
+"""Raster scene encoders on the shared heads of `tpp.learning.model.StageModel`.
 
-Both read the lane map as an image (`tpp.prediction.raster.map_raster`, once per scene) and the
+Both read the lane map as an image (`tpp.learning.raster.map_raster`, once per scene) and the
 agents' and the ego's history as boxes painted on it (`scene_raster`); both end in the same
 ego conditioning, discrete joint-mode head (a discrete latent: its learned prior predicts; the
 shipped checkpoints are trained as a discrete CVAE with a recognition head that reads the true
@@ -26,19 +26,20 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from tpp.prediction.model import (
+from tpp.learning.model import (
     STATIC_FEATURES,
+    BehaviorModel,
     ContextBatch,
     MapBatch,
     ModelConfig,
     RelativeAttention,
     StageModel,
-    _mlp,
+    mlp,
     relative_pose,
     social_attention,
     token_inputs,
 )
-from tpp.prediction.raster import (
+from tpp.learning.raster import (
     CHANNELS,
     RasterSpec,
     crop_patches,
@@ -133,8 +134,8 @@ class RasterModel(StageModel):
         super().__init__(_config(config, "raster"))
         config, d = self.config, self.config.hidden
         self.patch_encoder = PatchResNet(len(CHANNELS), RASTER_PATCH.size, d)
-        self.state_encoder = _mlp([STATIC_FEATURES + 5 + 6 * config.num_hist, d, d])
-        self.fuse = _mlp([2 * d, d, d])
+        self.state_encoder = mlp([STATIC_FEATURES + 5 + 6 * config.num_hist, d, d])
+        self.fuse = mlp([2 * d, d, d])
         self.fuse_norm = nn.LayerNorm(d)
         self.stage_embedding = nn.Embedding(8, d)
         self.social = nn.ModuleList(
@@ -179,8 +180,8 @@ class PredictionNetModel(StageModel):
         super().__init__(_config(config, "predictionnet"))
         config, d = self.config, self.config.hidden
         self.unet = UNet(len(CHANNELS), UNET_FEATURES)
-        self.state_encoder = _mlp([STATIC_FEATURES + 6 * config.num_hist, d, d])
-        self.fuse = _mlp([UNET_FEATURES + d, d, d])
+        self.state_encoder = mlp([STATIC_FEATURES + 6 * config.num_hist, d, d])
+        self.fuse = mlp([UNET_FEATURES + d, d, d])
         self.fuse_norm = nn.LayerNorm(d)
         self.stage_embedding = nn.Embedding(8, d)
         self.build_heads()
@@ -199,3 +200,13 @@ class PredictionNetModel(StageModel):
         token = self.fuse_norm(state + self.fuse(torch.cat([pixel_feature, state], -1)))
         token = token + self.stage_embedding.weight[ctx.stage]
         return token * tokens.valid.unsqueeze(-1).to(token.dtype)
+
+
+def make_model(config: ModelConfig | None = None) -> StageModel:
+    """A fresh model of `config.architecture`: "behavior" (`BehaviorModel`, vector encoder),
+    "raster" (`RasterModel`) or "predictionnet"
+    (`PredictionNetModel`)."""
+    config = ModelConfig() if config is None else config
+    if config.architecture == "behavior":
+        return BehaviorModel(config)
+    return {"raster": RasterModel, "predictionnet": PredictionNetModel}[config.architecture](config)

@@ -1,4 +1,4 @@
-"""Training the behaviour model on windows (`tpp.prediction.windows`): losses, loop, curves.
+"""Training the behaviour model on windows (`tpp.learning.windows`): losses, loop, curves.
 
 Each window is predicted as the full two-stage scenario tree under the window's ego future
 (stage 2 from every stage-1 mode), `B^2` joint leaves of the whole horizon. Losses:
@@ -43,15 +43,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from tpp.prediction.model import (
-    ContextBatch,
-    MapBatch,
-    ModelConfig,
-    PairBatch,
-    StageModel,
-    make_model,
-)
-from tpp.prediction.windows import NUM_HIST, STAGE_STEPS, Windows
+from tpp.learning.model import ContextBatch, MapBatch, ModelConfig, PairBatch, StageModel
+from tpp.learning.raster_models import make_model
+from tpp.learning.windows import NUM_HIST, STAGE_STEPS, Windows
 
 log = logging.getLogger(__name__)
 
@@ -634,7 +628,7 @@ def train_and_save(
     metadata: dict | None = None,
 ) -> TrainResult:
     """`train`, then the checkpoint at `out` and the curves at `out` with suffix `.png`."""
-    from tpp.prediction.learned import save_checkpoint
+    from tpp.learning.learned import save_checkpoint
 
     config = TrainConfig() if config is None else config
     result = train(train_windows, val_windows, model_config, config, progress)

@@ -370,7 +370,7 @@ def eval_ego(scene_log: SceneLog, step: int) -> int | None:
 
 def load_training_log(path: str | Path) -> SceneLog:
     """A log as training and evaluation read it: NGSIM (CommonRoad) tracks smoothed."""
-    from tpp.data.logs import load_log
+    from tpp.data.sources import load_log
 
     name = str(path).lower()
     if name.endswith((".xml", ".xml.gz")):
@@ -591,7 +591,7 @@ def split_files(files: Iterable[str], split: str) -> list[str]:
 def data_files(data_dir: str | Path) -> list[str]:
     """The log files under a data directory (its `nuscenes_mini/` and `commonroad_ngsim/`, or the
     directory itself)."""
-    from tpp.data.logs import iter_sources
+    from tpp.data.sources import iter_sources
 
     root = Path(data_dir)
     if not root.is_dir():

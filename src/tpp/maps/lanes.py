@@ -16,7 +16,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
-from tpp.dynamics import wrap_angle
+from tpp.geometry import wrap_angle
 from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
 
 MAX_SPACING = 2.0  # [m] the longest centreline segment kept

@@ -208,7 +208,7 @@ def _as_shapely(road_polygons: object) -> object:
 
 def _their_road(path: Path) -> tuple[types.ModuleType, object, object]:
     """`(pycrcc, road polygons, road boundary)` of a CommonRoad scenario, both ShapeGroups."""
-    from tpp.data.commonroad import _read
+    from tpp.data.commonroad import read_scenario
 
     try:
         import commonroad_dc.pycrcc as pycrcc
@@ -220,7 +220,7 @@ def _their_road(path: Path) -> tuple[types.ModuleType, object, object]:
             )
     except ImportError as error:
         raise ImportError(_INSTALL_HINT) from error
-    scenario, _ = _read(path)
+    scenario, _ = read_scenario(path)
     polygons = create_road_polygons(scenario, method="whole_polygon", triangulate=False)
     boundary = create_road_boundary_obstacle(
         scenario, method="obb_rectangles", return_scenario_obstacle=False

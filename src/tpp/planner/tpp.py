@@ -15,6 +15,7 @@ import numpy as np
 from tpp.config import PlannerConfig
 from tpp.planner.cost import stage_costs
 from tpp.planner.dp import most_likely_child, solve, solve_open_loop
+from tpp.prediction.base import Predictor
 from tpp.sampler.tree import sample_scene_tree
 from tpp.types import Plan, Scene
 
@@ -37,7 +38,7 @@ class TreePlanner:
     """
 
     name: str
-    predictor: object
+    predictor: Predictor
     config: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -98,18 +99,6 @@ class TreePlanner:
             cost_terms=terms,
             timing_ms=timing,
         )
-
-
-def make_planner(
-    name: str, predictor: str | object = "kinematic", config: PlannerConfig | None = None
-):
-    """A planner by name ("tpp", "nce", "ncr", "ncg") with a predictor by name or instance."""
-    from tpp.prediction.base import make_predictor
-
-    config = config or PlannerConfig()
-    if isinstance(predictor, str):
-        predictor = make_predictor(predictor, config.predictor)
-    return TreePlanner(name=name, predictor=predictor, config=config)
 
 
 def expected_cost(

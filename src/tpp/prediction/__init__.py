@@ -1,6 +1,10 @@
-"""Scenario-tree predictors behind one protocol: `make_predictor(name).predict(scene, ego_tree)`."""
+"""The numpy scenario-tree predictors behind one protocol: `predictor.predict(scene, ego_tree)`.
 
-from tpp.prediction.base import PREDICTORS, Predictor, make_predictor
+`PREDICTORS` holds their factories by name; `tpp.registry.make_predictor` resolves every
+predictor name (these, the learned models, a checkpoint path).
+"""
+
+from tpp.prediction.base import PREDICTORS, Predictor
 from tpp.prediction.kinematic import ConstantVelocityPredictor, KinematicPredictor
 from tpp.prediction.reactive import ReactivePredictor
 
@@ -10,5 +14,4 @@ __all__ = [
     "KinematicPredictor",
     "Predictor",
     "ReactivePredictor",
-    "make_predictor",
 ]

@@ -1,4 +1,4 @@
-"""The predictor protocol, the registry and helpers shared by the scenario-tree predictors.
+"""The predictor protocol, the registry of numpy predictors and helpers shared by the scenario-tree predictors.
 
 Layout (DESIGN section 2): stage `k` has branching `B_k` and `M_k = B_1···B_k` scenario nodes,
 row-major, so the children of scenario node `m` of stage `k-1` are `m·B_k + j`. A stage's
@@ -8,15 +8,11 @@ row-major, so the children of scenario node `m` of stage `k-1` are `m·B_k + j`.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
-from pathlib import Path
-from types import ModuleType
 from typing import Protocol
 
 import numpy as np
 
-from tpp.config import PredictorConfig
 from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 BRAKING_WINDOW = 0.3  # [s] of history over which an agent's deceleration is measured
@@ -33,48 +29,8 @@ class Predictor(Protocol):
 
 
 PREDICTORS: dict[str, Callable[..., Predictor]] = {}
-"""Predictor factories by name; each takes `config: PredictorConfig` as a keyword."""
-
-LEARNED_MODULE = "tpp.prediction.learned"
-
-
-def _learned_module() -> ModuleType | None:
-    """The learned-model module when it exists (it registers itself on import), else None."""
-    try:
-        return importlib.import_module(LEARNED_MODULE)
-    except ModuleNotFoundError as error:
-        if error.name not in (LEARNED_MODULE, "torch"):
-            raise
-        return None
-
-
-def make_predictor(name: str, config: PredictorConfig | None = None, **options) -> Predictor:
-    """The predictor registered under `name` (built with `config` and `options`, e.g.
-    `num_modes=4` for "reactive"), or a learned model loaded from a checkpoint path: a name that
-    is an existing file goes to `tpp.prediction.learned.from_checkpoint(path, config=...)`.
-
-    Raises ValueError for an unknown name, listing the known ones.
-    """
-    importlib.import_module("tpp.prediction")  # registers the built-in predictors
-    config = PredictorConfig() if config is None else config
-    if name in PREDICTORS:
-        return PREDICTORS[name](config=config, **options)
-    learned = _learned_module()  # registers "learned" where it exists
-    if Path(name).is_file():
-        loader = getattr(learned, "from_checkpoint", None)
-        if loader is None:
-            raise ValueError(
-                f"predictor {name!r} is a file: checkpoints need the learned model "
-                f"({LEARNED_MODULE}), which is not yet available"
-            )
-        return loader(name, config=config, **options)
-    if name in PREDICTORS:
-        return PREDICTORS[name](config=config, **options)
-    if name == "learned":
-        raise ValueError(f"predictor 'learned' needs {LEARNED_MODULE}, which is not yet available")
-    raise ValueError(
-        f"unknown predictor {name!r}; known: {', '.join(sorted(PREDICTORS))} or a checkpoint path"
-    )
+"""The numpy predictors' factories by name; each takes `config: PredictorConfig` as a keyword.
+`tpp.registry.make_predictor` resolves these, the learned models and checkpoint paths."""
 
 
 def present_agents(scene: Scene) -> Agents:

@@ -15,8 +15,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tpp.data.logs import ego_route
-from tpp.dynamics import IDMParams, controls_from_states, idm_accel, wrap_angle
+from tpp.dynamics import IDMParams, controls_from_states, idm_accel
 from tpp.dynamics import step as unicycle_step
+from tpp.geometry import wrap_angle
 from tpp.sim.agents import AgentPaths, paths_from_log
 from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
 
@@ -384,31 +385,6 @@ def inattentive_agents(num_agents: int, config: SimConfig) -> np.ndarray:
     `config.inattentive`, drawn from `config.seed` alone (every planner meets the same ones)."""
     rng = np.random.default_rng([config.seed, 2])  # a stream apart from spawning's and braking's
     return rng.random(num_agents) < config.inattentive
-
-
-def log_from_scene(scene: Scene) -> SceneLog:
-    """A `SceneLog` holding a scene's history only (the ego at its current state), so a synthetic
-    scene can be simulated with reactive agents."""
-    agents = scene.agents
-    num_hist = max(agents.num_hist, 1)
-    ego_states = np.zeros((1, num_hist, 4))
-    ego_states[0, -1] = scene.ego.array
-    ego_valid = np.zeros((1, num_hist), bool)
-    ego_valid[0, -1] = True
-    return SceneLog(
-        states=np.concatenate([ego_states, agents.states.reshape(-1, num_hist, 4)]),
-        valid=np.concatenate([ego_valid, agents.valid.reshape(-1, num_hist)]),
-        extent=np.concatenate([scene.ego.extent[None], agents.extent]),
-        kind=np.concatenate([[0], agents.kind]).astype(int),
-        ids=("ego", *agents.ids),
-        ego_index=0,
-        lane_map=scene.lane_map,
-        dt=scene.dt,
-        name=scene.name,
-        goal=scene.goal,
-        speed_limit=scene.speed_limit,
-        route=scene.route,
-    )
 
 
 def rollout(simulation: Simulation, planner, progress=None) -> Rollout:

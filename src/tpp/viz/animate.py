@@ -7,7 +7,7 @@ import numpy as np
 
 from tpp.geometry import box_corners
 from tpp.types import Rollout, State
-from tpp.viz.plot import _pyplot, draw_map
+from tpp.viz.plot import draw_map, pyplot
 
 
 def save_rollout_gif(
@@ -20,7 +20,7 @@ def save_rollout_gif(
     from tpp.io import atomic_path
     from tpp.metrics.rollout import collision_steps, offroad_steps
 
-    plt = _pyplot()
+    plt = pyplot()
     plans = dict(rollout.plans)
     plan_steps = sorted(plans)
     collided = collision_steps(rollout)

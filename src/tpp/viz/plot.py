@@ -8,7 +8,7 @@ from tpp.geometry import box_corners
 from tpp.types import Plan, Scene, State
 
 
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -139,7 +139,7 @@ def save_plan_png(scene: Scene, plan: Plan, path: str, title: str | None = None)
     """Lanes and drivable area, agents with their history, the whole ego tree (grey), predicted
     scenario branches along the plan (green, shaded by probability), the policy's contingent
     branches (orange) and the most likely plan (red)."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(10, 6), dpi=110)
     draw_plan(ax, scene, plan)
     tree = np.concatenate([stage.states[..., :2].reshape(-1, 2) for stage in plan.ego_tree.stages])

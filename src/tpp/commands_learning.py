@@ -7,15 +7,15 @@ import sys
 from pathlib import Path
 
 DEFAULT_DATA = "../shared/data"
-MODEL_CHOICES = ("behavior", "raster", "predictionnet")  # tpp.prediction.model.ARCHITECTURES
+MODEL_CHOICES = ("behavior", "raster", "predictionnet")  # tpp.learning.model.ARCHITECTURES
 
 
 def _train(args: argparse.Namespace) -> int:
     import time
 
-    from tpp.prediction.model import ModelConfig
-    from tpp.prediction.training import TrainConfig, train_and_save
-    from tpp.prediction.windows import DEFAULT_CACHE_DIR, WindowConfig, split_windows
+    from tpp.learning.model import ModelConfig
+    from tpp.learning.training import TrainConfig, train_and_save
+    from tpp.learning.windows import DEFAULT_CACHE_DIR, WindowConfig, split_windows
 
     weights = {
         name: getattr(args, name)
@@ -86,13 +86,13 @@ def _train(args: argparse.Namespace) -> int:
 def _predict_eval(args: argparse.Namespace) -> int:
     from tpp.config import PredictorConfig
     from tpp.io import write_json
-    from tpp.prediction.base import make_predictor
-    from tpp.prediction.evaluation import (
+    from tpp.learning.predict_eval import (
         METRICS,
         counterfactual_comparison,
         evaluate_windows,
         expand_eval_sources,
     )
+    from tpp.registry import make_predictor
 
     sources = expand_eval_sources(args.scenes, args.split)
     if not sources:

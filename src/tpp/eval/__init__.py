@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: episodes, runners, summaries and reports, the paper's experiments."""

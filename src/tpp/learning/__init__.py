@@ -1,0 +1,1 @@
+"""The torch side: behaviour models, training windows and training, the learned predictors, predict-eval."""
