@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 from tpp.io import write_json
+from tpp.learning.dataset import WindowConfig, split_windows
 from tpp.learning.model import ModelConfig
 from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
-from tpp.learning.windows import WindowConfig, split_windows
 
 OBJECTIVES = {  # name -> (wta_weight, kl_weight, posterior_winner_weight)
     "elbo": (0.0, 1.0, 0.0),

@@ -22,9 +22,10 @@ import numpy as np
 import torch
 
 from tpp.io import write_json
+from tpp.learning.dataset import WindowConfig, split_windows
 from tpp.learning.model import ModelConfig, StageModel
 from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train
-from tpp.learning.windows import WindowConfig, Windows, split_windows
+from tpp.learning.windows import Windows
 
 VARIANTS = {  # name -> the ModelConfig options it sets
     "neither": {"leader_features": False, "base_head": False},

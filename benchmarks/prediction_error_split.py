@@ -16,13 +16,14 @@ import json
 import numpy as np
 
 from tpp.io import write_json
+from tpp.learning.frames import FUTURE_STEPS, NUM_HIST
 from tpp.learning.predict_eval import (
     ScoredWindow,
     expand_eval_sources,
     load_eval_log,
     scored_windows,
 )
-from tpp.learning.windows import FUTURE_STEPS, MAX_AGENTS, NUM_HIST
+from tpp.learning.windows import MAX_AGENTS
 from tpp.registry import make_predictor
 from tpp.types import State
 

@@ -18,7 +18,8 @@ from tpp.bench import call_times_ms
 from tpp.config import PlannerConfig
 from tpp.data.logs import scene_at
 from tpp.io import write_json
-from tpp.learning.windows import NUM_HIST, eval_ego, load_training_log
+from tpp.learning.frames import NUM_HIST
+from tpp.learning.windows import eval_ego, load_training_log
 from tpp.registry import make_predictor
 from tpp.sampler.tree import sample_scene_tree
 

@@ -34,9 +34,9 @@ def scores(predictor, data: str) -> dict:
 
 
 def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
+    from tpp.learning.dataset import WindowConfig, split_windows
     from tpp.learning.learned import save_checkpoint
     from tpp.learning.training import TrainConfig, train
-    from tpp.learning.windows import WindowConfig, split_windows
 
     windows, _ = split_windows(args.data, WindowConfig(seed=args.seed), progress=True)
     config = TrainConfig(

@@ -207,9 +207,9 @@ def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, mo
 
     windows = _tiny_windows()
     monkeypatch.setattr(training, "train_and_save", fake_train_and_save)
-    monkeypatch.setattr("tpp.learning.windows.data_files", lambda data: ["a", "b"])
-    monkeypatch.setattr("tpp.learning.windows.split_files", lambda files, split: files)
-    monkeypatch.setattr("tpp.learning.windows.cached_windows", lambda *args, **kwargs: windows)
+    monkeypatch.setattr("tpp.learning.dataset.data_files", lambda data: ["a", "b"])
+    monkeypatch.setattr("tpp.learning.dataset.split_files", lambda files, split: files)
+    monkeypatch.setattr("tpp.learning.dataset.cached_windows", lambda *args, **kwargs: windows)
     from tpp.cli import main
 
     for model, extra, expected in [

@@ -15,6 +15,8 @@ from hypothesis import strategies as st
 from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import rollout
+from tpp.learning.counterfactual import counterfactual_case, counterfactual_windows
+from tpp.learning.frames import NUM_HIST, from_frame, lane_segments, to_frame
 from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
     LearnedPredictor,
@@ -31,6 +33,7 @@ from tpp.learning.model import (
     leader_features,
 )
 from tpp.learning.predict_eval import synthetic_log
+from tpp.learning.splits import is_validation, split_files
 from tpp.learning.training import (
     TrainConfig,
     WeightAverage,
@@ -40,19 +43,7 @@ from tpp.learning.training import (
     train,
     tree_losses,
 )
-from tpp.learning.windows import (
-    NUM_HIST,
-    Windows,
-    counterfactual_case,
-    counterfactual_windows,
-    from_frame,
-    is_validation,
-    lane_segments,
-    split_files,
-    stack_windows,
-    to_frame,
-    window_at,
-)
+from tpp.learning.windows import Windows, stack_windows, window_at
 from tpp.registry import make_predictor
 from tpp.types import EgoTree
 from trees import make_stage, random_tree, regrown_after
@@ -628,7 +619,7 @@ def test_integrate_gradients_match_the_step_by_step_unicycle():
 
 
 def test_split_windows_needs_a_training_log(tmp_path, shared_data):
-    from tpp.learning.windows import WindowConfig, split_windows
+    from tpp.learning.dataset import WindowConfig, split_windows
 
     held_out = next(
         p for p in sorted((shared_data / "commonroad_ngsim").glob("*.xml.gz")) if is_validation(p)

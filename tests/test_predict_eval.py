@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from tpp.config import PredictorConfig
+from tpp.learning.counterfactual import ego_affected_ids
+from tpp.learning.frames import FUTURE_STEPS, NUM_HIST
 from tpp.learning.predict_eval import (
     counterfactual_comparison,
     evaluate_windows,
@@ -16,7 +18,6 @@ from tpp.learning.predict_eval import (
     synthetic_log,
     window_errors,
 )
-from tpp.learning.windows import FUTURE_STEPS, NUM_HIST, ego_affected_ids
 from tpp.registry import make_predictor
 from tpp.types import ScenarioStage, ScenarioTree, SceneLog
 

@@ -1,36 +1,40 @@
-"""The `tpp train` and `tpp predict-eval` commands. Torch is imported inside the commands only."""
+"""The `tpp train` and `tpp predict-eval` commands. Torch is imported inside `tpp train` only."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
-DEFAULT_DATA = "../shared/data"
+from tpp.config import PredictorConfig
+from tpp.io import DEFAULT_DATA_DIR, write_json
+from tpp.learning.dataset import DEFAULT_CACHE_DIR, WindowConfig, split_windows
+from tpp.learning.predict_eval import (
+    METRICS,
+    counterfactual_comparison,
+    evaluate_windows,
+    expand_eval_sources,
+)
+from tpp.prediction.base import Predictor
+from tpp.registry import make_predictor
+
 MODEL_CHOICES = ("behavior", "raster", "predictionnet")  # tpp.learning.model.ARCHITECTURES
+TRAIN_OPTIONS = ("minutes", "max_steps", "batch_size", "ema_decay", "seed")
+LOSS_WEIGHTS = ("wta_weight", "kl_weight", "affected_weight")  # left at TrainConfig's when unset
 
 
 def _train(args: argparse.Namespace) -> int:
-    import time
-
     from tpp.learning.model import ModelConfig
     from tpp.learning.training import TrainConfig, train_and_save
-    from tpp.learning.windows import DEFAULT_CACHE_DIR, WindowConfig, split_windows
 
-    weights = {
-        name: getattr(args, name)
-        for name in ("wta_weight", "kl_weight", "affected_weight")
-        if getattr(args, name) is not None
+    options = {name: getattr(args, name) for name in TRAIN_OPTIONS}
+    options |= {
+        name: getattr(args, name) for name in LOSS_WEIGHTS if getattr(args, name) is not None
     }
-    config = TrainConfig(  # checked before the windows are built
-        minutes=args.minutes,
-        max_steps=args.max_steps,
-        batch_size=args.batch_size,
-        ema_decay=args.ema_decay,
-        seed=args.seed,
-        num_threads=args.threads,
-        **weights,
-    )
+    config = TrainConfig(
+        num_threads=args.threads, **options
+    )  # checked before the windows are built
     started = time.perf_counter()
     window_config = WindowConfig(
         stride=args.stride,
@@ -84,22 +88,12 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _predict_eval(args: argparse.Namespace) -> int:
-    from tpp.config import PredictorConfig
-    from tpp.io import write_json
-    from tpp.learning.predict_eval import (
-        METRICS,
-        counterfactual_comparison,
-        evaluate_windows,
-        expand_eval_sources,
-    )
-    from tpp.registry import make_predictor
-
     sources = expand_eval_sources(args.scenes, args.split)
     if not sources:
         raise ValueError(f"no scenes in {args.scenes} for split {args.split!r}")
     options = {"latent": args.latent} if args.latent else {}
 
-    def make(is_conditioned: bool):
+    def make(is_conditioned: bool) -> Predictor:
         config = PredictorConfig(is_ego_conditioned=is_conditioned, seed=args.seed)
         return make_predictor(args.predictor, config, **options)
 
@@ -142,7 +136,9 @@ def add_learning_commands(commands) -> None:
     )
     train.add_argument("--minutes", type=float, default=18.0, help="training wall time")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--data", default=DEFAULT_DATA, help="data directory (nuscenes_mini/, ...)")
+    train.add_argument(
+        "--data", default=DEFAULT_DATA_DIR, help="data directory (nuscenes_mini/, ...)"
+    )
     train.add_argument(
         "--cache", default="", help="window cache directory (default ~/.cache/tpp; 'none': off)"
     )

@@ -28,6 +28,8 @@ import numpy as np
 import torch
 
 from tpp.config import PredictorConfig
+from tpp.io import atomic_path
+from tpp.learning.frames import NUM_HIST, featurize, from_frame, to_frame
 from tpp.learning.model import (
     MODEL_VERSION,
     ContextBatch,
@@ -37,7 +39,7 @@ from tpp.learning.model import (
     StageModel,
 )
 from tpp.learning.raster_models import make_model
-from tpp.learning.windows import MAX_AGENTS, NUM_HIST, featurize, from_frame, to_frame
+from tpp.learning.windows import MAX_AGENTS
 from tpp.prediction.base import make_tree, present_agents
 from tpp.types import Agents, EgoState, EgoTree, ScenarioStage, ScenarioTree, Scene
 
@@ -236,7 +238,6 @@ def far_tiles(
 
 def save_checkpoint(path: str | Path, model: StageModel, metadata: dict | None = None) -> None:
     """Write the model atomically (`tpp.io.atomic_path`)."""
-    from tpp.io import atomic_path
 
     payload = {
         "format": CHECKPOINT_FORMAT,

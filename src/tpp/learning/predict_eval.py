@@ -23,12 +23,25 @@ in which the ego drives its logged controls): the only ones ego conditioning can
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+from tqdm import tqdm
 
+from tpp.data.logs import scene_at
+from tpp.data.sources import iter_sources, log_from_scene
+from tpp.data.synthetic import parse_source
+from tpp.dynamics import controls_from_states
+from tpp.geometry import boxes_overlap
+from tpp.learning.counterfactual import counterfactual_starts, draw_counterfactual
+from tpp.learning.frames import FUTURE_STEPS, NUM_HIST, STAGE_STEPS
+from tpp.learning.splits import split_files
+from tpp.learning.windows import eval_ego, load_training_log
+from tpp.metrics.stats import bootstrap_difference
+from tpp.prediction.base import present_agents
+from tpp.sim.closed_loop import SimConfig, Simulation
 from tpp.types import (
     Agents,
     AgentType,
@@ -48,7 +61,6 @@ def log_ego_tree(
     scene_log: SceneLog, ego_index: int, step: int, num_stages: int = 2, stage_steps: int = 10
 ) -> EgoTree:
     """The logged future of track `ego_index` from `step` as an ego tree with one node per stage."""
-    from tpp.dynamics import controls_from_states
 
     dt = scene_log.dt
     end = step + num_stages * stage_steps
@@ -144,7 +156,6 @@ def load_eval_log(source: str) -> SceneLog:
     """A log file (NGSIM smoothed) or a synthetic scene played forward (`synthetic_log`)."""
     if source.startswith("synthetic:"):
         return synthetic_log(source)
-    from tpp.learning.windows import load_training_log
 
     return load_training_log(source)
 
@@ -152,10 +163,6 @@ def load_eval_log(source: str) -> SceneLog:
 def synthetic_log(spec: str, future_steps: int | None = None) -> SceneLog:
     """A synthetic scene's history followed by `future_steps` simulated steps: the agents
     IDM-reactive, the ego at constant velocity."""
-    from tpp.data.sources import log_from_scene
-    from tpp.data.synthetic import parse_source
-    from tpp.learning.windows import FUTURE_STEPS
-    from tpp.sim.closed_loop import SimConfig, Simulation
 
     future_steps = FUTURE_STEPS if future_steps is None else future_steps
     scene = parse_source(spec)
@@ -178,7 +185,6 @@ def synthetic_log(spec: str, future_steps: int | None = None) -> SceneLog:
         states[simulation.tracks, start + 1 + t] = state.agents
         valid[simulation.tracks, start + 1 + t] = state.agent_valid
     states[..., State.V] = np.maximum(states[..., State.V], 0.0)
-    from dataclasses import replace
 
     return replace(history, states=states, valid=valid)
 
@@ -202,9 +208,6 @@ class ScoredWindow:
 def scored_windows(predictor, scene_log: SceneLog, steps: Iterable[int]) -> Iterator[ScoredWindow]:
     """The windows of `scene_log` at `steps` that have a conditioning ego and an evaluated
     vehicle, each predicted by `predictor` (module docstring)."""
-    from tpp.data.logs import scene_at
-    from tpp.learning.windows import FUTURE_STEPS, NUM_HIST, STAGE_STEPS, eval_ego
-    from tpp.prediction.base import present_agents
 
     track_of = {name: i for i, name in enumerate(scene_log.ids)}
     for step in steps:
@@ -239,7 +242,6 @@ def evaluate_windows(
     over the `(log, window steps, affected ids)` cases that `scene_logs` maps a source to
     (`CounterfactualCase`), which add `"ego_affected"`: the moving agents among those ids,
     scored under the same best joint leaf."""
-    from tpp.learning.windows import FUTURE_STEPS, NUM_HIST
 
     sources = list(sources)
     moving, everyone, affected = _Tally(), _Tally(), _Tally()
@@ -247,8 +249,6 @@ def evaluate_windows(
     per_log: dict[str, _Tally] = {}
     iterator = sources
     if progress:
-        from tqdm import tqdm
-
         iterator = tqdm(sources, desc="predict-eval", unit="log")
     for source in iterator:
         dataset = "synthetic" if source.startswith("synthetic:") else Path(source).parent.name
@@ -297,7 +297,6 @@ class CounterfactualCase(NamedTuple):
 def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
     """`num` counterfactual logs of a source (`windows.counterfactual_case`), each with its one
     window step and its ego-affected agents."""
-    from tpp.learning.windows import NUM_HIST, counterfactual_starts, draw_counterfactual
 
     scene_log = load_eval_log(source)
     rng = np.random.default_rng(seed)
@@ -316,10 +315,6 @@ def ego_collisions(predictor, cases: list[CounterfactualCase]) -> dict[str, floa
     over leaves; `ego_collision_window_rate` [%] the probability that some agent collides, per
     window; `true_collision_rate` [%] of agent-windows that collide in the simulation; the same
     two agent-window rates over the ego-affected vehicles (`..._affected`, nan without any)."""
-    from tpp.data.logs import scene_at
-    from tpp.geometry import boxes_overlap
-    from tpp.learning.windows import FUTURE_STEPS, NUM_HIST
-    from tpp.prediction.base import present_agents
 
     agent_rates, window_rates, true_rates, is_affected = [], [], [], []
     for scene_log, steps, affected_ids in cases:
@@ -413,7 +408,6 @@ def counterfactual_comparison(
 def _conditioning_difference(conditioned: dict, unconditioned: dict) -> dict[str, dict]:
     """Conditioned minus unconditioned error per metric over the ego-affected agents, with a 95 %
     bootstrap interval over the windows (both variants score the same windows and agents)."""
-    from tpp.metrics.stats import bootstrap_difference
 
     if conditioned["agents"] != unconditioned["agents"]:
         raise ValueError("the two variants scored different ego-affected agents")
@@ -430,8 +424,6 @@ def _conditioning_difference(conditioned: dict, unconditioned: dict) -> dict[str
 def expand_eval_sources(sources: Iterable[str], split: str = "all") -> list[str]:
     """Log files and synthetic specs of `sources` (directories expanded), filtered to `split`
     ("train", "val", "all"; synthetic sources count as "all" only)."""
-    from tpp.data.sources import iter_sources
-    from tpp.learning.windows import split_files
 
     files: list[str] = []
     synthetic: list[str] = []

@@ -32,6 +32,7 @@ a PNG beside it.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -42,10 +43,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.nn import functional as F
+from tqdm import tqdm
 
+from tpp.io import atomic_path
+from tpp.learning.frames import NUM_HIST, STAGE_STEPS
+from tpp.learning.learned import save_checkpoint
 from tpp.learning.model import ContextBatch, MapBatch, ModelConfig, PairBatch, StageModel
 from tpp.learning.raster_models import make_model
-from tpp.learning.windows import NUM_HIST, STAGE_STEPS, Windows
+from tpp.learning.windows import Windows
 
 log = logging.getLogger(__name__)
 
@@ -435,7 +440,6 @@ class WeightAverage:
     first steps: `min(decay, (1 + step) / (10 + step))`); `model` holds the average."""
 
     def __init__(self, model: StageModel, decay: float) -> None:
-        import copy
 
         self.model = copy.deepcopy(model).eval()
         self.decay = decay
@@ -534,8 +538,6 @@ def _train(
     budget = config.minutes * 60.0
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=config.max_steps or None, desc="train", unit="step")
     start = time.perf_counter()
     train_curve: list[tuple[int, float]] = []
@@ -597,8 +599,6 @@ def save_curves(result: TrainResult, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tpp.io import atomic_path
-
     figure, axis = plt.subplots(figsize=(6, 4))
     if result.train_curve:
         steps, values = zip(*result.train_curve)
@@ -628,7 +628,6 @@ def train_and_save(
     metadata: dict | None = None,
 ) -> TrainResult:
     """`train`, then the checkpoint at `out` and the curves at `out` with suffix `.png`."""
-    from tpp.learning.learned import save_checkpoint
 
     config = TrainConfig() if config is None else config
     result = train(train_windows, val_windows, model_config, config, progress)
