@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tpp.geometry import wrap_angle
+from tpp.maps.polyline import arc_length, resample
 from tpp.types import State
 
 __all__ = [
@@ -109,7 +110,6 @@ def fastest_drive(
     an upper one.) Curvature is the turn of the path per arc length, over vertices resampled
     every `spacing` [m] and averaged over `CURVATURE_WINDOW`; past the path's end the road is
     straight."""
-    from tpp.maps.polyline import arc_length, resample
 
     points = resample(np.asarray(path, dtype=float), spacing)
     s = arc_length(points)

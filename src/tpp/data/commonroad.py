@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from tpp.data.logs import lane_route, smooth_tracks
+from tpp.maps.lanes import LaneMap
 from tpp.types import AgentType, SceneLog
 
 EGO_ID = "ego"
@@ -84,8 +86,6 @@ def load_commonroad(path: str | Path, *, smooth: bool = False, smooth_window: in
                     states[i, step], valid[i, step] = packed, True
 
     if smooth:
-        from tpp.data.logs import smooth_tracks
-
         states = smooth_tracks(states, valid, window=smooth_window)
 
     goal = None
@@ -108,8 +108,6 @@ def load_commonroad(path: str | Path, *, smooth: bool = False, smooth_window: in
 
     route = None
     if problem is not None and goal is not None and lane_map is not None:
-        from tpp.data.logs import lane_route
-
         ego_state = states[ego_index, 0]
         route = lane_route(lane_map, ego_state[:2], float(ego_state[3]), goal)
     dt = float(scenario.dt) if getattr(scenario, "dt", None) else 0.1
@@ -225,7 +223,6 @@ def _extent(shape: object, kind: AgentType) -> tuple[float, float]:
 
 
 def _lane_map(network: object) -> object | None:
-    from tpp.maps.lanes import LaneMap
 
     lanelets = [ll for ll in network.lanelets if len(_distinct(ll.center_vertices)) >= 2]
     if not lanelets:

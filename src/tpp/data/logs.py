@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tpp.geometry import box_corners
+from tpp.maps.polyline import dedupe
 from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State
 
 FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
@@ -112,8 +114,6 @@ def lane_route(
     """
     from collections import deque
 
-    from tpp.maps.polyline import dedupe
-
     begin = lane_map.project(np.asarray(start, dtype=float)[None], np.array([yaw]))
     target = lane_map.project(np.asarray(goal, dtype=float)[None])
     first, last = int(begin.lane[0]), int(target.lane[0])
@@ -219,7 +219,6 @@ def _stays_on_road(log: SceneLog, track: int, run: int, share: float = MIN_ON_RO
     """Whether the track's footprint starts inside the drivable area and stays inside it for at
     least `share` of its first `run` steps (a car leaving a car park is no test of a road planner,
     nor a route through a part of the map that has no lanes)."""
-    from tpp.geometry import box_corners
 
     states = log.states[track, :run]
     corners = box_corners(states[:, :2], states[:, State.YAW], log.extent[track])

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import shapely
 
+from tpp.maps.lanes import LaneMap
 from tpp.types import AgentType, SceneLog
 
 logger = logging.getLogger(__name__)
@@ -218,7 +219,6 @@ def _read_lanes(
     features: dict, connect_tol: float, *, use_limits: bool
 ) -> tuple[object | None, np.ndarray]:
     """The `LaneMap` of the lane features (None when there is none) and each lane's limit [m/s]."""
-    from tpp.maps.lanes import LaneMap
 
     centerlines, widths, limits, pieces = [], [], [], []
     skipped = 0

@@ -17,6 +17,7 @@ import shapely
 from scipy.spatial import cKDTree
 
 from tpp.geometry import wrap_angle
+from tpp.maps.drivable import DrivableField
 from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
 
 MAX_SPACING = 2.0  # [m] the longest centreline segment kept
@@ -401,7 +402,6 @@ class LaneMap:
     def drivable_field(self):
         """The signed distance field (`tpp.maps.drivable.DrivableField`) of the area footprints
         are tested against (`drivable_closed`), built on first use and kept."""
-        from tpp.maps.drivable import DrivableField
 
         return DrivableField.from_geometry(self.drivable_closed)
 

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
+from tpp.data.commonroad import read_scenario
 from tpp.geometry import box_corners
 from tpp.metrics.rollout import collision_steps, offroad_steps
 from tpp.types import Rollout, SceneLog, State
@@ -208,7 +209,6 @@ def _as_shapely(road_polygons: object) -> object:
 
 def _their_road(path: Path) -> tuple[types.ModuleType, object, object]:
     """`(pycrcc, road polygons, road boundary)` of a CommonRoad scenario, both ShapeGroups."""
-    from tpp.data.commonroad import read_scenario
 
     try:
         import commonroad_dc.pycrcc as pycrcc

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.geometry import box_corners, box_gap, boxes_overlap
+from tpp.maps.polyline import project
 from tpp.types import Rollout, State
 
 APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
@@ -122,7 +123,6 @@ def route_progress(rollout: Rollout) -> float:
     """Metres gained along the route (or the distance driven when there is none)."""
     if rollout.route is None:
         return float(np.linalg.norm(np.diff(rollout.ego[:, :2], axis=0), axis=1).sum())
-    from tpp.maps.polyline import project
 
     s, _, _ = project(rollout.ego[[0, -1], :2], rollout.route)
     return float(s[1] - s[0])

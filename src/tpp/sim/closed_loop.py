@@ -19,6 +19,7 @@ from tpp.dynamics import IDMParams, controls_from_states, idm_accel
 from tpp.dynamics import step as unicycle_step
 from tpp.geometry import wrap_angle
 from tpp.sim.agents import AgentPaths, paths_from_log
+from tpp.sim.spawn import spawn_agents
 from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
 
 AGENT_MODELS = ("log", "reactive")
@@ -132,8 +133,6 @@ class Simulation:
         if config.agents == "log":
             num_steps = min(num_steps, log.num_steps - 1 - start)
         if config.spawn and config.agents == "reactive":
-            from tpp.sim.spawn import spawn_agents
-
             log = spawn_agents(log, start, config.spawn, config.seed)
         if log.lane_map is not None:
             log.lane_map.prepare()  # so that no planning call pays for map preprocessing

@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.geometry import box_corners
+from tpp.io import atomic_path
+from tpp.metrics.rollout import collision_steps, offroad_steps
 from tpp.types import Rollout, State
 from tpp.viz.plot import draw_map, pyplot
 
@@ -16,9 +18,6 @@ def save_rollout_gif(
     """Write an animated GIF of `rollout`, one frame every `every` steps, a `window`-metre view
     that follows the ego. Plans are drawn when the rollout kept them (`SimConfig.keep_plans`)."""
     from PIL import Image
-
-    from tpp.io import atomic_path
-    from tpp.metrics.rollout import collision_steps, offroad_steps
 
     plt = pyplot()
     plans = dict(rollout.plans)

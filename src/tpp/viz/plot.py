@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.geometry import box_corners
+from tpp.io import atomic_path
 from tpp.types import Plan, Scene, State
 
 
@@ -165,7 +166,6 @@ def save_plan_png(scene: Scene, plan: Plan, path: str, title: str | None = None)
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{scene.name}: {plan.planner} plan, value {plan.value:.1f}")
     fig.tight_layout()
-    from tpp.io import atomic_path
 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
