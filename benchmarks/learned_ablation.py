@@ -32,7 +32,6 @@ VARIANTS = {  # name -> the ModelConfig options it sets
     "base head": {"leader_features": False, "base_head": True},
     "leader features": {"leader_features": True, "base_head": False},
     "both": {"leader_features": True, "base_head": True},
-    "both + lane features": {"leader_features": True, "base_head": True, "lane_features": True},
 }
 MOVING_SPEED = 1.0  # [m/s]
 

@@ -29,7 +29,6 @@ from tpp.learning.model import (
     ModelConfig,
     current_yaw_rate,
     integrate,
-    lane_features,
     leader_features,
 )
 from tpp.learning.predict_eval import synthetic_log
@@ -116,33 +115,6 @@ def test_leader_features_see_the_road_user_ahead_in_its_strip():
     np.testing.assert_allclose(leader_features(turned, valid)[0, 0, :2], [5 / 80, 0.0], atol=1e-6)
 
 
-def test_lane_features_read_where_the_lane_runs_ahead():
-    # a reader at the origin facing +x; its lane runs 1 m to its left, then bends left from
-    # 12 m on; a lane the other way 3 m to its right; a second reader faces -x
-    x = torch.arange(8, dtype=torch.float32) * 2.0
-    straight = torch.stack([x - 4.0, torch.full((8,), 1.0)], -1)
-    bend = torch.stack([12 + x * 0.96, 1.0 + x * 0.28], -1)  # direction's sine 0.28
-    oncoming = torch.stack([20 - x, torch.full((8,), -3.0)], -1)
-    points = torch.stack([straight, bend, oncoming])[None]  # (1, 3, 8, 2)
-    current = torch.tensor([[[0, 0, 10, 0], [0, 0, 10, np.pi]]], dtype=torch.float32)
-    valid = torch.ones(1, 2, dtype=torch.bool)
-    features = lane_features(current, valid, points, torch.ones(1, 3, dtype=torch.bool))
-    per_probe = features[0, 0].view(4, 3)  # probes 0, 8, 20, 40 m: offset / 5 m, sine, found
-    np.testing.assert_allclose(per_probe[:2], [[0.2, 0.0, 1.0]] * 2, atol=1e-6)
-    # 20 m ahead the nearest lane point is the bend's (19.68, 3.24)
-    np.testing.assert_allclose(per_probe[2], [3.24 / 5, 0.28, 1.0], atol=1e-5)
-    assert (per_probe[3] == 0).all()  # 40 m ahead lies more than 5 m from every lane point
-    assert (features[0, 1] == 0).all()  # facing -x: the oncoming lane lies behind it
-
-
-def test_a_model_with_lane_features_predicts(scene):
-    model = small_model(config=dataclasses.replace(SMALL, lane_features=True))
-    ego_tree = random_tree(np.random.default_rng(0), scene.ego.array, (2, 4))
-    tree = LearnedPredictor(model).predict(scene, ego_tree)
-    assert np.isfinite(tree.stages[1].states).all()
-    assert tree.stages[1].states.shape[:2] == (ego_tree.stages[1].num_nodes, 3 * 3)
-
-
 def test_every_mode_offsets_the_base_motion(scene):
     model = small_model()
     assert model.config.base_head
@@ -209,6 +181,19 @@ def test_checkpoints_from_before_the_base_head_still_load(tmp_path):
         del payload["model_config"][key]
     torch.save(payload, path)
     assert load_model(path).config == old
+
+
+def test_checkpoints_storing_a_removed_option_load_only_at_its_old_default(tmp_path):
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, small_model())
+    payload = torch.load(path, weights_only=True)
+    payload["model_config"]["lane_features"] = False  # as the shipped checkpoints store it
+    torch.save(payload, path)
+    assert load_model(path).config == SMALL
+    payload["model_config"]["lane_features"] = True
+    torch.save(payload, tmp_path / "lanes.pt")
+    with pytest.raises(ValueError, match="removed: lane_features=True"):
+        load_model(tmp_path / "lanes.pt")
 
 
 def test_unconditioned_ablation_broadcasts(scene):

@@ -52,6 +52,14 @@ SHIPPED = {  # predictor name -> (checkpoint, architecture)
 }
 CHECKPOINT_FORMAT = "tpp-learned-behavior"
 LATENTS = ("discrete", "gaussian")
+LEGACY_OPTIONS = {  # what older checkpoints, which store no such field, were trained with
+    "architecture": "behavior",
+    "base_head": False,
+    "leader_features": False,
+    "turn_prior": False,
+    "dropout": 0.0,
+}
+REMOVED_OPTIONS = {"lane_features": False}  # removed ModelConfig field -> the default it had
 
 
 class LearnedPredictor:
@@ -252,25 +260,24 @@ def save_checkpoint(path: str | Path, model: StageModel, metadata: dict | None =
 
 def load_model(path: str | Path, **expected) -> StageModel:
     """The model of a checkpoint, of the architecture it names. `expected`: `ModelConfig` fields
-    (e.g. `hidden=64`, `num_modes=4`, `architecture="raster"`) it must have. Raises ValueError naming any mismatch (format, version,
-    configuration, weights)."""
+    (e.g. `hidden=64`, `num_modes=4`, `architecture="raster"`) it must have. A removed option
+    (`REMOVED_OPTIONS`) is dropped where it holds its old default. Raises ValueError naming any
+    mismatch (format, version, configuration, a removed option in use, weights)."""
     path = Path(path)
     payload = _read_checkpoint(str(path), path.stat().st_mtime_ns if path.is_file() else 0)
     known = {f.name for f in fields(ModelConfig)}
     unknown = sorted(set(expected) - known)
     if unknown:
         raise ValueError(f"unknown model option(s) {unknown}; known: {sorted(known)}")
-    # older checkpoints name no architecture and predate the base head, the leader and lane
-    # features, the turn prior and dropout
-    legacy = {
-        "architecture": "behavior",
-        "base_head": False,
-        "leader_features": False,
-        "lane_features": False,
-        "turn_prior": False,
-        "dropout": 0.0,
-    }
-    stored = {**legacy, **payload["model_config"]}
+    stored = {**LEGACY_OPTIONS, **payload["model_config"]}
+    removed = {name: stored.pop(name) for name in REMOVED_OPTIONS if name in stored}
+    needs_removed = [
+        f"{name}={value!r}" for name, value in removed.items() if value != REMOVED_OPTIONS[name]
+    ]
+    if needs_removed:
+        raise ValueError(
+            f"checkpoint {path} needs model option(s) this code removed: {', '.join(needs_removed)}"
+        )
     if payload.get("version") != MODEL_VERSION or stored.get("version") != MODEL_VERSION:
         raise ValueError(
             f"checkpoint {path} has model version {payload.get('version')!r}; "

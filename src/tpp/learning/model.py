@@ -12,8 +12,7 @@ scenario node left it), so identical work is done once:
    encodings (the other token's pose in the agent's own frame) added to keys and values. With
    `ModelConfig.leader_features` each token also reads, as a car follower would, the gap to the
    nearest road user ahead in a narrow and a wide strip and its speed, and the gap behind
-   (`leader_features`); with `ModelConfig.lane_features` (off by default) where the lanes run
-   straight ahead of it (`lane_features`).
+   (`leader_features`).
 3. `decode`: per pair, every agent token is fused with the ego's stage segment expressed in that
    agent's frame (the conditioning; zeroed for the unconditioned ablation); a head over the pooled
    agents and the ego segment gives the probabilities of `B` joint modes (a discrete latent
@@ -83,7 +82,6 @@ class ModelConfig:
     latent_posterior: bool = False  # a recognition head q(mode | context, future): a CVAE
     base_head: bool = True  # a per-agent base motion that every mode offsets (`decode`)
     leader_features: bool = True  # each token reads the gap and speed of the road user ahead
-    lane_features: bool = False  # each token reads where the lanes run ahead (`lane_features`)
     turn_prior: bool = True  # yaw rates hold a learnt share of the agent's own now (`turn_shift`)
     dropout: float = 0.2  # on the attention layers' residual branches and the agent tokens
     version: int = MODEL_VERSION
@@ -512,8 +510,7 @@ class BehaviorModel(StageModel):
         self.map_encoder = mlp([SEGMENT_FEATURES, d, d])
         self.step_encoder = nn.Linear(6 + config.num_hist, d)
         leader = LEADER_FEATURES if config.leader_features else 0
-        lane = LANE_FEATURES if config.lane_features else 0
-        self.agent_encoder = mlp([STATIC_FEATURES + leader + lane + 6 * config.num_hist, d, d])
+        self.agent_encoder = mlp([STATIC_FEATURES + leader + 6 * config.num_hist, d, d])
         self.time_q = nn.Linear(d, d)
         self.time_out = nn.Linear(d, d)
         self.time_norm = nn.LayerNorm(d)
@@ -541,11 +538,6 @@ class BehaviorModel(StageModel):
         static, steps = tokens.static, tokens.steps
         if self.config.leader_features:
             static = torch.cat([static, leader_features(current, token_valid)], -1)
-        if self.config.lane_features:
-            lanes = lane_features(
-                current, token_valid, maps.points[ctx.scene], maps.valid[ctx.scene]
-            )
-            static = torch.cat([static, lanes], -1)
         c, n, num_hist = hist_valid.shape
         d = self.config.hidden
         token = self.agent_encoder(torch.cat([static, steps.flatten(-2)], -1))
@@ -649,43 +641,6 @@ def leader_features(current: Tensor, valid: Tensor) -> Tensor:
         out.append(gap_behind.min(-1).values / LEADER_RANGE)
         has_ahead = (out[0] < 1.0).to(current.dtype)
         out += [has_ahead, (out[2] < 1.0).to(current.dtype)]
-        return torch.stack(out, -1) * valid.unsqueeze(-1)
-
-
-LANE_PROBES = (0.0, 8.0, 20.0, 40.0)  # [m] ahead of a token, straight on, where lanes are read
-LANE_FEATURES = 3 * len(LANE_PROBES)
-LANE_REACH = 5.0  # [m] a lane point farther than this from a probe counts as no lane there
-LANE_MAX_TURN = 0.7  # cos of the largest angle between a token's heading and a lane it reads
-
-
-def lane_features(current: Tensor, valid: Tensor, points: Tensor, points_valid: Tensor) -> Tensor:
-    """`(C, N, LANE_FEATURES)` per token of `current` `(C, N, 4)` (`valid` `(C, N)`), from its
-    context's lane segments `points` `(C, L, P, 2)` (`points_valid` `(C, L)`): at each of
-    `LANE_PROBES` straight ahead, the nearest lane point running the token's way (within
-    `arccos(LANE_MAX_TURN)`), its lateral offset in the token's frame / LANE_REACH and the sine
-    of its direction there, and whether one lies within `LANE_REACH`: where the lane bends or
-    the token sits off its centre, read directly instead of learnt by the map attention (off by
-    default: in short training runs it bought nothing beyond the noise)."""
-    with torch.no_grad():
-        flat = points.flatten(1, 2)  # (C, M, 2)
-        flat_direction = segment_features(points)[..., 2:].flatten(1, 2)  # unit travel direction
-        flat_valid = points_valid.repeat_interleave(points.shape[2], 1)  # (C, M)
-        cos, sin = torch.cos(current[..., 3:4]), torch.sin(current[..., 3:4])  # (C, N, 1)
-        dx = flat[:, None, :, 0] - current[..., 0:1]
-        dy = flat[:, None, :, 1] - current[..., 1:2]
-        along, across = cos * dx + sin * dy, -sin * dx + cos * dy  # (C, N, M)
-        dir_cos = cos * flat_direction[:, None, :, 0] + sin * flat_direction[:, None, :, 1]
-        dir_sin = -sin * flat_direction[:, None, :, 0] + cos * flat_direction[:, None, :, 1]
-        usable = flat_valid.unsqueeze(1) & (dir_cos > LANE_MAX_TURN)
-        out = []
-        for probe in LANE_PROBES:
-            gap = (along - probe).square() + across.square()
-            gap = gap.masked_fill(~usable, 1e18)
-            nearest_gap, j = gap.min(-1, keepdim=True)
-            found = nearest_gap.squeeze(-1) < LANE_REACH**2
-            offset = (across.gather(-1, j).squeeze(-1) / LANE_REACH).clamp(-1.0, 1.0)
-            turn = dir_sin.gather(-1, j).squeeze(-1)
-            out += [offset * found, turn * found, found.to(current.dtype)]
         return torch.stack(out, -1) * valid.unsqueeze(-1)
 
 

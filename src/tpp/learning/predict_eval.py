@@ -2,7 +2,7 @@
 
 A window is one log step with 1 s of history and the 2 s horizon after it recorded. The
 conditioning ego is the logged ego or, where it has no recording (NGSIM), the recorded vehicle
-with the most other vehicles within 30 m (`windows.eval_ego`); ego-conditioned predictors get its
+with the most other vehicles within 30 m (`tpp.learning.windows.eval_ego`); ego-conditioned predictors get its
 true future as a one-node-per-stage ego tree (`log_ego_tree`). Evaluated agents: the other
 vehicles present now and recorded over the whole horizon. Per window and set of evaluated agents:
 
@@ -16,7 +16,7 @@ Figures are means over agent-windows (`num_samples`); the top level over vehicle
 `counterfactual_comparison` scores a predictor with and without ego conditioning on
 counterfactual windows (the ego's motion perturbed, the agents re-simulated), adding the rate of
 predicted collisions with the ego. Its `"ego_affected"` figures keep the agents whose simulated
-future the perturbation moved by more than `windows.EGO_AFFECTED_M` (against a twin simulation
+future the perturbation moved by more than `counterfactual.EGO_AFFECTED_M` (against a twin simulation
 in which the ego drives its logged controls): the only ones ego conditioning can help with.
 """
 

@@ -73,7 +73,6 @@ class TrainConfig:
     mirror_fraction: float = 0.5
     gaussian_fraction: float = 0.2  # batches that train the Gaussian latent
     other_leaves_weight: float = 0.02
-    stage1_weight: float = 0.0  # best-of-B regression of stage 1 alone (0: off)
     base_weight: float = 1.0  # every agent's own regression of the base motion (base head)
     classification_weight: float = 0.5
     wta_weight: float = 1.0  # the winner-takes-all regression of a posterior (CVAE) model
@@ -317,14 +316,7 @@ def tree_losses(
     weight = has.float() / has.float().sum().clamp(min=1.0)
     regression = (best * weight).sum()
     others = (per_leaf.mean(1) * weight).sum()
-    # stage 1 on its own: the best of its B modes over the first stage's steps
-    steps1 = num_steps // 2
-    mask1 = mask[..., :steps1]
-    stage1 = states[:, ::num_modes, :, :steps1, :2]  # (N, B, A, T/2, 2), leaves j * B
-    disp1 = (stage1 - truth[:, None, :, :steps1]).norm(dim=-1)
-    per_mode1 = (disp1 * mask1.unsqueeze(1)).sum((2, 3)) / mask1.sum((1, 2)).clamp(min=1.0)[:, None]
-    regression1 = (per_mode1.min(1).values * weight).sum()
-    terms = {"regression": regression, "other_leaves": others, "stage1_regression": regression1}
+    terms = {"regression": regression, "other_leaves": others}
     if output.base is not None:  # every agent's base motion (under the winner's first mode)
         base = output.base[rows, winner // num_modes, :, :, :2]  # (N, A, 2T, 2)
         base_disp = (base - truth).norm(dim=-1)
@@ -396,7 +388,6 @@ def tree_losses(
     terms["total"] = (
         fit
         + config.other_leaves_weight * terms["other_leaves"]
-        + config.stage1_weight * terms["stage1_regression"]
         + config.base_weight * terms["base_regression"]
         + config.ego_collision_weight * terms["ego_collision"]
         + config.agent_collision_weight * terms["agent_collision"]
