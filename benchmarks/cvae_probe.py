@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tpp.io import write_json
+from tpp.io import DEFAULT_DATA_DIR, write_json
 from tpp.learning.dataset import WindowConfig, split_windows
 from tpp.learning.model import ModelConfig
 from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
@@ -75,7 +75,7 @@ def diagnostics(model, windows, config: TrainConfig) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--data", default="../shared/data")
+    parser.add_argument("--data", default=DEFAULT_DATA_DIR)
     parser.add_argument("--model", default="behavior")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--out", default="results/cvae/probe.json")

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tpp.io import write_json
+from tpp.io import DEFAULT_DATA_DIR, write_json
 from tpp.learning.dataset import WindowConfig, split_windows
 from tpp.learning.model import ModelConfig, StageModel
 from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train
@@ -93,7 +93,7 @@ def summarise(ades: dict[str, np.ndarray], windows: Windows) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", default="../shared/data")
+    parser.add_argument("--data", default=DEFAULT_DATA_DIR)
     parser.add_argument("--minutes", type=float, default=8.0, help="training budget per variant")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--seed", type=int, default=0)

@@ -16,7 +16,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from tpp.io import write_json
+from tpp.io import DEFAULT_DATA_DIR, write_json
 
 DATASETS = ("nuscenes_mini", "commonroad_ngsim")
 
@@ -62,7 +62,7 @@ def main() -> None:
     from tpp.learning.training import TrainConfig
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", default="../shared/data")
+    parser.add_argument("--data", default=DEFAULT_DATA_DIR)
     parser.add_argument("--name", required=True, help="the run's key in --out")
     parser.add_argument("--minutes", type=float, default=24.0)
     parser.add_argument("--threads", type=int, default=1)

@@ -22,6 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from tpp.io import DEFAULT_DATA_DIR
+
 log = logging.getLogger(__name__)
 
 # dataset label -> (folder under the data directory, every qualifying vehicle as an ego, seconds)
@@ -51,7 +53,7 @@ class ExperimentConfig:
     """What to run. `ngsim_scenes`: how many NGSIM files the closed loop drives (spread evenly
     over the sorted files; 0: all). `quick`: a small synthetic version (see the module docstring)."""
 
-    data: str = "../shared/data"
+    data: str = DEFAULT_DATA_DIR
     prediction_predictors: tuple[str, ...] = (
         "cv",
         "kinematic",
