@@ -150,8 +150,8 @@ def test_eval_refuses_to_resume_with_other_settings(tmp_path):
     evaluate(sources, ["ncg"], "cv", tmp_path, config)
     recorded = json.loads((tmp_path / "settings.json").read_text())
     assert recorded["sim"]["duration"] == 0.5 and "seed" not in recorded["sim"]
-    other = replace(config, planner=PlannerConfig(cost=CostWeights(route_heading=10.0)))
-    with pytest.raises(ValueError, match=r"planner\.cost\.route_heading 0\.0 -> 10\.0"):
+    other = replace(config, planner=PlannerConfig(cost=CostWeights(lane_heading=10.0)))
+    with pytest.raises(ValueError, match=r"planner\.cost\.lane_heading 4\.0 -> 10\.0"):
         evaluate(sources, ["ncg"], "cv", tmp_path, other)
     with pytest.raises(ValueError, match=r"sim\.duration 0\.5 -> 1\.0"):
         evaluate(sources, ["ncg"], "cv", tmp_path, EvalConfig(sim=SimConfig(duration=1.0)))
@@ -160,10 +160,10 @@ def test_eval_refuses_to_resume_with_other_settings(tmp_path):
     evaluate(sources, ["ncg", "tpp"], "cv", tmp_path, replace(config, seeds=(0, 1)))
     assert len(read_records(tmp_path / "episodes.jsonl")) == 4
     # a setting added since the record was written counts as its default
-    del recorded["planner"]["cost"]["route_heading"]
+    del recorded["planner"]["cost"]["lane_heading"]
     (tmp_path / "settings.json").write_text(json.dumps(recorded))
     evaluate(sources, ["ncg"], "cv", tmp_path, config)
-    with pytest.raises(ValueError, match="route_heading"):
+    with pytest.raises(ValueError, match="lane_heading"):
         evaluate(sources, ["ncg"], "cv", tmp_path, other)
 
 
@@ -312,18 +312,19 @@ def test_reactive_agents_move_as_fast_as_their_speed_says_even_past_the_map():
 
 
 def test_a_car_standing_across_the_path_blocks_it_with_its_length():
-    from tpp.sim.agents import PATH_SPACING, _pad
+    from tpp.maps.paths import AgentPaths
+    from tpp.sim.agents import LOOK_AHEAD, PATH_SPACING, leaders
 
     straight = np.stack([np.arange(0.0, 120.0, PATH_SPACING), np.zeros(120)], axis=1)
-    paths = _pad([straight])
+    paths = AgentPaths.padded([straight], PATH_SPACING, LOOK_AHEAD)
     # its centre 2.5 m beside the path: across it, its nose reaches in; along it, it is clear
     half_extent = np.array([[2.25, 1.0]])
     rest = (half_extent, np.array([0.9]), np.zeros((1, 1), bool), np.ones(1, bool))
     start = np.array([0.0])
-    gap, leader = paths.leaders(start, np.array([[20.0, 2.5, np.pi / 2]]), *rest)
+    gap, leader = leaders(paths, start, np.array([[20.0, 2.5, np.pi / 2]]), *rest)
     assert gap[0] == pytest.approx(20.0 - 1.0)  # to the near edge of its box: its half width
     assert leader[0] == 0
-    gap, _ = paths.leaders(start, np.array([[20.0, 2.5, 0.0]]), *rest)
+    gap, _ = leaders(paths, start, np.array([[20.0, 2.5, 0.0]]), *rest)
     assert np.isinf(gap[0])
 
 
@@ -466,35 +467,13 @@ def test_cli_sim_refuses_a_negative_brake_rate(capsys):
     assert "brake_rate must be >= 0" in capsys.readouterr().err
 
 
-def test_cli_passes_the_route_heading_and_carry_braking_settings(capsys):
-    from tpp.cli import _planner_config, build_parser
-
-    args = build_parser().parse_args(["eval", "--scenes", "x", "--out", "y"])
-    config = _planner_config(args)
-    assert config.cost.route_heading == 0.0 and not config.predictor.carry_braking
-    args = build_parser().parse_args(
-        ["sim", "--route-heading", "10", "--route-corridor", "6", "--carry-braking"]
-    )
-    config = _planner_config(args)
-    assert config.cost.route_heading == 10.0 and config.predictor.carry_braking
-    assert config.cost.route_corridor == 6.0 and config.cost.collision_closest_pair
-    config = _planner_config(build_parser().parse_args(["sim", "--no-collision-closest-pair"]))
-    assert not config.cost.collision_closest_pair
-    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--route-heading", "-1"])
-    assert code == 2
-    assert "CostWeights.route_heading must be >= 0" in capsys.readouterr().err
-    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--route-corridor", "0"])
-    assert code == 2
-    assert "CostWeights.route_corridor must be > 0" in capsys.readouterr().err
-
-
 def test_cli_passes_the_inattentive_share(capsys):
-    from tpp.cli import _sim_config, build_parser
+    from tpp.cli import build_parser, settings_from_args
 
     args = build_parser().parse_args(["eval", "--scenes", "x", "--out", "y"])
-    assert _sim_config(args).inattentive == 0.0
+    assert settings_from_args(args).sim.inattentive == 0.0
     args = build_parser().parse_args(["sim", "--inattentive", "0.25"])
-    assert _sim_config(args).inattentive == 0.25
+    assert settings_from_args(args).sim.inattentive == 0.25
     code = main(["sim", "--scene", "synthetic:highway?seed=0", "--inattentive", "2"])
     assert code == 2
     assert "inattentive must be in [0, 1]" in capsys.readouterr().err

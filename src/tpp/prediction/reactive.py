@@ -39,13 +39,14 @@ computed from the ancestors.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from enum import IntEnum
 
 import numpy as np
 
 from tpp.config import PredictorConfig
 from tpp.dynamics import IDMParams
+from tpp.maps.paths import AgentPaths
 from tpp.prediction.base import (
     BRAKING_CARRY,
     PREDICTORS,
@@ -87,8 +88,6 @@ class Carry(IntEnum):
 PATH_SPACING = 1.0  # [m] resampled path vertex spacing
 NUM_ROUTES = 2  # routes per agent: the straightest successor at every fork, and the next one
 FORK_TOL = 0.3  # [m] routes this far apart have forked
-COARSE_STRIDE = 4  # vertices per coarse projection candidate
-NEWTON_STEPS = 2  # projection refinements along the tangent
 PROJECTION_TOL = 1.0  # [m] a projection that moves more than this has not converged
 AGENT_LATERAL_TOL = 1.5  # [m] another agent within this of a path is on it
 EGO_LATERAL_MARGIN = 0.5  # [m] ego on a path: |lateral| < half widths + this
@@ -107,118 +106,6 @@ HURRY_SPEED_SCALE = 1.2
 HURRY_HEADWAY_SCALE = 0.7
 YIELD_TAU_SCALE = 2.0  # [s]
 SPLIT_MIN_SAVED = 16  # `ReactivePredictor._solve` splits off at least this many agents or none
-
-
-@dataclass(frozen=True)
-class AgentPaths:
-    """Reference paths resampled every `spacing` [m] from each agent's current position.
-
-    `x`, `y`: `(num_agents, num_points)` vertices [m]; `heading`: tangent heading, unwrapped along
-    each path [rad]; `tx`, `ty`: the unit tangent. Past a path's own end the padding continues
-    straight. Lookups interpolate linearly between vertices (the last segment is extrapolated).
-    """
-
-    x: np.ndarray
-    y: np.ndarray
-    heading: np.ndarray
-    tx: np.ndarray
-    ty: np.ndarray
-    spacing: float
-
-    @staticmethod
-    def from_vertices(xy: np.ndarray, spacing: float) -> AgentPaths:
-        """From vertices `(num_agents, num_points >= 2, 2)` spaced `spacing` [m] along each path."""
-        grad = np.gradient(xy, axis=1)
-        heading = np.unwrap(np.arctan2(grad[..., 1], grad[..., 0]), axis=1)
-        return AgentPaths(
-            x=np.ascontiguousarray(xy[..., 0]),
-            y=np.ascontiguousarray(xy[..., 1]),
-            heading=heading,
-            tx=np.cos(heading),
-            ty=np.sin(heading),
-            spacing=spacing,
-        )
-
-    def rows(self, index: np.ndarray) -> AgentPaths:
-        """The paths `index` alone, in that order."""
-        return replace(
-            self, **{f: getattr(self, f)[index] for f in ("x", "y", "heading", "tx", "ty")}
-        )
-
-    def _locate(
-        self, s: np.ndarray, rows: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Flat index of the segment start and the fraction along it for `s` `(..., A)` on the
-        paths `rows` (broadcast with `s`; by default path `a` for column `a`)."""
-        num_paths, num_points = self.x.shape
-        u = s * (1.0 / self.spacing)
-        i = np.floor(u).astype(np.intp)
-        np.clip(i, 0, num_points - 2, out=i)
-        f = u - i
-        i += (np.arange(num_paths) if rows is None else rows) * num_points
-        return i, f
-
-    def _lerp(self, values: np.ndarray, i: np.ndarray, f: np.ndarray) -> np.ndarray:
-        flat = values.reshape(-1)
-        v0 = flat.take(i)
-        return v0 + f * (flat.take(i + 1) - v0)
-
-    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`x`, `y` [m] and heading [rad] at arc length `s` `(..., A)` [m] on each agent's path."""
-        i, f = self._locate(s)
-        heading = self._lerp(self.heading, i, np.minimum(f, 1.0))
-        return self._lerp(self.x, i, f), self._lerp(self.y, i, f), heading
-
-    def frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """`x`, `y` [m] and the (nearly unit) tangent `tx`, `ty` at `s` `(..., A)` [m]."""
-        i, f = self._locate(s)
-        g = np.minimum(f, 1.0)
-        return (
-            self._lerp(self.x, i, f),
-            self._lerp(self.y, i, f),
-            self._lerp(self.tx, i, g),
-            self._lerp(self.ty, i, g),
-        )
-
-    def project(
-        self, points: np.ndarray, s_init: np.ndarray | None = None, num_steps: int = NEWTON_STEPS
-    ) -> PathProjection:
-        """`points` `(N, 2)` on every path, `(N, A)` arrays. Newton steps along the tangent from
-        `s_init` `(N, A)` [m], by default from the nearest of every `COARSE_STRIDE`-th vertex."""
-        num_agents = self.x.shape[0]
-        px, py = points[:, 0, None], points[:, 1, None]
-        if s_init is None:
-            cx = self.x[:, ::COARSE_STRIDE].reshape(-1)  # (A * Pc,)
-            cy = self.y[:, ::COARSE_STRIDE].reshape(-1)
-            score = (cx**2 + cy**2) - 2.0 * (px * cx + py * cy)  # squared distance - |p|^2
-            best = score.reshape(len(points), num_agents, -1).argmin(-1)  # (N, A)
-            s_init = best * (COARSE_STRIDE * self.spacing)
-        s = s_init
-        x, y, tx, ty = self.frame(s)
-        dx, dy = px - x, py - y
-        along = dx * tx + dy * ty
-        for _ in range(num_steps):
-            s = s + along
-            x, y, tx, ty = self.frame(s)
-            dx, dy = px - x, py - y
-            along = dx * tx + dy * ty
-        return PathProjection(s=s, lateral=tx * dy - ty * dx, along=along, tx=tx, ty=ty)
-
-
-@dataclass(frozen=True)
-class PathProjection:
-    """Points against every agent path; all arrays `(N, A)`.
-
-    `s`: arc length of the path point found [m]; `lateral`: signed offset from it along the left
-    normal [m]; `along`: the offset along the tangent that is left (about 0 once converged) [m];
-    `tx`, `ty`: the path's unit tangent there.
-    """
-
-    s: np.ndarray
-    lateral: np.ndarray
-    along: np.ndarray
-    tx: np.ndarray
-    ty: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -819,11 +706,11 @@ class ReactivePredictor:
         num_agents = carry.shape[2]
         rows = carry[..., Carry.ROUTE].astype(np.intp) * num_agents + np.arange(num_agents)
         paths = ctx.route_paths
-        i, f = paths._locate(carry[..., Carry.S], rows)
+        i, f = paths.locate(carry[..., Carry.S], rows)
         g = np.minimum(f, 1.0)
-        x, y = paths._lerp(paths.x, i, f), paths._lerp(paths.y, i, f)
-        tx, ty = paths._lerp(paths.tx, i, g), paths._lerp(paths.ty, i, g)
-        heading = paths._lerp(paths.heading, i, g)
+        x, y = paths.lerp(paths.x, i, f), paths.lerp(paths.y, i, f)
+        tx, ty = paths.lerp(paths.tx, i, g), paths.lerp(paths.ty, i, g)
+        heading = paths.lerp(paths.heading, i, g)
         d = carry[..., Carry.D]
         states = np.empty((*carry.shape[:-1], len(State)))  # (T, J, A, 4)
         states[..., State.X] = x - d * ty

@@ -7,10 +7,9 @@ Driver Model toward the nearest leader on that path, the ego included: they brak
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from tpp.maps.paths import AgentPaths
 from tpp.maps.polyline import dedupe, resample
 from tpp.types import SceneLog, State
 
@@ -19,87 +18,67 @@ LOOK_AHEAD = 60  # path points (metres) searched ahead for a leader
 PATH_EXTENSION = 250.0  # [m] straight extension past the end of a logged path
 
 
-@dataclass(frozen=True)
-class AgentPaths:
-    """Padded paths, one per agent. `points`: `(num_agents, num_points, 2)` at `PATH_SPACING`;
-    `heading`: `(num_agents, num_points)`; `length`: `(num_agents,)` [m] (points past it repeat)."""
+def leaders(
+    paths: AgentPaths,
+    s: np.ndarray,
+    others_pose: np.ndarray,
+    others_half_extent: np.ndarray,
+    half_width: np.ndarray,
+    is_self: np.ndarray,
+    is_searching: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """For each agent, the nearest other body on its path ahead within `LOOK_AHEAD` metres.
 
-    points: np.ndarray
-    heading: np.ndarray
-    length: np.ndarray
+    A body is on the path when its oriented box, seen across the path, comes within the
+    agent's half width (plus a margin): a car standing across the lane blocks it with its
+    length, one driving along it with its width.
 
-    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions `(A, 2)` and headings `(A,)` at arc lengths `s` `(A,)` (linear between points)."""
-        s = np.clip(s, 0.0, self.length)
-        index = np.minimum((s / PATH_SPACING).astype(int), self.points.shape[1] - 2)
-        fraction = (s / PATH_SPACING - index)[:, None]
-        rows = np.arange(len(s))
-        xy = self.points[rows, index] * (1 - fraction) + self.points[rows, index + 1] * fraction
-        return xy, self.heading[rows, index]
-
-    def leaders(
-        self,
-        s: np.ndarray,
-        others_pose: np.ndarray,
-        others_half_extent: np.ndarray,
-        half_width: np.ndarray,
-        is_self: np.ndarray,
-        is_searching: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """For each agent, the nearest other body on its path ahead within `LOOK_AHEAD` metres.
-
-        A body is on the path when its oriented box, seen across the path, comes within the
-        agent's half width (plus a margin): a car standing across the lane blocks it with its
-        length, one driving along it with its width.
-
-        s: `(A,)`; others_pose: `(O, 3)` x, y [m], heading [rad]; others_half_extent: `(O, 2)`
-        half length, half width [m]; half_width: `(A,)`; is_self: `(A, O)` masks an agent out of
-        its own search; is_searching: `(A,)` which agents need a leader at all (a parked car does
-        not). Returns `(gap (A,), leader (A,))`: the distance along the path from the agent's
-        position to the near edge of the leader's box [m] (inf for none), and its index.
-        """
-        num_agents = len(s)
-        gap = np.full(num_agents, np.inf)
-        leader = np.zeros(num_agents, dtype=int)
-        here, heading = self.pose(s)
-        others_xy = others_pose[:, :2]
-        offset = others_xy[None] - here[:, None]  # (A, O, 2)
-        along = (
-            offset[..., 0] * np.cos(heading)[:, None] + offset[..., 1] * np.sin(heading)[:, None]
-        )
-        is_candidate = (
-            (np.hypot(offset[..., 0], offset[..., 1]) < LOOK_AHEAD * PATH_SPACING + 5)
-            & (along > -5.0)
-            & ~is_self
-            & is_searching[:, None]
-        )
-        agent, other = np.nonzero(is_candidate)  # candidate pairs only: cheap on big logs
-        if agent.size == 0:
-            return gap, leader
-        start = (s[agent] / PATH_SPACING).astype(int)
-        window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), self.points.shape[1] - 1)
-        path = self.points[agent[:, None], window]  # (pairs, W, 2)
-        squared = ((path - others_xy[other][:, None]) ** 2).sum(-1)  # (pairs, W)
-        nearest = squared.argmin(-1)
-        lateral = np.sqrt(squared[np.arange(agent.size), nearest])
-        path_heading = self.heading[agent, window[np.arange(agent.size), nearest]]
-        relative = others_pose[other, 2] - path_heading
-        sin, cos = np.abs(np.sin(relative)), np.abs(np.cos(relative))
-        other_length, other_width = others_half_extent[other].T
-        across = other_length * sin + other_width * cos  # the box's half extent across the path
-        lengthwise = other_length * cos + other_width * sin  # and along it
-        ahead = nearest * PATH_SPACING - (s[agent] - start * PATH_SPACING)
-        is_on_path = (
-            (lateral < half_width[agent] + across + 0.3) & (ahead > 0) & (nearest < LOOK_AHEAD - 1)
-        )
-        distance = np.where(is_on_path, ahead - lengthwise, np.inf)
-        order = np.lexsort((distance, agent))  # per agent, nearest first
-        first = np.ones(order.size, dtype=bool)
-        first[1:] = agent[order][1:] != agent[order][:-1]
-        chosen = order[first]
-        gap[agent[chosen]] = distance[chosen]
-        leader[agent[chosen]] = other[chosen]
+    s: `(A,)`; others_pose: `(O, 3)` x, y [m], heading [rad]; others_half_extent: `(O, 2)`
+    half length, half width [m]; half_width: `(A,)`; is_self: `(A, O)` masks an agent out of
+    its own search; is_searching: `(A,)` which agents need a leader at all (a parked car does
+    not). Returns `(gap (A,), leader (A,))`: the distance along the path from the agent's
+    position to the near edge of the leader's box [m] (inf for none), and its index.
+    """
+    num_agents = len(s)
+    gap = np.full(num_agents, np.inf)
+    leader = np.zeros(num_agents, dtype=int)
+    here, heading = paths.segment_pose(s)
+    others_xy = others_pose[:, :2]
+    offset = others_xy[None] - here[:, None]  # (A, O, 2)
+    along = offset[..., 0] * np.cos(heading)[:, None] + offset[..., 1] * np.sin(heading)[:, None]
+    is_candidate = (
+        (np.hypot(offset[..., 0], offset[..., 1]) < LOOK_AHEAD * PATH_SPACING + 5)
+        & (along > -5.0)
+        & ~is_self
+        & is_searching[:, None]
+    )
+    agent, other = np.nonzero(is_candidate)  # candidate pairs only: cheap on big logs
+    if agent.size == 0:
         return gap, leader
+    start = (s[agent] / PATH_SPACING).astype(int)
+    window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
+    path = paths.points[agent[:, None], window]  # (pairs, W, 2)
+    squared = ((path - others_xy[other][:, None]) ** 2).sum(-1)  # (pairs, W)
+    nearest = squared.argmin(-1)
+    lateral = np.sqrt(squared[np.arange(agent.size), nearest])
+    path_heading = paths.heading[agent, window[np.arange(agent.size), nearest]]
+    relative = others_pose[other, 2] - path_heading
+    sin, cos = np.abs(np.sin(relative)), np.abs(np.cos(relative))
+    other_length, other_width = others_half_extent[other].T
+    across = other_length * sin + other_width * cos  # the box's half extent across the path
+    lengthwise = other_length * cos + other_width * sin  # and along it
+    ahead = nearest * PATH_SPACING - (s[agent] - start * PATH_SPACING)
+    is_on_path = (
+        (lateral < half_width[agent] + across + 0.3) & (ahead > 0) & (nearest < LOOK_AHEAD - 1)
+    )
+    distance = np.where(is_on_path, ahead - lengthwise, np.inf)
+    order = np.lexsort((distance, agent))  # per agent, nearest first
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = agent[order][1:] != agent[order][:-1]
+    chosen = order[first]
+    gap[agent[chosen]] = distance[chosen]
+    leader[agent[chosen]] = other[chosen]
+    return gap, leader
 
 
 def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> AgentPaths:
@@ -113,7 +92,7 @@ def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> Agen
         if len(xy) < 2 or np.linalg.norm(xy[-1] - xy[0]) < 1.0:
             xy = _lane_or_straight(log, xy[0], yaw[0])
         lines.append(resample(_extended(xy), PATH_SPACING))
-    return _pad(lines)
+    return AgentPaths.padded(lines, PATH_SPACING, LOOK_AHEAD)
 
 
 def _extended(xy: np.ndarray) -> np.ndarray:
@@ -134,20 +113,3 @@ def _lane_or_straight(log: SceneLog, xy: np.ndarray, yaw: float) -> np.ndarray:
                 return np.vstack([xy, path[1:]]) if np.linalg.norm(path[0] - xy) > 0.05 else path
     direction = np.array([np.cos(yaw), np.sin(yaw)])
     return np.stack([xy, xy + direction * PATH_EXTENSION])
-
-
-def _pad(lines: list[np.ndarray]) -> AgentPaths:
-    num_points = max((len(line) for line in lines), default=2) + LOOK_AHEAD
-    points = np.zeros((len(lines), num_points, 2))
-    heading = np.zeros((len(lines), num_points))
-    length = np.zeros(len(lines))
-    for i, line in enumerate(lines):
-        n = len(line)
-        points[i, :n] = line
-        points[i, n:] = line[-1]
-        delta = np.diff(line, axis=0)
-        line_heading = np.arctan2(delta[:, 1], delta[:, 0])
-        heading[i, : n - 1] = line_heading
-        heading[i, n - 1 :] = line_heading[-1]
-        length[i] = (n - 1) * PATH_SPACING
-    return AgentPaths(points=points, heading=heading, length=length)

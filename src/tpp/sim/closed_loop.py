@@ -18,7 +18,8 @@ from tpp.data.logs import ego_route
 from tpp.dynamics import IDMParams, controls_from_states, idm_accel
 from tpp.dynamics import step as unicycle_step
 from tpp.geometry import wrap_angle
-from tpp.sim.agents import AgentPaths, paths_from_log
+from tpp.maps.paths import AgentPaths
+from tpp.sim.agents import leaders, paths_from_log
 from tpp.sim.spawn import spawn_agents
 from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
 
@@ -343,8 +344,14 @@ class Simulation:
         if self.inattentive is not None:
             is_self[:, num_agents + 1] |= self.inattentive
         is_searching = state.agent_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
-        gap, leader = self.paths.leaders(
-            state.agent_s, others_pose, others_half_extent, extent[:, 1] / 2, is_self, is_searching
+        gap, leader = leaders(
+            self.paths,
+            state.agent_s,
+            others_pose,
+            others_half_extent,
+            extent[:, 1] / 2,
+            is_self,
+            is_searching,
         )
         gap = gap - extent[:, 0] / 2
         closing = speed - others_speed[leader]
@@ -354,7 +361,7 @@ class Simulation:
             accel = np.where(is_braking, np.minimum(accel, -self.config.brake_decel), accel)
         new_speed = np.maximum(speed + accel * dt, 0.0)
         agent_s = np.where(state.agent_valid, state.agent_s + (speed + new_speed) / 2 * dt, 0.0)
-        xy, heading = self.paths.pose(agent_s)
+        xy, heading = self.paths.segment_pose(agent_s)
         agents = np.concatenate([xy, new_speed[:, None], heading[:, None]], axis=1)
         appearing = ~state.agent_valid & (self.first_step == next_step)
         if next_step < log.num_steps:
