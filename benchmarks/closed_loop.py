@@ -3,11 +3,8 @@ scenes (every qualifying vehicle as the ego) and the NGSIM scenes, reactive agen
 
     python benchmarks/closed_loop.py --data ../shared/data --out results/closed_loop
         [--predictors kinematic,reactive] [--planners tpp,nce,ncr,ncg] [--replan 0.2]
-        [--no-policy] [--spawn 4] [--workers 1] [--collision-weight 500] [--headway 0]
-        [--route-heading 0]
-        [--route-corridor 4] [--no-collision-closest-pair] [--selection random] [--brake-rate 0]
-        [--inattentive 0]
-        [--kinematic-brake 3.0] [--kinematic-carry-braking]
+        [--no-policy] [--spawn 4] [--workers 1] [--collision-weight 500] [--brake-rate 0]
+        [--inattentive 0] [--kinematic-brake 3.0]
 
 Each (dataset, predictor) pair is one resumable `tpp eval` output directory; the combined table
 is written to `OUT/tables.md`.
@@ -18,7 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tpp.config import CostWeights, PlannerConfig, PredictorConfig, SamplerConfig
+from tpp.config import CostWeights, PlannerConfig, PredictorConfig
 from tpp.eval.experiment import (
     DATASETS,
     closed_loop_markdown,
@@ -49,34 +46,6 @@ def main() -> None:
         help="weight of the collision cost term (CostWeights.collision)",
     )
     parser.add_argument(
-        "--headway", type=float, default=0.0, help="weight of the following-distance cost term"
-    )
-    parser.add_argument(
-        "--route-heading",
-        type=float,
-        default=0.0,
-        help="weight of the heading error against the route's direction (CostWeights.route_heading)",
-    )
-    parser.add_argument(
-        "--route-corridor",
-        type=float,
-        default=CostWeights().route_corridor,
-        help="the ego's distance [m] from its route at which the route heading term is off",
-    )
-    parser.add_argument(
-        "--collision-closest-pair",
-        action=argparse.BooleanOptionalAction,
-        default=CostWeights().collision_closest_pair,
-        help="collision cost from the closest circle pair (CostWeights.collision_closest_pair; "
-        "--no-collision-closest-pair: the sum over the circle pairs)",
-    )
-    parser.add_argument(
-        "--selection",
-        choices=["random", "spread"],
-        default=SamplerConfig().selection,
-        help="how the sampler picks each node's children (SamplerConfig.selection)",
-    )
-    parser.add_argument(
         "--brake-rate",
         type=float,
         default=0.0,
@@ -94,11 +63,6 @@ def main() -> None:
         default=PredictorConfig().brake_decel,
         help="deceleration [m/s^2] of the kinematic predictor's braking mode",
     )
-    parser.add_argument(
-        "--kinematic-carry-braking",
-        action="store_true",
-        help="the kinematic predictor carries an agent's braking under way on for 1 s in both modes",
-    )
     args = parser.parse_args()
     planners = args.planners.split(",")
     out = Path(args.out)
@@ -115,22 +79,12 @@ def main() -> None:
                 inattentive=args.inattentive,
             )
             seeds = tuple(int(seed) for seed in args.seeds.split(","))
-            cost = CostWeights(
-                collision=args.collision_weight,
-                headway=args.headway,
-                route_heading=args.route_heading,
-                route_corridor=args.route_corridor,
-                collision_closest_pair=args.collision_closest_pair,
-            )
+            cost = CostWeights(collision=args.collision_weight)
             config = EvalConfig(
                 sim=sim,
                 planner=PlannerConfig(
-                    sampler=SamplerConfig(selection=args.selection),
                     cost=cost,
-                    predictor=PredictorConfig(
-                        brake_decel=args.kinematic_brake,
-                        carry_braking=args.kinematic_carry_braking,
-                    ),
+                    predictor=PredictorConfig(brake_decel=args.kinematic_brake),
                 ),
                 all_egos=all_egos,
                 seeds=seeds,
@@ -150,17 +104,10 @@ def main() -> None:
     custom_collision = args.collision_weight != CostWeights().collision
     custom_brake = args.kinematic_brake != PredictorConfig().brake_decel
     kinematic_options = [f"braking mode {args.kinematic_brake} m/s^2"] if custom_brake else []
-    if args.kinematic_carry_braking:
-        kinematic_options.append("braking under way carried on for 1 s")
     heading = (
         f"replan {args.replan} s, reactive agents, {args.spawn} spawned, "
         f"{'most likely branch' if args.no_policy else 'policy'} past stage boundaries"
         f"{f', collision cost weight {args.collision_weight}' if custom_collision else ''}"
-        f"{f', headway cost weight {args.headway}' if args.headway else ''}"
-        f"{f', route heading cost weight {args.route_heading}' if args.route_heading else ''}"
-        f"{f' (off {args.route_corridor} m from the route)' if args.route_heading else ''}"
-        f"{'' if args.collision_closest_pair else ', collision cost summed over the circle pairs'}"
-        f"{f', {args.selection} child selection' if args.selection != 'random' else ''}"
         f"{f', {args.brake_rate} braking events per agent-second' if args.brake_rate else ''}"
         f"{f', {args.inattentive:.0%} of the agents inattentive' if args.inattentive else ''}"
         f"{', kinematic predictor: ' + ', '.join(kinematic_options) if kinematic_options else ''}"

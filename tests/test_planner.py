@@ -6,13 +6,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tpp.cli import main
-from tpp.config import CostWeights, DynamicLimits, PlannerConfig, SamplerConfig
+from tpp.config import DynamicLimits, PlannerConfig, SamplerConfig
 from tpp.data.synthetic import make_scene
 from tpp.planner.cost import (
     TERM_NAMES,
-    _route_heading,
     collision_penalty,
-    headway_penalty,
     stage_costs,
 )
 from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice
@@ -91,97 +89,15 @@ def test_collision_penalty_is_zero_far_and_grows_with_overlap():
     assert np.all(np.diff(penalty) > 0)
 
 
-def test_collision_penalty_with_closest_pair_depends_on_the_closest_approach_only():
+def test_collision_penalty_depends_on_the_closest_approach_only():
     ego = np.zeros((1, 1, 4))
     extent = np.array([4.5, 2.0])  # covered by circles of radius 1.25 at -1.5, 0 and 1.5 m
     gap = 0.3  # [m] between the closest circles
     agents = np.zeros((1, 2, 1, 1, 4))
     agents[0, 0, 0, 0, State.X] = 3.0 + 2.5 + gap  # ahead: one circle pair that close
     agents[0, 1, 0, 0, State.Y] = 2.5 + gap  # alongside: three pairs that close
-    ahead, alongside = collision_penalty(
-        ego, extent, agents, extent[None], margin=1.0, closest_pair=True
-    )[0, :, 0]
-    assert ahead == pytest.approx((1 - gap) ** 2) and alongside == pytest.approx(ahead)
-    # by default the pairs are summed (divided by the circles): alongside, three pairs and more
     ahead, alongside = collision_penalty(ego, extent, agents, extent[None], margin=1.0)[0, :, 0]
-    assert ahead == pytest.approx((1 - gap) ** 2 / 3) and alongside > 3 * ahead
-
-
-@pytest.mark.parametrize("yaw", [0.0, 2.0])
-def test_headway_penalty_counts_only_agents_close_ahead_in_the_ego_path(yaw):
-    ego = np.zeros((1, 1, 4))
-    ego[..., State.V], ego[..., State.YAW] = 20.0, yaw  # desired gap 20 m at 1 s
-    extent = np.array([4.5, 2.0])
-    # (ahead, left) in the ego's frame [m]: 15 ahead, 40 ahead, 15 ahead one lane over, behind,
-    # overlapping
-    places = np.array([[15.0, 0.0], [40.0, 0.0], [15.0, 3.5], [-15.0, 0.0], [3.0, 0.5]])
-    rotation = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-    agents = np.zeros((1, len(places), 1, 1, 4))
-    agents[:, :, 0, 0, :2] = places @ rotation.T
-    agents[..., State.YAW] = yaw
-    penalty = headway_penalty(ego, extent, agents, extent[None], time_gap=1.0)[0, :, 0]
-    gap = 15.0 - 4.5
-    np.testing.assert_allclose(penalty, [(1 - gap / 20.0) ** 2, 0.0, 0.0, 0.0, 1.0])
-
-
-def test_headway_term_is_off_by_default_and_slows_a_close_follower():
-    scene = make_scene("highway", seed=0)
-    ego = scene.ego
-    states = np.zeros((1, 10, 4))
-    states[0, :, :2] = [ego.x + 12 * np.cos(ego.yaw), ego.y + 12 * np.sin(ego.yaw)]
-    states[0, :, State.V], states[0, :, State.YAW] = ego.speed, ego.yaw
-    leader = Agents(
-        states=states, valid=np.ones((1, 10), bool), extent=np.array([[4.5, 2.0]]), kind=np.zeros(1)
-    )
-    close = Scene(ego=ego, agents=leader, lane_map=scene.lane_map, speed_limit=ego.speed + 5.0)
-    plain = make_planner("tpp", "cv").plan(close)
-    assert plain.cost_terms["headway"] == 0.0
-    config = PlannerConfig(cost=CostWeights(headway=100.0))
-    careful = make_planner("tpp", "cv", config).plan(close)
-    assert careful.cost_terms["headway"] > 0.0
-    assert careful.trajectory[-1, State.V] < plain.trajectory[-1, State.V]
-
-
-def test_route_heading_term_is_off_by_default_and_grows_with_the_turn_off_the_route():
-    route = np.array([[-10.0, 0.0], [200.0, 0.0]])
-    scene = Scene(ego=EgoState(0.0, 0.0, 10.0, 0.0), agents=Agents.empty(), route=route)
-    tree = sample_scene_tree(scene, SamplerConfig())
-    scenarios = make_predictor("cv").predict(scene, tree)
-
-    def term(scene: Scene, weights: CostWeights) -> np.ndarray:
-        return stage_costs(scene, tree, scenarios, weights).terms["route_heading"][0][:, 0]
-
-    assert (term(scene, CostWeights()) == 0.0).all()
-    assert (
-        term(Scene(ego=scene.ego, agents=scene.agents), CostWeights(route_heading=1.0)) == 0.0
-    ).all()
-    used = term(scene, CostWeights(route_heading=1.0))
-    assert used[0] == pytest.approx(0.0, abs=1e-12)  # the constant-velocity child runs along it
-    turn = np.round(np.abs(tree.stages[0].states[:, -1, State.YAW]), 6)
-    sharp, mild = turn == turn.max(), (turn > 0) & (turn < turn.max())
-    assert sharp.any() and mild.any() and used[sharp].min() > used[mild].max() > 0.0
-
-
-def test_route_heading_fades_with_the_egos_distance_from_the_route():
-    route = np.array([[-10.0, 0.0], [200.0, 0.0]])
-    num_steps, yaw = 6, 0.2
-    weights = CostWeights(route_heading=1.0, route_corridor=4.0)
-
-    def term(ego_y: float) -> np.ndarray:
-        scene = Scene(ego=EgoState(0.0, ego_y, 10.0, 0.0), agents=Agents.empty(), route=route)
-        ego = np.zeros((2, num_steps, 4))  # two nodes 0.2 rad off the route, one drifting away
-        ego[..., State.X] = np.arange(num_steps)
-        ego[..., State.Y] = ego_y + np.array([0.0, 1.0])[:, None] * np.arange(num_steps)
-        ego[..., State.YAW] = yaw
-        return _route_heading(scene, ego, 0.1, weights)
-
-    full = yaw**2 * num_steps * 0.1
-    # on the route: in full, however far a node leads from it
-    np.testing.assert_allclose(term(0.0), [full, full])
-    np.testing.assert_allclose(term(-2.0), [full / 2, full / 2])  # half-way to the corridor
-    np.testing.assert_array_equal(term(5.0), [0.0, 0.0])  # beyond it: off
-    with pytest.raises(ValueError, match="route_corridor must be > 0"):
-        CostWeights(route_corridor=0.0)
+    assert ahead == pytest.approx((1 - gap) ** 2) and alongside == pytest.approx(ahead)
 
 
 def test_planner_avoids_a_stopped_car_ahead():

@@ -113,7 +113,7 @@ def predictors() -> list:
         ConstantVelocityPredictor(),
         KinematicPredictor(),
         SingleBrakePredictor(),
-        SingleBrakePredictor(PredictorConfig(single_brake_agents=1, carry_braking=True)),
+        SingleBrakePredictor(PredictorConfig(single_brake_agents=1)),
         ReactivePredictor(num_modes=1),
         ReactivePredictor(num_modes=2),
         ReactivePredictor(),
@@ -323,30 +323,6 @@ def braking_agent_scene() -> Scene:
         kind=np.array([AgentType.VEHICLE]),
     )
     return Scene(ego=EgoState(x=0.0, y=20.0, speed=10.0, yaw=0.0), agents=agents)
-
-
-def test_kinematic_carries_on_braking_under_way():
-    scene = braking_agent_scene()
-    carrying = KinematicPredictor(PredictorConfig(carry_braking=True))
-    tree = carrying.predict(scene, random_tree(0, (3, 6)))
-    speed_now = scene.agents.current[0, State.V]
-    first = tree.stages[0].states[0, :, 0, :, State.V]  # (modes, T): 1 s
-    # both modes brake at the 6 m/s^2 under way (harder than the braking mode's 3) for 1 s
-    np.testing.assert_allclose(first[:, -1], speed_now - 6.0, atol=1e-6)
-    second_keep = tree.stages[1].states[0, 0, 0, :, State.V]
-    np.testing.assert_allclose(second_keep, speed_now - 6.0, atol=1e-6)  # then keeps speed
-    plain = KinematicPredictor().predict(scene, random_tree(0, (3, 6)))
-    np.testing.assert_allclose(plain.stages[0].states[0, 0, 0, :, State.V], speed_now)
-    # an agent at a steady speed: carrying changes nothing
-    steady_states = np.repeat(scene.agents.states[:, -1:], 5, axis=1)
-    steady = dataclasses.replace(
-        scene, agents=dataclasses.replace(scene.agents, states=steady_states)
-    )
-    for a, b in zip(
-        carrying.predict(steady, random_tree(0, (3, 6))).stages,
-        KinematicPredictor().predict(steady, random_tree(0, (3, 6))).stages,
-    ):
-        np.testing.assert_array_equal(a.states, b.states)
 
 
 def braking_ego_tree(start_x: float, speed: float, accels: list[float]) -> EgoTree:

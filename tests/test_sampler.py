@@ -150,7 +150,6 @@ configs = st.builds(
     num_stages=st.integers(1, 3),
     stage_duration=st.sampled_from([0.5, 1.0, 1.5, 2.0]),
     max_children=st.integers(2, 14),
-    selection=st.sampled_from(["random", "spread"]),
     seed=st.integers(0, 2**31),
     use_neighbour_lanes=st.booleans(),
     limits=st.builds(
@@ -224,31 +223,6 @@ def test_same_seed_same_tree_different_seed_differs():
         or not np.array_equal(o.stages[1].states, a.stages[1].states)
         for o in others
     )
-
-
-def test_spread_selection_spreads_the_terminals():
-    root = np.array([0.0, 0.0, 12.0, 0.0])
-    spread_config = SamplerConfig(selection="spread", num_stages=1, max_children=6)
-    spread = sample_tree(root, spread_config, LANE_MAP)
-    check_tree(spread, spread_config)
-    assert spread.stages[0].num_nodes == 6
-
-    def min_gap(tree):
-        end = tree.stages[0].states[:, -1, :3]
-        gap = np.linalg.norm(end[:, None] - end[None], axis=-1)
-        return gap[~np.eye(len(end), dtype=bool)].min()
-
-    random_gaps = [
-        min_gap(
-            sample_tree(
-                root, dataclasses.replace(spread_config, selection="random", seed=s), LANE_MAP
-            )
-        )
-        for s in range(10)
-    ]
-    assert min_gap(spread) >= np.median(random_gaps)
-    again = sample_tree(root, dataclasses.replace(spread_config, seed=99), LANE_MAP)
-    np.testing.assert_array_equal(again.stages[0].states, spread.stages[0].states)
 
 
 def test_standstill_root():

@@ -1,28 +1,207 @@
-"""The `tpp` command line. Heavy imports happen inside the commands."""
+"""The `tpp` command line, generated from the configuration dataclasses.
+
+Every field of `EvalConfig` (its `planner` and `sim` sections, and the eval fields) is settable by
+dotted name: `--set planner.cost.collision=800` (repeatable) or `--config FILE.toml` with tables
+`[planner.cost]`, `[sim]`, ... The common flags in `SHORTHANDS` are names for the same fields.
+Precedence, lowest first: the dataclass defaults, `SIMULATOR_DEFAULTS`, the file, the shorthands,
+`--set`. `tpp config show` prints every settable name with its default, as TOML.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from tpp import __version__
+from tpp.config import PlannerConfig
+from tpp.data.sources import expand_sources, load_episode_log, load_scene
+from tpp.eval.experiment import add_experiment_command
+from tpp.eval.runner import SIMULATORS, EvalConfig, evaluate, markdown_table, summarize
+from tpp.io import atomic_path, write_json
+from tpp.metrics.rollout import episode_metrics
+from tpp.planner.export import plan_to_dict
+from tpp.planner.tpp import PLANNER_NAMES
+from tpp.registry import PREDICTOR_HELP, make_planner
+from tpp.settings import apply, leaf_fields, parse_assignments, parse_value, read_toml, to_toml
+from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout
+
+# the settings each command reads (a dotted name outside them is an error, never ignored)
+COMMAND_SECTIONS = {
+    "plan": ("planner",),
+    "sim": ("planner", "sim"),
+    "eval": tuple(field.name for field in fields(EvalConfig)),
+    "config": tuple(field.name for field in fields(EvalConfig)),
+}
+# settings that differ from the dataclass default for one simulator (file and flags still win)
+SIMULATOR_DEFAULTS = {"builtin": {"sim.spawn": 4}}
+SETTINGS_HELP = (
+    "Any setting: --set NAME=VALUE (repeatable) or --config FILE.toml; `tpp config show` lists "
+    "every NAME with its default. Precedence: defaults < --config < the flags above < --set."
+)
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """`0,1,2` or a range `0-4` (both ends included), or a mix: `0-2,7`."""
+    seeds: list[int] = []
+    for part in text.replace(" ", "").split(","):
+        low, dash, high = part.partition("-")
+        try:
+            seeds += list(range(int(low), int(high) + 1)) if dash else [int(part)]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"seeds {text!r}: write 0,1,2 or 0-4") from None
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"seeds {text!r}: no seed")
+    return tuple(seeds)
+
+
+@dataclass(frozen=True)
+class Shorthand:
+    """A flag that sets one setting. `const`: the value a switch (a flag without an argument)
+    sets; `parse`: how the argument is read (by default from the field's annotation)."""
+
+    flag: str
+    setting: str
+    help: str
+    commands: tuple[str, ...] = ("sim", "eval")
+    const: Any = None
+    choices: tuple[str, ...] | None = None
+    parse: Any = None
+
+
+SHORTHANDS = (
+    Shorthand("--duration", "sim.duration", "simulated seconds"),
+    Shorthand("--replan", "sim.replan_interval", "replanning interval [s]"),
+    Shorthand("--agents", "sim.agents", "the other road users", choices=AGENT_MODELS),
+    Shorthand("--spawn", "sim.spawn", "extra reactive agents spawned near the ego (SUMO: 0)"),
+    Shorthand(
+        "--brake-rate",
+        "sim.brake_rate",
+        "braking events per reactive agent and second (>= 4 m/s^2 for 1-3 s, unprompted)",
+    ),
+    Shorthand(
+        "--inattentive",
+        "sim.inattentive",
+        "share of the reactive agents that do not yield to the ego about to cut into their path",
+    ),
+    Shorthand(
+        "--no-policy",
+        "sim.follow_policy",
+        "follow the most likely branch past a stage boundary",
+        const=False,
+    ),
+    Shorthand(
+        "--unconditioned",
+        "planner.predictor.is_ego_conditioned",
+        "predict without ego-conditioning (ablation)",
+        commands=("plan", "sim", "eval"),
+        const=False,
+    ),
+    Shorthand("--seed", "planner.sampler.seed", "sampler seed", commands=("plan",)),
+    Shorthand(
+        "--seed", "sim.seed", "seed for spawning, braking events, inattention", commands=("sim",)
+    ),
+    Shorthand(
+        "--seeds",
+        "seeds",
+        "one episode per seed (spawning, braking, inattention): 0,1,2 or a range 0-4",
+        commands=("eval",),
+        parse=parse_seeds,
+    ),
+    Shorthand("--sim", "simulator", "the simulator", commands=("eval",), choices=SIMULATORS),
+)
+
+
+def _dest(shorthand: Shorthand) -> str:
+    return "setting:" + shorthand.setting
+
+
+def add_settings(parser: argparse.ArgumentParser, command: str) -> None:
+    """The shorthands of `command`, `--set` and `--config` on `parser`. A shorthand not given
+    leaves no attribute, so the file and the defaults show through."""
+    fields = leaf_fields(EvalConfig)
+    group = parser.add_argument_group("settings", SETTINGS_HELP)
+    for shorthand in SHORTHANDS:
+        if command not in shorthand.commands:
+            continue
+        kind, default = fields[shorthand.setting]
+        for simulator, defaults in SIMULATOR_DEFAULTS.items():
+            if shorthand.setting in defaults:
+                default = f"{default}; {simulator}: {defaults[shorthand.setting]}"
+        common = dict(
+            dest=_dest(shorthand),
+            default=argparse.SUPPRESS,
+            help=f"{shorthand.help} [{shorthand.setting}, default {default}]",
+        )
+        if shorthand.const is not None:
+            group.add_argument(
+                shorthand.flag, action="store_const", const=shorthand.const, **common
+            )
+            continue
+
+        def read(text: str, kind=kind, shorthand=shorthand) -> Any:
+            if shorthand.parse is not None:
+                return shorthand.parse(text)
+            try:
+                return parse_value(text, kind, shorthand.setting)
+            except ValueError as error:
+                raise argparse.ArgumentTypeError(str(error)) from None
+
+        metavar = None if shorthand.choices else "VALUE"
+        group.add_argument(
+            shorthand.flag, type=read, choices=shorthand.choices, metavar=metavar, **common
+        )
+    group.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set any setting by its dotted name, e.g. planner.cost.collision=800",
+    )
+    group.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file")
+
+
+def settings_from_args(args: argparse.Namespace) -> EvalConfig:
+    """The configuration of `args`: defaults, then the simulator's, the file, flags and `--set`."""
+    flags = {
+        name.removeprefix("setting:"): value
+        for name, value in vars(args).items()
+        if name.startswith("setting:")
+    }
+    simulator = flags.get("simulator", EvalConfig().simulator)
+    layers = [
+        SIMULATOR_DEFAULTS.get(simulator, {}),
+        read_toml(args.config, EvalConfig) if args.config else {},
+        flags,
+        parse_assignments(args.set, EvalConfig),
+    ]
+    sections = COMMAND_SECTIONS[args.command]
+    for layer in layers[1:]:
+        outside = [n for n in layer if n.split(".")[0] not in sections]
+        if outside:
+            raise ValueError(
+                f"tpp {args.command} reads no {', '.join(outside)} (its settings: "
+                f"{', '.join(sections)})"
+            )
+    config = EvalConfig()
+    for layer in layers:
+        config = apply(config, layer)
+    return config
 
 
 def _plan(args: argparse.Namespace) -> int:
-    from tpp.data.sources import load_scene
-    from tpp.planner.export import plan_to_dict
-    from tpp.registry import make_planner
-
     scene = load_scene(args.scene)
-    config = _planner_config(args, seed=args.seed)
-    planner = make_planner(args.planner, args.predictor, config)
+    planner = make_planner(args.planner, args.predictor, settings_from_args(args).planner)
     if scene.lane_map is not None:
         scene.lane_map.prepare()  # map preprocessing, once per map: not part of planning
     plan = planner.plan(scene)
-    data = plan_to_dict(plan)
     if args.json:
-        from tpp.io import write_json
-
-        write_json(args.json, data)
+        write_json(args.json, plan_to_dict(plan))
     if args.png:
         from tpp.viz.plot import save_plan_png
 
@@ -41,7 +220,6 @@ def _plan(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     from tpp.bench import run_benchmarks
-    from tpp.io import write_json
 
     results = run_benchmarks(repeats=args.repeats)
     if args.out:
@@ -50,101 +228,38 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _planner_config(args: argparse.Namespace, seed: int = 0):
-    from tpp.config import CostWeights, PlannerConfig, PredictorConfig, SamplerConfig
-
-    defaults = CostWeights()
-    corridor = getattr(args, "route_corridor", None)
-    closest = getattr(args, "collision_closest_pair", None)
-    return PlannerConfig(
-        sampler=SamplerConfig(seed=seed),
-        cost=CostWeights(
-            route_heading=getattr(args, "route_heading", 0.0),
-            route_corridor=defaults.route_corridor if corridor is None else corridor,
-            collision_closest_pair=defaults.collision_closest_pair if closest is None else closest,
-        ),
-        predictor=PredictorConfig(
-            is_ego_conditioned=not args.unconditioned,
-            carry_braking=getattr(args, "carry_braking", False),
-        ),
-    )
-
-
-def _sim_config(args: argparse.Namespace, keep_plans: bool = False):
-    from tpp.sim.closed_loop import SimConfig
-
-    return SimConfig(
-        duration=args.duration,
-        replan_interval=args.replan,
-        agents=args.agents,
-        follow_policy=not args.no_policy,
-        spawn=_spawn(args),
-        seed=args.seed,
-        brake_rate=args.brake_rate,
-        inattentive=args.inattentive,
-        keep_plans=keep_plans,
-    )
-
-
-def _spawn(args: argparse.Namespace) -> int:
-    """--spawn, by default 4 extra agents in the built-in simulator and none in SUMO."""
-    if args.spawn is not None:
-        return args.spawn
-    return 0 if getattr(args, "sim", "builtin") == "sumo" else 4
-
-
 def _sim(args: argparse.Namespace) -> int:
-    from tpp.data.sources import load_episode_log
-    from tpp.metrics.rollout import episode_metrics
-    from tpp.registry import make_planner
-    from tpp.sim.closed_loop import Simulation, rollout
-
-    simulation = Simulation.create(
-        load_episode_log(args.scene, args.ego), _sim_config(args, bool(args.gif))
-    )
-    planner = make_planner(args.planner, args.predictor, _planner_config(args))
-    result = rollout(simulation, planner)
+    config = settings_from_args(args)
+    sim = replace(config.sim, keep_plans=bool(args.gif))
+    simulation = Simulation.create(load_episode_log(args.scene, args.ego), sim)
+    result = rollout(simulation, make_planner(args.planner, args.predictor, config.planner))
     metrics = episode_metrics(result)
     if args.gif:
         from tpp.viz.animate import save_rollout_gif
 
         save_rollout_gif(result, args.gif)
     if args.json:
-        from tpp.io import write_json
-
         write_json(args.json, metrics)
     print(json.dumps(metrics, indent=1))
     return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from tpp.data.sources import expand_sources
-    from tpp.eval.runner import EvalConfig, evaluate, markdown_table
-
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
-    from tpp.planner.tpp import PLANNER_NAMES
-
     unknown = [p for p in planners if p not in PLANNER_NAMES]
     if unknown:
         raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}")
-    seeds = tuple(int(seed) for seed in args.seeds.split(","))
-    config = EvalConfig(
-        sim=_sim_config(args),
-        planner=_planner_config(args),
-        all_egos=args.ego == "all",
-        seeds=seeds,
-        simulator=args.sim,
-    )
-    if args.sim == "sumo":  # settings SUMO cannot honour fail now, not once per episode
+    config = settings_from_args(args)
+    if args.ego == "all":
+        config = replace(config, all_egos=True)
+    if config.simulator == "sumo":  # settings SUMO cannot honour fail now, not once per episode
         from tpp.integrations.commonroad_sumo import episode_config
 
         episode_config(config.sim)
         if args.ego:
             raise ValueError("--sim sumo drives the planning problem's ego only (no --ego)")
-    total = len(expand_sources(args.scenes)) * len(planners) * len(seeds)
-    with tqdm(total=total if args.ego != "all" else None, desc="episodes", unit="ep") as bar:
+    total = len(expand_sources(args.scenes)) * len(planners) * len(config.seeds)
+    with tqdm(total=None if config.all_egos else total, desc="episodes", unit="ep") as bar:
         summary = evaluate(
             args.scenes,
             planners,
@@ -161,14 +276,6 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from tpp.config import PlannerConfig
-    from tpp.data.sources import load_episode_log
-    from tpp.eval.runner import markdown_table, summarize
-    from tpp.metrics.rollout import episode_metrics
-    from tpp.registry import make_planner
-    from tpp.sim.closed_loop import SimConfig, Simulation, rollout
     from tpp.viz.animate import save_rollout_gif
 
     out = Path(args.out)
@@ -184,8 +291,6 @@ def _demo(args: argparse.Namespace) -> int:
         if name == "tpp":
             save_rollout_gif(result, str(out / "demo.gif"))
     table = markdown_table(summarize(records))
-    from tpp.io import atomic_path
-
     with atomic_path(out / "demo.md") as tmp:
         Path(tmp).write_text(f"{args.scene}, predictor {args.predictor}\n\n" + table)
     print(table, end="")
@@ -210,78 +315,19 @@ def _highway(args: argparse.Namespace) -> int:
         **summarize(records),
     }
     if args.out:
-        from tpp.io import write_json
-
         write_json(args.out, summary)
     print(json.dumps(summary, indent=1))
     return 0
 
 
-def _add_sim_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--predictor",
-        default="reactive",
-        help="cv, ctr, kinematic, kinematic-single, reactive, reactive-brake, learned, raster, "
-        "predictionnet or a checkpoint path",
-    )
-    parser.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
-    parser.add_argument(
-        "--unconditioned", action="store_true", help="predict without ego-conditioning (ablation)"
-    )
-    parser.add_argument("--replan", type=float, default=0.2, help="replanning interval [s]")
-    parser.add_argument("--agents", default="reactive", choices=["reactive", "log"])
-    parser.add_argument(
-        "--spawn",
-        type=int,
-        default=None,
-        help="extra agents spawned near the ego (reactive agents; default 4, none with --sim sumo)",
-    )
-    parser.add_argument(
-        "--brake-rate",
-        type=float,
-        default=0.0,
-        help="braking events per reactive agent and second: it brakes at >= 4 m/s^2 for 1-3 s "
-        "unprompted (default 0: never)",
-    )
-    parser.add_argument(
-        "--inattentive",
-        type=float,
-        default=0.0,
-        help="share of the reactive agents that do not yield to the ego about to cut into their "
-        "path (they brake for its box only; default 0)",
-    )
-    parser.add_argument(
-        "--seed", type=int, default=0, help="seed for spawning, braking events and inattention"
-    )
-    parser.add_argument(
-        "--ego", default="", help="track id to drive (default: the logged ego); eval: 'all'"
-    )
-    parser.add_argument(
-        "--no-policy",
-        action="store_true",
-        help="follow the most likely branch past a stage boundary",
-    )
-    parser.add_argument(
-        "--route-heading",
-        type=float,
-        default=0.0,
-        help="cost weight of the heading error against the route's direction (default 0: off)",
-    )
-    parser.add_argument(
-        "--route-corridor",
-        type=float,
-        help="the ego's distance [m] from its route at which the route heading cost is off (default 4)",
-    )
-    parser.add_argument(
-        "--collision-closest-pair",
-        action=argparse.BooleanOptionalAction,
-        help="collision cost from the closest circle pair of two boxes (default; "
-        "--no-collision-closest-pair: their sum over the circles)",
-    )
-    parser.add_argument(
-        "--carry-braking",
-        action="store_true",
-        help="the kinematic predictor carries an agent's braking under way on for 1 s",
+def _config_show(args: argparse.Namespace) -> int:
+    print(to_toml(settings_from_args(args)), end="")
+    return 0
+
+
+def _command(commands, name: str, help: str) -> argparse.ArgumentParser:
+    return commands.add_parser(
+        name, help=help, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
 
 
@@ -289,95 +335,77 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tpp", description="Tree Policy Planning for autonomous vehicles"
     )
+    parser.add_argument("--version", action="version", version=f"tpp {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
 
-    plan = commands.add_parser("plan", help="one planning call on a scene")
+    plan = _command(commands, "plan", "one planning call on a scene")
     plan.add_argument("--scene", default="synthetic:highway?seed=0", help="scene source (SRC)")
-    plan.add_argument("--planner", default="tpp", choices=["tpp", "nce", "ncr", "ncg"])
-    plan.add_argument(
-        "--predictor",
-        default="reactive",
-        help="cv, ctr, kinematic, kinematic-single, reactive, reactive-brake, learned, raster, "
-        "predictionnet or a checkpoint path",
-    )
-    plan.add_argument("--seed", type=int, default=0, help="sampler seed")
-    plan.add_argument(
-        "--unconditioned", action="store_true", help="predict without ego-conditioning (ablation)"
-    )
+    plan.add_argument("--planner", default="tpp", choices=PLANNER_NAMES, help="planner")
+    plan.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
     plan.add_argument("--json", help="write the plan as JSON here")
     plan.add_argument("--png", help="draw the plan here")
+    add_settings(plan, "plan")
     plan.set_defaults(run=_plan)
 
-    sim = commands.add_parser("sim", help="one closed-loop episode, animated")
+    sim = _command(commands, "sim", "one closed-loop episode, animated")
     sim.add_argument("--scene", default="synthetic:merge?seed=0", help="scene source (SRC)")
-    sim.add_argument("--planner", default="tpp", choices=["tpp", "nce", "ncr", "ncg"])
+    sim.add_argument("--planner", default="tpp", choices=PLANNER_NAMES, help="planner")
+    sim.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
+    sim.add_argument("--ego", default="", help="track id to drive ('': the logged ego)")
     sim.add_argument("--gif", help="write an animation here")
     sim.add_argument("--json", help="write the metrics here")
-    _add_sim_arguments(sim)
+    add_settings(sim, "sim")
     sim.set_defaults(run=_sim)
 
-    evaluation = commands.add_parser("eval", help="closed-loop evaluation of planners on scenes")
+    evaluation = _command(commands, "eval", "closed-loop evaluation of planners on scenes")
     evaluation.add_argument("--scenes", nargs="+", required=True, help="scene sources (SRC...)")
-    evaluation.add_argument("--planners", default="tpp,nce,ncr,ncg")
+    evaluation.add_argument("--planners", default="tpp,nce,ncr,ncg", help="comma-separated")
+    evaluation.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
     evaluation.add_argument("--out", required=True, help="output directory")
     evaluation.add_argument(
-        "--workers", type=int, default=1, help="parallel episodes on this machine"
+        "--ego", default="", help="track id to drive ('': the logged ego; 'all': every one)"
     )
-    evaluation.add_argument("--seeds", default="0", help="spawning seeds, one episode each: 0,1,2")
-    evaluation.add_argument(
-        "--ray", help="run episodes on a Ray cluster at this address ('auto', 'local')"
-    )
-    evaluation.add_argument(
-        "--sim",
-        default="builtin",
-        choices=["builtin", "sumo"],
-        help="the built-in simulator, or SUMO (commonroad-sumo) on CommonRoad scenes",
-    )
-    _add_sim_arguments(evaluation)
+    evaluation.add_argument("--workers", type=int, default=1, help="parallel episodes here")
+    evaluation.add_argument("--ray", help="run episodes on a Ray cluster ('auto', 'local')")
+    add_settings(evaluation, "eval")
     evaluation.set_defaults(run=_eval)
 
-    demo = commands.add_parser(
-        "demo", help="the main job: a closed-loop drive on a synthetic scene"
-    )
-    demo.add_argument("--scene", default="synthetic:merge?seed=0")
-    demo.add_argument("--predictor", default="learned")
-    demo.add_argument("--duration", type=float, default=8.0)
-    demo.add_argument("--out", default="out")
+    demo = _command(commands, "demo", "the main job: a closed-loop drive on a synthetic scene")
+    demo.add_argument("--scene", default="synthetic:merge?seed=0", help="scene source (SRC)")
+    demo.add_argument("--predictor", default="learned", help=PREDICTOR_HELP)
+    demo.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
+    demo.add_argument("--out", default="out", help="output directory")
     demo.set_defaults(run=_demo)
 
-    bench = commands.add_parser("bench", help="median timings at the standard size")
+    bench = _command(commands, "bench", "median timings at the standard size")
     bench.add_argument("--out", help="write the JSON here")
-    bench.add_argument("--repeats", type=int, default=50)
+    bench.add_argument("--repeats", type=int, default=50, help="timed calls per figure")
     bench.set_defaults(run=_bench)
 
-    highway = commands.add_parser(
-        "highway", help="drive the ego of a highway-env environment (extra: highway)"
-    )
+    highway = _command(commands, "highway", "drive the ego of a highway-env environment")
     highway.add_argument("--env", default="highway-v0", help="highway-env id, e.g. merge-v0")
     highway.add_argument(
         "--planner",
         default="tpp",
-        choices=["tpp", "nce", "ncr", "ncg", "idm"],
+        choices=[*PLANNER_NAMES, "idm"],
         help="idm: highway-env's own IDM/MOBIL driver",
     )
+    highway.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
     highway.add_argument("--episodes", type=int, default=10)
     highway.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
     highway.add_argument("--out", help="write the JSON here")
-    highway.add_argument(
-        "--predictor",
-        default="reactive",
-        help="cv, ctr, kinematic, kinematic-single, reactive, reactive-brake, learned or a path",
-    )
-    highway.add_argument(
-        "--duration", type=float, help="episode limit [s] (default: the environment's)"
-    )
+    highway.add_argument("--duration", type=float, help="episode limit [s] (None: the env's)")
     highway.set_defaults(run=_highway)
 
-    from tpp.commands_learning import add_learning_commands
+    config = _command(commands, "config", "the settings: `tpp config show` prints them as TOML")
+    config.add_argument("action", choices=["show"], help="show: every setting and its value")
+    config.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    config.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file")
+    config.set_defaults(run=_config_show)
+
+    from tpp.commands_learning import add_learning_commands  # needs torch
 
     add_learning_commands(commands)
-    from tpp.eval.experiment import add_experiment_command
-
     add_experiment_command(commands)
     return parser
 

@@ -55,8 +55,7 @@ class SamplerConfig:
     lane_offsets: tuple[float, ...] = (-0.8, 0.0, 0.8)  # [m] left positive
     lane_speed_deltas: tuple[float, ...] = (-3.0, 0.0, 2.0)  # [m/s] relative to the current speed
     use_neighbour_lanes: bool = True
-    max_children: int = 10
-    selection: str = "random"  # "random" (paper) or "spread"
+    max_children: int = 10  # children kept per node, picked at random among the feasible
     seed: int = 0
     limits: DynamicLimits = field(default_factory=DynamicLimits)
 
@@ -67,10 +66,6 @@ class SamplerConfig:
         _require(self.dt > 0, f"SamplerConfig.dt must be > 0, got {self.dt}")
         _whole_steps(self.stage_duration, self.dt, "SamplerConfig.stage_duration")
         _require(self.max_children >= 2, "SamplerConfig.max_children must be >= 2")
-        _require(
-            self.selection in ("random", "spread"),
-            f"SamplerConfig.selection must be 'random' or 'spread', got {self.selection!r}",
-        )
         _require(
             len(self.accels) > 0 and len(self.yaw_rates) > 0,
             "SamplerConfig.accels and yaw_rates must not be empty",
@@ -90,11 +85,9 @@ class CostWeights:
     """Weights of the running cost terms; each term is integrated over a stage (sum x dt)."""
 
     collision: float = 500.0
-    headway: float = 0.0  # off by default: the paper's cost has no following-distance term
     offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
-    route_heading: float = 0.0  # off by default: heading against the route's direction
     progress: float = 1.0
     speed: float = 0.5
     accel: float = 0.05
@@ -103,23 +96,12 @@ class CostWeights:
     yaw_rate: float = 0.5
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
-    headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises
-    # [m] `route_heading` fades linearly to nothing as the ego gets this far from its route: away
-    # from it (in a lane beside it, or past a swerve) the route's direction is no guide
-    route_corridor: float = 4.0
-    # collision from the closest circle pair of the two boxes only (off: the sum over the pairs
-    # divided by the circles, under which a corner grazed in passing costs a third of a flank)
-    collision_closest_pair: bool = True
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
             _require(
                 math.isfinite(value) and value >= 0, f"CostWeights.{name} must be >= 0, got {value}"
             )
-        _require(
-            self.route_corridor > 0,
-            f"CostWeights.route_corridor must be > 0, got {self.route_corridor}",
-        )
 
 
 @dataclass(frozen=True)
@@ -129,8 +111,6 @@ class PredictorConfig:
     is_ego_conditioned: bool = True
     brake_decel: float = 3.0  # [m/s^2] the kinematic model's braking mode
     keep_prob: float = 0.6  # kinematic model: probability of the keep-speed mode
-    # kinematic model: an agent braking under way keeps braking, in both modes, for the first second
-    carry_braking: bool = False
     single_brake_agents: int = 3  # "kinematic-single": agents ahead with a braking mode each
     seed: int = 0
 
@@ -150,6 +130,15 @@ class PredictorConfig:
 
 @dataclass(frozen=True)
 class PlannerConfig:
+    """Everything one planning call is configured by: the ego tree, the cost and the predictor."""
+
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     cost: CostWeights = field(default_factory=CostWeights)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
+
+
+HIGHWAY_PLANNER = PlannerConfig(
+    sampler=SamplerConfig(yaw_rates=(-0.8, -0.4, -0.15, 0.0, 0.15, 0.4, 0.8))  # [rad/s]
+)
+"""The planner settings for highway-env: intersections and roundabouts need sharper turns than the
+default grid holds (0.8 rad/s is a turn of 13 m radius at 8 m/s)."""

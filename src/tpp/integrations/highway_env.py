@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tpp.config import CostWeights, DynamicLimits, PlannerConfig, SamplerConfig
+from tpp.config import HIGHWAY_PLANNER, DynamicLimits, PlannerConfig
 from tpp.geometry import wrap_angle
 from tpp.planner.tpp import PLANNER_NAMES, Planner
 from tpp.types import Agents, AgentType, EgoState, Plan, Scene, State
@@ -52,20 +52,11 @@ CURVE_LAT_ACCEL = 3.0  # [m/s^2] lateral acceleration the desired speed allows i
 CURVE_DECEL = 2.0  # [m/s^2] braking the desired speed allows to slow for a curve ahead
 CURVE_HORIZON = 4.0  # [s] curves this far ahead (at the current speed) lower the desired speed
 MARGIN_TIME = 0.07  # [s] the collision margin grows with speed: this many seconds of travel
-HEADWAY_WEIGHT = 100.0  # following closer than 1 s at highway speeds (see `CostWeights.headway`)
 
 LaneKey = tuple[str, str, int]
 
-HIGHWAY_PLANNER_CONFIG = PlannerConfig(
-    sampler=SamplerConfig(
-        yaw_rates=(-0.8, -0.4, -0.15, 0.0, 0.15, 0.4, 0.8),  # [rad/s] turns of 13 m radius at 8 m/s
-        selection="spread",  # keep children spread out: a random pick often dropped every turn
-    ),
-    cost=CostWeights(headway=HEADWAY_WEIGHT),
-)
-"""The planner settings for highway-env: intersections and roundabouts need sharper turns than
-the default grid holds, the turning lane terminals must survive the pick of children, and at
-25-30 m/s the ego must keep a following distance the collision margin alone does not give."""
+HIGHWAY_PLANNER_CONFIG = HIGHWAY_PLANNER
+"""The planner settings for highway-env (`tpp.config.HIGHWAY_PLANNER`)."""
 
 
 def _require_highway_env():

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
+from tpp.geometry import box_corners, circle_gaps, circle_reach
 from tpp.types import EgoTree, ScenarioTree, Scene, StageCosts, State
 
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
@@ -20,11 +20,9 @@ ROUTE_MARGIN = 20.0  # [m] the route is projected onto within this of the states
 
 TERM_NAMES = (
     "collision",
-    "headway",
     "offroad",
     "lane_distance",
     "lane_heading",
-    "route_heading",
     "progress",
     "speed",
     "accel",
@@ -60,20 +58,8 @@ def stage_costs(
             scenario_stage.states,
             scenario_tree.agent_extent,
             weights.collision_margin,
-            weights.collision_closest_pair,
         )
         stage_terms["collision"] = collision.sum(-1) * ego_tree.dt
-        if weights.headway > 0:
-            headway = headway_penalty(
-                ego_stage.states[:, 1:],
-                scene.ego.extent,
-                scenario_stage.states,
-                scenario_tree.agent_extent,
-                weights.headway_time,
-            )
-            stage_terms["headway"] = headway.sum(-1) * ego_tree.dt
-        else:
-            stage_terms["headway"] = np.zeros(shape)
         totals.append(sum(getattr(weights, name) * stage_terms[name] for name in TERM_NAMES))
         for name in TERM_NAMES:
             terms[name].append(stage_terms[name])
@@ -94,7 +80,6 @@ def _node_terms(
 
     flat = {
         **_map_terms(scene, ego, dt, weights.offroad_margin),
-        "route_heading": _route_heading(scene, ego, dt, weights),
         "progress": -_progress(scene, ego_tree),
         "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
         "accel": integral("accel"),
@@ -112,16 +97,13 @@ def collision_penalty(
     agents: np.ndarray,
     agent_extent: np.ndarray,
     margin: float,
-    closest_pair: bool = False,
 ) -> np.ndarray:
     """Smooth penalty on the clearance between the ego's and each agent's box, per step.
 
     ego: `(n, T, 4)`; agents: `(n or 1, M, A, T, 4)`; agent_extent: `(A, 2)`. Both boxes are covered
-    by circles; each circle pair closer than `margin` adds `(1 - gap / margin)^2`, divided by the
-    number of circles, so the penalty starts at `margin` clearance and keeps growing as the boxes
-    overlap more deeply. With `closest_pair` only the closest pair counts, so a corner grazed in
-    passing costs what a flank touched alongside does (summed, a graze is a third as dear, and can
-    come out cheaper than braking). Summed over agents; returns `(n, M, T)`.
+    by circles; the closest circle pair adds `(1 - gap / margin)^2` when closer than `margin`, so the
+    penalty starts at `margin` clearance and keeps growing as the boxes overlap more deeply.
+    Summed over agents; returns `(n, M, T)`.
     """
     num_nodes, num_steps = ego.shape[0], ego.shape[1]
     num_modes, num_agents = agents.shape[1], agents.shape[2]
@@ -148,53 +130,7 @@ def collision_penalty(
         agent_extent[agent],
     )
     margin = max(margin, 1e-6)
-    if closest_pair:
-        penalty = np.square(np.maximum(0.0, 1.0 - gaps.min((-1, -2)) / margin))
-    else:
-        penalty = np.square(np.maximum(0.0, 1.0 - gaps / margin)).sum((-1, -2)) / gaps.shape[-1]
-    np.add.at(out, (node, mode, step), penalty)
-    return out
-
-
-HEADWAY_MIN_GAP = 2.0  # [m] the desired gap at standstill
-HEADWAY_LATERAL_SLACK = 0.3  # [m] an agent this much beside the ego's width is still ahead of it
-
-
-def headway_penalty(
-    ego: np.ndarray,
-    ego_extent: np.ndarray,
-    agents: np.ndarray,
-    agent_extent: np.ndarray,
-    time_gap: float,
-) -> np.ndarray:
-    """Penalty on following too closely, per step: `(n, M, T)` like `collision_penalty`.
-
-    An agent is ahead of the ego when its centre is in front of the ego's and less than half the
-    two widths (plus `HEADWAY_LATERAL_SLACK`) to the side, in the ego's frame. The bumper gap `g`
-    [m] to it (centre distance along the ego's heading less half the two lengths) is compared with
-    the desired gap `g* = max(HEADWAY_MIN_GAP, v * time_gap)` at the ego's speed `v`; each agent
-    ahead closer than that adds `(1 - g / g*)^2` (at most 1: overlap is the collision term's).
-    """
-    num_nodes, num_steps = ego.shape[0], ego.shape[1]
-    num_modes, num_agents = agents.shape[1], agents.shape[2]
-    out = np.zeros((num_nodes, num_modes, num_steps))
-    if num_agents == 0:
-        return out
-    desired = np.maximum(HEADWAY_MIN_GAP, ego[..., State.V] * time_gap)  # (n, T)
-    half_length = 0.5 * (ego_extent[0] + agent_extent[:, 0])  # (A,)
-    half_width = 0.5 * (ego_extent[1] + agent_extent[:, 1]) + HEADWAY_LATERAL_SLACK
-    agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
-    ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
-    offset = agent_xy - ego_xy  # (n, M, A, T)
-    reach = desired[:, None, None, :] + half_length[:, None] + half_width[:, None]
-    node, mode, agent, step = np.nonzero(np.abs(offset) < reach)
-    if node.size == 0:
-        return out
-    # the offset in the ego's frame: rotate by -yaw
-    local = offset[node, mode, agent, step] * np.exp(-1j * ego[node, step, State.YAW])
-    gap = local.real - half_length[agent]
-    is_ahead = (local.real > 0) & (np.abs(local.imag) < half_width[agent])
-    penalty = np.where(is_ahead, np.square(np.clip(1.0 - gap / desired[node, step], 0.0, 1.0)), 0.0)
+    penalty = np.square(np.maximum(0.0, 1.0 - gaps.min((-1, -2)) / margin))
     np.add.at(out, (node, mode, step), penalty)
     return out
 
@@ -228,32 +164,8 @@ def _map_terms(
     }
 
 
-def _route_heading(scene: Scene, ego: np.ndarray, dt: float, weights: CostWeights) -> np.ndarray:
-    """Squared heading error [rad^2 s] against the route's direction where each state projects
-    onto it, per ego node (zero without a route or when the term is unused): a turn off the route
-    costs, where the nearest lane cannot tell (at an intersection the lanes of every turn overlap).
-    It fades linearly with the ego's distance from the route now, to nothing at
-    `weights.route_corridor`: from a lane beside the route, or after a swerve, steering to the
-    route's direction would cut across the road instead of following it. (The distance is the
-    ego's, not each state's: a turn off the route costs in full however far it leads.)"""
-    num_nodes = ego.shape[0]
-    if scene.route is None or weights.route_heading == 0:
-        return np.zeros(num_nodes)
-    from tpp.maps.polyline import project, stretch_near
-
-    here = np.array([[scene.ego.x, scene.ego.y]])
-    _, offset, _ = project(here, stretch_near(scene.route, here, ROUTE_MARGIN))
-    nearness = max(0.0, 1.0 - abs(float(offset[0])) / weights.route_corridor)
-    if nearness == 0.0:
-        return np.zeros(num_nodes)
-    sampled, step_dt = _lane_samples(ego, dt)
-    _, _, heading = project(sampled[:, :2], stretch_near(scene.route, sampled[:, :2], ROUTE_MARGIN))
-    error = wrap_angle(sampled[:, State.YAW] - heading)
-    return nearness * np.square(error).reshape(num_nodes, -1).sum(-1) * step_dt
-
-
 def _lane_samples(ego: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
-    """The states `(n * K, 4)` the lane and route terms are evaluated at, and the time [s] each
+    """The states `(n * K, 4)` the lane terms are evaluated at, and the time [s] each
     stands for. Lane keeping is smooth along a segment: every LANE_STRIDE-th step (ending at the
     stage's end), each standing for LANE_STRIDE steps, halves the projection work."""
     num_nodes, num_steps = ego.shape[:2]

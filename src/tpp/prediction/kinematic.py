@@ -3,10 +3,6 @@
 `ConstantVelocityPredictor` ("cv"): one mode per stage, everyone keeps speed.
 `KinematicPredictor` ("kinematic", the paper's 2-mode model): per stage, joint mode 0 everyone
 keeps speed (probability `keep_prob`), joint mode 1 everyone brakes at `brake_decel` to a stop.
-With `config.carry_braking`, an agent that decelerated harder than 2 m/s^2 over the last 0.3 s
-of its history keeps braking at least that hard for the first second in both modes (as the
-reactive predictor's yield mode does): a keep-speed mode that restarts from a braking car's speed
-now would have it stop braking the instant it is predicted.
 `SingleBrakePredictor` ("kinematic-single"): joint mode 0 everyone keeps speed; mode `j` the
 `j`-th nearest moving agent ahead of the ego brakes at `brake_decel` while everyone else keeps
 speed (`config.single_brake_agents` such modes): one car braking on its own, which the joint
@@ -26,9 +22,7 @@ from tpp.config import PredictorConfig
 from tpp.dynamics import rollout
 from tpp.geometry import wrap_angle
 from tpp.prediction.base import (
-    BRAKING_CARRY,
     PREDICTORS,
-    braking_under_way,
     make_tree,
     present_agents,
     stage_start,
@@ -39,13 +33,9 @@ from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 class _AccelModePredictor:
     """Joint modes in which each agent holds a longitudinal acceleration of its own (the table of
-    `mode_accel_table`, which a subclass provides), zero yaw rate but where `yaw_rates` says;
-    `carry_braking`: braking under way bounds every mode's acceleration for `BRAKING_CARRY`."""
+    `mode_accel_table`, which a subclass provides), zero yaw rate but where `yaw_rates` says."""
 
     name = "accel_modes"
-
-    def __init__(self, carry_braking: bool = False) -> None:
-        self.carry_braking = carry_braking
 
     def yaw_rates(self, agents: Agents, dt: float) -> np.ndarray:
         """`(A,)` [rad/s] every agent's yaw rate over the prediction (here 0), from its history
@@ -62,24 +52,16 @@ class _AccelModePredictor:
         current = agents.current  # (A, 4)
         yaw_rates = self.yaw_rates(agents, scene.dt)
         accel_table, mode_prob = self.mode_accel_table(scene, agents)
-        if self.carry_braking:
-            braking = braking_under_way(agents, scene.dt)  # (A,), inf where none
         num_modes = len(mode_prob)
         stages = []
         end = None
-        steps_before = 0
         for stage in ego_tree.stages:
             start = stage_start(end, current, stage.parent, num_modes, 1)  # (1, M, A, 4)
             num_scen = start.shape[1]
             accel = accel_table[np.arange(num_scen) % num_modes]  # (M, A)
             controls = np.zeros((*start.shape[:3], stage.num_steps, 2))
             controls[..., 0] = accel[None, :, :, None]
-            if self.carry_braking:  # the control of step t acts from (steps_before + t) * dt on
-                times = (steps_before + np.arange(stage.num_steps)) * ego_tree.dt
-                carried = np.where(times < BRAKING_CARRY - 1e-9, braking[:, None], np.inf)
-                np.minimum(controls[..., 0], carried, out=controls[..., 0])
             controls[..., 1] = yaw_rates[None, None, :, None]
-            steps_before += stage.num_steps
             states = rollout(start, controls, ego_tree.dt)[..., 1:, :]  # (1, M, A, T, 4)
             end = states[..., -1, :]
             prob = tile_mode_prob(mode_prob, num_scen // num_modes)
@@ -93,10 +75,7 @@ class _ConstantAccelPredictor(_AccelModePredictor):
 
     name = "constant_accel"
 
-    def __init__(
-        self, mode_accels: np.ndarray, mode_prob: np.ndarray, carry_braking: bool = False
-    ) -> None:
-        super().__init__(carry_braking)
+    def __init__(self, mode_accels: np.ndarray, mode_prob: np.ndarray) -> None:
         self.mode_accels = np.asarray(mode_accels, dtype=float)
         self.mode_prob = np.asarray(mode_prob, dtype=float)
 
@@ -115,8 +94,7 @@ class ConstantVelocityPredictor(_ConstantAccelPredictor):
 
 
 class KinematicPredictor(_ConstantAccelPredictor):
-    """Two joint modes per stage: keep speed (`config.keep_prob`) or brake at `config.brake_decel`
-    (each carrying braking under way for the first second with `config.carry_braking`)."""
+    """Two joint modes per stage: keep speed (`config.keep_prob`) or brake at `config.brake_decel`."""
 
     name = "kinematic"
 
@@ -125,7 +103,6 @@ class KinematicPredictor(_ConstantAccelPredictor):
         super().__init__(
             mode_accels=np.array([0.0, -config.brake_decel]),
             mode_prob=np.array([config.keep_prob, 1.0 - config.keep_prob]),
-            carry_braking=config.carry_braking,
         )
 
 
@@ -153,9 +130,7 @@ class SingleBrakePredictor(_AccelModePredictor):
     name = "kinematic-single"
 
     def __init__(self, config: PredictorConfig | None = None) -> None:
-        config = PredictorConfig() if config is None else config
-        super().__init__(carry_braking=config.carry_braking)
-        self.config = config
+        self.config = PredictorConfig() if config is None else config
 
     def mode_accel_table(self, scene: Scene, agents: Agents) -> tuple[np.ndarray, np.ndarray]:
         braking = nearest_moving_ahead(scene, agents, self.config.single_brake_agents)

@@ -1,0 +1,179 @@
+"""Settings by dotted name over nested frozen dataclasses: `planner.cost.collision=800`.
+
+The command line and TOML files both land here, so a field is settable the moment it is declared,
+typed from its annotation (float, int, bool, str, `X | None`, tuples of numbers). A TOML file has
+one table per dataclass (`[planner.cost]`, `[sim]`); unknown names are rejected by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: no TOML reader in the standard library
+    tomllib = None
+
+TRUE_WORDS = ("1", "true", "yes", "on")
+FALSE_WORDS = ("0", "false", "no", "off")
+
+
+def leaf_fields(cls: type, prefix: str = "") -> dict[str, tuple[Any, Any]]:
+    """Every settable leaf of dataclass `cls`: dotted name -> (annotation, default)."""
+    hints = typing.get_type_hints(cls)
+    default_instance = cls()
+    leaves = {}
+    for field in dataclasses.fields(cls):
+        name, kind = prefix + field.name, hints[field.name]
+        if dataclasses.is_dataclass(kind):
+            leaves.update(leaf_fields(kind, name + "."))
+        else:
+            leaves[name] = (kind, getattr(default_instance, field.name))
+    return leaves
+
+
+def parse_value(text: str, kind: Any, name: str) -> Any:
+    """`text` read as annotation `kind`; a ValueError names the field `name`."""
+    args = typing.get_args(kind)
+    if isinstance(kind, types.UnionType) or typing.get_origin(kind) is typing.Union:
+        if text.lower() in ("none", ""):
+            return None
+        return parse_value(text, next(a for a in args if a is not type(None)), name)
+    try:
+        if typing.get_origin(kind) is tuple:
+            items = [item for item in text.replace(" ", "").split(",") if item]
+            element_kinds = [args[0]] * len(items) if args[-1] is Ellipsis else list(args)
+            if len(element_kinds) != len(items):
+                raise ValueError(f"needs {len(element_kinds)} values")
+            return tuple(parse_value(i, k, name) for i, k in zip(items, element_kinds))
+        if kind is bool:
+            if text.lower() in TRUE_WORDS + FALSE_WORDS:
+                return text.lower() in TRUE_WORDS
+            raise ValueError("not a boolean")
+        return kind(text)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{name}: cannot read {text!r} as {_type_name(kind)} ({error})") from None
+
+
+def check_value(value: Any, kind: Any, name: str) -> Any:
+    """A TOML value checked against annotation `kind` (ints pass as floats, lists as tuples)."""
+    args = typing.get_args(kind)
+    if isinstance(kind, types.UnionType):
+        kinds = [a for a in args if a is not type(None)]
+        return check_value(value, kinds[0], name)
+    if typing.get_origin(kind) is tuple and isinstance(value, list):
+        element_kinds = [args[0]] * len(value) if args[-1] is Ellipsis else list(args)
+        if len(element_kinds) == len(value):
+            return tuple(check_value(v, k, name) for v, k in zip(value, element_kinds))
+    elif kind is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    elif isinstance(value, kind) and (kind is bool or not isinstance(value, bool)):
+        return value
+    raise ValueError(f"{name}: {value!r} is not {_type_name(kind)}")
+
+
+def _type_name(kind: Any) -> str:
+    return getattr(kind, "__name__", None) or str(kind)
+
+
+def unknown_message(names: list[str], known: dict[str, Any]) -> str:
+    """The error for unknown dotted `names`: each with the names settable beside it (in the same
+    table), or the close matches."""
+    parts = []
+    for name in names:
+        table = name.rpartition(".")[0]
+        beside = sorted(k for k in known if k.rpartition(".")[0] == table)
+        near = difflib.get_close_matches(name, list(known), n=3)
+        if beside:
+            hint = f"settable in {table or 'the top level'}: {', '.join(beside)}"
+        else:
+            tables = sorted({k.split(".")[0] for k in known})
+            hint = f"did you mean {', '.join(near)}?" if near else f"tables: {', '.join(tables)}"
+        parts.append(f"unknown setting {name!r} ({hint})")
+    return "; ".join(parts)
+
+
+def apply(root: Any, values: dict[str, Any]) -> Any:
+    """`root` with each dotted name in `values` replaced (nested dataclasses rebuilt, so every
+    `__post_init__` check runs again). Unknown names are a ValueError listing the known ones."""
+    known = leaf_fields(type(root))
+    unknown = [name for name in values if name not in known]
+    if unknown:
+        raise ValueError(unknown_message(unknown, known))
+    for name, value in values.items():
+        root = _replace(root, name.split("."), value)
+    return root
+
+
+def _replace(node: Any, path: list[str], value: Any) -> Any:
+    head, *rest = path
+    child = value if not rest else _replace(getattr(node, head), rest, value)
+    return dataclasses.replace(node, **{head: child})
+
+
+def parse_assignments(assignments: list[str], cls: type) -> dict[str, Any]:
+    """`["planner.cost.collision=800", ...]` read with the types of `cls`'s fields."""
+    known = leaf_fields(cls)
+    values = {}
+    for assignment in assignments:
+        name, is_assignment, text = assignment.partition("=")
+        name = name.strip()
+        if not is_assignment:
+            raise ValueError(f"--set {assignment!r}: write NAME=VALUE")
+        if name not in known:
+            raise ValueError(unknown_message([name], known))
+        values[name] = parse_value(text.strip(), known[name][0], name)
+    return values
+
+
+def read_toml(path: str | Path, cls: type) -> dict[str, Any]:
+    """The settings of a TOML file (tables per dataclass), checked against `cls`'s fields."""
+    if tomllib is None:
+        raise ValueError("reading a TOML settings file needs Python 3.11 or later")
+    with open(path, "rb") as file:
+        data = tomllib.load(file)
+    flat: dict[str, Any] = {}
+
+    def walk(table: dict[str, Any], prefix: str) -> None:
+        for key, value in table.items():
+            if isinstance(value, dict):
+                walk(value, f"{prefix}{key}.")
+            else:
+                flat[prefix + key] = value
+
+    walk(data, "")
+    known = leaf_fields(cls)
+    unknown = [name for name in flat if name not in known]
+    if unknown:
+        raise ValueError(f"{path}: {unknown_message(unknown, known)}")
+    return {name: check_value(value, known[name][0], name) for name, value in flat.items()}
+
+
+def to_toml(root: Any) -> str:
+    """`root`'s settings as TOML, one table per nested dataclass (None values left out)."""
+    tables: dict[str, list[str]] = {}
+    for name, _ in leaf_fields(type(root)).items():
+        *table, key = name.split(".")
+        value = root
+        for part in name.split("."):
+            value = getattr(value, part)
+        if value is not None:
+            tables.setdefault(".".join(table), []).append(f"{key} = {_toml_value(value)}")
+    order = sorted(tables, key=lambda table: table != "")  # top-level keys before any table
+    blocks = ["\n".join(([f"[{t}]"] if t else []) + tables[t]) for t in order]
+    return "\n\n".join(blocks) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
