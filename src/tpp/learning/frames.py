@@ -25,6 +25,7 @@ MAP_SEGMENTS = 32  # lane segments per scene, nearest to the ego first
 SEGMENT_POINTS = 8  # points per lane segment
 SEGMENT_SPACING = 2.0  # [m] between segment points
 MAP_RADIUS = 80.0  # [m] lane segments farther from the ego are left out
+PADDING_EXTENT = (4.5, 2.0)  # [m] length and width of a padding (absent) agent
 
 
 def to_frame(states: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -126,6 +127,15 @@ class SceneFeatures:
     map_valid: np.ndarray
 
 
+def padded(
+    values: np.ndarray, size: int, fill: float | tuple[float, ...], dtype: type
+) -> np.ndarray:
+    """`values` `(count, ...)` followed by rows of `fill` up to `size` rows."""
+    out = np.full((size, *np.shape(values)[1:]), fill, dtype=dtype)
+    out[: len(values)] = values
+    return out
+
+
 def featurize(scene: Scene, agents: Agents, num_agents: int | None = None) -> SceneFeatures:
     """The features of `agents` (the scene's present agents, in their order) in the scene frame,
     padded with absent agents to `num_agents` when given (which must be >= the agent count)."""
@@ -142,20 +152,14 @@ def featurize(scene: Scene, agents: Agents, num_agents: int | None = None) -> Sc
         hist[:count, NUM_HIST - keep :] = to_frame(agents.states[:, -keep:], origin)
         hist_valid[:count, NUM_HIST - keep :] = agents.valid[:, -keep:]
     hist[~hist_valid] = 0.0
-    extent = np.tile([4.5, 2.0], (size, 1))
-    extent[:count] = agents.extent
-    kind = np.zeros(size, dtype=int)
-    kind[:count] = agents.kind
-    agent_valid = np.zeros(size, dtype=bool)
-    agent_valid[:count] = agents.valid[:, -1]
     map_points, map_valid = nearby_segments(scene.lane_map, origin)
     return SceneFeatures(
         origin=origin,
         agent_hist=hist,
         agent_hist_valid=hist_valid,
-        agent_valid=agent_valid,
-        agent_extent=extent,
-        agent_kind=kind,
+        agent_valid=padded(agents.valid[:, -1], size, False, bool),
+        agent_extent=padded(agents.extent, size, PADDING_EXTENT, float),
+        agent_kind=padded(agents.kind, size, 0, int),
         ego_current=np.array([0.0, 0.0, ego.speed, 0.0]),
         ego_extent=ego.extent,
         map_points=map_points,

@@ -40,7 +40,7 @@ from tpp.learning.frames import FUTURE_STEPS, NUM_HIST, STAGE_STEPS
 from tpp.learning.splits import split_files
 from tpp.learning.windows import eval_ego, load_training_log
 from tpp.metrics.stats import bootstrap_difference
-from tpp.prediction.base import present_agents
+from tpp.prediction.base import Predictor, present_agents
 from tpp.sim.closed_loop import SimConfig, Simulation
 from tpp.types import (
     Agents,
@@ -205,7 +205,9 @@ class ScoredWindow:
     is_moving: np.ndarray
 
 
-def scored_windows(predictor, scene_log: SceneLog, steps: Iterable[int]) -> Iterator[ScoredWindow]:
+def scored_windows(
+    predictor: Predictor, scene_log: SceneLog, steps: Iterable[int]
+) -> Iterator[ScoredWindow]:
     """The windows of `scene_log` at `steps` that have a conditioning ego and an evaluated
     vehicle, each predicted by `predictor` (module docstring)."""
 
@@ -231,7 +233,7 @@ def scored_windows(predictor, scene_log: SceneLog, steps: Iterable[int]) -> Iter
 
 
 def evaluate_windows(
-    predictor,
+    predictor: Predictor,
     sources: Iterable[str],
     stride: int = 5,
     progress: bool = False,
@@ -309,7 +311,7 @@ def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[Counterfac
     return out
 
 
-def ego_collisions(predictor, cases: list[CounterfactualCase]) -> dict[str, float]:
+def ego_collisions(predictor: Predictor, cases: list[CounterfactualCase]) -> dict[str, float]:
     """Predicted collisions with the ego's true future over counterfactual windows (the ego is
     track 0 of every log): `ego_collision_rate` [%] of vehicle agent-windows, probability-weighted
     over leaves; `ego_collision_window_rate` [%] the probability that some agent collides, per
@@ -372,7 +374,7 @@ def ego_collisions(predictor, cases: list[CounterfactualCase]) -> dict[str, floa
 
 
 def counterfactual_comparison(
-    make: Callable[[bool], object],
+    make: Callable[[bool], Predictor],
     sources: Iterable[str],
     per_log: int = 20,
     seed: int = 0,
