@@ -76,18 +76,34 @@ class IDMParams:
     max_decel: float = 8.0  # [m/s^2] the hardest braking applied
 
 
-def idm_accel(speed, desired_speed, gap, closing_speed, params: IDMParams) -> np.ndarray:
-    """IDM acceleration [m/s^2], elementwise; `gap` = inf for no leader."""
-    desired_speed = np.maximum(desired_speed, 0.1)
-    free = 1 - (speed / desired_speed) ** params.exponent
-    desired_gap = params.min_gap + np.maximum(
-        0.0,
-        speed * params.time_headway
-        + speed * closing_speed / (2 * np.sqrt(params.max_accel * params.comfort_decel)),
-    )
-    interaction = (desired_gap / np.maximum(gap, 0.1)) ** 2
-    accel = params.max_accel * (free - np.where(np.isfinite(gap), interaction, 0.0))
-    return np.clip(accel, -params.max_decel, params.max_accel)
+def idm_accel(
+    speed: np.ndarray,
+    desired_speed: np.ndarray,
+    gap: np.ndarray,
+    closing_speed: np.ndarray,
+    params: IDMParams,
+    *,
+    max_accel: np.ndarray | float | None = None,
+    time_headway: np.ndarray | float | None = None,
+) -> np.ndarray:
+    """IDM acceleration [m/s^2], elementwise (all arguments broadcast); `gap` = inf for no leader.
+
+    `max_accel` [m/s^2] and `time_headway` [s] override `params`' per agent or per mode.
+    """
+    max_accel = params.max_accel if max_accel is None else max_accel
+    time_headway = params.time_headway if time_headway is None else time_headway
+    inv_sqrt_ab = 1.0 / (2.0 * np.sqrt(params.max_accel * params.comfort_decel))
+    desired_gap = np.maximum(speed * (time_headway + closing_speed * inv_sqrt_ab), 0.0)
+    desired_gap += params.min_gap
+    interaction = desired_gap / np.maximum(gap, 0.1)
+    free = speed * (1.0 / np.maximum(desired_speed, 0.1))
+    if params.exponent == 4.0:
+        free = free * free
+        free *= free
+    else:
+        free = free**params.exponent
+    accel = max_accel * (1.0 - free - interaction * interaction)
+    return np.clip(accel, -params.max_decel, max_accel)
 
 
 CURVATURE_WINDOW = 2.0  # [m] `fastest_drive` averages the path's turn over this length

@@ -45,7 +45,7 @@ from enum import IntEnum
 import numpy as np
 
 from tpp.config import PredictorConfig
-from tpp.dynamics import IDMParams
+from tpp.dynamics import IDMParams, idm_accel
 from tpp.maps.paths import AgentPaths
 from tpp.prediction.base import (
     BRAKING_CARRY,
@@ -640,11 +640,8 @@ class ReactivePredictor:
         # the ego is on route 0's paths: an agent on another route does not yield to it
         on_route0 = start[..., Carry.ROUTE] == 0
         s, v = s0.copy(), v0.copy()
-        inv_desired = 1.0 / (
-            ctx.desired_speed * np.where(is_hurry, HURRY_SPEED_SCALE, 1.0)[:, None]
-        )
+        desired_speed = ctx.desired_speed * np.where(is_hurry, HURRY_SPEED_SCALE, 1.0)[:, None]
         headway = idm.time_headway * np.where(is_hurry, HURRY_HEADWAY_SCALE, 1.0)[:, None]
-        inv_sqrt_ab = 1.0 / (2.0 * np.sqrt(idm.max_accel * idm.comfort_decel))
         leader = np.where(ctx.leader >= 0, ctx.leader, np.arange(len(ctx.leader)))
         leader_offset = ctx.leader_s - ctx.leader_length  # inf without a leader
         braking = np.where(keeps_braking[:, None], ctx.braking, np.inf)  # (J, A)
@@ -666,17 +663,15 @@ class ReactivePredictor:
                 use = ego_entering[t] & (ego_s[t] > s) & (ego_gap < gap) & on_route0
                 gap = np.where(use, ego_gap, gap)
                 lead_v = np.where(use, ego_v[t], lead_v)
-            s_star = v * (headway + (v - lead_v) * inv_sqrt_ab)
-            np.maximum(s_star, 0.0, out=s_star)
-            s_star += idm.min_gap
-            interaction = s_star / np.maximum(gap, 0.1)
-            free = v * inv_desired
-            if idm.exponent == 4.0:
-                free *= free
-                free *= free
-            else:
-                free **= idm.exponent
-            accel = ctx.max_accel * (1.0 - free - interaction * interaction)
+            accel = idm_accel(
+                v,
+                desired_speed,
+                gap,
+                v - lead_v,
+                idm,
+                max_accel=ctx.max_accel,
+                time_headway=headway,
+            )
             if times[t] <= BRAKING_CARRY + 1e-9:
                 np.minimum(accel, braking, out=accel)
             np.minimum(accel, brake_bound, out=accel)
