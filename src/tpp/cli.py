@@ -326,8 +326,11 @@ def _config_show(args: argparse.Namespace) -> int:
 
 
 def _command(commands, name: str, help: str) -> argparse.ArgumentParser:
-    return commands.add_parser(
-        name, help=help, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    return commands.add_parser(  # no abbreviations: --seed must not pass for --seeds
+        name,
+        help=help,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        allow_abbrev=False,
     )
 
 
@@ -406,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     from tpp.commands_learning import add_learning_commands  # needs torch
 
     add_learning_commands(commands)
-    add_experiment_command(commands)
+    add_experiment_command(commands, main)
     return parser
 
 

@@ -18,8 +18,11 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
+import subprocess
+import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 from tpp.io import DEFAULT_DATA_DIR
@@ -577,10 +580,90 @@ def _experiment(args) -> int:
     return 0
 
 
-def add_experiment_command(commands) -> None:
-    """`tpp experiment paper` on the CLI's subparsers."""
-    experiment = commands.add_parser("experiment", help="reproduce the paper's experiments")
-    experiment.add_argument("name", choices=["paper"], help="which experiment")
+@dataclass(frozen=True)
+class Manifest:
+    """A published run (docs/runs/*.json): the command that made it (an argv), the commit it was
+    made at, its seeds and settings, and where its outputs went."""
+
+    name: str
+    command: tuple[str, ...]
+    commit: str = ""
+    seeds: tuple[int, ...] = ()
+    settings: dict = field(default_factory=dict)
+    out: str = ""
+
+    @staticmethod
+    def read(path: str | Path) -> Manifest:
+        data = json.loads(Path(path).read_text())
+        missing = [key for key in ("name", "command") if key not in data]
+        if missing or not data.get("command"):
+            raise ValueError(f"{path}: a manifest needs 'name' and a non-empty 'command'")
+        unknown = sorted(set(data) - {f.name for f in fields(Manifest)})
+        if unknown:
+            raise ValueError(f"{path}: unknown manifest key(s) {', '.join(unknown)}")
+        return Manifest(
+            name=data["name"],
+            command=tuple(str(part) for part in data["command"]),
+            commit=data.get("commit", ""),
+            seeds=tuple(data.get("seeds", ())),
+            settings=data.get("settings", {}),
+            out=data.get("out", ""),
+        )
+
+
+def current_commit() -> str:
+    """The checkout's HEAD commit, or "" where git cannot tell."""
+    try:
+        done = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+    return done.stdout.strip()
+
+
+def commit_warning(manifest: Manifest, head: str) -> str:
+    """ "" when `head` is the manifest's commit (either may be abbreviated), else why not."""
+    if not manifest.commit:
+        return f"{manifest.name}: the manifest names no commit"
+    if not head:
+        return f"{manifest.name}: cannot tell this checkout's commit (made at {manifest.commit})"
+    if head.startswith(manifest.commit) or manifest.commit.startswith(head):
+        return ""
+    return (
+        f"{manifest.name}: made at commit {manifest.commit}, this checkout is at {head[:12]}: "
+        "the numbers may differ"
+    )
+
+
+def rerun(manifest: Manifest, run_tpp: Callable[[list[str]], int]) -> int:
+    """Run the manifest's command: a `tpp ...` argv in this process through `run_tpp` (the CLI's
+    `main`), anything else (`python benchmarks/...`, `taskset ...`) as a subprocess, with
+    `python` meaning this interpreter. Returns the exit status."""
+    argv = list(manifest.command)
+    if argv[0] == "tpp":
+        return run_tpp(argv[1:])
+    argv = [sys.executable if part == "python" else part for part in argv]
+    return subprocess.run(argv).returncode
+
+
+def _rerun(args, run_tpp: Callable[[list[str]], int]) -> int:
+    manifest = Manifest.read(args.manifest)
+    warning = commit_warning(manifest, current_commit())
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    print(shlex.join(manifest.command))
+    if args.dry_run:
+        return 0
+    return rerun(manifest, run_tpp)
+
+
+def add_experiment_command(commands, run_tpp: Callable[[list[str]], int]) -> None:
+    """`tpp experiment paper` and `tpp experiment rerun MANIFEST` on the CLI's subparsers;
+    `run_tpp` runs a `tpp` argv in this process (the CLI's `main`)."""
+    parent = commands.add_parser("experiment", help="reproduce the paper's experiments, or a run")
+    experiments = parent.add_subparsers(dest="name", required=True)
+    experiment = experiments.add_parser("paper", help="the paper's tables on the data at hand")
     experiment.add_argument("--out", default="out/paper", help="output directory (resumable)")
     experiment.add_argument("--data", default="", help="data directory (default ../shared/data)")
     experiment.add_argument("--quick", action="store_true", help="a small synthetic run (seconds)")
@@ -600,3 +683,10 @@ def add_experiment_command(commands) -> None:
     )
     experiment.add_argument("--workers", type=int, default=1, help="parallel episodes")
     experiment.set_defaults(run=_experiment)
+
+    again = experiments.add_parser(
+        "rerun", help="rerun a published run from its manifest (docs/runs/*.json)"
+    )
+    again.add_argument("manifest", help="the manifest JSON")
+    again.add_argument("--dry-run", action="store_true", help="print the command only")
+    again.set_defaults(run=lambda args: _rerun(args, run_tpp))
