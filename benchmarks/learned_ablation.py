@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tpp.dynamics import MOVING_SPEED
 from tpp.io import DEFAULT_DATA_DIR, write_json
 from tpp.learning.dataset import WindowConfig, split_windows
 from tpp.learning.model import ModelConfig, StageModel
@@ -33,7 +34,6 @@ VARIANTS = {  # name -> the ModelConfig options it sets
     "leader features": {"leader_features": True, "base_head": False},
     "both": {"leader_features": True, "base_head": True},
 }
-MOVING_SPEED = 1.0  # [m/s]
 
 
 def scored_agents(windows: Windows) -> np.ndarray:

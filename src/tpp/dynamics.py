@@ -64,6 +64,10 @@ def controls_from_states(states: np.ndarray, dt: float) -> np.ndarray:
     return np.stack([accel, yaw_rate], axis=-1)
 
 
+MOVING_SPEED = 1.0  # [m/s] a road user at least this fast counts as moving
+HEADING_SPEED = 0.1  # [m/s] below it a heading is undefined (held, not steered)
+
+
 @dataclass(frozen=True)
 class IDMParams:
     """Intelligent Driver Model parameters (Treiber et al. 2000)."""

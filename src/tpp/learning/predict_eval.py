@@ -33,7 +33,7 @@ from tqdm import tqdm
 from tpp.data.logs import scene_at
 from tpp.data.sources import iter_sources, log_from_scene
 from tpp.data.synthetic import parse_source
-from tpp.dynamics import controls_from_states
+from tpp.dynamics import MOVING_SPEED, controls_from_states
 from tpp.geometry import boxes_overlap
 from tpp.learning.counterfactual import counterfactual_starts, draw_counterfactual
 from tpp.learning.frames import FUTURE_STEPS, NUM_HIST, STAGE_STEPS
@@ -53,7 +53,6 @@ from tpp.types import (
     State,
 )
 
-MOVING_SPEED = 1.0  # [m/s]
 METRICS = ("minADE", "minFDE", "meanADE", "meanFDE")
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.config import PredictorConfig
-from tpp.dynamics import rollout
+from tpp.dynamics import MOVING_SPEED, rollout
 from tpp.geometry import wrap_angle
 from tpp.prediction.base import (
     PREDICTORS,
@@ -104,9 +104,6 @@ class KinematicPredictor(_ConstantAccelPredictor):
             mode_accels=np.array([0.0, -config.brake_decel]),
             mode_prob=np.array([config.keep_prob, 1.0 - config.keep_prob]),
         )
-
-
-MOVING_SPEED = 1.0  # [m/s] an agent slower than this does not get a braking mode of its own
 
 
 def nearest_moving_ahead(scene: Scene, agents: Agents, count: int) -> np.ndarray:

@@ -23,11 +23,11 @@ from functools import lru_cache
 import numpy as np
 
 from tpp.config import SamplerConfig
+from tpp.dynamics import HEADING_SPEED
 from tpp.maps.polyline import arc_length, segment_projection, stretch_near
 from tpp.sampler.spline import hermite_basis
 from tpp.types import EgoStage, EgoTree, State
 
-MOVING_SPEED = 0.1  # [m/s] below it the heading is undefined and held
 CURVATURE_SPEED = 0.5  # [m/s] below it the curvature is reported as 0
 CURVATURE_CHECK_SPEED = 1.0  # [m/s] the curvature limit applies above it
 REVERSE_TOLERANCE = 0.05  # [m/s] velocity against the heading that counts as reversing
@@ -263,7 +263,7 @@ def grid_terminals(parents: np.ndarray, tables: _Tables) -> tuple[np.ndarray, np
     # From (near) standstill the cubic starts moving along its second-order term, which points
     # along the heading when 3 (p1 - p0) - T v1 does: shift the terminal sideways (a few cm) so,
     # and the ego drives off along its heading instead of sideways.
-    is_slow = (v0 < MOVING_SPEED)[:, None]
+    is_slow = (v0 < HEADING_SPEED)[:, None]
     side = np.where(is_slow, tables.duration * v1 * np.sin(delta_yaw) / 3.0, side)
     terminals = np.empty((num_parents, len(tables.grid_accel), 4))
     terminals[..., State.X] = x0[:, None] + cos0 * along - sin0 * side
@@ -410,8 +410,8 @@ def _splines(
     ax, ay = out[2 * num_t :, :num], out[2 * num_t :, num:]
 
     speed = np.sqrt(vx * vx + vy * vy)
-    is_slow = speed < MOVING_SPEED
-    inv_speed = 1.0 / np.maximum(speed, MOVING_SPEED)
+    is_slow = speed < HEADING_SPEED
+    inv_speed = 1.0 / np.maximum(speed, HEADING_SPEED)
     # unit heading: the direction of motion where moving, else held from the last moving sample
     # (or the start heading)
     ux, uy = vx * inv_speed, vy * inv_speed
