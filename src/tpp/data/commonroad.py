@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from tpp.data.logs import lane_route, smooth_tracks
+from tpp.data.logs import lane_route, make_log, smooth_tracks
 from tpp.maps.lanes import LaneMap
 from tpp.types import AgentType, SceneLog
 
@@ -112,19 +112,14 @@ def load_commonroad(path: str | Path, *, smooth: bool = False, smooth_window: in
         route = lane_route(lane_map, ego_state[:2], float(ego_state[3]), goal)
     dt = float(scenario.dt) if getattr(scenario, "dt", None) else 0.1
     name = str(getattr(scenario, "scenario_id", "") or _stem(path))
-    known = lane_map.speed_limits[np.isfinite(lane_map.speed_limits)] if lane_map else []
-    return SceneLog(
-        states=states,
-        valid=valid,
-        extent=extent,
-        kind=kind,
-        ids=tuple(ids),
-        ego_index=ego_index,
+    return make_log(
+        (states, valid, extent, kind, ids),
+        ego_index,
         lane_map=lane_map,
+        speed_limits=lane_map.speed_limits if lane_map else np.empty(0),
         dt=dt,
         name=name,
         goal=goal,
-        speed_limit=float(np.median(known)) if len(known) else 15.0,
         route=route,
     )
 

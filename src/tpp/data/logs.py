@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.geometry import box_corners
+from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import dedupe
 from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State
 
@@ -12,6 +13,42 @@ FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged 
 MIN_ON_ROAD = 0.95  # share of an ego candidate's logged footprints inside the drivable area
 MIN_ROUTE_TRAVEL = 5.0  # [m] a logged future shorter than this does not make a route
 MIN_ROUTE_STEP = 0.1  # [m] route points closer than this to the previous one are dropped
+DEFAULT_SPEED_LIMIT = 15.0  # [m/s] of a log whose map states none
+
+
+def make_log(
+    tracks: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str]],
+    ego_index: int,
+    *,
+    lane_map: LaneMap | None,
+    speed_limits: np.ndarray,
+    dt: float,
+    name: str,
+    goal: np.ndarray | None = None,
+    route: np.ndarray | None = None,
+) -> SceneLog:
+    """The `SceneLog` of what a loader read: `tracks` (states `(num_tracks, num_steps, 4)`, valid,
+    extent `(num_tracks, 2)`, kind, ids) and the map. Its speed limit is the median of the known
+    (finite) `speed_limits` [m/s], else `DEFAULT_SPEED_LIMIT`; the goal by default the ego's last
+    valid position."""
+    states, valid, extent, kind, ids = tracks
+    if goal is None:
+        goal = states[ego_index, np.flatnonzero(valid[ego_index])[-1], :2].copy()
+    known = speed_limits[np.isfinite(speed_limits)]
+    return SceneLog(
+        states=states,
+        valid=valid,
+        extent=extent,
+        kind=kind,
+        ids=tuple(ids),
+        ego_index=ego_index,
+        lane_map=lane_map,
+        dt=dt,
+        name=name,
+        goal=goal,
+        speed_limit=float(np.median(known)) if len(known) else DEFAULT_SPEED_LIMIT,
+        route=route,
+    )
 
 
 def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: int = 10) -> Scene:

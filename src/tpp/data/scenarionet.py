@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import shapely
 
+from tpp.data.logs import make_log
 from tpp.maps.lanes import LaneMap
 from tpp.types import AgentType, SceneLog
 
@@ -133,20 +134,13 @@ def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> S
     lane_map, limits = _read_lanes(
         data["map_features"], connect_tol, use_limits=dataset not in _PLACEHOLDER_LIMIT_DATASETS
     )
-    known = limits[np.isfinite(limits)]
-    ego_valid = np.flatnonzero(valid[ego_index])
-    return SceneLog(
-        states=states,
-        valid=valid,
-        extent=extent,
-        kind=kind,
-        ids=tuple(ids),
-        ego_index=ego_index,
+    return make_log(
+        (states, valid, extent, kind, ids),
+        ego_index,
         lane_map=lane_map,
+        speed_limits=limits,
         dt=_read_dt(metadata),
         name=str(metadata.get("scenario_id", data.get("id", path.stem))),
-        goal=states[ego_index, ego_valid[-1], :2].copy(),
-        speed_limit=float(np.median(known)) if len(known) else 15.0,
     )
 
 
