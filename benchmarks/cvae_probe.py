@@ -25,6 +25,7 @@ import torch
 
 from tpp.io import DEFAULT_DATA_DIR, write_json
 from tpp.learning.dataset import WindowConfig, split_windows
+from tpp.learning.learned import load_model
 from tpp.learning.model import ModelConfig
 from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
 
@@ -88,8 +89,6 @@ def main() -> None:
     pick = np.sort(np.random.default_rng(1).choice(len(val_windows), 256, replace=False))
     val_windows = val_windows.take(pick)
     if args.checkpoint:
-        from tpp.learning.learned import load_model
-
         checkpoints = {}
         for path in args.checkpoint:
             figures = diagnostics(load_model(path), val_windows, TrainConfig())

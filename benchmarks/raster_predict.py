@@ -11,6 +11,11 @@ from __future__ import annotations
 
 import argparse
 
+from tpp.bench import median_ms, standard_inputs
+from tpp.io import write_json
+from tpp.planner.tpp import TreePlanner
+from tpp.registry import make_predictor
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -18,11 +23,6 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
-
-    from tpp.bench import median_ms, standard_inputs
-    from tpp.io import write_json
-    from tpp.planner.tpp import TreePlanner
-    from tpp.registry import make_predictor
 
     scene, config, tree, _ = standard_inputs()
     results = {}

@@ -17,13 +17,17 @@ from dataclasses import asdict
 from pathlib import Path
 
 from tpp.io import DEFAULT_DATA_DIR, write_json
+from tpp.learning.dataset import WindowConfig, split_windows
+from tpp.learning.learned import save_checkpoint
+from tpp.learning.predict_eval import evaluate_windows, expand_eval_sources
+from tpp.learning.training import TrainConfig, train
+from tpp.registry import make_predictor
 
 DATASETS = ("nuscenes_mini", "commonroad_ngsim")
 
 
 def scores(predictor, data: str) -> dict:
     """minADE / minFDE per dataset on the validation logs."""
-    from tpp.learning.predict_eval import evaluate_windows, expand_eval_sources
 
     out = {}
     for dataset in DATASETS:
@@ -34,9 +38,6 @@ def scores(predictor, data: str) -> dict:
 
 
 def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
-    from tpp.learning.dataset import WindowConfig, split_windows
-    from tpp.learning.learned import save_checkpoint
-    from tpp.learning.training import TrainConfig, train
 
     windows, _ = split_windows(args.data, WindowConfig(seed=args.seed), progress=True)
     config = TrainConfig(
@@ -59,7 +60,6 @@ def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
 
 
 def main() -> None:
-    from tpp.learning.training import TrainConfig
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=DEFAULT_DATA_DIR)
@@ -77,7 +77,6 @@ def main() -> None:
     parser.add_argument("--snapshots", default="results/training_curve_checkpoints")
     parser.add_argument("--out", default="results/training_curve.json")
     args = parser.parse_args()
-    from tpp.registry import make_predictor
 
     out = Path(args.out)
     snapshots = Path(args.snapshots) / args.name

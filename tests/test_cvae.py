@@ -12,7 +12,10 @@ import pytest
 import torch
 
 from test_learned import _tiny_windows, tiny_train_config
+from tpp import commands_learning as commands
+from tpp.cli import main
 from tpp.data.synthetic import make_scene
+from tpp.learning import training
 from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
     SHIPPED,
@@ -196,8 +199,6 @@ def test_the_behaviour_checkpoint_loads_without_the_flag_and_the_raster_ones_wit
 
 
 def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, monkeypatch):
-    from tpp import commands_learning as commands
-    from tpp.learning import training
 
     seen = []
 
@@ -210,7 +211,6 @@ def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, mo
     monkeypatch.setattr("tpp.learning.dataset.data_files", lambda data: ["a", "b"])
     monkeypatch.setattr("tpp.learning.dataset.split_files", lambda files, split: files)
     monkeypatch.setattr("tpp.learning.dataset.cached_windows", lambda *args, **kwargs: windows)
-    from tpp.cli import main
 
     for model, extra, expected in [
         ("raster", [], True),

@@ -12,14 +12,18 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tpp.cli import main
 from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import rollout
 from tpp.learning.counterfactual import counterfactual_case, counterfactual_windows
+from tpp.learning.dataset import WindowConfig, split_windows
 from tpp.learning.frames import NUM_HIST, from_frame, lane_segments, to_frame
 from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
     LearnedPredictor,
+    default_predictor,
+    far_tiles,
     from_checkpoint,
     load_model,
     save_checkpoint,
@@ -42,9 +46,10 @@ from tpp.learning.training import (
     train,
     tree_losses,
 )
-from tpp.learning.windows import Windows, stack_windows, window_at
-from tpp.registry import make_predictor
-from tpp.types import EgoTree
+from tpp.learning.windows import MAX_AGENTS, Windows, stack_windows, window_at
+from tpp.registry import make_planner, make_predictor
+from tpp.sampler.tree import sample_scene_tree
+from tpp.types import Agents, EgoTree
 from trees import make_stage, random_tree, regrown_after
 
 DT = 0.1
@@ -354,7 +359,6 @@ def test_affected_weight_reweighs_conditioned_windows_only():
 
 
 def test_train_refuses_a_bad_setting_before_building_windows(tmp_path, capsys):
-    from tpp.cli import main
 
     # the data directory does not exist: the setting is what is reported, at once
     args = ["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m.pt")]
@@ -449,7 +453,6 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
 
 
 def test_shipped_checkpoint_predicts_and_plans():
-    from tpp.registry import make_planner
 
     assert DEFAULT_CHECKPOINT.is_file(), "the shipped model src/tpp/models/learned.pt is missing"
     scene = make_scene("highway")
@@ -465,9 +468,6 @@ def test_shipped_checkpoint_predicts_and_plans():
 
 
 def test_far_tiles_cover_every_far_agent_once():
-    from tpp.learning.learned import far_tiles
-    from tpp.learning.windows import MAX_AGENTS
-    from tpp.types import Agents
 
     # 80 cars on 4 lanes, 15 m apart, 10 steps of history at 20 m/s
     lane, slot = np.divmod(np.arange(80), 20)
@@ -510,7 +510,6 @@ def test_split_is_by_scene_and_deterministic():
 
 
 def test_train_command_end_to_end(tmp_path, shared_data):
-    from tpp.cli import main
 
     data = tmp_path / "data"
     data.mkdir()
@@ -545,10 +544,6 @@ def test_train_command_end_to_end(tmp_path, shared_data):
 
 
 def test_agents_beyond_the_nearest_max_agents_are_predicted_by_the_model_in_tiles():
-    from tpp.data.synthetic import make_scene
-    from tpp.learning.learned import default_predictor
-    from tpp.learning.windows import MAX_AGENTS
-    from tpp.sampler.tree import sample_scene_tree
 
     scene = make_scene("highway", seed=1, num_agents=40, num_lanes=4, length=900.0)
     assert scene.agents.num_agents > MAX_AGENTS
@@ -604,7 +599,6 @@ def test_integrate_gradients_match_the_step_by_step_unicycle():
 
 
 def test_split_windows_needs_a_training_log(tmp_path, shared_data):
-    from tpp.learning.dataset import WindowConfig, split_windows
 
     held_out = next(
         p for p in sorted((shared_data / "commonroad_ngsim").glob("*.xml.gz")) if is_validation(p)

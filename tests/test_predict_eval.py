@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from tpp.cli import main
 from tpp.config import PredictorConfig
 from tpp.learning.counterfactual import ego_affected_ids
 from tpp.learning.frames import FUTURE_STEPS, NUM_HIST
@@ -160,7 +161,6 @@ def test_counterfactual_comparison_runs():
 
 
 def test_predict_eval_counterfactual_command(tmp_path, capsys):
-    from tpp.cli import main
 
     out = tmp_path / "conditioning.json"
     args = ["predict-eval", "--scenes", SYNTHETIC, "--predictor", "kinematic", "--out", str(out)]
@@ -173,7 +173,6 @@ def test_predict_eval_counterfactual_command(tmp_path, capsys):
 
 
 def test_predict_eval_command(tmp_path):
-    from tpp.cli import main
 
     out = tmp_path / "eval.json"
     assert (

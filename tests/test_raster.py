@@ -27,7 +27,7 @@ from tpp.learning.raster import (
 )
 from tpp.learning.raster_models import PredictionNetModel, RasterModel, make_model
 from tpp.learning.training import evaluate_loss, train
-from tpp.registry import make_predictor
+from tpp.registry import make_planner, make_predictor
 from trees import random_tree, regrown_after
 
 RASTERS = ("raster", "predictionnet")
@@ -209,7 +209,6 @@ def test_train_command_offers_every_architecture():
 
 @pytest.mark.parametrize("name", RASTERS)
 def test_shipped_checkpoints_predict_and_plan(name):
-    from tpp.registry import make_planner
 
     path, architecture = SHIPPED[name]
     assert path.is_file(), f"the shipped model {path} is missing"
