@@ -22,7 +22,14 @@ from tpp import __version__
 from tpp.config import PlannerConfig
 from tpp.data.sources import expand_sources, load_episode_log, load_scene
 from tpp.eval.experiment import add_experiment_command
-from tpp.eval.runner import SIMULATORS, EvalConfig, evaluate, markdown_table, summarize
+from tpp.eval.runner import (
+    OWN_DRIVERS,
+    SIMULATORS,
+    EvalConfig,
+    evaluate,
+    markdown_table,
+    summarize,
+)
 from tpp.io import atomic_path, write_json
 from tpp.metrics.rollout import episode_metrics
 from tpp.planner.export import plan_to_dict
@@ -246,10 +253,11 @@ def _sim(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
-    unknown = [p for p in planners if p not in PLANNER_NAMES]
-    if unknown:
-        raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}")
     config = settings_from_args(args)
+    known = (*PLANNER_NAMES, *OWN_DRIVERS.get(config.simulator, ()))
+    unknown = [p for p in planners if p not in known]
+    if unknown:
+        raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(known)}")
     if args.ego == "all":
         config = replace(config, all_egos=True)
     if config.simulator == "sumo":  # settings SUMO cannot honour fail now, not once per episode
@@ -258,7 +266,8 @@ def _eval(args: argparse.Namespace) -> int:
         episode_config(config.sim)
         if args.ego:
             raise ValueError("--sim sumo drives the planning problem's ego only (no --ego)")
-    total = len(expand_sources(args.scenes)) * len(planners) * len(config.seeds)
+    scenes = args.scenes if config.simulator == "highway" else expand_sources(args.scenes)
+    total = len(scenes) * len(planners) * len(config.seeds)
     with tqdm(total=None if config.all_egos else total, desc="episodes", unit="ep") as bar:
         summary = evaluate(
             args.scenes,
@@ -300,7 +309,8 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _highway(args: argparse.Namespace) -> int:
     from tpp.eval.highway import evaluate_highway
-    from tpp.integrations.highway_env import HighwayConfig, summarize
+    from tpp.eval.highway import summarize_highway as summarize
+    from tpp.integrations.highway_env import HighwayConfig
 
     config = HighwayConfig(
         env_id=args.env, planner=args.planner, predictor=args.predictor, duration=args.duration
@@ -361,7 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(run=_sim)
 
     evaluation = _command(commands, "eval", "closed-loop evaluation of planners on scenes")
-    evaluation.add_argument("--scenes", nargs="+", required=True, help="scene sources (SRC...)")
+    evaluation.add_argument(
+        "--scenes", nargs="+", required=True, help="scene sources (SRC...); highway-env ids"
+    )
     evaluation.add_argument("--planners", default="tpp,nce,ncr,ncg", help="comma-separated")
     evaluation.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
     evaluation.add_argument("--out", required=True, help="output directory")

@@ -23,15 +23,25 @@ TRUE_WORDS = ("1", "true", "yes", "on")
 FALSE_WORDS = ("0", "false", "no", "off")
 
 
+def nested_dataclass(kind: Any) -> type | None:
+    """The dataclass an annotation names (`X` or `X | None`), else None."""
+    if isinstance(kind, types.UnionType) or typing.get_origin(kind) is typing.Union:
+        kinds = [k for k in typing.get_args(kind) if k is not type(None)]
+        kind = kinds[0] if len(kinds) == 1 else None
+    return kind if isinstance(kind, type) and dataclasses.is_dataclass(kind) else None
+
+
 def leaf_fields(cls: type, prefix: str = "") -> dict[str, tuple[Any, Any]]:
-    """Every settable leaf of dataclass `cls`: dotted name -> (annotation, default)."""
+    """Every settable leaf of dataclass `cls`: dotted name -> (annotation, default). The fields of
+    a nested dataclass that defaults to None are settable too (setting one builds it)."""
     hints = typing.get_type_hints(cls)
     default_instance = cls()
     leaves = {}
     for field in dataclasses.fields(cls):
         name, kind = prefix + field.name, hints[field.name]
-        if dataclasses.is_dataclass(kind):
-            leaves.update(leaf_fields(kind, name + "."))
+        nested = nested_dataclass(kind)
+        if nested is not None:
+            leaves.update(leaf_fields(nested, name + "."))
         else:
             leaves[name] = (kind, getattr(default_instance, field.name))
     return leaves
@@ -112,7 +122,12 @@ def apply(root: Any, values: dict[str, Any]) -> Any:
 
 def _replace(node: Any, path: list[str], value: Any) -> Any:
     head, *rest = path
-    child = value if not rest else _replace(getattr(node, head), rest, value)
+    child = value
+    if rest:
+        current = getattr(node, head)
+        if current is None:  # a nested dataclass left at None: start from its defaults
+            current = nested_dataclass(typing.get_type_hints(type(node))[head])()
+        child = _replace(current, rest, value)
     return dataclasses.replace(node, **{head: child})
 
 
@@ -161,7 +176,7 @@ def to_toml(root: Any) -> str:
         *table, key = name.split(".")
         value = root
         for part in name.split("."):
-            value = getattr(value, part)
+            value = None if value is None else getattr(value, part)
         if value is not None:
             tables.setdefault(".".join(table), []).append(f"{key} = {_toml_value(value)}")
     order = sorted(tables, key=lambda table: table != "")  # top-level keys before any table
