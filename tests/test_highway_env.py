@@ -14,7 +14,6 @@ pytest.importorskip(
 
 from tpp.cli import main
 from tpp.config import DynamicLimits
-from tpp.eval.highway import make_controller
 from tpp.integrations.highway_env import (
     AgentHistory,
     HighwayConfig,
@@ -37,6 +36,7 @@ from tpp.integrations.highway_env import (
     update_history,
     visible_objects,
 )
+from tpp.registry import make_planner
 from tpp.types import AgentType, State
 
 LENGTH = 5.0  # [m] highway-env's vehicle length
@@ -182,7 +182,7 @@ def test_merge_and_roundabout_take_continuous_actions():
         config = HighwayConfig(env_id=env_id, planner="idm", duration=0.4)
         env = make_env(config)
         result = run_episode(env, config, seed=0)
-        assert result.num_steps == 2 and result.distance_m > 0
+        assert result["steps"] == 2 and result["distance_m"] > 0
         env.close()
 
 
@@ -226,7 +226,7 @@ def test_free_road_bound_is_above_what_the_drivers_reach():
         env,
         HighwayConfig(env_id="roundabout-v0", duration=3.0),
         0,
-        make_controller(HighwayConfig(env_id="roundabout-v0")),
+        make_planner("tpp", "reactive", HighwayConfig().planner_config),
     )
-    assert result.mean_speed <= bound + 0.5
+    assert result["mean_speed"] <= bound + 0.5
     env.close()

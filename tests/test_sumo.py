@@ -159,9 +159,9 @@ def test_sumo_rollout_moves_ego_and_traffic(shared_data: Path) -> None:
     np.testing.assert_allclose(rollout.ego[0], log.states[log.ego_index, 0])
     step = np.linalg.norm(np.diff(rollout.ego[:, :2], axis=0), axis=1)
     np.testing.assert_allclose(step, rollout.ego[:-1, State.V] * rollout.dt, rtol=0.05, atol=0.02)
-    always = rollout.agent_valid.all(axis=0)
+    always = rollout.agent_valid.all(axis=1)
     assert always.sum() >= 5
-    moved = np.linalg.norm(rollout.agents[-1, always, :2] - rollout.agents[0, always, :2], axis=1)
+    moved = np.linalg.norm(rollout.agents[always, -1, :2] - rollout.agents[always, 0, :2], axis=1)
     assert (moved > 10.0).mean() > 0.5  # SUMO drives the recorded vehicles on
 
 
@@ -189,7 +189,7 @@ def test_unreadable_scenario_is_reported_and_the_rest_go_on(
 def test_dead_sumo_is_reported_for_its_scene_and_the_rest_go_on(
     shared_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import tpp.registry as planners
+    import tpp.eval.simulators as planners
     from tpp.eval.runner import EvalConfig, evaluate
     from tpp.sim.closed_loop import SimConfig
 

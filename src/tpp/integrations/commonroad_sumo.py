@@ -24,14 +24,18 @@ import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from tpp.config import PlannerConfig
 from tpp.dynamics import controls_from_states
 from tpp.dynamics import step as unicycle_step
 from tpp.geometry import wrap_angle
+from tpp.metrics.rollout import episode_metrics
+from tpp.sim.closed_loop import SimConfig
+from tpp.sim.protocol import Episode
 from tpp.types import Agents, EgoState, Rollout, Scene, SceneLog, State
 
 log = logging.getLogger(__name__)
@@ -310,13 +314,13 @@ def _episode(
             raise RuntimeError(f"{scene_log.name}: the ego has no state at step {step}")
         ego[step] = _pack(state)
     obstacles = list(result.scenario.dynamic_obstacles)
-    agents = np.zeros((num_steps + 1, len(obstacles), 4))
-    valid = np.zeros((num_steps + 1, len(obstacles)), bool)
+    agents = np.zeros((len(obstacles), num_steps + 1, 4))
+    valid = np.zeros((len(obstacles), num_steps + 1), bool)
     for a, obstacle in enumerate(obstacles):
         for state in _simulated_states(obstacle):
             if 0 <= state.time_step <= num_steps:
-                agents[state.time_step, a] = _pack(state)
-                valid[state.time_step, a] = True
+                agents[a, state.time_step] = _pack(state)
+                valid[a, state.time_step] = True
     dt = scene_log.dt
     rollout = Rollout(
         ego=ego,
@@ -499,7 +503,7 @@ def drivability_judgement(rollout: Rollout, scenario_path: str | Path) -> dict[s
     }
 
 
-def episode_config(sim_config: object) -> SumoEpisodeConfig:
+def episode_config(sim_config: SimConfig) -> SumoEpisodeConfig:
     """The SUMO episode settings of a built-in `SimConfig` (duration, replanning, history, seed);
     its agent model and spawning have no SUMO counterpart and must be left at reactive / 0."""
     if sim_config.agents != "reactive":
@@ -517,3 +521,31 @@ def episode_config(sim_config: object) -> SumoEpisodeConfig:
         num_hist=sim_config.num_hist,
         seed=sim_config.seed,
     )
+
+
+@dataclass(frozen=True)
+class SumoSimulator:
+    """The `tpp.sim.protocol.Simulator` of commonroad-sumo: each episode's source is a CommonRoad
+    scenario whose planning problem's ego is driven (no other ego); its record has the built-in
+    simulator's metrics, the drivability checker's judgement and how many recorded vehicles SUMO
+    took in."""
+
+    sim: SimConfig = field(default_factory=SimConfig)
+    planner_config: PlannerConfig = field(default_factory=PlannerConfig)
+
+    def run(self, episode: Episode, planner: object) -> dict:
+        if episode.ego:
+            raise ValueError("--sim sumo drives the planning problem's ego only (no --ego)")
+        sumo_config = episode_config(replace(self.sim, seed=episode.seed))
+        result = run_sumo_episode(episode.source, planner, sumo_config)
+        return {
+            **episode_metrics(result.rollout),
+            **drivability_judgement(result.rollout, episode.source),
+            "recorded_agents": result.recorded_agents,
+            "simulated_agents": result.simulated_agents,
+            "has_traffic_lights": result.has_traffic_lights,
+            "plan_ms": np.round(result.rollout.plan_ms, 3).tolist(),
+        }
+
+    def close(self) -> None:
+        """Nothing held: every episode starts and ends its own SUMO process."""

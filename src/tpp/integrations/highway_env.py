@@ -30,6 +30,7 @@ import numpy as np
 from tpp.config import HIGHWAY_PLANNER, DynamicLimits, PlannerConfig
 from tpp.geometry import wrap_angle
 from tpp.planner.tpp import PLANNER_NAMES, Planner
+from tpp.sim.protocol import Episode
 from tpp.types import Agents, AgentType, EgoState, Plan, Scene, State
 
 ENV_IDS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v1")
@@ -576,35 +577,6 @@ def use_idm_ego(env, route: Sequence[LaneKey], target_speed: float) -> None:
     unwrapped.vehicle = driver
 
 
-@dataclass(frozen=True)
-class EpisodeResult:
-    """One episode's metrics: `is_crashed` (the ego crashed at any step), `mean_speed` [m/s] over
-    policy steps, `distance_m` travelled [m], `num_steps` policy steps, `plan_ms` per replan."""
-
-    env_id: str
-    planner: str
-    seed: int
-    is_crashed: bool
-    mean_speed: float
-    distance_m: float
-    num_steps: int
-    duration: float  # [s] simulated
-    plan_ms: tuple[float, ...] = ()
-
-    def to_dict(self) -> dict:
-        return {
-            "env": self.env_id,
-            "planner": self.planner,
-            "seed": self.seed,
-            "crashed": self.is_crashed,
-            "mean_speed": self.mean_speed,
-            "distance_m": self.distance_m,
-            "steps": self.num_steps,
-            "duration_s": self.duration,
-            "plan_ms_p50": float(np.median(self.plan_ms)) if self.plan_ms else 0.0,
-        }
-
-
 def episode_maps(env, env_id: str, maps: dict | None = None) -> tuple[object, RoadMap, list]:
     """For the episode `env` was just reset to: the whole road network's lane map (the traffic's),
     the ego's map (its route's lanes on the whole drivable road) and its route's lane keys.
@@ -659,11 +631,11 @@ def run_episode(
     planner=None,
     maps: dict | None = None,
     on_plan: Callable[[Scene, Plan], None] | None = None,
-) -> EpisodeResult:
-    """Drive one seeded episode of `env` with `config.planner` and measure it.
+) -> dict:
+    """Drive one seeded episode of `env` with `config.planner`; its metrics (`HighwaySimulator.run`).
 
-    `planner`: our planner (`tpp.eval.highway.make_controller`) or None for `idm`. `maps`: a cache of road maps
-    by geometry, shared across episodes. `on_plan` is called with every scene and plan.
+    `planner`: our planner (made with `config.planner_config`) or None for `idm`. `maps`: a cache
+    of road maps by geometry, shared across episodes. `on_plan` is called with every scene and plan.
     """
     if (planner is None) != (config.planner == "idm"):
         raise ValueError(
@@ -729,67 +701,48 @@ def run_episode(
         is_crashed = is_crashed or bool(info.get("crashed", False)) or bool(ego.crashed)
         if terminated or truncated:
             break
-    return EpisodeResult(
-        env_id=config.env_id,
-        planner=config.planner,
-        seed=int(seed),
-        is_crashed=is_crashed,
-        mean_speed=float(np.mean(speeds)) if speeds else 0.0,
-        distance_m=distance,
-        num_steps=num_steps,
-        duration=num_steps * period,
-        plan_ms=tuple(plan_ms),
-    )
-
-
-def summarize(records: Sequence[dict]) -> dict:
-    """`crash_rate` (percent of episodes with a crash), `mean_speed` [m/s] and `distance_m` [m]
-    (means over episodes), `episodes`, `plan_ms_p50` over the episodes' medians."""
-    if not records:
-        return {
-            "crash_rate": 0.0,
-            "mean_speed": 0.0,
-            "distance_m": 0.0,
-            "episodes": 0,
-            "plan_ms_p50": 0.0,
-        }
     return {
-        "crash_rate": 100.0 * float(np.mean([r["crashed"] for r in records])),
-        "mean_speed": float(np.mean([r["mean_speed"] for r in records])),
-        "distance_m": float(np.mean([r["distance_m"] for r in records])),
-        "episodes": len(records),
-        "plan_ms_p50": float(np.median([r["plan_ms_p50"] for r in records])),
+        "steps": num_steps,
+        "has_crash": is_crashed,
+        "mean_speed": float(np.mean(speeds)) if speeds else 0.0,
+        "distance_m": distance,
+        "duration_s": num_steps * period,
+        "plan_ms": np.round(plan_ms, 3).tolist(),
     }
 
 
-def evaluate(
-    config: HighwayConfig,
-    num_episodes: int,
-    seed: int = 0,
-    planner: Planner | None = None,
-    on_result: Callable[[dict], None] | None = None,
-    skip: Callable[[int], bool] | None = None,
-) -> list[dict]:
-    """Episodes with seeds `seed .. seed + num_episodes - 1` (the same for every planner), driven
-    by `planner` (`tpp.eval.highway.make_controller`; None for `idm`); one
-    record (`EpisodeResult.to_dict`) per episode, passed to `on_result` as it finishes. Seeds for
-    which `skip(seed)` is true are not run (resuming)."""
-    if num_episodes < 1:
-        raise ValueError(f"the number of episodes must be >= 1, got {num_episodes}")
-    env = make_env(config)
-    maps: dict = {}
-    records = []
-    try:
-        for episode_seed in range(seed, seed + num_episodes):
-            if skip is not None and skip(episode_seed):
-                continue
-            clock = time.perf_counter()
-            record = run_episode(env, config, episode_seed, planner, maps).to_dict()
-            record["wall_s"] = time.perf_counter() - clock
-            record["predictor"] = "" if config.planner == "idm" else config.predictor
-            records.append(record)
-            if on_result is not None:
-                on_result(record)
-    finally:
-        env.close()
-    return records
+@dataclass(frozen=True)
+class HighwaySimulator:
+    """The `tpp.sim.protocol.Simulator` of highway-env: each episode's source is an environment id,
+    its seed the environment's reset seed; planner `idm` (no planner object) is highway-env's own
+    driver. `config` gives every episode's settings (its env id, planner and predictor are the
+    episode's). The environments and road maps are kept across episodes."""
+
+    config: HighwayConfig = field(default_factory=HighwayConfig)
+    envs: dict = field(default_factory=dict, compare=False)
+    maps: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def planner_config(self) -> PlannerConfig:
+        return self.config.planner_config
+
+    def run(self, episode: Episode, planner: Planner | None) -> dict:
+        """The episode's metrics: `has_crash` (the ego crashed at any step), `mean_speed` [m/s]
+        over policy steps, `distance_m` travelled [m], `steps` policy steps, `duration_s`
+        simulated [s], `plan_ms` per replan."""
+        if episode.ego:
+            raise ValueError("--sim highway drives the environment's ego only (no --ego)")
+        config = replace(
+            self.config,
+            env_id=episode.source,
+            planner=episode.planner,
+            predictor=episode.predictor or self.config.predictor,
+        )
+        if episode.source not in self.envs:
+            self.envs[episode.source] = make_env(config)
+        return run_episode(self.envs[episode.source], config, episode.seed, planner, self.maps)
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()

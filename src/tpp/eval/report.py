@@ -1,0 +1,168 @@
+"""The summary of an evaluation's episodes, per planner, and its report: `summary.json`,
+`summary.md` and bar charts. One summary for every simulator: the built-in simulator's figures
+where the records have them (SUMO's too, with the drivability checker's rates), highway-env's
+where they have its (`crash_rate`, `mean_speed`, `distance_m`), and the planning time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tpp.io import atomic_path, write_json
+from tpp.viz.plot import pyplot
+
+SUMMARY_KEYS = (
+    "collision_rate",
+    "offroad_rate",
+    "coverage",
+    "progress_m",
+    "episodes",
+    "plan_ms_p50",
+    "plan_ms_p99",
+)
+HIGHWAY_SUMMARY_KEYS = ("crash_rate", "mean_speed", "distance_m", "episodes", "plan_ms_p50")
+# figures only some simulators give (the drivability checker's judgement of SUMO episodes)
+OPTIONAL_RATES = {"dc_collision_rate": "dc collision %", "dc_offroad_rate": "dc off-road %"}
+HEADERS = {
+    "collision_rate": "collision %",
+    "offroad_rate": "off-road %",
+    "coverage": "coverage",
+    "progress_m": "progress [m]",
+    "episodes": "episodes",
+    "plan_ms_p50": "plan p50 [ms]",
+    "plan_ms_p99": "plan p99 [ms]",
+    "crash_rate": "crash rate %",
+    "mean_speed": "mean speed [m/s]",
+    "distance_m": "distance [m]",
+    **OPTIONAL_RATES,
+}
+BAR_CHART_METRICS = ("collision_rate", "offroad_rate", "coverage", "progress_m", "plan_ms_p50")
+HIGHWAY_BAR_CHART_METRICS = ("crash_rate", "mean_speed", "distance_m", "plan_ms_p50")
+
+
+def summarize(records: list[dict]) -> dict[str, dict]:
+    """Per planner, over the episodes without errors: the summary keys of DESIGN section 4 for
+    the built-in simulator and SUMO, `HIGHWAY_SUMMARY_KEYS` for highway-env (`crash_rate` in
+    percent of episodes, means over episodes), and the planning time percentiles over all replans."""
+    by_planner: dict[str, list[dict]] = {}
+    for record in records:
+        if "error" not in record:
+            by_planner.setdefault(record["planner"], []).append(record)
+    summary = {}
+    for planner, rows in by_planner.items():
+        if all("has_crash" in r for r in rows):
+            summary[planner] = highway_figures(rows)
+        else:
+            summary[planner] = rollout_figures(rows)
+        plan_ms = np.concatenate(
+            [np.asarray(r["plan_ms"], dtype=float) for r in rows] or [np.zeros(1)]
+        )
+        if not len(plan_ms):  # only drivers of the simulator's own: nothing planned
+            plan_ms = np.zeros(1)
+        summary[planner]["plan_ms_p50"] = float(np.percentile(plan_ms, 50))
+        summary[planner]["plan_ms_p99"] = float(np.percentile(plan_ms, 99))
+        steps = np.array([r["steps"] for r in rows], dtype=float)
+        for key in (*OPTIONAL_RATES, "close_rate"):
+            if all(key in r for r in rows):
+                summary[planner][key] = float(np.average([r[key] for r in rows], weights=steps))
+        if all("min_clearance_m" in r for r in rows):  # episodes measured before it lack it
+            summary[planner]["min_clearance_m"] = float(
+                np.mean([r["min_clearance_m"] for r in rows])
+            )
+    return summary
+
+
+def rollout_figures(rows: list[dict]) -> dict:
+    """Rates in percent of simulated steps, means over episodes, episode counts."""
+    steps = np.array([r["steps"] for r in rows], dtype=float)
+    return {
+        "collision_rate": float(np.average([r["collision_rate"] for r in rows], weights=steps)),
+        "offroad_rate": float(np.average([r["offroad_rate"] for r in rows], weights=steps)),
+        "coverage": float(np.mean([r["coverage"] for r in rows])),
+        "progress_m": float(np.mean([r["progress_m"] for r in rows])),
+        "episodes": len(rows),
+        "episodes_with_collision": int(sum(r["has_collision"] for r in rows)),
+        "episodes_with_offroad": int(sum(r["has_offroad"] for r in rows)),
+        "mean_speed": float(np.mean([r["mean_speed"] for r in rows])),
+        "jerk_rms": float(np.mean([r["jerk_rms"] for r in rows])),
+        "lat_accel_rms": float(np.mean([r["lat_accel_rms"] for r in rows])),
+    }
+
+
+def highway_figures(rows: list[dict]) -> dict:
+    """`crash_rate` (percent of episodes with a crash), `mean_speed` [m/s] and `distance_m` [m]
+    (means over episodes), `episodes`."""
+    return {
+        "crash_rate": 100.0 * float(np.mean([r["has_crash"] for r in rows])),
+        "mean_speed": float(np.mean([r["mean_speed"] for r in rows])),
+        "distance_m": float(np.mean([r["distance_m"] for r in rows])),
+        "episodes": len(rows),
+    }
+
+
+def summary_columns(summary: dict[str, dict]) -> tuple[str, ...]:
+    """The table's columns: highway-env's figures when every planner has them, else the built-in
+    simulator's, with the drivability checker's rates when every planner has them (SUMO)."""
+    rows = summary.values()
+    if summary and all("crash_rate" in row for row in rows):
+        return HIGHWAY_SUMMARY_KEYS
+    return (*SUMMARY_KEYS, *(k for k in OPTIONAL_RATES if summary and all(k in r for r in rows)))
+
+
+def markdown_table(summary: dict[str, dict]) -> str:
+    """The summary as a Markdown table, a row per planner."""
+    columns = summary_columns(summary)
+    lines = [
+        "| planner |" + "".join(f" {HEADERS[c]} |" for c in columns),
+        "|---|" + "---|" * len(columns),
+    ]
+    for planner, row in summary.items():
+        cells = [f"{row[c]:.0f}" if c == "episodes" else f"{row[c]:.2f}" for c in columns]
+        lines.append(f"| {planner} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(
+    out: Path, summary: dict[str, dict], records: list[dict], predictor: str, simulator: str
+) -> None:
+    """`summary.json` (the summary, predictor, simulator and failed episodes), `summary.md` and
+    the bar charts (when any episode succeeded)."""
+    failures = [{"key": r["key"], "error": r["error"]} for r in records if "error" in r]
+    write_json(
+        out / "summary.json",
+        {"planners": summary, "predictor": predictor, "simulator": simulator, "failures": failures},
+    )
+    with atomic_path(out / "summary.md") as tmp:
+        Path(tmp).write_text(markdown_table(summary))
+    if summary:
+        is_highway = summary_columns(summary) == HIGHWAY_SUMMARY_KEYS
+        save_bar_charts(
+            summary, out, HIGHWAY_BAR_CHART_METRICS if is_highway else BAR_CHART_METRICS
+        )
+
+
+def save_bar_charts(
+    summary: dict[str, dict], out: Path, metrics: tuple[str, ...] = BAR_CHART_METRICS
+) -> None:
+    """One bar chart per metric (`bar_<metric>.png`, planners side by side) and all of them in
+    one figure (`metrics.png`)."""
+    plt = pyplot()
+    planners = list(summary)
+    colors = ["tab:red", "tab:blue", "tab:green", "tab:orange"] * len(planners)
+
+    def bars(ax, metric: str) -> None:
+        ax.bar(planners, [summary[p][metric] for p in planners], color=colors[: len(planners)])
+        ax.set_title(metric)
+
+    figures = {"metrics.png": plt.subplots(1, len(metrics), figsize=(16, 3), dpi=100)}
+    for ax, metric in zip(figures["metrics.png"][1], metrics):
+        bars(ax, metric)
+    for metric in metrics:
+        figures[f"bar_{metric}.png"] = plt.subplots(figsize=(4, 3), dpi=100)
+        bars(figures[f"bar_{metric}.png"][1], metric)
+    for name, (fig, _) in figures.items():
+        fig.tight_layout()
+        with atomic_path(out / name) as tmp:
+            fig.savefig(tmp, format="png")
+        plt.close(fig)

@@ -1,0 +1,119 @@
+"""The simulators an evaluation runs on, by name, and the settings every episode of one run shares.
+
+`SIMULATORS` maps a name to a function that makes the `tpp.sim.protocol.Simulator` of an
+`EvalConfig`: `builtin` (`tpp.sim.closed_loop`), `sumo` (commonroad-sumo, CommonRoad scenes) and
+`highway` (highway-env, the scenes are environment ids). The extras are imported only when an
+episode runs on them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from tpp.config import PlannerConfig
+from tpp.data.sources import load_episode_log
+from tpp.integrations.commonroad_sumo import SumoSimulator
+from tpp.integrations.highway_env import HighwayConfig, HighwaySimulator
+from tpp.metrics.rollout import episode_metrics
+from tpp.planner.tpp import Planner
+from tpp.registry import make_planner
+from tpp.sim.closed_loop import SimConfig, Simulation, rollout
+from tpp.sim.protocol import Episode, Simulator
+
+OWN_DRIVERS = {"highway": ("idm",)}  # planners a simulator drives itself (no planner object)
+
+
+@dataclass(frozen=True)
+class BuiltinSimulator:
+    """The `tpp.sim.protocol.Simulator` of `tpp.sim.closed_loop`: each episode's source is a scene
+    source, its ego a track id ("" the logged ego), its seed that of the agents spawned."""
+
+    sim: SimConfig = field(default_factory=SimConfig)
+    planner_config: PlannerConfig = field(default_factory=PlannerConfig)
+
+    def run(self, episode: Episode, planner: Planner | None) -> dict:
+        scene_log = load_episode_log(episode.source, episode.ego)
+        simulation = Simulation.create(scene_log, replace(self.sim, seed=episode.seed))
+        result = rollout(simulation, planner)
+        return {**episode_metrics(result), "plan_ms": np.round(result.plan_ms, 3).tolist()}
+
+    def close(self) -> None:
+        """Nothing held."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    sim: SimConfig = field(default_factory=SimConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    all_egos: bool = False  # also run every other long, moving vehicle track as the ego
+    seeds: tuple[int, ...] = (0,)  # one episode per seed (each ego, each planner)
+    simulator: str = "builtin"  # one of SIMULATORS
+    # highway-env's settings (None: its defaults, episodes `sim.duration` long)
+    highway: HighwayConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.simulator not in SIMULATORS:
+            raise ValueError(
+                f"EvalConfig.simulator must be one of {tuple(SIMULATORS)}, got {self.simulator!r}"
+            )
+
+
+def highway_settings(config: EvalConfig) -> HighwayConfig:
+    """The highway-env settings of `config`: `config.highway`, else the defaults with episodes
+    `config.sim.duration` long."""
+    return config.highway or HighwayConfig(duration=config.sim.duration)
+
+
+SIMULATORS: dict[str, Callable[[EvalConfig], Simulator]] = {
+    "builtin": lambda config: BuiltinSimulator(config.sim, config.planner),
+    "sumo": lambda config: SumoSimulator(config.sim, config.planner),
+    "highway": lambda config: HighwaySimulator(highway_settings(config)),
+}
+
+
+def simulator_settings(config: EvalConfig) -> dict:
+    """What an episode's result depends on beyond its key (source, ego, planner, predictor, seed,
+    simulator): the simulation and planner settings, as JSON values."""
+    sim = asdict(config.sim)
+    for name in ("seed", "keep_plans"):  # the seed is each episode's; plans are not recorded
+        sim.pop(name)
+    settings = {"sim": sim, "planner": asdict(config.planner)}
+    if config.simulator == "highway":
+        highway = asdict(highway_settings(config))
+        for name in ("env_id", "planner", "predictor"):  # each episode's
+            highway.pop(name)
+        settings["highway"] = highway
+    return settings
+
+
+def make_episode_planner(episode: Episode, simulator: Simulator) -> Planner | None:
+    """The planner `episode` names, with the simulator's planner settings (None for a driver
+    of the simulator's own)."""
+    if episode.planner in OWN_DRIVERS.get(episode.sim, ()):
+        return None
+    return make_planner(episode.planner, episode.predictor, simulator.planner_config)
+
+
+_OPEN: dict[str, tuple[EvalConfig, Simulator]] = {}  # this process's simulators, by name
+
+
+def open_simulator(config: EvalConfig) -> Simulator:
+    """The simulator of `config`, kept open in this process while the settings stay the same."""
+    opened = _OPEN.get(config.simulator)
+    if opened is not None and opened[0] == config:
+        return opened[1]
+    if opened is not None:
+        opened[1].close()
+    simulator = SIMULATORS[config.simulator](config)
+    _OPEN[config.simulator] = (config, simulator)
+    return simulator
+
+
+def close_simulators() -> None:
+    """Close every simulator this process holds open."""
+    while _OPEN:
+        _, (_, simulator) = _OPEN.popitem()
+        simulator.close()
