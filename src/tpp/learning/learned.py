@@ -1,6 +1,6 @@
 """The learned behaviour model as a scenario-tree `Predictor` ("learned", or a checkpoint path).
 
-`predict` featurises the scene once (`tpp.learning.windows.featurize`: the scene frame at the
+`predict` featurises the scene once (`tpp.learning.frames.featurize`: the scene frame at the
 ego's pose now), encodes the lane map once, and then runs one batched model call per stage for all
 (ego node, parent scenario node) pairs of that stage, encoding each distinct history context once
 (stage 1: the scene; stage `k`: one per stage-`k-1` (ego node, scenario node)). Stage `k` reads

@@ -288,7 +288,7 @@ def evaluate_windows(
 
 class CounterfactualCase(NamedTuple):
     """A counterfactual log, its window `steps` and the ids of the agents that the ego's
-    perturbation moved (`windows.counterfactual_case`)."""
+    perturbation moved (`counterfactual.counterfactual_case`)."""
 
     log: SceneLog
     steps: list[int]
@@ -296,7 +296,7 @@ class CounterfactualCase(NamedTuple):
 
 
 def counterfactual_logs(source: str, num: int, seed: int = 0) -> list[CounterfactualCase]:
-    """`num` counterfactual logs of a source (`windows.counterfactual_case`), each with its one
+    """`num` counterfactual logs of a source (`counterfactual.counterfactual_case`), each with its one
     window step and its ego-affected agents."""
 
     scene_log = load_eval_log(source)

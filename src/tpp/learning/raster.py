@@ -8,7 +8,7 @@ along +x, rows along +y).
 Channels (`CHANNELS`):
 
 - `map_raster`, once per scene: lane centrelines (the lane segments of
-  `tpp.learning.windows`, densified and scattered onto their pixels), their unit travel
+  `tpp.learning.frames`, densified and scattered onto their pixels), their unit travel
   direction (cos, sin; summed per pixel, then normalised) and the drivable area, taken as the
   pixels within `LANE_HALF_WIDTH` of a centreline (a max-pool of the centreline image: the
   windows keep lanes, not road polygons).
