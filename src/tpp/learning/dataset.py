@@ -28,7 +28,8 @@ class WindowConfig:
 
 
 def build_windows(files: list[str], config: WindowConfig, progress: bool = False) -> Windows:
-    """Log and counterfactual windows from `files` (see the module docstring)."""
+    """Log windows (`log_windows`) and counterfactual windows (`counterfactual_windows`) of each
+    of `files`, seeded per file."""
     parts = []
     iterator = files
     if progress:
