@@ -237,7 +237,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 def _sim(args: argparse.Namespace) -> int:
     config = settings_from_args(args)
-    sim = replace(config.sim, keep_plans=bool(args.gif))
+    sim = replace(config.sim, keep_plans=config.sim.keep_plans or bool(args.gif))
     simulation = Simulation.create(load_episode_log(args.scene, args.ego), sim)
     result = rollout(simulation, make_planner(args.planner, args.predictor, config.planner))
     metrics = episode_metrics(result)
