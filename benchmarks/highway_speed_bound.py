@@ -1,12 +1,12 @@
 """The highest mean speed a driver within our dynamic limits could reach on an empty road in each
-highway-env environment, against the speeds the drivers reached (`results/highway`).
+highway-env environment, against the speeds the drivers reached (`benchmarks/highway.py`'s output).
 
 For seeds `0..N-1`: reset the environment, take the ego's route from its start on, and drive it
 as fast as `DynamicLimits` allow (forward acceleration, lateral acceleration and yaw rate in
 curves, the lane speed limit; braking unlimited) for the episode's duration, with no traffic
 (`tpp.integrations.highway_env.free_road_bound`). Writes `OUT/speed_bound.json` and prints a table.
 
-    python benchmarks/highway_speed_bound.py --episodes 50 --results results/highway
+    python benchmarks/highway_speed_bound.py --episodes 50 --results ../runs/highway
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from tpp.io import write_json
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--results", default="results/highway")
+    parser.add_argument("--results", default="../runs/highway")
     parser.add_argument("--envs", default=",".join(ENV_IDS))
     args = parser.parse_args()
     limits = DynamicLimits()

@@ -30,11 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from tpp.config import PlannerConfig
+from tpp.data.commonroad import read_scenario
+from tpp.data.sources import load_log
 from tpp.dynamics import controls_from_states
 from tpp.dynamics import step as unicycle_step
 from tpp.geometry import wrap_angle
+from tpp.metrics.crosscheck import crosscheck
 from tpp.metrics.rollout import episode_metrics
-from tpp.sim.closed_loop import SimConfig
+from tpp.sim.closed_loop import SimConfig, Simulation
 from tpp.sim.protocol import Episode
 from tpp.types import Agents, EgoState, Rollout, Scene, SceneLog, State
 
@@ -109,9 +112,6 @@ def run_sumo_episode(
     Raises ValueError when the scenario cannot be read or has no planning problem (or the replan
     interval is not a whole number of its steps), `SumoDiedError` when SUMO exits early.
     """
-    from tpp.data.commonroad import read_scenario
-    from tpp.data.sources import load_log
-
     config = config or SumoEpisodeConfig()
     path = Path(path)
     scene_log = load_log(path)  # ValueError for an unreadable scenario, before SUMO starts
@@ -215,8 +215,6 @@ def _make_adapter(
 ) -> object:
     """A `TrajectoryPlannerInterface` that plans with `planner` (built here, as the interface
     class is only importable with commonroad-sumo's commonroad-io)."""
-    from tpp.sim.closed_loop import SimConfig, Simulation
-
     interface = modules["TrajectoryPlannerInterface"]
     make_state = modules["CustomState"]
     trajectory_type = modules["Trajectory"]
@@ -490,8 +488,6 @@ def _sumo_modules() -> dict:
 def drivability_judgement(rollout: Rollout, scenario_path: str | Path) -> dict[str, float]:
     """The drivability checker's collision and off-road rates [% of steps] on a rollout, and how
     often it agrees with ours (`tpp.metrics.crosscheck`)."""
-    from tpp.metrics.crosscheck import crosscheck
-
     result = crosscheck(rollout, scenario_path)
     steps = result["steps"]
     collision, offroad = result["collision"], result["offroad"]

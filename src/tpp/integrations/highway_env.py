@@ -28,7 +28,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tpp.config import HIGHWAY_PLANNER, DynamicLimits, PlannerConfig
+from tpp.dynamics import fastest_drive
 from tpp.geometry import wrap_angle
+from tpp.maps.lanes import LaneMap
+from tpp.maps.polyline import arc_length, dedupe, interpolate, project
 from tpp.planner.tpp import PLANNER_NAMES, Planner
 from tpp.sim.protocol import Episode
 from tpp.types import Agents, AgentType, EgoState, Plan, Scene, State
@@ -231,8 +234,6 @@ def road_map(
     lines, widths, speed limits and successors from the network graph (lane `b -> c` follows
     `a -> b` when it starts within `CONNECT_TOL` of its end). Neighbours are inferred by the
     `LaneMap`; the drivable area too, unless given (a shapely geometry)."""
-    from tpp.maps.lanes import LaneMap
-
     keys = lane_keys(network) if keys is None else [tuple(key) for key in keys]
     lanes = [network.get_lane(key) for key in keys]
     lines = [lane_centerline(lane) for lane in lanes]
@@ -318,8 +319,6 @@ def route_lanes(network, lane_index: LaneKey, destination: str | None) -> list[L
 
 def route_polyline(roads: RoadMap, lanes: Sequence[LaneKey]) -> np.ndarray:
     """`(num_points, 2)` the centre lines of `lanes` joined, run on straight `ROUTE_EXTENSION`."""
-    from tpp.maps.polyline import dedupe
-
     lane_map = roads.lane_map
     line = dedupe(np.concatenate([lane_map.centerlines[roads.index(key)] for key in lanes]))
     direction = line[-1] - line[-2]
@@ -410,8 +409,6 @@ def curve_speed(
     """[m/s] the highest speed now from which the ego can slow down (at `decel` [m/s^2]) to every
     curve of `route` ahead within `horizon` [s] at `speed` (plus 10 m), taking each curve at
     `lat_accel` [m/s^2]; inf on a straight route."""
-    from tpp.maps.polyline import arc_length, project
-
     along, _, _ = project(np.asarray(position, dtype=float)[None], route)
     s_cum = arc_length(route)
     turn = np.abs(wrap_angle(np.diff(np.arctan2(*np.diff(route, axis=0).T[::-1]))))  # (P - 2,)
@@ -602,9 +599,6 @@ def free_road_bound(
     """[m/s] the highest mean speed any driver within `limits` could reach over `duration` [s]
     from the ego's state in the episode `env` was just reset to, along its route on an empty
     road at the lane speed limit (`tpp.dynamics.fastest_drive`). `maps`: as `episode_maps`."""
-    from tpp.dynamics import fastest_drive
-    from tpp.maps.polyline import arc_length, interpolate, project
-
     _, roads, lanes = episode_maps(env, env_id, maps)
     route = route_polyline(roads, lanes)
     ego = env.unwrapped.vehicle
