@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
 
-from tpp.eval.runner import SIMULATORS, EvalConfig, evaluate, plan_episodes, read_records
+from tpp.config import CostWeights, PlannerConfig
+from tpp.eval.runner import (
+    SIMULATORS,
+    EvalConfig,
+    episode_settings,
+    evaluate,
+    plan_episodes,
+    read_records,
+)
 from tpp.eval.simulators import BuiltinSimulator, open_simulator
 from tpp.integrations.highway_env import HighwayConfig
 from tpp.sim.closed_loop import SimConfig
@@ -154,3 +162,15 @@ def test_highway_episodes_take_the_environment_ids_as_sources() -> None:
         ("merge-v0", "tpp", "cv", 1),
         ("merge-v0", "idm", "", 1),
     ]
+
+
+def test_highway_records_only_its_own_settings_and_refuses_the_built_in_planners() -> None:
+    settings = episode_settings(HIGHWAY)
+    assert list(settings) == ["highway"] and settings["highway"]["duration"] == 0.4
+    derived = episode_settings(EvalConfig(simulator="highway", sim=SimConfig(duration=3.0)))
+    assert derived["highway"]["duration"] == 3.0  # without highway settings: sim's duration
+    assert derived["highway"]["planner_config"] == json.loads(
+        json.dumps(asdict(HighwayConfig().planner_config))
+    )
+    with pytest.raises(ValueError, match="highway-env episodes plan with"):
+        EvalConfig(simulator="highway", planner=PlannerConfig(cost=CostWeights(collision=1.0)))

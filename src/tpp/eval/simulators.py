@@ -51,13 +51,19 @@ class EvalConfig:
     all_egos: bool = False  # also run every other long, moving vehicle track as the ego
     seeds: tuple[int, ...] = (0,)  # one episode per seed (each ego, each planner)
     simulator: str = "builtin"  # one of SIMULATORS
-    # highway-env's settings (None: its defaults, episodes `sim.duration` long)
+    # highway-env's settings, its planner's included (None: its defaults, episodes `sim.duration`
+    # long); of `sim` only the duration applies to highway-env, of `planner` nothing
     highway: HighwayConfig | None = None
 
     def __post_init__(self) -> None:
         if self.simulator not in SIMULATORS:
             raise ValueError(
                 f"EvalConfig.simulator must be one of {tuple(SIMULATORS)}, got {self.simulator!r}"
+            )
+        if self.simulator == "highway" and self.planner != PlannerConfig():
+            raise ValueError(
+                "highway-env episodes plan with EvalConfig.highway.planner_config "
+                "(default tpp.config.HIGHWAY_PLANNER): leave EvalConfig.planner at its defaults"
             )
 
 
@@ -77,16 +83,15 @@ SIMULATORS: dict[str, Callable[[EvalConfig], Simulator]] = {
 def simulator_settings(config: EvalConfig) -> dict:
     """What an episode's result depends on beyond its key (source, ego, planner, predictor, seed,
     simulator): the simulation and planner settings, as JSON values."""
-    sim = asdict(config.sim)
-    for name in ("seed", "keep_plans"):  # the seed is each episode's; plans are not recorded
-        sim.pop(name)
-    settings = {"sim": sim, "planner": asdict(config.planner)}
     if config.simulator == "highway":
         highway = asdict(highway_settings(config))
         for name in ("env_id", "planner", "predictor"):  # each episode's
             highway.pop(name)
-        settings["highway"] = highway
-    return settings
+        return {"highway": highway}
+    sim = asdict(config.sim)
+    for name in ("seed", "keep_plans"):  # the seed is each episode's; plans are not recorded
+        sim.pop(name)
+    return {"sim": sim, "planner": asdict(config.planner)}
 
 
 def make_episode_planner(episode: Episode, simulator: Simulator) -> Planner | None:
