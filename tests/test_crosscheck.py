@@ -88,8 +88,8 @@ def test_obvious_overlap_and_departure_are_found_by_both(shared_data: Path) -> N
     _, rollout = _cv_rollout(path)
     ego = rollout.ego.copy()
     agents, valid = rollout.agents.copy(), rollout.agent_valid.copy()
-    agents[5, 0] = ego[5] + np.array([1.0, 0.5, 0.0, 0.3])  # an agent on top of the ego
-    valid[5, 0] = True
+    agents[0, 5] = ego[5] + np.array([1.0, 0.5, 0.0, 0.3])  # an agent on top of the ego
+    valid[0, 5] = True
     ego[10, :2] += 500.0  # the ego far from any road
     constructed = replace(rollout, ego=ego, agents=agents, agent_valid=valid)
     result = crosscheck(constructed, str(path))
@@ -127,7 +127,7 @@ def test_constant_velocity_rollout_drives_straight() -> None:
     log = log_from_scene(make_scene("highway", seed=0))
     rollout = constant_velocity_rollout(log, num_steps=50, speed=10.0, yaw_offset=0.1)
     assert rollout.num_steps == 0  # a synthetic scene's log ends at the ego's (only) step
-    assert rollout.agents.shape == (1, log.num_tracks - 1, 4)
+    assert rollout.agents.shape == (log.num_tracks - 1, 1, 4)
     longer = replace(
         log,
         states=np.repeat(log.states[:, -1:], 30, axis=1),

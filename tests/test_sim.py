@@ -29,7 +29,7 @@ def test_rollout_shapes_and_ego_follows_its_dynamics():
     simulation = _short_sim()
     result = rollout(simulation, make_planner("tpp", "kinematic"))
     assert result.ego.shape == (21, 4)
-    assert result.agents.shape[:2] == (21, len(simulation.tracks))
+    assert result.agents.shape[:2] == (len(simulation.tracks), 21)  # agents before time
     assert len(result.plan_ms) == 10  # replans every 0.2 s over 2 s
     speed = result.ego[:, State.V]
     np.testing.assert_allclose(np.diff(speed) / result.dt, result.ego_accel, atol=1e-9)
@@ -79,7 +79,7 @@ def test_reactive_agents_brake_for_the_ego():
 
     braking = rollout(simulation, Stop())
     cruising = rollout(simulation, make_planner("tpp", "cv"))
-    assert braking.agents[-1, follower, State.V] < cruising.agents[-1, follower, State.V] - 1.0
+    assert braking.agents[follower, -1, State.V] < cruising.agents[follower, -1, State.V] - 1.0
 
 
 def test_policy_picks_the_branch_that_was_observed():
@@ -93,15 +93,15 @@ def test_metrics_detect_a_collision_and_offroad():
     ego = np.zeros((3, 4))
     ego[:, State.X] = [50.0, 55.0, 60.0]
     ego[:, State.Y] = [0.0, -20.0, 0.0]  # the middle step is far off the road
-    agents = np.zeros((3, 1, 4))
-    agents[:, 0, State.X] = [80.0, 70.0, 61.0]
+    agents = np.zeros((1, 3, 4))
+    agents[0, :, State.X] = [80.0, 70.0, 61.0]
     rollout_ = Rollout(
         ego=ego,
         ego_extent=np.array([4.5, 2.0]),
         ego_accel=np.zeros(2),
         ego_yaw_rate=np.zeros(2),
         agents=agents,
-        agent_valid=np.ones((3, 1), bool),
+        agent_valid=np.ones((1, 3), bool),
         agent_extent=np.array([[4.5, 2.0]]),
         agent_kind=np.zeros(1, int),
         dt=0.1,
@@ -305,9 +305,9 @@ def test_reactive_agents_move_as_fast_as_their_speed_says_even_past_the_map():
     scene = make_scene("intersection", seed=4)
     simulation = Simulation.create(log_from_scene(scene), SimConfig(duration=12.0, spawn=4, seed=2))
     result = rollout(simulation, make_planner("tpp", "cv"))
-    valid = result.agent_valid[1:] & result.agent_valid[:-1]
-    moved = np.linalg.norm(np.diff(result.agents[..., :2], axis=0), axis=-1)[valid]
-    mean_speed = (result.agents[1:, :, State.V] + result.agents[:-1, :, State.V])[valid] / 2
+    valid = result.agent_valid[:, 1:] & result.agent_valid[:, :-1]
+    moved = np.linalg.norm(np.diff(result.agents[..., :2], axis=1), axis=-1)[valid]
+    mean_speed = (result.agents[:, 1:, State.V] + result.agents[:, :-1, State.V])[valid] / 2
     np.testing.assert_allclose(moved, mean_speed * result.dt, atol=0.05)
 
 
@@ -346,7 +346,7 @@ def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
     simulation = Simulation.create(log_from_scene(lonely), SimConfig(duration=1.5))
     result = rollout(simulation, make_planner("tpp", "cv"))
     assert result.ego[:, State.V].min() > 20.0  # the ego closes in at speed
-    assert np.diff(result.agents[:, 0, State.V]).min() > -0.05  # and the agent ahead does not brake
+    assert np.diff(result.agents[0, :, State.V]).min() > -0.05  # and the agent ahead does not brake
 
 
 @pytest.mark.parametrize("mode", [0, 1])
@@ -491,8 +491,8 @@ def _contact_rollout(agent_track: np.ndarray, agent_valid: np.ndarray, ego_speed
         ego_extent=np.array([4.5, 2.0]),
         ego_accel=np.zeros(steps - 1),
         ego_yaw_rate=np.zeros(steps - 1),
-        agents=agent_track[:, None],
-        agent_valid=agent_valid[:, None],
+        agents=agent_track[None],
+        agent_valid=agent_valid[None],
         agent_extent=np.array([[4.5, 2.0]]),
         agent_kind=np.zeros(1, dtype=int),
         dt=0.1,

@@ -2,6 +2,11 @@
 
 All arrays are numpy; positions in metres in a world frame, yaw in radians (counter-clockwise from
 +x), speeds in m/s, time in seconds. A last axis that packs the ego/agent state uses `State`.
+
+One axis order for every array over agents and time: `(..., agents, time, state)` (agents before
+time, leading axes such as ego nodes or modes before both): `Agents.states` `(A, H, 4)`,
+`ScenarioStage.states` `(E, M, A, T, 4)`, `SceneLog.states` `(tracks, steps, 4)`,
+`Rollout.agents` `(A, T + 1, 4)`.
 """
 
 from __future__ import annotations
@@ -389,10 +394,10 @@ class SceneLog:
 
 @dataclass(frozen=True)
 class Rollout:
-    """One closed-loop episode with a leading time axis over `num_steps + 1` simulated steps.
+    """One closed-loop episode over `num_steps + 1` simulated steps.
 
-    `ego`: `(num_steps + 1, 4)`; `ego_extent`: `(2,)`; `agents`: `(num_steps + 1, num_agents, 4)`;
-    `agent_valid`: `(num_steps + 1, num_agents)`; `agent_extent`: `(num_agents, 2)`;
+    `ego`: `(num_steps + 1, 4)`; `ego_extent`: `(2,)`; `agents`: `(num_agents, num_steps + 1, 4)`;
+    `agent_valid`: `(num_agents, num_steps + 1)`; `agent_extent`: `(num_agents, 2)`;
     `agent_kind`: `(num_agents,)`. `ego_accel`, `ego_yaw_rate`: `(num_steps,)` the inputs applied.
     `plan_ms`: planning time of each replan; `plans`: what was planned at each replan (time index
     and `Plan`), kept only when asked for (for animations). `route`: `(P, 2)` or None.

@@ -66,8 +66,8 @@ def crosscheck(rollout: Rollout, scenario_path: str | Path) -> dict:
     their_collision = np.zeros(rollout.num_steps + 1, dtype=bool)
     for t, ego in enumerate(ego_boxes):
         agents = pycrcc.ShapeGroup()
-        for a in np.flatnonzero(rollout.agent_valid[t]):
-            agents.add_shape(_obb(pycrcc, rollout.agents[t, a], rollout.agent_extent[a]))
+        for a in np.flatnonzero(rollout.agent_valid[:, t]):
+            agents.add_shape(_obb(pycrcc, rollout.agents[a, t], rollout.agent_extent[a]))
         their_collision[t] = agents.size() > 0 and ego.collide(agents)
     enclosure = [obb_enclosure_polygons_static(road_polygons, ego) for ego in ego_boxes]
     if any(is_error for _, is_error in enclosure):
@@ -134,8 +134,8 @@ def constant_velocity_rollout(
         ego_extent=log.extent[log.ego_index].astype(float),
         ego_accel=np.zeros(num_steps),
         ego_yaw_rate=np.zeros(num_steps),
-        agents=log.states[tracks, window].transpose(1, 0, 2),
-        agent_valid=log.valid[tracks, window].T,
+        agents=log.states[tracks, window],
+        agent_valid=log.valid[tracks, window],
         agent_extent=log.extent[tracks].astype(float),
         agent_kind=log.kind[tracks],
         dt=log.dt,
@@ -173,10 +173,10 @@ def _obb(pycrcc: types.ModuleType, state: np.ndarray, extent: np.ndarray) -> obj
 
 def _nearest_gap(rollout: Rollout, footprint: object, t: int) -> float:
     """Distance [m] from the ego's box to the nearest valid agent's box at step `t`."""
-    valid = np.flatnonzero(rollout.agent_valid[t])
+    valid = np.flatnonzero(rollout.agent_valid[:, t])
     if len(valid) == 0:
         return float("inf")
-    agents = rollout.agents[t, valid]
+    agents = rollout.agents[valid, t]
     boxes = shapely.polygons(
         box_corners(agents[:, :2], agents[:, State.YAW], rollout.agent_extent[valid])
     )

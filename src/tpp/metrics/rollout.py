@@ -14,40 +14,40 @@ GAP_CAP = 10.0  # [m] clearances are capped at this (and "no one near" reads as 
 
 
 def contacts(rollout: Rollout) -> np.ndarray:
-    """`(num_steps + 1, num_agents)` bool: the ego's box overlaps each valid agent's box
+    """`(num_agents, num_steps + 1)` bool: the ego's box overlaps each valid agent's box
     (symmetric SAT test)."""
-    if rollout.agents.shape[1] == 0:
-        return np.zeros((rollout.num_steps + 1, 0), dtype=bool)
+    if rollout.agents.shape[0] == 0:
+        return np.zeros((0, rollout.num_steps + 1), dtype=bool)
     return _ego_against_agents(boxes_overlap, rollout) & rollout.agent_valid
 
 
 def _ego_against_agents(pairwise, rollout: Rollout) -> np.ndarray:
     """`pairwise(center, yaw, extent, other center, other yaw, other extent)` of the ego's box
-    against every agent's at every step: `(num_steps + 1, num_agents)`."""
-    ego = rollout.ego[:, None]  # (T+1, 1, 4)
+    against every agent's at every step: `(num_agents, num_steps + 1)`."""
+    ego = rollout.ego[None]  # (1, T+1, 4)
     return pairwise(
         ego[..., :2],
         ego[..., State.YAW],
         rollout.ego_extent,
         rollout.agents[..., :2],
         rollout.agents[..., State.YAW],
-        rollout.agent_extent[None],
+        rollout.agent_extent[:, None],
     )
 
 
 def collision_steps(rollout: Rollout) -> np.ndarray:
     """`(num_steps + 1,)` bool: the ego touches any valid agent (`contacts`)."""
-    return contacts(rollout).any(axis=1)
+    return contacts(rollout).any(axis=0)
 
 
 def clearance(rollout: Rollout) -> np.ndarray:
     """`(num_steps + 1,)` the gap [m] from the ego's box to the nearest valid agent's box
     (`tpp.geometry.box_gap`; 0 in contact), at most `GAP_CAP`."""
     out = np.full(rollout.num_steps + 1, GAP_CAP)
-    if rollout.agents.shape[1] == 0:
+    if rollout.agents.shape[0] == 0:
         return out
     gap = np.where(rollout.agent_valid, _ego_against_agents(box_gap, rollout), np.inf)
-    gap = gap.min(axis=1)
+    gap = gap.min(axis=0)
     return np.minimum(gap, GAP_CAP)
 
 
@@ -59,19 +59,19 @@ def first_contact(rollout: Rollout) -> dict:
     `side`. Also the step, the other's offset [m] ahead and to the left, both speeds [m/s] and
     how long the other had been present [s]. `{"kind": "none"}` without a collision."""
     touching = contacts(rollout)
-    steps = np.flatnonzero(touching.any(axis=1))
+    steps = np.flatnonzero(touching.any(axis=0))
     if not len(steps):
         return {"kind": "none"}
     step = int(steps[0])
     ego = rollout.ego[step]
-    other = int(np.flatnonzero(touching[step])[0])
+    other = int(np.flatnonzero(touching[:, step])[0])
     heading = np.array([np.cos(ego[State.YAW]), np.sin(ego[State.YAW])])
-    offset = rollout.agents[step, other, :2] - ego[:2]
+    offset = rollout.agents[other, step, :2] - ego[:2]
     ahead = float(offset @ heading)
     left = float(offset @ np.array([-heading[1], heading[0]]))
-    absent = np.flatnonzero(~rollout.agent_valid[: step + 1, other])
+    absent = np.flatnonzero(~rollout.agent_valid[other, : step + 1])
     present_s = (step - int(absent[-1]) - 1 if len(absent) else step) * rollout.dt
-    other_state = rollout.agents[step, other]
+    other_state = rollout.agents[other, step]
     speed_along = other_state[State.V] * np.cos(other_state[State.YAW] - ego[State.YAW])
     if len(absent) and present_s < APPEARED_S:
         kind = "appeared"

@@ -86,8 +86,8 @@ def _frame_artists(
         artists += ax.plot(
             plan.trajectory[:, 0], plan.trajectory[:, 1], color="tab:red", linewidth=1.8
         )
-    valid = rollout.agent_valid[t]
-    agents = rollout.agents[t, valid]
+    valid = rollout.agent_valid[:, t]
+    agents = rollout.agents[valid, t]
     boxes = box_corners(agents[:, :2], agents[:, State.YAW], rollout.agent_extent[valid])
     artists.append(ax.add_collection(PolyCollection(boxes, facecolors="tab:blue", alpha=0.8)))
     trail = rollout.ego[: t + 1]
