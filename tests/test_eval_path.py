@@ -174,3 +174,21 @@ def test_highway_records_only_its_own_settings_and_refuses_the_built_in_planners
     )
     with pytest.raises(ValueError, match="highway-env episodes plan with"):
         EvalConfig(simulator="highway", planner=PlannerConfig(cost=CostWeights(collision=1.0)))
+
+
+@pytest.mark.data
+def test_a_sumo_record_shares_the_schema_and_a_rerun_skips_it(
+    shared_data: Path, tmp_path: Path
+) -> None:
+    pytest.importorskip("commonroad_sumo", reason="pip install 'tpp[commonroad]'")
+    scene = str(shared_data / "commonroad_ngsim" / "USA_Peach-1_1_T-1.xml.gz")
+    config = EvalConfig(sim=SimConfig(duration=1.0, spawn=0), simulator="sumo")
+    first: list[dict] = []
+    evaluate([scene], ["ncr"], "cv", tmp_path, config, on_result=first.append)
+    (record,) = first
+    assert "error" not in record, record.get("error")
+    assert list(record)[: len(RECORD_FIELDS)] == list(RECORD_FIELDS)
+    assert record["sim"] == "sumo" and record["steps"] > 0 and len(record["plan_ms"]) > 0
+    again: list[dict] = []
+    evaluate([scene], ["ncr"], "cv", tmp_path, config, on_result=again.append)
+    assert again == []
