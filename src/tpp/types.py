@@ -13,8 +13,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from tpp.maps.lanes import LaneMap
 
 
 class State(IntEnum):
@@ -174,7 +178,7 @@ class Scene:
 
     ego: EgoState
     agents: Agents
-    lane_map: object | None = None  # tpp.maps.LaneMap; typed loosely to keep imports light
+    lane_map: LaneMap | None = None
     route: np.ndarray | None = None
     goal: np.ndarray | None = None
     dt: float = 0.1  # [s] history sampling step
@@ -322,6 +326,15 @@ class StageCosts:
     terms: dict[str, tuple[np.ndarray, ...]]
 
 
+class TreePolicy(Protocol):
+    """A plan's closed-loop tree policy, as its readers use it (`tpp.planner.dp.Policy` is one)."""
+
+    @property
+    def choice(self) -> list[np.ndarray]:
+        """Per stage `k = 1..N-1`, int `(n_k, M_k)`: the stage-`k+1` ego node taken at `(r, m)`."""
+        ...
+
+
 @dataclass(frozen=True)
 class Plan:
     """The result of one planning call.
@@ -338,7 +351,7 @@ class Plan:
     scenario_nodes: list[int]
     ego_tree: EgoTree
     scenario_tree: ScenarioTree
-    policy: object | None
+    policy: TreePolicy | None
     value: float
     cost_terms: dict[str, float]
     timing_ms: dict[str, float]
@@ -359,7 +372,7 @@ class SceneLog:
     kind: np.ndarray
     ids: tuple[str, ...]
     ego_index: int
-    lane_map: object | None
+    lane_map: LaneMap | None
     dt: float = 0.1  # [s]
     name: str = "log"
     goal: np.ndarray | None = None
@@ -412,7 +425,7 @@ class Rollout:
     agent_extent: np.ndarray
     agent_kind: np.ndarray
     dt: float
-    lane_map: object | None
+    lane_map: LaneMap | None
     route: np.ndarray | None
     plan_ms: np.ndarray
     name: str = "episode"

@@ -217,7 +217,7 @@ def _extent(shape: object, kind: AgentType) -> tuple[float, float]:
     return size[0], size[1]
 
 
-def _lane_map(network: object) -> object | None:
+def _lane_map(network: object) -> LaneMap | None:
 
     lanelets = [ll for ll in network.lanelets if len(_distinct(ll.center_vertices)) >= 2]
     if not lanelets:

@@ -141,7 +141,7 @@ def ego_route(
 
 
 def lane_route(
-    lane_map: object, start: np.ndarray, yaw: float, goal: np.ndarray, extra: float = 30.0
+    lane_map: LaneMap, start: np.ndarray, yaw: float, goal: np.ndarray, extra: float = 30.0
 ) -> np.ndarray | None:
     """`(num_points, 2)` a path along lane centrelines from `start` (heading `yaw` [rad]) to the
     lane closest to `goal`, ending `extra` [m] past the goal's projection (or at that lane's end).
@@ -194,7 +194,7 @@ def lane_route(
     return route if len(route) >= 2 else None
 
 
-def _lane_piece(lane_map: object, lane: int, s_from: float, s_to: float) -> np.ndarray:
+def _lane_piece(lane_map: LaneMap, lane: int, s_from: float, s_to: float) -> np.ndarray:
     """`(num_points, 2)` lane `lane`'s centreline between arc lengths `s_from` and `s_to` [m]."""
     line = lane_map.centerlines[lane]
     s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
@@ -203,7 +203,7 @@ def _lane_piece(lane_map: object, lane: int, s_from: float, s_to: float) -> np.n
     return np.concatenate([ends[:1], inner, ends[1:]])
 
 
-def _s_on_lane(lane_map: object, lane: int, point: np.ndarray) -> float:
+def _s_on_lane(lane_map: LaneMap, lane: int, point: np.ndarray) -> float:
     """The arc length [m] on `lane` closest to `point`."""
     line = lane_map.centerlines[lane]
     s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])

@@ -211,7 +211,7 @@ def _read_dt(metadata: dict) -> float:
 
 def _read_lanes(
     features: dict, connect_tol: float, *, use_limits: bool
-) -> tuple[object | None, np.ndarray]:
+) -> tuple[LaneMap | None, np.ndarray]:
     """The `LaneMap` of the lane features (None when there is none) and each lane's limit [m/s]."""
 
     centerlines, widths, limits, pieces = [], [], [], []
@@ -263,7 +263,7 @@ def _distinct(points: np.ndarray) -> np.ndarray | None:
     return xy if len(xy) >= 2 else None
 
 
-def _polygon(points: object) -> object | None:
+def _polygon(points: object) -> shapely.Geometry | None:
     """A valid shapely polygon of a point list `(P, >=2)`, or None."""
     if points is None:
         return None

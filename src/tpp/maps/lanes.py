@@ -110,7 +110,7 @@ class LaneMap:
     left: np.ndarray
     right: np.ndarray
     speed_limits: np.ndarray
-    drivable: object
+    drivable: shapely.Geometry
     # derived, flat over all segments of all lanes (segments of a lane are contiguous, in order)
     seg_start: np.ndarray = field(init=False, repr=False, compare=False)  # (S, 2)
     seg_end: np.ndarray = field(init=False, repr=False, compare=False)  # (S, 2)
@@ -197,7 +197,7 @@ class LaneMap:
         left: Sequence[int] | np.ndarray | None = None,
         right: Sequence[int] | np.ndarray | None = None,
         speed_limits: float | Sequence[float] | np.ndarray | None = None,
-        drivable: object | None = None,
+        drivable: shapely.Geometry | None = None,
         lane_polygons: Sequence[object] | None = None,
         connect_tol: float = 0.5,
     ) -> LaneMap:
@@ -551,7 +551,7 @@ def _default_drivable(
     widths: np.ndarray,
     successors: tuple[tuple[int, ...], ...],
     predecessors: tuple[tuple[int, ...], ...],
-) -> object:
+) -> shapely.Geometry:
     pieces = [
         shapely.LineString(line).buffer(0.5 * w + DRIVABLE_GROWTH, cap_style="flat")
         for line, w in zip(lines, widths)

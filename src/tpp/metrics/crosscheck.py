@@ -171,7 +171,7 @@ def _obb(pycrcc: types.ModuleType, state: np.ndarray, extent: np.ndarray) -> obj
     )
 
 
-def _nearest_gap(rollout: Rollout, footprint: object, t: int) -> float:
+def _nearest_gap(rollout: Rollout, footprint: shapely.Geometry, t: int) -> float:
     """Distance [m] from the ego's box to the nearest valid agent's box at step `t`."""
     valid = np.flatnonzero(rollout.agent_valid[:, t])
     if len(valid) == 0:
@@ -183,13 +183,15 @@ def _nearest_gap(rollout: Rollout, footprint: object, t: int) -> float:
     return float(shapely.distance(footprint, boxes).min())
 
 
-def _outside_areas(footprint: object, ours: object | None, theirs: object) -> list[float]:
+def _outside_areas(
+    footprint: shapely.Geometry, ours: shapely.Geometry | None, theirs: shapely.Geometry
+) -> list[float]:
     """`[area outside our road, area outside theirs]` of the ego footprint [m^2]."""
     outside_ours = footprint.area if ours is None else footprint.difference(ours).area
     return [round(float(outside_ours), 4), round(float(footprint.difference(theirs).area), 4)]
 
 
-def _frame_offset(rollout: Rollout, road: object) -> float:
+def _frame_offset(rollout: Rollout, road: shapely.Geometry) -> float:
     """How far [m] the bounds of the rollout's drivable area are from those of their road (0 when
     the rollout has no map to compare)."""
     ours = getattr(rollout.lane_map, "drivable", None)
@@ -198,7 +200,7 @@ def _frame_offset(rollout: Rollout, road: object) -> float:
     return float(np.abs(np.asarray(shapely.bounds(ours)) - shapely.bounds(road)).max())
 
 
-def _as_shapely(road_polygons: object) -> object:
+def _as_shapely(road_polygons: object) -> shapely.Geometry:
     """The union of a ShapeGroup of `pycrcc.Polygon`s as a shapely geometry."""
     pieces = [
         shapely.Polygon(polygon.vertices(), polygon.hole_vertices())
