@@ -10,6 +10,7 @@ from __future__ import annotations
 import inspect
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import shapely
@@ -83,6 +84,17 @@ class _Spawner:
             if self.try_add(lane, s, speed, extent):
                 return True
         return False
+
+    def scene(self, ego: EgoState, route: np.ndarray, speed_limit: float) -> Scene:
+        """The scene of the ego and the vehicles placed, on this lane map."""
+        return Scene(
+            ego=ego,
+            agents=self.agents(),
+            lane_map=self.lane_map,
+            route=route,
+            speed_limit=speed_limit,
+            dt=DT,
+        )
 
     def agents(self, start: int = 1) -> Agents:
         """The vehicles from index `start` on (index 0 is the ego) with constant-speed history."""
@@ -167,14 +179,7 @@ def highway(
         lane = int(order[attempts % num_lanes])
         attempts += 1
         placed += spawner.add_random(lane, (ego_s - 60.0, ego_s + 160.0), (20.0, 30.0), tries=10)
-    scene = Scene(
-        ego=ego,
-        agents=spawner.agents(),
-        lane_map=lane_map,
-        route=lane_map.centerlines[ego_lane],
-        speed_limit=speed_limit,
-        dt=DT,
-    )
+    scene = spawner.scene(ego, lane_map.centerlines[ego_lane], speed_limit)
     return scene, {"ego_lane": ego_lane}
 
 
@@ -242,14 +247,7 @@ def merge(
             continue
         extent = (float(rng.uniform(4.5, 5.0)), float(rng.uniform(1.8, 2.0)))
         placed += spawner.try_add(lane, float(s), speed, extent)
-    scene = Scene(
-        ego=ego,
-        agents=spawner.agents(),
-        lane_map=lane_map,
-        route=_route(lane_map, route_lanes),
-        speed_limit=speed_limit,
-        dt=DT,
-    )
+    scene = spawner.scene(ego, _route(lane_map, route_lanes), speed_limit)
     return scene, {"ego_lane": ego_lane, "route_lanes": route_lanes}
 
 
@@ -344,14 +342,7 @@ def intersection(
         placed += spawner.try_add(
             5 * agent_arm, float(s), speed, (rng.uniform(4.5, 5.0), rng.uniform(1.8, 2.0))
         )
-    scene = Scene(
-        ego=ego,
-        agents=spawner.agents(),
-        lane_map=lane_map,
-        route=_route(lane_map, route_lanes),
-        speed_limit=speed_limit,
-        dt=DT,
-    )
+    scene = spawner.scene(ego, _route(lane_map, route_lanes), speed_limit)
     return scene, {"ego_lane": 0, "ego_turn": turn, "route_lanes": route_lanes}
 
 
@@ -391,17 +382,7 @@ def make_scene(name: str, seed: int = 0, **overrides: float) -> Scene:
     query = "".join(f"&{k}={v}" for k, v in sorted(overrides.items()))
     metadata = {"source": "synthetic", "scene": name, "seed": seed, "overrides": dict(overrides)}
     metadata.update(info)
-    return Scene(
-        ego=scene.ego,
-        agents=scene.agents,
-        lane_map=scene.lane_map,
-        route=scene.route,
-        goal=None,
-        dt=scene.dt,
-        name=f"synthetic:{name}?seed={seed}{query}",
-        speed_limit=scene.speed_limit,
-        metadata=metadata,
-    )
+    return replace(scene, goal=None, name=f"synthetic:{name}?seed={seed}{query}", metadata=metadata)
 
 
 def _parse_number(key: str, text: str) -> int | float:
