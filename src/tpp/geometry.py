@@ -101,21 +101,6 @@ def circle_gaps(
     return distance - (radius_a + radius_b)[..., None, None]
 
 
-def box_clearance(
-    center_a: np.ndarray,
-    yaw_a: np.ndarray,
-    extent_a: np.ndarray,
-    center_b: np.ndarray,
-    yaw_b: np.ndarray,
-    extent_b: np.ndarray,
-    num_circles: int = 3,
-) -> np.ndarray:
-    """A conservative clearance between oriented boxes [m], negative when they overlap: the
-    smallest gap between their covering circles, so it never exceeds the true gap."""
-    gaps = circle_gaps(center_a, yaw_a, extent_a, center_b, yaw_b, extent_b, num_circles)
-    return gaps.min(axis=(-1, -2))
-
-
 def box_gap(
     center_a: np.ndarray,
     yaw_a: np.ndarray,
