@@ -1,6 +1,6 @@
 """The NGSIM scenes in the built-in simulator and in SUMO, side by side: TPP, NCE, NCR, NCG.
 
-    python benchmarks/sumo_ngsim.py --data ../shared/data --out results/sumo_ngsim
+    python benchmarks/sumo_ngsim.py --data ../shared/data --out ../runs/sumo_ngsim
         [--planners tpp,nce,ncr,ncg] [--predictor kinematic] [--duration 8] [--every K]
 
 The planning problem's ego of each scene drives for `--duration` seconds, replanning every 0.2 s,
@@ -20,7 +20,15 @@ from pathlib import Path
 from tqdm import tqdm
 
 from tpp.data.sources import expand_sources
-from tpp.eval.runner import OPTIONAL_RATES, SUMMARY_KEYS, EvalConfig, evaluate, read_records
+from tpp.eval.resume import EPISODES_FILE, finished_keys
+from tpp.eval.runner import (
+    OPTIONAL_RATES,
+    SUMMARY_KEYS,
+    EvalConfig,
+    evaluate,
+    plan_episodes,
+    read_records,
+)
 from tpp.io import atomic_path
 from tpp.sim.closed_loop import SimConfig
 
@@ -32,7 +40,7 @@ COLUMNS = (*SUMMARY_KEYS, *OPTIONAL_RATES)
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", default="../shared/data")
-    parser.add_argument("--out", default="results/sumo_ngsim")
+    parser.add_argument("--out", default="../runs/sumo_ngsim")
     parser.add_argument("--planners", default=",".join(PLANNERS))
     parser.add_argument("--predictor", default="kinematic")
     parser.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
@@ -46,15 +54,11 @@ def main() -> None:
     summaries = {}
     sim = SimConfig(duration=args.duration, spawn=0)
     for simulator in SIMULATORS:
-        records = read_records(out / simulator / "episodes.jsonl")
-        wanted = set(scenes)
-        done = {  # resumed: already there
-            r["key"]
-            for r in records
-            if "error" not in r and r["source"] in wanted and r["planner"] in planners
+        wanted = {
+            e.key for e in plan_episodes(scenes, planners, args.predictor, False, sim=simulator)
         }
-        total = len(scenes) * len(planners)
-        with tqdm(total=total, initial=len(done), desc=simulator, unit="ep") as bar:
+        done = finished_keys(out / simulator / EPISODES_FILE) & wanted  # resumed: already there
+        with tqdm(total=len(wanted), initial=len(done), desc=simulator, unit="ep") as bar:
             summaries[simulator] = evaluate(
                 scenes,
                 planners,

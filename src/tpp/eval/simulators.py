@@ -46,6 +46,9 @@ class BuiltinSimulator:
 
 @dataclass(frozen=True)
 class EvalConfig:
+    """The settings every episode of one evaluation shares: the simulation, the planners', which
+    egos and seeds, and the simulator."""
+
     sim: SimConfig = field(default_factory=SimConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     all_egos: bool = False  # also run every other long, moving vehicle track as the ego

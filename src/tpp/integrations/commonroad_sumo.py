@@ -37,6 +37,7 @@ from tpp.dynamics import step as unicycle_step
 from tpp.geometry import wrap_angle
 from tpp.metrics.crosscheck import crosscheck
 from tpp.metrics.rollout import episode_metrics
+from tpp.planner.tpp import Planner
 from tpp.sim.closed_loop import SimConfig, Simulation
 from tpp.sim.protocol import Episode
 from tpp.types import Agents, EgoState, Rollout, Scene, SceneLog, State
@@ -104,7 +105,7 @@ def find_sumo() -> Path:
 
 
 def run_sumo_episode(
-    path: str | Path, planner: object, config: SumoEpisodeConfig | None = None
+    path: str | Path, planner: Planner, config: SumoEpisodeConfig | None = None
 ) -> SumoEpisode:
     """Drive the planning problem's ego of the CommonRoad scenario at `path` with `planner`
     (`plan(Scene) -> Plan`) among SUMO vehicles for `config.duration`.
@@ -211,7 +212,7 @@ def follow_plan(ego: np.ndarray, reference: np.ndarray, num_steps: int, dt: floa
 
 
 def _make_adapter(
-    modules: dict, planner: object, scene_log: SceneLog, num_hist: int, replan_steps: int
+    modules: dict, planner: Planner, scene_log: SceneLog, num_hist: int, replan_steps: int
 ) -> object:
     """A `TrajectoryPlannerInterface` that plans with `planner` (built here, as the interface
     class is only importable with commonroad-sumo's commonroad-io)."""
@@ -529,7 +530,7 @@ class SumoSimulator:
     sim: SimConfig = field(default_factory=SimConfig)
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)
 
-    def run(self, episode: Episode, planner: object) -> dict:
+    def run(self, episode: Episode, planner: Planner | None) -> dict:
         if episode.ego:
             raise ValueError("--sim sumo drives the planning problem's ego only (no --ego)")
         sumo_config = episode_config(replace(self.sim, seed=episode.seed))

@@ -14,6 +14,9 @@ identically for all planners.
 
 highway-env's reward functions are not used (those of `merge-v0` and `roundabout-v0` reject
 continuous actions): the environment is a subclass whose rewards are zero.
+
+`HighwaySimulator` puts this behind `tpp.sim.protocol.Simulator`, for `tpp eval --sim highway`
+and `tpp highway`.
 """
 
 from __future__ import annotations
@@ -59,9 +62,6 @@ MARGIN_TIME = 0.07  # [s] the collision margin grows with speed: this many secon
 
 LaneKey = tuple[str, str, int]
 
-HIGHWAY_PLANNER_CONFIG = HIGHWAY_PLANNER
-"""The planner settings for highway-env (`tpp.config.HIGHWAY_PLANNER`)."""
-
 
 def _require_highway_env():
     """Import highway-env (which registers its environments) or say which extra to install."""
@@ -92,7 +92,7 @@ class HighwayConfig:
     num_hist: int = NUM_HIST
     curve_lat_accel: float = CURVE_LAT_ACCEL  # [m/s^2] see `curve_speed`
     margin_time: float = MARGIN_TIME  # [s] see `collision_margin`
-    planner_config: PlannerConfig = HIGHWAY_PLANNER_CONFIG
+    planner_config: PlannerConfig = HIGHWAY_PLANNER
 
     def __post_init__(self) -> None:
         if self.planner not in HIGHWAY_PLANNERS:
