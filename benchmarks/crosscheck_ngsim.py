@@ -13,12 +13,13 @@ which ignore it and so collide and leave the road: at the initial speed and head
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import time
 from pathlib import Path
 
 import numpy as np
+
+from tpp.eval.pool import process_map
 
 DEFAULT_SCENES = Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad_ngsim"
 TESTS = ("collision", "offroad", "road_edge")
@@ -145,11 +146,7 @@ def main() -> None:
     if not files:
         raise SystemExit(f"no CommonRoad files in {args.scenes}")
     started = time.perf_counter()
-    if args.workers > 1:
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            scenes = pool.map(run_scene, files, chunksize=1)
-    else:
-        scenes = [run_scene(path) for path in files]
+    scenes = list(process_map(run_scene, files, args.workers, is_ordered=True))
     failed = [s for s in scenes if "error" in s]
     summary = totals(scenes)
     write_json(

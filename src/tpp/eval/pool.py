@@ -6,12 +6,16 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import socket
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import TypeVar
 
 from tpp.eval.simulators import EvalConfig, make_episode_planner, open_simulator
 from tpp.sim.protocol import Episode, episode_record
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 
 def run_episode(episode: Episode, config: EvalConfig) -> dict:
@@ -32,13 +36,22 @@ def episode_results(
     `workers` local processes (one: in this process, in order)."""
     if ray_address:
         yield from _ray_results(todo, config, ray_address)
-    elif workers > 1:
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(workers) as pool:
-            yield from pool.imap_unordered(_run_packed, [(e, config) for e in todo])
     else:
-        for episode in todo:
-            yield run_episode(episode, config)
+        yield from process_map(_run_packed, [(e, config) for e in todo], workers)
+
+
+def process_map(
+    function: Callable[[T], R], items: list[T], workers: int = 1, is_ordered: bool = False
+) -> Iterator[R]:
+    """`function` of every item: in this process, in order, for one worker; else in `workers`
+    fresh ("spawn") processes, as they finish (in order with `is_ordered`). `function` must be
+    importable by name in the workers."""
+    if workers <= 1:
+        yield from map(function, items)
+        return
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        results = pool.imap if is_ordered else pool.imap_unordered
+        yield from results(function, items)
 
 
 def _run_packed(args: tuple[Episode, EvalConfig]) -> dict:
