@@ -6,11 +6,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tpp.cli import main
-from tpp.config import DynamicLimits, PlannerConfig, SamplerConfig
+from tpp.config import CostWeights, DynamicLimits, PlannerConfig, SamplerConfig
 from tpp.data.synthetic import make_scene
 from tpp.planner.cost import (
     TERM_NAMES,
     collision_penalty,
+    headway_penalty,
     stage_costs,
 )
 from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice
@@ -248,3 +249,38 @@ def test_offroad_cost_sees_a_notch_between_the_footprints_corners():
         corners = box_corners(states[0, :1, :2], states[0, :1, 3], extent)
         assert bool(lane_map.covers_footprints(corners)[0]) == is_covered
         assert (terms["offroad"][0] > 0) == (not is_covered), left_edge
+
+
+@pytest.mark.parametrize("yaw", [0.0, 2.0])
+def test_headway_penalty_counts_only_agents_close_ahead_in_the_ego_path(yaw):
+    ego = np.zeros((1, 1, 4))
+    ego[..., State.V], ego[..., State.YAW] = 20.0, yaw  # desired gap 20 m at 1 s
+    extent = np.array([4.5, 2.0])
+    # (ahead, left) in the ego's frame [m]: 15 ahead, 40 ahead, 15 ahead one lane over, behind,
+    # overlapping
+    places = np.array([[15.0, 0.0], [40.0, 0.0], [15.0, 3.5], [-15.0, 0.0], [3.0, 0.5]])
+    rotation = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    agents = np.zeros((1, len(places), 1, 1, 4))
+    agents[:, :, 0, 0, :2] = places @ rotation.T
+    agents[..., State.YAW] = yaw
+    penalty = headway_penalty(ego, extent, agents, extent[None], time_gap=1.0)[0, :, 0]
+    gap = 15.0 - 4.5
+    np.testing.assert_allclose(penalty, [(1 - gap / 20.0) ** 2, 0.0, 0.0, 0.0, 1.0])
+
+
+def test_headway_term_is_off_by_default_and_slows_a_close_follower():
+    scene = make_scene("highway", seed=0)
+    ego = scene.ego
+    states = np.zeros((1, 10, 4))
+    states[0, :, :2] = [ego.x + 12 * np.cos(ego.yaw), ego.y + 12 * np.sin(ego.yaw)]
+    states[0, :, State.V], states[0, :, State.YAW] = ego.speed, ego.yaw
+    leader = Agents(
+        states=states, valid=np.ones((1, 10), bool), extent=np.array([[4.5, 2.0]]), kind=np.zeros(1)
+    )
+    close = Scene(ego=ego, agents=leader, lane_map=scene.lane_map, speed_limit=ego.speed + 5.0)
+    plain = make_planner("tpp", "cv").plan(close)
+    assert plain.cost_terms["headway"] == 0.0
+    config = PlannerConfig(cost=CostWeights(headway=100.0))
+    careful = make_planner("tpp", "cv", config).plan(close)
+    assert careful.cost_terms["headway"] > 0.0
+    assert careful.trajectory[-1, State.V] < plain.trajectory[-1, State.V]

@@ -392,3 +392,28 @@ def test_negative_speed_and_bad_shape_are_rejected():
         sample_tree(np.array([0.0, 0.0, -1.0, 0.0]), SamplerConfig())
     with pytest.raises(ValueError, match="shape"):
         sample_tree(np.zeros(3), SamplerConfig())
+
+
+def test_spread_selection_spreads_the_terminals():
+    root = np.array([0.0, 0.0, 12.0, 0.0])
+    spread_config = SamplerConfig(selection="spread", num_stages=1, max_children=6)
+    spread = sample_tree(root, spread_config, LANE_MAP)
+    check_tree(spread, spread_config)
+    assert spread.stages[0].num_nodes == 6
+
+    def min_gap(tree):
+        end = tree.stages[0].states[:, -1, :3]
+        gap = np.linalg.norm(end[:, None] - end[None], axis=-1)
+        return gap[~np.eye(len(end), dtype=bool)].min()
+
+    random_gaps = [
+        min_gap(
+            sample_tree(
+                root, dataclasses.replace(spread_config, selection="random", seed=s), LANE_MAP
+            )
+        )
+        for s in range(10)
+    ]
+    assert min_gap(spread) >= np.median(random_gaps)
+    again = sample_tree(root, dataclasses.replace(spread_config, seed=99), LANE_MAP)
+    np.testing.assert_array_equal(again.stages[0].states, spread.stages[0].states)

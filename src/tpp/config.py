@@ -55,7 +55,9 @@ class SamplerConfig:
     lane_offsets: tuple[float, ...] = (-0.8, 0.0, 0.8)  # [m] left positive
     lane_speed_deltas: tuple[float, ...] = (-3.0, 0.0, 2.0)  # [m/s] relative to the current speed
     use_neighbour_lanes: bool = True
-    max_children: int = 10  # children kept per node, picked at random among the feasible
+    max_children: int = 10  # children kept per node among the feasible
+    # "random" (the paper's pick) or "spread" (greedy farthest terminals: the HIGHWAY_PLANNER preset)
+    selection: str = "random"
     seed: int = 0
     limits: DynamicLimits = field(default_factory=DynamicLimits)
 
@@ -66,6 +68,10 @@ class SamplerConfig:
         _require(self.dt > 0, f"SamplerConfig.dt must be > 0, got {self.dt}")
         _whole_steps(self.stage_duration, self.dt, "SamplerConfig.stage_duration")
         _require(self.max_children >= 2, "SamplerConfig.max_children must be >= 2")
+        _require(
+            self.selection in ("random", "spread"),
+            f"SamplerConfig.selection must be 'random' or 'spread', got {self.selection!r}",
+        )
         _require(
             len(self.accels) > 0 and len(self.yaw_rates) > 0,
             "SamplerConfig.accels and yaw_rates must not be empty",
@@ -85,6 +91,9 @@ class CostWeights:
     """Weights of the running cost terms; each term is integrated over a stage (sum x dt)."""
 
     collision: float = 500.0
+    headway: float = (
+        0.0  # following closer than `headway_time`: 0 by default, HIGHWAY_PLANNER's 100
+    )
     offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
@@ -96,6 +105,7 @@ class CostWeights:
     yaw_rate: float = 0.5
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
+    headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -138,7 +148,13 @@ class PlannerConfig:
 
 
 HIGHWAY_PLANNER = PlannerConfig(
-    sampler=SamplerConfig(yaw_rates=(-0.8, -0.4, -0.15, 0.0, 0.15, 0.4, 0.8))  # [rad/s]
+    sampler=SamplerConfig(
+        yaw_rates=(-0.8, -0.4, -0.15, 0.0, 0.15, 0.4, 0.8),  # [rad/s] turns of 13 m radius at 8 m/s
+        selection="spread",
+    ),
+    cost=CostWeights(headway=100.0),
 )
 """The planner settings for highway-env: intersections and roundabouts need sharper turns than the
-default grid holds (0.8 rad/s is a turn of 13 m radius at 8 m/s)."""
+default grid holds, the turning lane terminals must survive the pick of children (a random pick
+often dropped every turn), and at 25-30 m/s the ego must keep a following distance the collision
+margin alone does not give."""

@@ -20,6 +20,7 @@ ROUTE_MARGIN = 20.0  # [m] the route is projected onto within this of the states
 
 TERM_NAMES = (
     "collision",
+    "headway",
     "offroad",
     "lane_distance",
     "lane_heading",
@@ -60,6 +61,17 @@ def stage_costs(
             weights.collision_margin,
         )
         stage_terms["collision"] = collision.sum(-1) * ego_tree.dt
+        if weights.headway > 0:
+            headway = headway_penalty(
+                ego_stage.states[:, 1:],
+                scene.ego.extent,
+                scenario_stage.states,
+                scenario_tree.agent_extent,
+                weights.headway_time,
+            )
+            stage_terms["headway"] = headway.sum(-1) * ego_tree.dt
+        else:
+            stage_terms["headway"] = np.zeros(shape)
         totals.append(sum(getattr(weights, name) * stage_terms[name] for name in TERM_NAMES))
         for name in TERM_NAMES:
             terms[name].append(stage_terms[name])
@@ -131,6 +143,49 @@ def collision_penalty(
     )
     margin = max(margin, 1e-6)
     penalty = np.square(np.maximum(0.0, 1.0 - gaps.min((-1, -2)) / margin))
+    np.add.at(out, (node, mode, step), penalty)
+    return out
+
+
+HEADWAY_MIN_GAP = 2.0  # [m] the desired gap at standstill
+HEADWAY_LATERAL_SLACK = 0.3  # [m] an agent this much beside the ego's width is still ahead of it
+
+
+def headway_penalty(
+    ego: np.ndarray,
+    ego_extent: np.ndarray,
+    agents: np.ndarray,
+    agent_extent: np.ndarray,
+    time_gap: float,
+) -> np.ndarray:
+    """Penalty on following too closely, per step: `(n, M, T)` like `collision_penalty`.
+
+    An agent is ahead of the ego when its centre is in front of the ego's and less than half the
+    two widths (plus `HEADWAY_LATERAL_SLACK`) to the side, in the ego's frame. The bumper gap `g`
+    [m] to it (centre distance along the ego's heading less half the two lengths) is compared with
+    the desired gap `g* = max(HEADWAY_MIN_GAP, v * time_gap)` at the ego's speed `v`; each agent
+    ahead closer than that adds `(1 - g / g*)^2` (at most 1: overlap is the collision term's).
+    """
+    num_nodes, num_steps = ego.shape[0], ego.shape[1]
+    num_modes, num_agents = agents.shape[1], agents.shape[2]
+    out = np.zeros((num_nodes, num_modes, num_steps))
+    if num_agents == 0:
+        return out
+    desired = np.maximum(HEADWAY_MIN_GAP, ego[..., State.V] * time_gap)  # (n, T)
+    half_length = 0.5 * (ego_extent[0] + agent_extent[:, 0])  # (A,)
+    half_width = 0.5 * (ego_extent[1] + agent_extent[:, 1]) + HEADWAY_LATERAL_SLACK
+    agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
+    ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
+    offset = agent_xy - ego_xy  # (n, M, A, T)
+    reach = desired[:, None, None, :] + half_length[:, None] + half_width[:, None]
+    node, mode, agent, step = np.nonzero(np.abs(offset) < reach)
+    if node.size == 0:
+        return out
+    # the offset in the ego's frame: rotate by -yaw
+    local = offset[node, mode, agent, step] * np.exp(-1j * ego[node, step, State.YAW])
+    gap = local.real - half_length[agent]
+    is_ahead = (local.real > 0) & (np.abs(local.imag) < half_width[agent])
+    penalty = np.where(is_ahead, np.square(np.clip(1.0 - gap / desired[node, step], 0.0, 1.0)), 0.0)
     np.add.at(out, (node, mode, step), penalty)
     return out
 

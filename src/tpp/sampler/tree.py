@@ -34,6 +34,7 @@ REVERSE_TOLERANCE = 0.05  # [m/s] velocity against the heading that counts as re
 HEADING_TOLERANCE = 1e-6  # [rad] slack on the heading change per step
 MAX_LANE_DISTANCE = 5.0  # [m] a node farther from every lane gets no lane terminals
 DUPLICATE_DISTANCE = 0.05  # [m, m/s] a terminal this close to a straight child's end repeats it
+SPREAD_SPEED_WEIGHT = 1.0  # [s] weight of speed against position in 'spread' selection
 NUM_STRAIGHT = 2  # candidates 0 (constant velocity) and 1 (maximum braking) of every node
 _LANE_OWN, _LANE_LEFT, _LANE_RIGHT = 0, 1, 2
 ROUTE_FORK_LENGTH = 20.0  # [m] of each successor lane compared with the route at a fork
@@ -212,7 +213,13 @@ def _sample_stage(
     is_feasible = np.zeros((num_parents, num_candidates), bool)
     is_feasible[:, :NUM_STRAIGHT] = is_straight_kept
     is_feasible[owner, NUM_STRAIGHT + which] = spline.is_feasible
-    keep = _select_random(is_feasible, config.max_children, rng)
+    if config.selection == "spread":
+        end = np.zeros((num_parents, num_candidates, 3))
+        end[:, :NUM_STRAIGHT] = straight_end
+        end[owner, NUM_STRAIGHT + which] = spline.end
+        keep = _select_spread(end, is_feasible, config.max_children)
+    else:
+        keep = _select_random(is_feasible, config.max_children, rng)
 
     # column of the stacked [straight (P * 2), spline (N)] arrays of each (parent, candidate)
     column = np.empty((num_parents, num_candidates), dtype=np.intp)
@@ -517,4 +524,32 @@ def _select_random(
     rows = np.arange(len(keys))[:, None]
     keep = np.zeros(is_feasible.shape, bool)
     keep[rows, order] = keys[rows, order] < 1.5
+    return keep
+
+
+def _select_spread(end: np.ndarray, is_feasible: np.ndarray, max_children: int) -> np.ndarray:
+    """`(P, C)` mask: the feasible straight candidates plus a greedy farthest-point choice of
+    feasible others on terminal `(x, y, v)`; `end`: `(P, C, 3)` terminal `[x, y, v]`."""
+    fx, fy = end[..., 0], end[..., 1]
+    fv = SPREAD_SPEED_WEIGHT * end[..., 2]
+    rows = np.arange(len(end))
+
+    def squared_distance(pick: np.ndarray) -> np.ndarray:  # (P,) -> (P, C)
+        px, py, pv = fx[rows, pick, None], fy[rows, pick, None], fv[rows, pick, None]
+        return (fx - px) ** 2 + (fy - py) ** 2 + (fv - pv) ** 2
+
+    keep = np.zeros(is_feasible.shape, bool)
+    keep[:, :NUM_STRAIGHT] = is_feasible[:, :NUM_STRAIGHT]
+    dist = np.full(is_feasible.shape, np.inf)
+    for j in range(NUM_STRAIGHT):
+        d = squared_distance(np.full(len(end), j))
+        dist = np.where(keep[:, j, None], np.minimum(dist, d), dist)
+    for _ in range(max_children - NUM_STRAIGHT):
+        score = np.where(is_feasible & ~keep, dist, -1.0)
+        pick = np.argmax(score, axis=1)
+        has_pick = score[rows, pick] >= 0.0
+        if not has_pick.any():
+            break
+        keep[rows[has_pick], pick[has_pick]] = True
+        dist = np.where(has_pick[:, None], np.minimum(dist, squared_distance(pick)), dist)
     return keep
