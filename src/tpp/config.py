@@ -91,9 +91,7 @@ class CostWeights:
     """Weights of the running cost terms; each term is integrated over a stage (sum x dt)."""
 
     collision: float = 500.0
-    headway: float = (
-        0.0  # following closer than `headway_time`: 0 by default, HIGHWAY_PLANNER's 100
-    )
+    headway: float = 0.0  # following closer than `headway_time` (HIGHWAY_PLANNER: 100)
     offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
