@@ -35,7 +35,10 @@ def test_plan_writes_the_plan_json(tmp_path, capsys):
     assert main([*argv, "--set", "planner.sampler.max_children=4"]) == 0
     data = json.loads(out.read_text())
     assert len(data["ego_tree"]["stages"]) == 2
-    assert "collision" in data["plan"]["cost_terms"] and "headway" not in data["plan"]["cost_terms"]
+    assert (
+        "collision" in data["plan"]["cost_terms"]
+        and "route_heading" not in data["plan"]["cost_terms"]
+    )
     assert data["ego_tree"]["stages"][0]["states"]  # at most 4 children of the root
     assert len(data["ego_tree"]["stages"][0]["states"]) <= 4
     assert "cost terms of the plan" in capsys.readouterr().out
@@ -129,9 +132,9 @@ def test_setting_errors_name_the_field(tmp_path, capsys):
     assert main(["plan", "--scene", SCENE, "--set", "planner.cost.collision"]) == 2
     assert "NAME=VALUE" in capsys.readouterr().err
     path = tmp_path / "bad.toml"
-    path.write_text("[planner.cost]\nheadway = 1.0\n")
+    path.write_text("[planner.cost]\nroute_heading = 1.0\n")
     assert main(["plan", "--scene", SCENE, "--config", str(path)]) == 2
-    assert "unknown setting 'planner.cost.headway'" in capsys.readouterr().err
+    assert "unknown setting 'planner.cost.route_heading'" in capsys.readouterr().err
     path.write_text('[planner.cost]\ncollision = "high"\n')
     assert main(["plan", "--scene", SCENE, "--config", str(path)]) == 2
     assert "planner.cost.collision: 'high' is not float" in capsys.readouterr().err
@@ -189,3 +192,47 @@ def test_console_script_version():
         [sys.executable, "-m", "tpp.cli", "--version"], capture_output=True, text=True
     )
     assert done.stdout.strip() == "tpp 0.1.0"
+
+
+def test_cli_sim_writes_a_gif(tmp_path):
+    gif = tmp_path / "episode.gif"
+    code = main(
+        [
+            "sim",
+            "--scene",
+            "synthetic:intersection?seed=1",
+            "--planner",
+            "tpp",
+            "--predictor",
+            "kinematic",
+            "--duration",
+            "1.0",
+            "--gif",
+            str(gif),
+        ]
+    )
+    assert code == 0 and gif.stat().st_size > 10_000
+
+
+def test_cli_demo(tmp_path):
+    assert main(["demo", "--out", str(tmp_path), "--duration", "1.0"]) == 0
+    assert (tmp_path / "demo.gif").exists()
+    assert "tpp" in (tmp_path / "demo.md").read_text()
+
+
+def test_cli_sim_refuses_a_negative_brake_rate(capsys):
+    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--brake-rate", "-1"])
+    assert code == 2
+    assert "brake_rate must be >= 0" in capsys.readouterr().err
+
+
+def test_cli_passes_the_inattentive_share(capsys):
+    from tpp.cli import build_parser, settings_from_args
+
+    args = build_parser().parse_args(["eval", "--scenes", "x", "--out", "y"])
+    assert settings_from_args(args).sim.inattentive == 0.0
+    args = build_parser().parse_args(["sim", "--inattentive", "0.25"])
+    assert settings_from_args(args).sim.inattentive == 0.25
+    code = main(["sim", "--scene", "synthetic:highway?seed=0", "--inattentive", "2"])
+    assert code == 2
+    assert "inattentive must be in [0, 1]" in capsys.readouterr().err
