@@ -10,8 +10,8 @@ import itertools
 import numpy as np
 import pytest
 import torch
-
 from test_learned import _tiny_windows, tiny_train_config
+
 from tpp import commands_learning as commands
 from tpp.cli import main
 from tpp.data.synthetic import make_scene

@@ -10,8 +10,8 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from test_learned import _tiny_windows, check_layout, tiny_train_config
+
 from tpp.commands_learning import MODEL_CHOICES
 from tpp.config import PredictorConfig
 from tpp.data.synthetic import make_scene
