@@ -41,7 +41,7 @@ def run_scene(path: str) -> dict:
     try:
         log = load_log(path)
         # the planning problem's ego exists at step 0 only, so the episode starts there
-        simulation = Simulation.create(log, SimConfig(duration=8.0, start_step=0))
+        simulation = Simulation.create(log, SimConfig(duration=8.0, start_step=0, spawn=0))
         initial_speed = float(log.states[log.ego_index, 0, State.V])
         rollouts = {
             "closed_loop": rollout(simulation, make_planner("tpp", "kinematic")),

@@ -60,7 +60,7 @@ def sim_realtime_factor(duration: float = 8.0) -> float:
     from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 
     simulation = Simulation.create(
-        log_from_scene(parse_source(STANDARD_SCENE)), SimConfig(duration=duration)
+        log_from_scene(parse_source(STANDARD_SCENE)), SimConfig(duration=duration, spawn=0)
     )
     planner = make_planner("tpp", "kinematic", PlannerConfig())
     start = time.perf_counter()

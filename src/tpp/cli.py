@@ -46,7 +46,7 @@ COMMAND_SECTIONS = {
     "config": tuple(field.name for field in fields(EvalConfig)),
 }
 # settings that differ from the dataclass default for one simulator (file and flags still win)
-SIMULATOR_DEFAULTS = {"builtin": {"sim.spawn": 4}}
+SIMULATOR_DEFAULTS = {"sumo": {"sim.spawn": 0}}  # SUMO re-simulates the logged traffic only
 SETTINGS_HELP = (
     "Any setting: --set NAME=VALUE (repeatable) or --config FILE.toml; `tpp config show` lists "
     "every NAME with its default. Precedence: defaults < --config < the flags above < --set."
@@ -292,7 +292,7 @@ def _demo(args: argparse.Namespace) -> int:
     for name in ("tpp", "ncr", "ncg"):
         simulation = Simulation.create(
             load_episode_log(args.scene),
-            SimConfig(duration=args.duration, keep_plans=name == "tpp"),
+            SimConfig(duration=args.duration, keep_plans=name == "tpp", spawn=0),
         )
         result = rollout(simulation, make_planner(name, args.predictor, PlannerConfig()))
         metrics = episode_metrics(result)

@@ -22,7 +22,7 @@ from tpp.integrations.highway_env import HighwayConfig
 from tpp.sim.closed_loop import SimConfig
 from tpp.sim.protocol import RECORD_FIELDS, Episode, Simulator, episode_record
 
-BUILTIN = EvalConfig(sim=SimConfig(duration=0.5))
+BUILTIN = EvalConfig(sim=SimConfig(duration=0.5, spawn=0))
 HIGHWAY = EvalConfig(simulator="highway", highway=HighwayConfig(duration=0.4))  # 2 policy steps
 TIMING = {"plan_ms", "plan_ms_p50", "plan_ms_p99"}  # differ from run to run
 
@@ -151,7 +151,7 @@ def test_a_simulator_stays_open_while_the_settings_do() -> None:
     assert isinstance(simulator, BuiltinSimulator)
     assert open_simulator(BUILTIN) is simulator
     assert open_simulator(replace_seeds(BUILTIN, (0,))) is simulator  # equal settings
-    assert open_simulator(EvalConfig(sim=SimConfig(duration=0.7))) is not simulator
+    assert open_simulator(EvalConfig(sim=SimConfig(duration=0.7, spawn=0))) is not simulator
 
 
 def test_highway_episodes_take_the_environment_ids_as_sources() -> None:
@@ -167,7 +167,9 @@ def test_highway_episodes_take_the_environment_ids_as_sources() -> None:
 def test_highway_records_only_its_own_settings_and_refuses_the_built_in_planners() -> None:
     settings = episode_settings(HIGHWAY)
     assert list(settings) == ["highway"] and settings["highway"]["duration"] == 0.4
-    derived = episode_settings(EvalConfig(simulator="highway", sim=SimConfig(duration=3.0)))
+    derived = episode_settings(
+        EvalConfig(simulator="highway", sim=SimConfig(duration=3.0, spawn=0))
+    )
     assert derived["highway"]["duration"] == 3.0  # without highway settings: sim's duration
     assert derived["highway"]["planner_config"] == json.loads(
         json.dumps(asdict(HighwayConfig().planner_config))

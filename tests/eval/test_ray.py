@@ -11,7 +11,7 @@ ray = pytest.importorskip("ray")
 
 SOURCES = ["synthetic:highway?seed=1", "synthetic:merge?seed=1"]
 TIMING = {"plan_ms", "plan_ms_p50", "plan_ms_p99"}  # differ from run to run
-CONFIG = EvalConfig(sim=SimConfig(duration=0.5))
+CONFIG = EvalConfig(sim=SimConfig(duration=0.5, spawn=0))
 
 
 def _records(out) -> dict[str, dict]:

@@ -16,7 +16,7 @@ from tpp.sim.closed_loop import SimConfig
 
 
 def test_eval_appends_resumes_and_summarizes(tmp_path):
-    config = EvalConfig(sim=SimConfig(duration=1.0))
+    config = EvalConfig(sim=SimConfig(duration=1.0, spawn=0))
     sources = ["synthetic:highway?seed=1", "synthetic:merge?seed=1"]
     summary = evaluate(sources, ["tpp", "ncg"], "kinematic", tmp_path, config)
     records = read_records(tmp_path / "episodes.jsonl")
@@ -39,7 +39,7 @@ def test_eval_appends_resumes_and_summarizes(tmp_path):
 
 
 def test_eval_refuses_to_resume_with_other_settings(tmp_path):
-    config = EvalConfig(sim=SimConfig(duration=0.5))
+    config = EvalConfig(sim=SimConfig(duration=0.5, spawn=0))
     sources = ["synthetic:highway?seed=1"]
     evaluate(sources, ["ncg"], "cv", tmp_path, config)
     recorded = json.loads((tmp_path / "settings.json").read_text())
@@ -48,7 +48,7 @@ def test_eval_refuses_to_resume_with_other_settings(tmp_path):
     with pytest.raises(ValueError, match=r"planner\.cost\.lane_heading 4\.0 -> 10\.0"):
         evaluate(sources, ["ncg"], "cv", tmp_path, other)
     with pytest.raises(ValueError, match=r"sim\.duration 0\.5 -> 1\.0"):
-        evaluate(sources, ["ncg"], "cv", tmp_path, EvalConfig(sim=SimConfig(duration=1.0)))
+        evaluate(sources, ["ncg"], "cv", tmp_path, EvalConfig(sim=SimConfig(duration=1.0, spawn=0)))
     assert len(read_records(tmp_path / "episodes.jsonl")) == 1  # nothing lost or mixed in
     # more seeds (and planners) with the same settings resume
     evaluate(sources, ["ncg", "tpp"], "cv", tmp_path, replace(config, seeds=(0, 1)))
@@ -64,7 +64,7 @@ def test_eval_refuses_to_resume_with_other_settings(tmp_path):
 def test_eval_reports_a_bad_scene_and_goes_on(tmp_path):
     bad = tmp_path / "broken.pkl"
     bad.write_bytes(b"not a pickle")
-    config = EvalConfig(sim=SimConfig(duration=0.5))
+    config = EvalConfig(sim=SimConfig(duration=0.5, spawn=0))
     summary = evaluate(
         [str(bad), "synthetic:highway?seed=2"], ["tpp"], "cv", tmp_path / "out", config
     )
@@ -108,7 +108,7 @@ def test_eval_killed_midway_resumes_without_losing_or_repeating(tmp_path):
 
 
 def test_eval_with_worker_processes_matches_serial(tmp_path):
-    config = EvalConfig(sim=SimConfig(duration=0.5))
+    config = EvalConfig(sim=SimConfig(duration=0.5, spawn=0))
     sources = ["synthetic:highway?seed=5", "synthetic:intersection?seed=5"]
     serial = evaluate(sources, ["tpp"], "cv", tmp_path / "serial", config)
     parallel = evaluate(sources, ["tpp"], "cv", tmp_path / "parallel", config, workers=2)

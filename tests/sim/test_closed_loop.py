@@ -51,7 +51,7 @@ def test_idm_agent_stops_behind_a_stopped_leader():
 
 def test_reactive_agents_brake_for_the_ego():
     scene = make_scene("highway", seed=0)
-    simulation = Simulation.create(log_from_scene(scene), SimConfig(duration=4.0))
+    simulation = Simulation.create(log_from_scene(scene), SimConfig(duration=4.0, spawn=0))
     behind = simulation.paths.points[:, 0]
     ego_xy = np.array([scene.ego.x, scene.ego.y])
     # the agent right behind the ego in its lane
@@ -120,7 +120,7 @@ def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
     lonely = Scene(
         ego=ego, agents=agents, lane_map=scene.lane_map, route=scene.route, speed_limit=25.0
     )
-    simulation = Simulation.create(log_from_scene(lonely), SimConfig(duration=1.5))
+    simulation = Simulation.create(log_from_scene(lonely), SimConfig(duration=1.5, spawn=0))
     result = rollout(simulation, make_planner("tpp", "cv"))
     assert result.ego[:, State.V].min() > 20.0  # the ego closes in at speed
     assert np.diff(result.agents[0, :, State.V]).min() > -0.05  # and the agent ahead does not brake
@@ -152,7 +152,7 @@ def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
 
 
 def test_braking_events_are_seeded_and_last_as_configured():
-    config = SimConfig(duration=20.0, brake_rate=0.2, brake_seconds=(1.0, 1.0), seed=3)
+    config = SimConfig(duration=20.0, brake_rate=0.2, brake_seconds=(1.0, 1.0), seed=3, spawn=0)
     events = braking_events(50, 200, 0.1, config)
     np.testing.assert_array_equal(events, braking_events(50, 200, 0.1, config))
     assert not np.array_equal(events, braking_events(50, 200, 0.1, replace(config, seed=4)))
@@ -163,7 +163,9 @@ def test_braking_events_are_seeded_and_last_as_configured():
 
 
 def test_an_agent_in_a_braking_event_brakes_and_then_resumes():
-    calm = Simulation.create(log_from_scene(make_scene("highway")), SimConfig(duration=4.0))
+    calm = Simulation.create(
+        log_from_scene(make_scene("highway")), SimConfig(duration=4.0, spawn=0)
+    )
     state = calm.reset()
     moving = int(np.argmax(state.agents[:, State.V]))
     braking = np.zeros((len(calm.tracks), calm.num_steps), bool)
@@ -206,7 +208,7 @@ def test_an_inattentive_agent_does_not_yield_to_the_ego_cutting_in():
     log = log_from_scene(_crossing_scene())
     speeds = {}
     for share in (0.0, 1.0):
-        simulation = Simulation.create(log, SimConfig(duration=3.0, inattentive=share))
+        simulation = Simulation.create(log, SimConfig(duration=3.0, inattentive=share, spawn=0))
         state = simulation.reset()
         for _ in range(22):  # the ego keeps its speed and heading
             state = simulation.step(state, np.zeros(2))
@@ -220,19 +222,19 @@ def test_an_inattentive_agent_does_not_yield_to_the_ego_cutting_in():
 def test_inattentive_agents_are_seeded_and_drawn_at_the_share():
     from tpp.sim.closed_loop import inattentive_agents
 
-    config = SimConfig(inattentive=0.3, seed=5)
+    config = SimConfig(inattentive=0.3, seed=5, spawn=0)
     drawn = inattentive_agents(2000, config)
     np.testing.assert_array_equal(drawn, inattentive_agents(2000, config))
     assert not np.array_equal(drawn, inattentive_agents(2000, replace(config, seed=6)))
     assert 0.26 < drawn.mean() < 0.34
     with pytest.raises(ValueError, match="inattentive must be in"):
-        SimConfig(inattentive=1.5)
+        SimConfig(inattentive=1.5, spawn=0)
     with pytest.raises(ValueError, match="inattentive needs reactive agents"):
-        SimConfig(agents="log", inattentive=0.5)
+        SimConfig(agents="log", inattentive=0.5, spawn=0)
 
 
 def test_braking_events_need_reactive_agents():
     with pytest.raises(ValueError, match="brake_rate needs reactive agents"):
-        SimConfig(agents="log", brake_rate=0.1)
+        SimConfig(agents="log", brake_rate=0.1, spawn=0)
     with pytest.raises(ValueError, match="brake_seconds"):
-        SimConfig(brake_seconds=(2.0, 1.0))
+        SimConfig(brake_seconds=(2.0, 1.0), spawn=0)

@@ -527,7 +527,7 @@ class SumoSimulator:
     simulator's metrics, the drivability checker's judgement and how many recorded vehicles SUMO
     took in."""
 
-    sim: SimConfig = field(default_factory=SimConfig)
+    sim: SimConfig = field(default_factory=lambda: SimConfig(spawn=0))  # SUMO spawns no one
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)
 
     def run(self, episode: Episode, planner: Planner | None) -> dict:

@@ -54,7 +54,7 @@ def counterfactual_log(
         route=None,
     )
     ego_index = scene_log.ego_index
-    config = SimConfig(duration=num_steps * dt, agents="reactive", start_step=start)
+    config = SimConfig(duration=num_steps * dt, agents="reactive", start_step=start, spawn=0)
     simulation = Simulation.create(scene_log, config)
     end = min(start + num_steps, scene_log.num_steps - 1)
     logged = scene_log.states[ego_index, start : end + 1]

@@ -169,7 +169,7 @@ def synthetic_log(spec: str, future_steps: int | None = None) -> SceneLog:
     start = history.num_steps - 1
     simulation = Simulation.create(
         history,
-        SimConfig(duration=future_steps * history.dt, agents="reactive", start_step=start),
+        SimConfig(duration=future_steps * history.dt, agents="reactive", start_step=start, spawn=0),
     )
     state = simulation.reset()
     num_tracks = history.num_tracks

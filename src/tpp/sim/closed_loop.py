@@ -41,7 +41,7 @@ class SimConfig:
     start_step: int | None = None  # log index to start at; None: num_hist - 1, or the ego's
     # last valid step before it (a CommonRoad ego exists at step 0 only)
     keep_plans: bool = False  # keep every plan in the rollout (for animations)
-    spawn: int = 0  # extra agents spawned around the ego at the start (reactive agents only)
+    spawn: int = 4  # extra agents spawned around the ego at the start (reactive agents only)
     seed: int = 0  # for spawning and braking events
     brake_rate: float = 0.0  # [1/s] how often each reactive agent brakes hard unprompted (0: never)
     brake_decel: float = 4.0  # [m/s^2] at least this hard during a braking event
