@@ -41,6 +41,25 @@ def layer_of(module: str) -> int:
     return rank
 
 
+LAZY_PACKAGES = ("tpp.learning", "tpp.integrations")
+"""Imported inside functions from outside them: they need optional extras (torch, commonroad,
+highway-env). Every other import of a `tpp` module is at the top of its file."""
+
+
+def function_imports_of(module: str) -> list[str]:
+    """The `tpp` modules `module` imports inside a function."""
+    tree = ast.parse(MODULES[module].read_text())
+    found = []
+    for function in ast.walk(tree):
+        if isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(function):
+                if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("tpp"):
+                    found.append(node.module)
+                elif isinstance(node, ast.Import):
+                    found += [alias.name for alias in node.names if alias.name.startswith("tpp")]
+    return found
+
+
 def imports_of(module: str) -> list[tuple[str, str]]:
     """`(imported module, imported name or "")` for every import of a `tpp` module in `module`."""
     found = []
@@ -103,6 +122,19 @@ def test_find_circles_finds_a_circle() -> None:
     graph = {"a": {"b"}, "b": {"c", "d"}, "c": {"a"}, "d": set()}
     assert find_circles(graph) == [["a", "b", "c", "a"]]
     assert find_circles({"a": {"b"}, "b": set()}) == []
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_imports_are_at_the_top_but_for_optional_extras(module: str) -> None:
+    lazy = [
+        target
+        for target in function_imports_of(module)
+        if not any(
+            target.startswith(package) and not module.startswith(package)
+            for package in LAZY_PACKAGES
+        )
+    ]
+    assert lazy == [], f"{module} imports these inside a function"
 
 
 def test_no_private_name_crosses_a_module() -> None:

@@ -12,6 +12,17 @@ from collections.abc import Callable
 
 import numpy as np
 
+from tpp.config import PlannerConfig
+from tpp.data.sources import log_from_scene
+from tpp.data.synthetic import parse_source
+from tpp.planner.cost import stage_costs
+from tpp.planner.dp import solve
+from tpp.planner.tpp import TreePlanner
+from tpp.prediction.reactive import ReactivePredictor
+from tpp.registry import make_planner, make_predictor
+from tpp.sampler.tree import sample_scene_tree
+from tpp.sim.closed_loop import SimConfig, Simulation, rollout
+
 STANDARD_SCENE = "synthetic:highway?seed=0&num_agents=12"
 TARGETS_MS = {
     "sample_ms": 1.0,
@@ -39,10 +50,6 @@ def median_ms(function: Callable[[], object], repeats: int) -> float:
 
 
 def standard_inputs():
-    from tpp.config import PlannerConfig
-    from tpp.data.synthetic import parse_source
-    from tpp.prediction.reactive import ReactivePredictor
-    from tpp.sampler.tree import sample_scene_tree
 
     scene = parse_source(STANDARD_SCENE)
     config = PlannerConfig()
@@ -53,11 +60,6 @@ def standard_inputs():
 
 def sim_realtime_factor(duration: float = 8.0) -> float:
     """Simulated seconds per wall second, TPP with the kinematic predictor, replanning at 0.2 s."""
-    from tpp.config import PlannerConfig
-    from tpp.data.sources import log_from_scene
-    from tpp.data.synthetic import parse_source
-    from tpp.registry import make_planner
-    from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 
     simulation = Simulation.create(
         log_from_scene(parse_source(STANDARD_SCENE)), SimConfig(duration=duration, spawn=0)
@@ -74,7 +76,6 @@ def _learned_ms(scene, tree, config, repeats: int) -> dict[str, float]:
         from tpp.learning.learned import default_predictor
     except ImportError:
         return {}
-    from tpp.planner.tpp import TreePlanner
 
     predictor = default_predictor(config.predictor)
     planner = TreePlanner("tpp", predictor, config)
@@ -112,7 +113,6 @@ def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
 def predictor_ms(names, repeats: int = 20) -> dict[str, float]:
     """Median time [ms] of each named predictor for the standard tree (all ego nodes, 16
     scenario leaves, 12 agents)."""
-    from tpp.registry import make_predictor
 
     scene, config, tree, _ = standard_inputs()
     out = {}
@@ -124,10 +124,6 @@ def predictor_ms(names, repeats: int = 20) -> dict[str, float]:
 
 def run_benchmarks(repeats: int = 50) -> dict[str, float]:
     """The keys of DESIGN section 4 that exist so far, in milliseconds (medians)."""
-    from tpp.planner.cost import stage_costs
-    from tpp.planner.dp import solve
-    from tpp.registry import make_planner
-    from tpp.sampler.tree import sample_scene_tree
 
     scene, config, tree, scenarios = standard_inputs()
     costs = stage_costs(scene, tree, scenarios, config.cost)

@@ -19,9 +19,12 @@ from typing import Any
 from tqdm import tqdm
 
 from tpp import __version__
+from tpp.bench import run_benchmarks
+from tpp.commands_learning import add_learning_commands  # needs torch
 from tpp.config import PlannerConfig
 from tpp.data.sources import expand_sources, load_episode_log, load_scene
 from tpp.eval.experiment import add_experiment_command
+from tpp.eval.highway import evaluate_highway, summarize_highway
 from tpp.eval.runner import (
     OWN_DRIVERS,
     SIMULATORS,
@@ -37,6 +40,8 @@ from tpp.planner.tpp import PLANNER_NAMES
 from tpp.registry import PREDICTOR_HELP, make_planner
 from tpp.settings import apply, leaf_fields, parse_assignments, parse_value, read_toml, to_toml
 from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout
+from tpp.viz.animate import save_rollout_gif
+from tpp.viz.plot import save_plan_png
 
 # the settings each command reads (a dotted name outside them is an error, never ignored)
 COMMAND_SECTIONS = {
@@ -210,8 +215,6 @@ def _plan(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, plan_to_dict(plan))
     if args.png:
-        from tpp.viz.plot import save_plan_png
-
         save_plan_png(scene, plan, args.png)
     nodes = sum(stage.num_nodes for stage in plan.ego_tree.stages)
     leaves = plan.scenario_tree.stages[-1].num_modes
@@ -226,7 +229,6 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from tpp.bench import run_benchmarks
 
     results = run_benchmarks(repeats=args.repeats)
     if args.out:
@@ -242,8 +244,6 @@ def _sim(args: argparse.Namespace) -> int:
     result = rollout(simulation, make_planner(args.planner, args.predictor, config.planner))
     metrics = episode_metrics(result)
     if args.gif:
-        from tpp.viz.animate import save_rollout_gif
-
         save_rollout_gif(result, args.gif)
     if args.json:
         write_json(args.json, metrics)
@@ -285,7 +285,6 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from tpp.viz.animate import save_rollout_gif
 
     out = Path(args.out)
     records = []
@@ -308,8 +307,6 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _highway(args: argparse.Namespace) -> int:
-    from tpp.eval.highway import evaluate_highway
-    from tpp.eval.highway import summarize_highway as summarize
     from tpp.integrations.highway_env import HighwayConfig
 
     config = HighwayConfig(
@@ -322,7 +319,7 @@ def _highway(args: argparse.Namespace) -> int:
         "predictor": "" if args.planner == "idm" else args.predictor,
         "policy_frequency": config.policy_frequency,
         "seed": args.seed,
-        **summarize(records),
+        **summarize_highway(records),
     }
     if args.out:
         write_json(args.out, summary)
@@ -417,8 +414,6 @@ def build_parser() -> argparse.ArgumentParser:
     config.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     config.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file")
     config.set_defaults(run=_config_show)
-
-    from tpp.commands_learning import add_learning_commands  # needs torch
 
     add_learning_commands(commands)
     add_experiment_command(commands, main)

@@ -25,7 +25,21 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from tpp.io import DEFAULT_DATA_DIR
+from tpp.bench import predictor_ms, run_benchmarks
+from tpp.config import PlannerConfig, PredictorConfig
+from tpp.data.sources import expand_sources
+from tpp.eval.runner import (
+    SUMMARY_KEYS,
+    EvalConfig,
+    evaluate,
+    latest_records,
+    plan_episodes,
+    read_records,
+)
+from tpp.io import DEFAULT_DATA_DIR, atomic_path, write_json
+from tpp.metrics.stats import paired_difference
+from tpp.registry import make_predictor
+from tpp.sim.closed_loop import SimConfig
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +135,6 @@ def prediction_sources(config: ExperimentConfig, folder: str) -> list[str]:
 
 def closed_loop_sources(config: ExperimentConfig, folder: str) -> list[str]:
     """The scenes one dataset drives: all of it, or `ngsim_scenes` NGSIM files spread evenly."""
-    from tpp.data.sources import expand_sources
 
     if config.quick:
         return [QUICK_SCENE]
@@ -145,7 +158,6 @@ def _datasets(config: ExperimentConfig) -> dict[str, tuple[str, bool, float]]:
 
 
 def _cached_json(path: Path, compute: Callable[[], dict]) -> dict:
-    from tpp.io import write_json
 
     if path.is_file():
         return json.loads(path.read_text())
@@ -156,9 +168,7 @@ def _cached_json(path: Path, compute: Callable[[], dict]) -> dict:
 
 def prediction_table(config: ExperimentConfig, out: Path) -> dict[str, dict[str, dict]]:
     """Table II: `{dataset: {predictor: metrics}}` on the validation scenes."""
-    from tpp.config import PredictorConfig
     from tpp.learning.predict_eval import evaluate_windows
-    from tpp.registry import make_predictor
 
     table: dict[str, dict[str, dict]] = {}
     for dataset, (folder, _, _) in _datasets(config).items():
@@ -182,9 +192,6 @@ def closed_loop_table(
     is_ego_conditioned: bool = True,
 ) -> dict[str, dict[str, dict]]:
     """Table III (and the closed-loop half of IV): `{dataset: {predictor: {planner: summary}}}`."""
-    from tpp.config import PlannerConfig, PredictorConfig
-    from tpp.eval.runner import EvalConfig, evaluate
-    from tpp.sim.closed_loop import SimConfig
 
     planner_config = PlannerConfig(predictor=PredictorConfig(is_ego_conditioned=is_ego_conditioned))
     suffix = "" if is_ego_conditioned else "_unconditioned"
@@ -215,7 +222,6 @@ def _run_dir(out: Path, folder: str, predictor: str, suffix: str = "") -> Path:
 def paired_table(config: ExperimentConfig, out: Path) -> dict[str, dict[str, dict]]:
     """TPP minus each baseline, per (dataset, predictor) of Table III, over the same episodes:
     `{dataset: {predictor: {baseline: {metric: tpp.eval.runner.paired_difference}}}}`."""
-    from tpp.eval.runner import latest_records, plan_episodes, read_records
 
     table: dict[str, dict[str, dict]] = {}
     for dataset, (folder, all_egos, _) in _datasets(config).items():
@@ -235,7 +241,6 @@ def tpp_against_baselines(records: list[dict], planners) -> dict[str, dict[str, 
     """`{baseline: {metric: tpp.eval.runner.paired_difference}}`: TPP minus every other planner
     of `planners` in collision and off-road rate and in progress, over the episodes of
     `records`."""
-    from tpp.metrics.stats import paired_difference
 
     done = [r for r in records if "error" not in r]
     metrics = [m for m in PAIRED_METRICS if all(m in r for r in done)]
@@ -251,9 +256,7 @@ def tpp_against_baselines(records: list[dict], planners) -> dict[str, dict[str, 
 def conditioning_table(config: ExperimentConfig, out: Path) -> dict:
     """Table IV: open loop on counterfactual windows and TPP in closed loop, with and without
     ego-conditioning, for `config.conditioning_predictor`."""
-    from tpp.config import PredictorConfig
     from tpp.learning.predict_eval import counterfactual_comparison
-    from tpp.registry import make_predictor
 
     name = config.conditioning_predictor
     sources = [
@@ -280,7 +283,6 @@ def conditioning_table(config: ExperimentConfig, out: Path) -> dict:
 
 def runtime_table(config: ExperimentConfig, out: Path) -> dict[str, float]:
     """Table V: `tpp bench` figures plus the prediction time of each closed-loop predictor."""
-    from tpp.bench import predictor_ms, run_benchmarks
 
     def compute() -> dict:
         results = run_benchmarks(repeats=config.bench_repeats)
@@ -313,7 +315,6 @@ def run_paper(config: ExperimentConfig, out: str | Path) -> Path:
                 results["conditioning"] = conditioning_table(config, out)
             else:
                 results["runtime"] = runtime_table(config, out)
-    from tpp.io import atomic_path
 
     save_closed_loop_chart(results["closed_loop"], out / "table3_collision.png")
     report = out / "report.md"
@@ -356,7 +357,6 @@ def prediction_markdown(table: dict[str, dict[str, dict]]) -> str:
 
 def _summary_cells(row: dict, with_plan_time: bool) -> list[str]:
     """A `tpp eval` summary row's figures (`tpp.eval.runner.SUMMARY_KEYS` up to the plan time)."""
-    from tpp.eval.runner import SUMMARY_KEYS
 
     last = "plan_ms_p50" if with_plan_time else "episodes"
     columns = SUMMARY_KEYS[: SUMMARY_KEYS.index(last) + 1]
@@ -520,8 +520,6 @@ def save_closed_loop_chart(table: dict[str, dict[str, dict]], path: Path) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-
-    from tpp.io import atomic_path
 
     groups = [(d, p, s) for d, by_predictor in table.items() for p, s in by_predictor.items()]
     planners = sorted({planner for _, _, s in groups for planner in s}, key=planner_order)

@@ -12,6 +12,7 @@ import numpy as np
 
 from tpp.config import CostWeights
 from tpp.geometry import box_corners, circle_gaps, circle_reach
+from tpp.maps.polyline import project, stretch_near
 from tpp.types import EgoTree, ScenarioTree, Scene, StageCosts, State
 
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
@@ -254,8 +255,6 @@ def _progress(scene: Scene, ego_tree: EgoTree) -> np.ndarray:
         )
     ends = np.concatenate([ego_tree.root[None, :2]] + [s.states[:, -1, :2] for s in stages])
     if scene.route is not None:
-        from tpp.maps.polyline import project, stretch_near
-
         along, _, _ = project(ends, stretch_near(scene.route, ends, ROUTE_MARGIN))
     else:
         along = -np.linalg.norm(ends - scene.goal, axis=-1)
