@@ -54,22 +54,16 @@ def stage_costs(
         stage_terms = {
             name: np.broadcast_to(value[k][:, None], shape) for name, value in per_node.items()
         }
-        collision = collision_penalty(
+        boxes = (  # the ego's and the agents' states and extents, as the pair terms take them
             ego_stage.states[:, 1:],
             scene.ego.extent,
             scenario_stage.states,
             scenario_tree.agent_extent,
-            weights.collision_margin,
         )
+        collision = collision_penalty(*boxes, weights.collision_margin)
         stage_terms["collision"] = collision.sum(-1) * ego_tree.dt
         if weights.headway > 0:
-            headway = headway_penalty(
-                ego_stage.states[:, 1:],
-                scene.ego.extent,
-                scenario_stage.states,
-                scenario_tree.agent_extent,
-                weights.headway_time,
-            )
+            headway = headway_penalty(*boxes, weights.headway_time)
             stage_terms["headway"] = headway.sum(-1) * ego_tree.dt
         else:
             stage_terms["headway"] = np.zeros(shape)
