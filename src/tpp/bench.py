@@ -50,7 +50,6 @@ def median_ms(function: Callable[[], object], repeats: int) -> float:
 
 
 def standard_inputs():
-
     scene = parse_source(STANDARD_SCENE)
     config = PlannerConfig()
     tree = sample_scene_tree(scene, config.sampler)

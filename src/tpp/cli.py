@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from tpp import __version__
 from tpp.bench import run_benchmarks
-from tpp.commands_learning import add_learning_commands  # needs torch
+from tpp.commands_learning import add_learning_commands
 from tpp.config import PlannerConfig
 from tpp.data.sources import expand_sources, load_episode_log, load_scene
 from tpp.eval.experiment import add_experiment_command
@@ -229,7 +229,6 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-
     results = run_benchmarks(repeats=args.repeats)
     if args.out:
         write_json(args.out, results)
@@ -285,7 +284,6 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-
     out = Path(args.out)
     records = []
     for name in ("tpp", "ncr", "ncg"):

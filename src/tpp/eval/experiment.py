@@ -158,7 +158,6 @@ def _datasets(config: ExperimentConfig) -> dict[str, tuple[str, bool, float]]:
 
 
 def _cached_json(path: Path, compute: Callable[[], dict]) -> dict:
-
     if path.is_file():
         return json.loads(path.read_text())
     result = compute()
