@@ -36,8 +36,9 @@ from tpp.geometry import wrap_angle
 from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import arc_length, dedupe, interpolate, project
 from tpp.planner.tpp import PLANNER_NAMES, Planner
+from tpp.prediction.base import Predictor
 from tpp.sim.protocol import Episode
-from tpp.types import Agents, AgentType, EgoState, Plan, Scene, State
+from tpp.types import Agents, AgentType, EgoState, EgoTree, Plan, ScenarioTree, Scene, State
 
 ENV_IDS = ("highway-v0", "merge-v0", "roundabout-v0", "intersection-v1")
 HIGHWAY_PLANNERS = (*PLANNER_NAMES, "idm")
@@ -197,7 +198,7 @@ class RoadMap:
     """A highway-env road network as our `LaneMap`; `keys[i]` is lane `i`'s highway-env index
     `(from node, to node, lane id)`."""
 
-    lane_map: object  # tpp.maps.LaneMap
+    lane_map: LaneMap
     keys: tuple[LaneKey, ...]
 
     def index(self, key: LaneKey) -> int:
@@ -270,14 +271,14 @@ class TrafficMapPredictor:
     """A predictor that sees the whole road network while the ego plans on its route's roads:
     `inner` predicts on `scene` with its lane map replaced by `lane_map`."""
 
-    inner: object
-    lane_map: object
+    inner: Predictor
+    lane_map: LaneMap
 
     @property
     def name(self) -> str:
         return self.inner.name
 
-    def predict(self, scene: Scene, ego_tree):
+    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
         return self.inner.predict(replace(scene, lane_map=self.lane_map), ego_tree)
 
 
