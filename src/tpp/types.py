@@ -435,3 +435,12 @@ class Rollout:
     @property
     def num_steps(self) -> int:
         return self.ego.shape[0] - 1
+
+
+SCENE_CONTEXT = ("lane_map", "dt", "name", "speed_limit")
+"""The fields a `Scene` and the `SceneLog` it comes from (or goes to) share as they are."""
+
+
+def scene_context(source: Scene | SceneLog) -> dict:
+    """`SCENE_CONTEXT` of a scene or log, as keyword arguments for the other."""
+    return {name: getattr(source, name) for name in SCENE_CONTEXT}

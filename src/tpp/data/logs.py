@@ -7,7 +7,7 @@ import numpy as np
 from tpp.geometry import box_corners
 from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import dedupe
-from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State
+from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State, scene_context
 
 FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
 MIN_ON_ROAD = 0.95  # share of an ego candidate's logged footprints inside the drivable area
@@ -97,13 +97,10 @@ def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: i
     return Scene(
         ego=ego,
         agents=agents,
-        lane_map=log.lane_map,
         route=ego_route(log, ego_index, step, goal),
         goal=goal,
-        dt=log.dt,
-        name=log.name,
-        speed_limit=log.speed_limit,
         metadata={"step": step, "ego_id": log.ids[ego_index]},
+        **scene_context(log),
     )
 
 

@@ -17,7 +17,7 @@ from tpp.data.commonroad import load_commonroad
 from tpp.data.logs import scene_at
 from tpp.data.scenarionet import load_scenarionet
 from tpp.data.synthetic import parse_source
-from tpp.types import AgentType, Scene, SceneLog, State
+from tpp.types import AgentType, Scene, SceneLog, State, scene_context
 
 LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
 SYNTHETIC_PREFIX = "synthetic:"
@@ -126,10 +126,7 @@ def log_from_scene(scene: Scene) -> SceneLog:
         kind=np.concatenate([[0], agents.kind]).astype(int),
         ids=("ego", *agents.ids),
         ego_index=0,
-        lane_map=scene.lane_map,
-        dt=scene.dt,
-        name=scene.name,
         goal=scene.goal,
-        speed_limit=scene.speed_limit,
         route=scene.route,
+        **scene_context(scene),
     )

@@ -21,7 +21,7 @@ from tpp.geometry import wrap_angle
 from tpp.maps.paths import AgentPaths
 from tpp.sim.agents import leaders, paths_from_log
 from tpp.sim.spawn import spawn_agents
-from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State
+from tpp.types import Agents, EgoState, Plan, Rollout, Scene, SceneLog, State, scene_context
 
 AGENT_MODELS = ("log", "reactive")
 EGO_LOOKAHEAD = 1.0  # [s] reactive agents also yield to where the ego will be this soon
@@ -199,16 +199,7 @@ class Simulation:
             kind=log.kind[self.tracks[keep]],
             ids=tuple(log.ids[i] for i in self.tracks[keep]),
         )
-        return Scene(
-            ego=ego,
-            agents=agents,
-            lane_map=log.lane_map,
-            route=self.route,
-            goal=log.goal,
-            dt=log.dt,
-            name=log.name,
-            speed_limit=log.speed_limit,
-        )
+        return Scene(ego=ego, agents=agents, route=self.route, goal=log.goal, **scene_context(log))
 
     def needs_plan(self, state: SimState) -> bool:
         every = max(1, round(self.config.replan_interval / self.log.dt))
