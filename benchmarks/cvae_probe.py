@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from tpp.io import DEFAULT_DATA_DIR, write_json
-from tpp.learning.dataset import WindowConfig, split_windows
+from tpp.learning.config import ModelConfig, TrainConfig, WindowConfig
+from tpp.learning.dataset import split_windows
 from tpp.learning.learned import load_model
-from tpp.learning.model import ModelConfig
-from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train, tree_losses
+from tpp.learning.training import WindowBatch, forward_tree, train, tree_losses
 
 OBJECTIVES = {  # name -> (wta_weight, kl_weight, posterior_winner_weight)
     "elbo": (0.0, 1.0, 0.0),

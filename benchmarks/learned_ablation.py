@@ -23,9 +23,10 @@ import torch
 
 from tpp.dynamics import MOVING_SPEED
 from tpp.io import DEFAULT_DATA_DIR, write_json
-from tpp.learning.dataset import WindowConfig, split_windows
-from tpp.learning.model import ModelConfig, StageModel
-from tpp.learning.training import TrainConfig, WindowBatch, forward_tree, train
+from tpp.learning.config import ModelConfig, TrainConfig, WindowConfig
+from tpp.learning.dataset import split_windows
+from tpp.learning.model import StageModel
+from tpp.learning.training import WindowBatch, forward_tree, train
 from tpp.learning.windows import Windows
 
 VARIANTS = {  # name -> the ModelConfig options it sets

@@ -17,10 +17,11 @@ from dataclasses import asdict
 from pathlib import Path
 
 from tpp.io import DEFAULT_DATA_DIR, write_json
-from tpp.learning.dataset import WindowConfig, split_windows
+from tpp.learning.config import TrainConfig, WindowConfig
+from tpp.learning.dataset import split_windows
 from tpp.learning.learned import save_checkpoint
 from tpp.learning.predict_eval import evaluate_windows, expand_eval_sources
-from tpp.learning.training import TrainConfig, train
+from tpp.learning.training import train
 from tpp.registry import make_predictor
 
 DATASETS = ("nuscenes_mini", "commonroad_ngsim")

@@ -93,10 +93,11 @@ def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
         import torch
     except ImportError:
         return float("nan")
+    from tpp.learning.config import TrainConfig
     from tpp.learning.frames import FUTURE_STEPS
     from tpp.learning.predict_eval import synthetic_log
     from tpp.learning.raster_models import make_model
-    from tpp.learning.training import TrainConfig, WindowBatch, training_step
+    from tpp.learning.training import WindowBatch, training_step
     from tpp.learning.windows import log_windows, stack_windows
 
     scene_log = synthetic_log("synthetic:highway?seed=0&num_agents=20", FUTURE_STEPS + 8)

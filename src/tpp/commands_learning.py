@@ -9,7 +9,8 @@ from pathlib import Path
 
 from tpp.config import PredictorConfig
 from tpp.io import DEFAULT_DATA_DIR, write_json
-from tpp.learning.dataset import DEFAULT_CACHE_DIR, WindowConfig, split_windows
+from tpp.learning.config import WindowConfig
+from tpp.learning.dataset import DEFAULT_CACHE_DIR, split_windows
 from tpp.learning.predict_eval import (
     METRICS,
     counterfactual_comparison,
@@ -25,8 +26,8 @@ LOSS_WEIGHTS = ("wta_weight", "kl_weight", "affected_weight")  # left at TrainCo
 
 
 def _train(args: argparse.Namespace) -> int:
-    from tpp.learning.model import ModelConfig
-    from tpp.learning.training import TrainConfig, train_and_save
+    from tpp.learning.config import ModelConfig, TrainConfig
+    from tpp.learning.training import train_and_save
 
     options = {name: getattr(args, name) for name in TRAIN_OPTIONS}
     options |= {

@@ -16,6 +16,7 @@ from tpp import commands_learning as commands
 from tpp.cli import main
 from tpp.data.synthetic import make_scene
 from tpp.learning import training
+from tpp.learning.config import ModelConfig
 from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
     SHIPPED,
@@ -23,7 +24,6 @@ from tpp.learning.learned import (
     load_model,
     save_checkpoint,
 )
-from tpp.learning.model import ModelConfig
 from tpp.learning.raster_models import make_model
 from tpp.learning.training import (
     TreeOutput,

@@ -16,8 +16,9 @@ from tpp.cli import main
 from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import rollout
+from tpp.learning.config import ModelConfig, TrainConfig, WindowConfig
 from tpp.learning.counterfactual import counterfactual_case, counterfactual_windows
-from tpp.learning.dataset import WindowConfig, split_windows
+from tpp.learning.dataset import split_windows
 from tpp.learning.frames import NUM_HIST, from_frame, lane_segments, to_frame
 from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
@@ -28,17 +29,10 @@ from tpp.learning.learned import (
     load_model,
     save_checkpoint,
 )
-from tpp.learning.model import (
-    BehaviorModel,
-    ModelConfig,
-    current_yaw_rate,
-    integrate,
-    leader_features,
-)
+from tpp.learning.model import BehaviorModel, current_yaw_rate, integrate, leader_features
 from tpp.learning.predict_eval import synthetic_log
 from tpp.learning.splits import is_validation, split_files
 from tpp.learning.training import (
-    TrainConfig,
     WeightAverage,
     WindowBatch,
     evaluate_loss,

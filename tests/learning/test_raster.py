@@ -15,8 +15,8 @@ from test_learned import _tiny_windows, check_layout, tiny_train_config
 from tpp.commands_learning import MODEL_CHOICES
 from tpp.config import PredictorConfig
 from tpp.data.synthetic import make_scene
+from tpp.learning.config import ARCHITECTURES, ModelConfig
 from tpp.learning.learned import SHIPPED, LearnedPredictor, from_checkpoint, save_checkpoint
-from tpp.learning.model import ARCHITECTURES, ModelConfig
 from tpp.learning.raster import (
     CHANNELS,
     RasterSpec,

@@ -4,27 +4,17 @@ per log, cached as compressed `.npz`."""
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
+from tpp.learning.config import WindowConfig
 from tpp.learning.counterfactual import counterfactual_windows
 from tpp.learning.splits import data_files, split_files
 from tpp.learning.windows import Windows, load_training_log, log_windows, stack_windows
 
 CACHE_VERSION = 4
 DEFAULT_CACHE_DIR = "~/.cache/tpp"
-
-
-@dataclass(frozen=True)
-class WindowConfig:
-    """How windows are built from a set of logs."""
-
-    stride: int = 2  # [steps] between log windows
-    egos_per_step: int = 2  # conditioning egos per window step
-    counterfactual_per_log: int = 40  # counterfactual windows per log
-    seed: int = 0
 
 
 def build_windows(files: list[str], config: WindowConfig, progress: bool = False) -> Windows:

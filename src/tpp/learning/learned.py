@@ -29,15 +29,9 @@ import torch
 
 from tpp.config import PredictorConfig
 from tpp.io import atomic_path
+from tpp.learning.config import MODEL_VERSION, ModelConfig
 from tpp.learning.frames import NUM_HIST, featurize, from_frame, to_frame
-from tpp.learning.model import (
-    MODEL_VERSION,
-    ContextBatch,
-    MapBatch,
-    ModelConfig,
-    PairBatch,
-    StageModel,
-)
+from tpp.learning.model import ContextBatch, MapBatch, PairBatch, StageModel
 from tpp.learning.raster_models import make_model
 from tpp.learning.windows import MAX_AGENTS
 from tpp.prediction.base import make_tree, present_agents

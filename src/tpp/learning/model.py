@@ -42,15 +42,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from tpp.learning.config import EGO_SAMPLES, ModelConfig
 from tpp.prediction.kinematic import TURN_RATE_STEPS  # the "ctr" predictor's, in numpy
 
-MODEL_VERSION = 1
 POS_SCALE = 20.0  # [m]
 SPEED_SCALE = 10.0  # [m/s]
 EXTENT_SCALE = 5.0  # [m]
@@ -61,50 +61,7 @@ MAX_YAW_RATE = 1.0  # [rad/s]
 NUM_KINDS = 4  # tpp.types.AgentType
 STATIC_KIND = 3  # AgentType.STATIC: never moves
 MAP_NEIGHBOURS = 8  # lane segments each agent attends to
-EGO_SAMPLES = (0, 2, 4, 6, 8, 10)  # rows of the ego's stage segment the conditioning reads
 NEG = -1e9
-ARCHITECTURES = ("behavior", "raster", "predictionnet")  # see `make_model`
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Sizes of the model; a checkpoint only loads into the same configuration."""
-
-    hidden: int = 64
-    num_modes: int = 4  # B, joint modes per stage
-    num_heads: int = 4
-    num_social_layers: int = 1
-    num_hist: int = 10  # steps of history, the last one now
-    stage_steps: int = 10  # steps per stage
-    dt: float = 0.1  # [s]
-    gaussian_dim: int = 8  # the Gaussian-latent variant's latent size
-    architecture: str = "behavior"  # one of ARCHITECTURES: the scene encoder
-    latent_posterior: bool = False  # a recognition head q(mode | context, future): a CVAE
-    base_head: bool = True  # a per-agent base motion that every mode offsets (`decode`)
-    leader_features: bool = True  # each token reads the gap and speed of the road user ahead
-    turn_prior: bool = True  # yaw rates hold a learnt share of the agent's own now (`turn_shift`)
-    dropout: float = 0.2  # on the attention layers' residual branches and the agent tokens
-    version: int = MODEL_VERSION
-
-    def __post_init__(self) -> None:
-        if self.architecture not in ARCHITECTURES:
-            raise ValueError(
-                f"ModelConfig.architecture must be one of {ARCHITECTURES}, "
-                f"got {self.architecture!r}"
-            )
-        if self.hidden % self.num_heads:
-            raise ValueError(
-                f"ModelConfig.hidden={self.hidden} must be a multiple of num_heads={self.num_heads}"
-            )
-        if self.num_modes < 1:
-            raise ValueError(f"ModelConfig.num_modes must be >= 1, got {self.num_modes}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
-        if self.stage_steps < max(EGO_SAMPLES):
-            raise ValueError(f"ModelConfig.stage_steps must be >= {max(EGO_SAMPLES)}")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass

@@ -26,12 +26,12 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from tpp.learning.config import ModelConfig
 from tpp.learning.model import (
     STATIC_FEATURES,
     BehaviorModel,
     ContextBatch,
     MapBatch,
-    ModelConfig,
     RelativeAttention,
     StageModel,
     mlp,

@@ -46,53 +46,16 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from tpp.io import atomic_path
+from tpp.learning.config import ModelConfig, TrainConfig
 from tpp.learning.frames import NUM_HIST, STAGE_STEPS
 from tpp.learning.learned import save_checkpoint
-from tpp.learning.model import ContextBatch, MapBatch, ModelConfig, PairBatch, StageModel
+from tpp.learning.model import ContextBatch, MapBatch, PairBatch, StageModel
 from tpp.learning.raster_models import make_model
 from tpp.learning.windows import Windows
 
 log = logging.getLogger(__name__)
 
 COLLISION_KINDS = (0, 2)  # vehicles and cyclists
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation settings. `minutes` bounds the wall time of the loop (data building aside);
-    `max_steps` stops earlier when given."""
-
-    minutes: float = 18.0
-    max_steps: int | None = None
-    batch_size: int = 32
-    learning_rate: float = 2e-3
-    weight_decay: float = 1e-4
-    warmup_fraction: float = 0.03
-    seed: int = 0
-    uncond_fraction: float = 0.15  # windows trained without the ego conditioning
-    mirror_fraction: float = 0.5
-    gaussian_fraction: float = 0.2  # batches that train the Gaussian latent
-    other_leaves_weight: float = 0.02
-    base_weight: float = 1.0  # every agent's own regression of the base motion (base head)
-    classification_weight: float = 0.5
-    wta_weight: float = 1.0  # the winner-takes-all regression of a posterior (CVAE) model
-    kl_weight: float = 1.0  # the ELBO's KL terms (posterior models)
-    posterior_winner_weight: float = 0.5  # cross-entropy of the posterior toward the winner
-    ego_collision_weight: float = 1.0
-    agent_collision_weight: float = 0.5
-    affected_weight: float = 1.0  # regression weight of a counterfactual window's agents that
-    # the ego's perturbation moved (`Windows.agent_affected`) against every other agent's 1
-    ema_decay: float = 0.0  # the model returned is an exponential moving average of the
-    # weights with this decay per step (0: the last weights)
-    val_every: int = 250  # steps between validation losses
-    val_windows: int = 256
-    num_threads: int | None = None  # torch threads (None: torch's default)
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
-        if not self.affected_weight > 0.0:
-            raise ValueError(f"TrainConfig.affected_weight must be > 0, got {self.affected_weight}")
 
 
 @dataclass
