@@ -1,4 +1,5 @@
-"""Median timings at the standard size (DESIGN section 7), for `tpp bench` and `benchmarks/`.
+"""Median timings at the standard size (DESIGN section 7), for `tpp bench` and `benchmarks/`, and
+the planner's time at a replan of recorded scenes (`tpp bench --scenes SRC...`).
 
 Standard size: 2 stages x 1 s at 0.1 s, <= 10 children per ego node (<= 100 leaves), 4 joint modes
 per stage (16 scenario leaves), 12 agents, on the synthetic highway. Run it pinned to one core
@@ -13,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from tpp.config import PlannerConfig
-from tpp.data.sources import log_from_scene
+from tpp.data.sources import expand_sources, is_synthetic, load_scene, log_from_scene
 from tpp.data.synthetic import parse_source
 from tpp.planner.cost import stage_costs
 from tpp.planner.dp import solve
@@ -22,6 +23,7 @@ from tpp.prediction.reactive import ReactivePredictor
 from tpp.registry import make_planner, make_predictor
 from tpp.sampler.tree import sample_scene_tree
 from tpp.sim.closed_loop import SimConfig, Simulation, rollout
+from tpp.types import Scene
 
 STANDARD_SCENE = "synthetic:highway?seed=0&num_agents=12"
 TARGETS_MS = {
@@ -147,3 +149,54 @@ def run_benchmarks(repeats: int = 50) -> dict[str, float]:
         "agents": int(scenarios.num_agents),
     }
     return results
+
+
+SCENE_PREDICTORS = ("kinematic", "reactive", "learned")
+PLAN_STEPS = ("sample", "predict", "cost", "solve", "total")  # the keys of `Plan.timing_ms`
+
+
+def plan_step_ms(planner: TreePlanner, scene: Scene, repeats: int) -> dict[str, np.ndarray]:
+    """`{step: (repeats,) [ms]}` of `repeats` planning calls on `scene` (after one to warm caches),
+    each step as the planner times it (`PLAN_STEPS`)."""
+    planner.plan(scene)
+    timings = [planner.plan(scene).timing_ms for _ in range(repeats)]
+    return {step: np.array([timing[step] for timing in timings]) for step in PLAN_STEPS}
+
+
+def scene_benchmark(
+    source: str,
+    predictors: tuple[str, ...] = SCENE_PREDICTORS,
+    repeats: int = 10,
+    on_done: Callable[[str], None] | None = None,
+) -> dict:
+    """TPP's planning time at the replan `tpp plan` makes on a recorded scene (1 s into the log),
+    per predictor: `{"source", "agents", "ego_nodes", "plan_ms_p50": {predictor: ms}, "plan_ms_p99":
+    {...}, "steps_ms_p50": {predictor: {step: ms}}, "steps_ms_p99": {...}}` (the learned predictors
+    run on one torch thread). `on_done(predictor)` is called as each predictor finishes."""
+    scene = load_scene(source)
+    if scene.lane_map is not None:
+        scene.lane_map.prepare()  # map preprocessing, once per map: not part of planning
+    config = PlannerConfig()
+    result: dict = {"source": source, "agents": int(scene.agents.num_agents)}
+    for key in ("plan_ms_p50", "plan_ms_p99", "steps_ms_p50", "steps_ms_p99"):
+        result[key] = {}
+    for name in predictors:
+        planner = TreePlanner("tpp", make_predictor(name, config.predictor), config)
+        times = plan_step_ms(planner, scene, repeats)
+        p50 = {step: float(np.median(ms)) for step, ms in times.items()}
+        p99 = {step: float(np.percentile(ms, 99)) for step, ms in times.items()}
+        result["plan_ms_p50"][name], result["plan_ms_p99"][name] = p50["total"], p99["total"]
+        result["steps_ms_p50"][name], result["steps_ms_p99"][name] = p50, p99
+        if on_done is not None:
+            on_done(name)
+    result["ego_nodes"] = int(sum(stage.num_nodes for stage in planner.plan(scene).ego_tree.stages))
+    return result
+
+
+def recorded_sources(sources: list[str]) -> list[str]:
+    """The scene files `sources` name (directories expanded); synthetic specs are refused, since the
+    standard size already times the synthetic highway."""
+    synthetic = [source for source in sources if is_synthetic(source)]
+    if synthetic:
+        raise ValueError(f"bench --scenes times recorded scenes, not {', '.join(synthetic)}")
+    return expand_sources(sources)

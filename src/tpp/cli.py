@@ -19,7 +19,7 @@ from typing import Any
 from tqdm import tqdm
 
 from tpp import __version__
-from tpp.bench import run_benchmarks
+from tpp.bench import SCENE_PREDICTORS, recorded_sources, run_benchmarks, scene_benchmark
 from tpp.commands_learning import add_learning_commands
 from tpp.config import PlannerConfig
 from tpp.data.sources import expand_sources, load_episode_log, load_scene
@@ -37,7 +37,7 @@ from tpp.io import atomic_path, write_json
 from tpp.metrics.rollout import episode_metrics
 from tpp.planner.export import plan_to_dict
 from tpp.planner.tpp import PLANNER_NAMES
-from tpp.registry import PREDICTOR_HELP, make_planner
+from tpp.registry import PREDICTOR_HELP, PREDICTOR_NAMES, make_planner
 from tpp.settings import apply, leaf_fields, parse_assignments, parse_value, read_toml, to_toml
 from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout
 from tpp.viz.animate import save_rollout_gif
@@ -229,11 +229,39 @@ def _plan(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    results = run_benchmarks(repeats=args.repeats)
+    predictors = tuple(name.strip() for name in args.predictors.split(",") if name.strip())
+    unknown = [n for n in predictors if n not in PREDICTOR_NAMES and not Path(n).is_file()]
+    if unknown:  # refused now, not after the standard benchmarks
+        raise ValueError(f"unknown predictor(s) {', '.join(unknown)}; {PREDICTOR_HELP}")
+    sources = recorded_sources(args.scenes) if args.scenes else []
+    results: dict = run_benchmarks(repeats=args.repeats)
+    if sources:
+        with tqdm(total=len(sources) * len(predictors), desc="scenes", unit="plan") as bar:
+            results["scenes"] = [
+                scene_benchmark(source, predictors, args.scene_repeats, lambda _: bar.update(1))
+                for source in sources
+            ]
     if args.out:
         write_json(args.out, results)
-    print(json.dumps(results, indent=1))
+    print(json.dumps({k: v for k, v in results.items() if k != "scenes"}, indent=1))
+    if sources:
+        print(scene_table(results["scenes"], predictors), end="")
     return 0
+
+
+def scene_table(rows: list[dict], predictors: tuple[str, ...]) -> str:
+    """Markdown: per scene its agents and each predictor's plan p50 / p99 [ms]."""
+    head = "| scene | agents | " + " | ".join(f"{name} p50 / p99 [ms]" for name in predictors)
+    lines = [head + " |", "|---|---|" + "---|" * len(predictors)]
+    for row in rows:
+        cells = [
+            f"{row['plan_ms_p50'][name]:.1f} / {row['plan_ms_p99'][name]:.1f}"
+            for name in predictors
+        ]
+        lines.append(
+            f"| {Path(row['source']).name} | {row['agents']} | " + " | ".join(cells) + " |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def _sim(args: argparse.Namespace) -> int:
@@ -387,9 +415,22 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out", help="output directory")
     demo.set_defaults(run=_demo)
 
-    bench = _command(commands, "bench", "median timings at the standard size")
+    bench = _command(
+        commands, "bench", "median timings at the standard size (and on recorded scenes)"
+    )
     bench.add_argument("--out", help="write the JSON here")
     bench.add_argument("--repeats", type=int, default=50, help="timed calls per figure")
+    bench.add_argument(
+        "--scenes", nargs="+", help="also time TPP at a replan of these recorded scenes (SRC...)"
+    )
+    bench.add_argument(
+        "--predictors",
+        default=",".join(SCENE_PREDICTORS),
+        help="with --scenes: the predictors to time the plan with",
+    )
+    bench.add_argument(
+        "--scene-repeats", type=int, default=10, help="with --scenes: timed plans per predictor"
+    )
     bench.set_defaults(run=_bench)
 
     highway = _command(commands, "highway", "drive the ego of a highway-env environment")
