@@ -12,9 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass, fields, replace
+from dataclasses import fields, replace
 from pathlib import Path
-from typing import Any
 
 from tqdm import tqdm
 
@@ -38,7 +37,15 @@ from tpp.metrics.rollout import episode_metrics
 from tpp.planner.export import plan_to_dict
 from tpp.planner.tpp import PLANNER_NAMES
 from tpp.registry import PREDICTOR_HELP, PREDICTOR_NAMES, make_planner
-from tpp.settings import apply, leaf_fields, parse_assignments, parse_value, read_toml, to_toml
+from tpp.settings import (
+    Shorthand,
+    add_settings_arguments,
+    apply,
+    given_settings,
+    parse_assignments,
+    read_toml,
+    to_toml,
+)
 from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout
 from tpp.viz.animate import save_rollout_gif
 from tpp.viz.plot import save_plan_png
@@ -72,40 +79,37 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return tuple(seeds)
 
 
-@dataclass(frozen=True)
-class Shorthand:
-    """A flag that sets one setting. `const`: the value a switch (a flag without an argument)
-    sets; `parse`: how the argument is read (by default from the field's annotation)."""
-
-    flag: str
-    setting: str
-    help: str
-    commands: tuple[str, ...] = ("sim", "eval")
-    const: Any = None
-    choices: tuple[str, ...] | None = None
-    parse: Any = None
-
-
+SIM_EVAL = ("sim", "eval")  # the commands that run closed-loop episodes
 SHORTHANDS = (
-    Shorthand("--duration", "sim.duration", "simulated seconds"),
-    Shorthand("--replan", "sim.replan_interval", "replanning interval [s]"),
-    Shorthand("--agents", "sim.agents", "the other road users", choices=AGENT_MODELS),
-    Shorthand("--spawn", "sim.spawn", "extra reactive agents spawned near the ego (SUMO: 0)"),
+    Shorthand("--duration", "sim.duration", "simulated seconds", commands=SIM_EVAL),
+    Shorthand("--replan", "sim.replan_interval", "replanning interval [s]", commands=SIM_EVAL),
+    Shorthand(
+        "--agents", "sim.agents", "the other road users", choices=AGENT_MODELS, commands=SIM_EVAL
+    ),
+    Shorthand(
+        "--spawn",
+        "sim.spawn",
+        "extra reactive agents spawned near the ego (SUMO: 0)",
+        commands=SIM_EVAL,
+    ),
     Shorthand(
         "--brake-rate",
         "sim.brake_rate",
         "braking events per reactive agent and second (>= 4 m/s^2 for 1-3 s, unprompted)",
+        commands=SIM_EVAL,
     ),
     Shorthand(
         "--inattentive",
         "sim.inattentive",
         "share of the reactive agents that do not yield to the ego about to cut into their path",
+        commands=SIM_EVAL,
     ),
     Shorthand(
         "--no-policy",
         "sim.follow_policy",
         "follow the most likely branch past a stage boundary",
         const=False,
+        commands=SIM_EVAL,
     ),
     Shorthand(
         "--unconditioned",
@@ -129,62 +133,21 @@ SHORTHANDS = (
 )
 
 
-def _dest(shorthand: Shorthand) -> str:
-    return "setting:" + shorthand.setting
-
-
 def add_settings(parser: argparse.ArgumentParser, command: str) -> None:
-    """The shorthands of `command`, `--set` and `--config` on `parser`. A shorthand not given
-    leaves no attribute, so the file and the defaults show through."""
-    fields = leaf_fields(EvalConfig)
-    group = parser.add_argument_group("settings", SETTINGS_HELP)
-    for shorthand in SHORTHANDS:
-        if command not in shorthand.commands:
-            continue
-        kind, default = fields[shorthand.setting]
-        for simulator, defaults in SIMULATOR_DEFAULTS.items():
-            if shorthand.setting in defaults:
-                default = f"{default}; {simulator}: {defaults[shorthand.setting]}"
-        common = dict(
-            dest=_dest(shorthand),
-            default=argparse.SUPPRESS,
-            help=f"{shorthand.help} [{shorthand.setting}, default {default}]",
-        )
-        if shorthand.const is not None:
-            group.add_argument(
-                shorthand.flag, action="store_const", const=shorthand.const, **common
-            )
-            continue
-
-        def read(text: str, kind=kind, shorthand=shorthand) -> Any:
-            if shorthand.parse is not None:
-                return shorthand.parse(text)
-            try:
-                return parse_value(text, kind, shorthand.setting)
-            except ValueError as error:
-                raise argparse.ArgumentTypeError(str(error)) from None
-
-        metavar = None if shorthand.choices else "VALUE"
-        group.add_argument(
-            shorthand.flag, type=read, choices=shorthand.choices, metavar=metavar, **common
-        )
-    group.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="set any setting by its dotted name, e.g. planner.cost.collision=800",
+    """The shorthands of `command`, `--set` and `--config` on `parser`."""
+    add_settings_arguments(
+        parser,
+        EvalConfig,
+        [shorthand for shorthand in SHORTHANDS if command in shorthand.commands],
+        SETTINGS_HELP,
+        "planner.cost.collision=800",
+        SIMULATOR_DEFAULTS,
     )
-    group.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file")
 
 
 def settings_from_args(args: argparse.Namespace) -> EvalConfig:
     """The configuration of `args`: defaults, then the simulator's, the file, flags and `--set`."""
-    flags = {
-        name.removeprefix("setting:"): value
-        for name, value in vars(args).items()
-        if name.startswith("setting:")
-    }
+    flags = given_settings(args)
     simulator = flags.get("simulator", EvalConfig().simulator)
     layers = [
         SIMULATOR_DEFAULTS.get(simulator, {}),
@@ -307,6 +270,12 @@ def _eval(args: argparse.Namespace) -> int:
             on_result=lambda record: bar.update(1),
         )
     print(markdown_table(summary), end="")
+    run = json.loads((Path(args.out) / "summary.json").read_text())["throughput"]
+    if run["episodes"]:
+        print(
+            f"{run['episodes']} episodes in {run['wall_s'] / 60:.1f} min: "
+            f"{run['episodes_per_minute']:.1f} episodes per minute ({run['workers']} worker(s))"
+        )
     print(f"wrote {args.out}/summary.json, episodes.jsonl, summary.md, metrics.png")
     return 0
 

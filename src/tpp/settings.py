@@ -3,14 +3,19 @@
 The command line and TOML files both land here, so a field is settable the moment it is declared,
 typed from its annotation (float, int, bool, str, `X | None`, tuples of numbers). A TOML file has
 one table per dataclass (`[planner.cost]`, `[sim]`); unknown names are rejected by name.
+`add_settings_arguments` puts a command's short flags (`Shorthand`), `--set` and `--config` on an
+argparse parser; `given_settings` reads back what the short flags set.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import difflib
 import types
 import typing
+from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +26,7 @@ except ModuleNotFoundError:  # Python 3.10: no TOML reader in the standard libra
 
 TRUE_WORDS = ("1", "true", "yes", "on")
 FALSE_WORDS = ("0", "false", "no", "off")
+SETTING_DEST = "setting:"  # a short flag's argparse dest: this, then its settings, comma-separated
 
 
 def nested_dataclass(kind: Any) -> type | None:
@@ -192,3 +198,93 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     return repr(value)
+
+
+@dataclass(frozen=True)
+class Shorthand:
+    """A flag that sets one setting, and the settings in `also` to the same value. `const`: the
+    value a switch (a flag without an argument) sets; a bool setting without `const` gets a pair
+    of switches, `--flag` and `--no-flag`; `parse`: how the argument is read (by default from the
+    field's annotation); `commands`: the commands that offer the flag."""
+
+    flag: str
+    setting: str
+    help: str
+    commands: tuple[str, ...] = ()
+    const: Any = None
+    choices: tuple[str, ...] | None = None
+    parse: Any = None
+    also: tuple[str, ...] = ()
+
+
+def add_settings_arguments(
+    parser: argparse.ArgumentParser,
+    root: type,
+    shorthands: Iterable[Shorthand],
+    description: str,
+    example: str,
+    presets: dict[str, dict[str, Any]] | None = None,
+) -> None:
+    """`shorthands` (settings of dataclass `root`), `--set` and `--config` on `parser`, in a group
+    "settings" with `description`. Each flag's help names its settings and default, and the value
+    each of `presets` (name -> {setting: value}) gives it. A flag not given leaves no attribute,
+    so the file and the defaults show through (`given_settings`)."""
+    known = leaf_fields(root)
+    group = parser.add_argument_group("settings", description)
+    for shorthand in shorthands:
+        settings = (shorthand.setting, *shorthand.also)
+        unknown = [name for name in settings if name not in known]
+        if unknown:
+            raise ValueError(f"{shorthand.flag}: {unknown_message(unknown, known)}")
+        kind, default = known[shorthand.setting]
+        for name, preset in (presets or {}).items():
+            if shorthand.setting in preset:
+                default = f"{default}; {name}: {preset[shorthand.setting]}"
+        common = dict(
+            dest=SETTING_DEST + ",".join(settings),
+            default=argparse.SUPPRESS,
+            help=f"{shorthand.help} [{', '.join(settings)}, default {default}]",
+        )
+        if shorthand.const is not None:
+            group.add_argument(
+                shorthand.flag, action="store_const", const=shorthand.const, **common
+            )
+        elif kind is bool and shorthand.parse is None:
+            group.add_argument(shorthand.flag, action=argparse.BooleanOptionalAction, **common)
+        else:
+            group.add_argument(
+                shorthand.flag,
+                type=_flag_reader(shorthand, kind),
+                choices=shorthand.choices,
+                metavar=None if shorthand.choices else "VALUE",
+                **common,
+            )
+    group.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help=f"set any setting by its dotted name, e.g. {example}",
+    )
+    group.add_argument("--config", metavar="FILE.toml", help="settings from a TOML file")
+
+
+def _flag_reader(shorthand: Shorthand, kind: Any) -> Any:
+    def read(text: str) -> Any:
+        if shorthand.parse is not None:
+            return shorthand.parse(text)
+        try:
+            return parse_value(text, kind, shorthand.setting)
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    return read
+
+
+def given_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings the short flags given in `args` set (`add_settings_arguments`)."""
+    values: dict[str, Any] = {}
+    for dest, value in vars(args).items():
+        if dest.startswith(SETTING_DEST):
+            values |= dict.fromkeys(dest.removeprefix(SETTING_DEST).split(","), value)
+    return values
