@@ -34,8 +34,13 @@ def test_eval_appends_resumes_and_summarizes(tmp_path):
         assert key in data["planners"]["tpp"]
     assert (tmp_path / "metrics.png").exists() and (tmp_path / "summary.md").exists()
     assert (tmp_path / "bar_collision_rate.png").exists()
+    run = data["throughput"]
+    assert run["episodes"] == 4 and run["workers"] == 1 and run["wall_s"] > 0
+    assert run["episodes_per_minute"] == pytest.approx(4 * 60 / run["wall_s"])
     evaluate(sources, ["tpp", "ncg"], "kinematic", tmp_path, config)  # nothing left to do
     assert len(read_records(tmp_path / "episodes.jsonl")) == 4
+    rerun = json.loads((tmp_path / "summary.json").read_text())["throughput"]
+    assert rerun["episodes"] == 0 and rerun["episodes_per_minute"] is None
 
 
 def test_eval_refuses_to_resume_with_other_settings(tmp_path):

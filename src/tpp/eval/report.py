@@ -124,14 +124,25 @@ def markdown_table(summary: dict[str, dict]) -> str:
 
 
 def write_report(
-    out: Path, summary: dict[str, dict], records: list[dict], predictor: str, simulator: str
+    out: Path,
+    summary: dict[str, dict],
+    records: list[dict],
+    predictor: str,
+    simulator: str,
+    throughput: dict | None = None,
 ) -> None:
-    """`summary.json` (the summary, predictor, simulator and failed episodes), `summary.md` and
-    the bar charts (when any episode succeeded)."""
+    """`summary.json` (the summary, predictor, simulator, failed episodes and this run's
+    `throughput`), `summary.md` and the bar charts (when any episode succeeded)."""
     failures = [{"key": r["key"], "error": r["error"]} for r in records if "error" in r]
     write_json(
         out / "summary.json",
-        {"planners": summary, "predictor": predictor, "simulator": simulator, "failures": failures},
+        {
+            "planners": summary,
+            "predictor": predictor,
+            "simulator": simulator,
+            "failures": failures,
+            "throughput": throughput,
+        },
     )
     with atomic_path(out / "summary.md") as tmp:
         Path(tmp).write_text(markdown_table(summary))

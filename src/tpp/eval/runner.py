@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -122,10 +123,12 @@ def evaluate(
     )
     todo = [e for e in episodes if e.key not in done]
     log.info("%d episodes, %d already done", len(episodes), len(episodes) - len(todo))
+    start, ran = time.perf_counter(), 0
     try:
         for record in append_records(
             episodes_path, episode_results(todo, config, workers, ray_address)
         ):
+            ran += 1
             if on_result is not None:
                 on_result(record)
     finally:
@@ -133,5 +136,13 @@ def evaluate(
     wanted = {e.key for e in episodes}
     records = [r for r in latest_records(read_records(episodes_path)) if r["key"] in wanted]
     summary = summarize(records)
-    write_report(out, summary, records, predictor, config.simulator)
+    run = throughput(ran, time.perf_counter() - start, workers)
+    write_report(out, summary, records, predictor, config.simulator, run)
     return summary
+
+
+def throughput(episodes: int, wall_s: float, workers: int) -> dict:
+    """This run's pace: `{"episodes", "wall_s", "workers", "episodes_per_minute"}` (None when no
+    episode ran)."""
+    rate = 60.0 * episodes / wall_s if episodes and wall_s > 0 else None
+    return {"episodes": episodes, "wall_s": wall_s, "workers": workers, "episodes_per_minute": rate}
