@@ -236,3 +236,15 @@ def test_cli_passes_the_inattentive_share(capsys):
     code = main(["sim", "--scene", "synthetic:highway?seed=0", "--inattentive", "2"])
     assert code == 2
     assert "inattentive must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_cli_reads_the_training_settings_without_torch():
+    script = (
+        "import sys\n"
+        "from tpp.cli import build_parser\n"
+        "from tpp.commands_learning import train_settings_from_args\n"
+        "args = build_parser().parse_args(['train', '--set', 'model.hidden=32'])\n"
+        "assert train_settings_from_args(args).model.hidden == 32\n"
+        "assert 'torch' not in sys.modules, 'the command line imported torch'\n"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True)

@@ -1,15 +1,28 @@
-"""The `tpp train` and `tpp predict-eval` commands. Torch is imported inside `tpp train` only."""
+"""The `tpp train` and `tpp predict-eval` commands. Torch is imported inside `tpp train` only.
+
+`tpp train` reads a `TrainSettings` (`[train]`, `[model]`, `[windows]`) and `tpp predict-eval` a
+`PredictEvalSettings` (`[predictor]`), both through `tpp.settings`: `--set NAME=VALUE`,
+`--config FILE.toml`, and the short flags in `TRAIN_SHORTHANDS` / `PREDICT_EVAL_SHORTHANDS`.
+Precedence, lowest first: the dataclass defaults, the scene encoder's (`ARCHITECTURE_SETTINGS`),
+the file, the short flags, `--set`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from dataclasses import fields, replace
 from pathlib import Path
 
-from tpp.config import PredictorConfig
 from tpp.io import DEFAULT_DATA_DIR, write_json
-from tpp.learning.config import WindowConfig
+from tpp.learning.config import (
+    ARCHITECTURE_SETTINGS,
+    ARCHITECTURES,
+    ModelConfig,
+    PredictEvalSettings,
+    TrainSettings,
+)
 from tpp.learning.dataset import DEFAULT_CACHE_DIR, split_windows
 from tpp.learning.predict_eval import (
     METRICS,
@@ -19,33 +32,113 @@ from tpp.learning.predict_eval import (
 )
 from tpp.prediction.base import Predictor
 from tpp.registry import make_predictor
+from tpp.settings import (
+    Shorthand,
+    add_settings_arguments,
+    apply,
+    given_settings,
+    parse_assignments,
+    read_toml,
+)
 
-MODEL_CHOICES = ("behavior", "raster", "predictionnet")  # tpp.learning.model.ARCHITECTURES
-TRAIN_OPTIONS = ("minutes", "max_steps", "batch_size", "ema_decay", "seed")
-LOSS_WEIGHTS = ("wta_weight", "kl_weight", "affected_weight")  # left at TrainConfig's when unset
+SETTINGS_HELP = (
+    "Any setting: --set NAME=VALUE (repeatable) or --config FILE.toml with tables {tables}. "
+    "Precedence: defaults < --config < the flags above < --set."
+)
+TRAIN_SHORTHANDS = (
+    Shorthand(
+        "--model",
+        "model.architecture",
+        "scene encoder: behavior (vectors), raster, predictionnet",
+        choices=ARCHITECTURES,
+    ),
+    Shorthand("--minutes", "train.minutes", "training wall time [min]"),
+    Shorthand(
+        "--seed", "train.seed", "seed of the training and the windows", also=("windows.seed",)
+    ),
+    Shorthand("--max-steps", "train.max_steps", "stop after this many steps"),
+    Shorthand("--batch-size", "train.batch_size", "windows per step"),
+    Shorthand(
+        "--turn-prior",
+        "model.turn_prior",
+        "yaw rates hold a learnt share of each agent's yaw rate now",
+    ),
+    Shorthand(
+        "--dropout",
+        "model.dropout",
+        "dropout on the attention layers and agent tokens in training",
+    ),
+    Shorthand(
+        "--ema-decay",
+        "train.ema_decay",
+        "keep a moving average of the weights with this decay per step and save it (0: off)",
+    ),
+    Shorthand("--hidden", "model.hidden", "width of the model"),
+    Shorthand("--num-modes", "model.num_modes", "joint modes per stage"),
+    Shorthand("--stride", "windows.stride", "log steps between windows"),
+    Shorthand("--egos-per-step", "windows.egos_per_step", "conditioning egos per window step"),
+    Shorthand(
+        "--counterfactual-per-log",
+        "windows.counterfactual_per_log",
+        "counterfactual windows per log",
+    ),
+    Shorthand("--threads", "train.num_threads", "torch threads (None: torch's default)"),
+    Shorthand(
+        "--latent-posterior",
+        "model.latent_posterior",
+        "train the joint modes as a discrete CVAE with a recognition head",
+    ),
+    Shorthand("--wta-weight", "train.wta_weight", "CVAE: winner-takes-all term weight"),
+    Shorthand("--kl-weight", "train.kl_weight", "CVAE: KL term weight"),
+    Shorthand(
+        "--affected-weight",
+        "train.affected_weight",
+        "regression weight of the agents a counterfactual ego moved",
+    ),
+)
+PREDICT_EVAL_SHORTHANDS = (
+    Shorthand(
+        "--seed", "predictor.seed", "seed of the predictor and of the counterfactual windows"
+    ),
+)
+
+
+def train_settings_from_args(args: argparse.Namespace) -> TrainSettings:
+    """The settings of `args`: defaults, then the scene encoder's, the file, flags and `--set`."""
+    layers = [
+        read_toml(args.config, TrainSettings) if args.config else {},
+        given_settings(args),
+        parse_assignments(args.set, TrainSettings),
+    ]
+    architecture = ModelConfig().architecture
+    for layer in layers:
+        architecture = layer.get("model.architecture", architecture)
+    settings = TrainSettings()
+    for layer in [ARCHITECTURE_SETTINGS.get(architecture, {}), *layers]:
+        settings = apply(settings, layer)
+    return settings
+
+
+def predict_eval_settings_from_args(args: argparse.Namespace) -> PredictEvalSettings:
+    """The settings of `args`: defaults, then the file, flags and `--set`."""
+    settings = PredictEvalSettings()
+    for layer in [
+        read_toml(args.config, PredictEvalSettings) if args.config else {},
+        given_settings(args),
+        parse_assignments(args.set, PredictEvalSettings),
+    ]:
+        settings = apply(settings, layer)
+    return settings
 
 
 def _train(args: argparse.Namespace) -> int:
-    from tpp.learning.config import ModelConfig, TrainConfig
     from tpp.learning.training import train_and_save
 
-    options = {name: getattr(args, name) for name in TRAIN_OPTIONS}
-    options |= {
-        name: getattr(args, name) for name in LOSS_WEIGHTS if getattr(args, name) is not None
-    }
-    config = TrainConfig(
-        num_threads=args.threads, **options
-    )  # checked before the windows are built
+    settings = train_settings_from_args(args)  # checked before the windows are built
     started = time.perf_counter()
-    window_config = WindowConfig(
-        stride=args.stride,
-        egos_per_step=args.egos_per_step,
-        counterfactual_per_log=args.counterfactual_per_log,
-        seed=args.seed,
-    )
     cache = None if args.cache == "none" else (args.cache or DEFAULT_CACHE_DIR)
     train_windows, val_windows = split_windows(
-        args.data, window_config, cache, progress=True, limit_files=args.limit_files or None
+        args.data, settings.windows, cache, progress=True, limit_files=args.limit_files or None
     )
     print(
         f"{len(train_windows)} training windows from {len(train_windows.sources)} logs, "
@@ -53,30 +146,14 @@ def _train(args: argparse.Namespace) -> int:
         f"{0 if val_windows is None else len(val_windows.sources)} logs "
         f"({time.perf_counter() - started:.0f} s)"
     )
-    is_posterior = (
-        args.model != "behavior" if args.latent_posterior is None else args.latent_posterior
-    )
-    is_vector = args.model == "behavior"  # the raster models train as they were shipped
-    model_config = ModelConfig(
-        hidden=args.hidden,
-        num_modes=args.num_modes,
-        architecture=args.model,
-        latent_posterior=is_posterior,
-        base_head=is_vector,
-        leader_features=is_vector,
-        turn_prior=is_vector if args.turn_prior is None else args.turn_prior,
-        dropout=(ModelConfig.dropout if is_vector else 0.0)
-        if args.dropout is None
-        else args.dropout,
-    )
     command = "tpp " + " ".join(sys.argv[1:])
     logs = train_windows.sources + (() if val_windows is None else val_windows.sources)
     result = train_and_save(
         args.out,
         train_windows,
         val_windows,
-        model_config,
-        config,
+        settings.model,
+        settings.train,
         progress=True,
         metadata={"command": command, "data_files": sorted(Path(f).name for f in logs)},
     )
@@ -92,20 +169,26 @@ def _predict_eval(args: argparse.Namespace) -> int:
     sources = expand_eval_sources(args.scenes, args.split)
     if not sources:
         raise ValueError(f"no scenes in {args.scenes} for split {args.split!r}")
+    settings = predict_eval_settings_from_args(args).predictor
     options = {"latent": args.latent} if args.latent else {}
 
     def make(is_conditioned: bool) -> Predictor:
-        config = PredictorConfig(is_ego_conditioned=is_conditioned, seed=args.seed)
+        config = replace(settings, is_ego_conditioned=is_conditioned)
         return make_predictor(args.predictor, config, **options)
 
     if args.counterfactual:
+        if not settings.is_ego_conditioned:
+            raise ValueError(
+                "--counterfactual compares the conditioned and unconditioned predictor"
+            )
         result = counterfactual_comparison(
-            make, sources, per_log=args.per_log, seed=args.seed, progress=True
+            make, sources, per_log=args.per_log, seed=settings.seed, progress=True
         )
         rows = [(name, result[name]) for name in ("conditioned", "unconditioned")]
         rows += [(f"{name}, ego-affected", figures["ego_affected"]) for name, figures in rows]
     else:
-        result = evaluate_windows(make(True), sources, stride=args.stride, progress=True)
+        predictor = make(settings.is_ego_conditioned)
+        result = evaluate_windows(predictor, sources, stride=args.stride, progress=True)
         rows = [("moving", result), ("all", result["all"])]
     result = {"predictor": args.predictor, "split": args.split, "scenes": args.scenes, **result}
     write_json(args.out, result)
@@ -125,68 +208,43 @@ def _predict_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _settings_help(root: type) -> str:
+    tables = ", ".join(f"[{field.name}]" for field in fields(root))
+    return SETTINGS_HELP.format(tables=tables)
+
+
 def add_learning_commands(commands) -> None:
     """Add `train` and `predict-eval` to the CLI's subparsers."""
-    train = commands.add_parser("train", help="train a learned behaviour model")
-    train.add_argument("--out", default="out/learned.pt", help="checkpoint path (a .png beside it)")
-    train.add_argument(
-        "--model",
-        default="behavior",
-        choices=MODEL_CHOICES,
-        help="scene encoder: behavior (vectors, the default), raster, predictionnet",
+    train = commands.add_parser(
+        "train",
+        help="train a learned behaviour model",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        allow_abbrev=False,
     )
-    train.add_argument("--minutes", type=float, default=18.0, help="training wall time")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--out", default="out/learned.pt", help="checkpoint path (a .png beside it)")
     train.add_argument(
         "--data", default=DEFAULT_DATA_DIR, help="data directory (nuscenes_mini/, ...)"
     )
     train.add_argument(
-        "--cache", default="", help="window cache directory (default ~/.cache/tpp; 'none': off)"
+        "--cache", default="", help="window cache directory ('': ~/.cache/tpp; 'none': off)"
     )
-    train.add_argument("--max-steps", type=int, help="stop after this many steps")
-    train.add_argument("--batch-size", type=int, default=32)
-    train.add_argument(
-        "--turn-prior",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="yaw rates hold a learnt share of each agent's yaw rate now (ModelConfig.turn_prior;"
-        " default: on for the behaviour model, off for the raster models)",
-    )
-    train.add_argument(
-        "--dropout",
-        type=float,
-        help="dropout on the attention layers and agent tokens in training (ModelConfig.dropout;"
-        " default: the behaviour model's 0.2, 0 for the raster models)",
-    )
-    train.add_argument(
-        "--ema-decay",
-        type=float,
-        default=0.0,
-        help="keep a moving average of the weights with this decay per step and save it (0: off)",
-    )
-    train.add_argument("--hidden", type=int, default=64)
-    train.add_argument("--num-modes", type=int, default=4)
-    train.add_argument("--stride", type=int, default=2, help="log steps between windows")
-    train.add_argument("--egos-per-step", type=int, default=2)
-    train.add_argument("--counterfactual-per-log", type=int, default=40)
     train.add_argument("--limit-files", type=int, default=0, help="use the first N logs only")
-    train.add_argument("--threads", type=int, help="torch threads")
-    train.add_argument(
-        "--latent-posterior",
-        action=argparse.BooleanOptionalAction,
-        help="train the joint modes as a discrete CVAE with a recognition head "
-        "(default: on for raster and predictionnet, off for behavior)",
-    )
-    train.add_argument("--wta-weight", type=float, help="CVAE: winner-takes-all term weight")
-    train.add_argument("--kl-weight", type=float, help="CVAE: KL term weight")
-    train.add_argument(
-        "--affected-weight",
-        type=float,
-        help="regression weight of the agents a counterfactual ego moved (default 1)",
+    add_settings_arguments(
+        train,
+        TrainSettings,
+        TRAIN_SHORTHANDS,
+        _settings_help(TrainSettings),
+        "train.learning_rate=1e-3",
+        ARCHITECTURE_SETTINGS,
     )
     train.set_defaults(run=_train)
 
-    evaluate = commands.add_parser("predict-eval", help="open-loop prediction metrics")
+    evaluate = commands.add_parser(
+        "predict-eval",
+        help="open-loop prediction metrics",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        allow_abbrev=False,
+    )
     evaluate.add_argument("--scenes", nargs="+", required=True, help="scene sources (SRC...)")
     evaluate.add_argument(
         "--predictor",
@@ -203,5 +261,11 @@ def add_learning_commands(commands) -> None:
     )
     evaluate.add_argument("--per-log", type=int, default=20, help="counterfactual windows per log")
     evaluate.add_argument("--latent", choices=["discrete", "gaussian"], help="learned model latent")
-    evaluate.add_argument("--seed", type=int, default=0)
+    add_settings_arguments(
+        evaluate,
+        PredictEvalSettings,
+        PREDICT_EVAL_SHORTHANDS,
+        _settings_help(PredictEvalSettings),
+        "predictor.keep_prob=0.7",
+    )
     evaluate.set_defaults(run=_predict_eval)

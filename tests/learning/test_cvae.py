@@ -12,7 +12,6 @@ import pytest
 import torch
 from test_learned import _tiny_windows, tiny_train_config
 
-from tpp import commands_learning as commands
 from tpp.cli import main
 from tpp.data.synthetic import make_scene
 from tpp.learning import training
@@ -223,7 +222,6 @@ def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, mo
             main(["train", "--model", model, "--out", str(tmp_path / "m.pt"), *extra])
         assert seen[-1][0].latent_posterior is expected
     assert seen[-1][1].wta_weight == 0.5
-    assert commands.MODEL_CHOICES == ARCHITECTURES
     # the turn prior and dropout: the behaviour model's defaults, off for the raster models
     for model, extra, expected in [
         ("behavior", [], (True, 0.2)),

@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_learned import _tiny_windows, check_layout, tiny_train_config
 
-from tpp.commands_learning import MODEL_CHOICES
+from tpp.cli import build_parser
+from tpp.commands_learning import train_settings_from_args
 from tpp.config import PredictorConfig
 from tpp.data.synthetic import make_scene
 from tpp.learning.config import ARCHITECTURES, ModelConfig
@@ -203,7 +204,11 @@ def test_mismatching_checkpoints_are_refused(tmp_path):
 
 
 def test_train_command_offers_every_architecture():
-    assert MODEL_CHOICES == ARCHITECTURES
+    for architecture in ARCHITECTURES:
+        args = build_parser().parse_args(["train", "--model", architecture])
+        assert train_settings_from_args(args).model.architecture == architecture
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--model", "pixels"])
     assert len(CHANNELS) == 10
 
 

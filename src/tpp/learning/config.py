@@ -2,12 +2,15 @@
 
 `TrainSettings` is the root that `tpp train` reads: `--set train.learning_rate=1e-3`,
 `--set model.hidden=32`, `--set windows.stride=4`, or a TOML file with `[train]`, `[model]` and
-`[windows]` tables (`tpp.settings`).
+`[windows]` tables (`tpp.settings`); `ARCHITECTURE_SETTINGS` are the defaults that differ per
+scene encoder. `PredictEvalSettings` is the root that `tpp predict-eval` reads.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+
+from tpp.config import PredictorConfig
 
 MODEL_VERSION = 1
 EGO_SAMPLES = (0, 2, 4, 6, 8, 10)  # rows of the ego's stage segment the conditioning reads
@@ -114,3 +117,22 @@ class TrainSettings:
     train: TrainConfig = field(default_factory=TrainConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     windows: WindowConfig = field(default_factory=WindowConfig)
+
+
+# the settings of the raster encoders, which train as they were shipped: a CVAE without the base
+# head, the leader features, the turn prior or dropout (a file, flags and --set still win)
+RASTER_SETTINGS = {
+    "model.latent_posterior": True,
+    "model.base_head": False,
+    "model.leader_features": False,
+    "model.turn_prior": False,
+    "model.dropout": 0.0,
+}
+ARCHITECTURE_SETTINGS = {"raster": RASTER_SETTINGS, "predictionnet": RASTER_SETTINGS}
+
+
+@dataclass(frozen=True)
+class PredictEvalSettings:
+    """What `tpp predict-eval` is configured by: the predictor's settings."""
+
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
