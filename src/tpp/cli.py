@@ -40,10 +40,8 @@ from tpp.registry import PREDICTOR_HELP, PREDICTOR_NAMES, make_planner
 from tpp.settings import (
     Shorthand,
     add_settings_arguments,
-    apply,
-    given_settings,
-    parse_assignments,
-    read_toml,
+    apply_layers,
+    settings_layers,
     to_toml,
 )
 from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout
@@ -147,26 +145,17 @@ def add_settings(parser: argparse.ArgumentParser, command: str) -> None:
 
 def settings_from_args(args: argparse.Namespace) -> EvalConfig:
     """The configuration of `args`: defaults, then the simulator's, the file, flags and `--set`."""
-    flags = given_settings(args)
-    simulator = flags.get("simulator", EvalConfig().simulator)
-    layers = [
-        SIMULATOR_DEFAULTS.get(simulator, {}),
-        read_toml(args.config, EvalConfig) if args.config else {},
-        flags,
-        parse_assignments(args.set, EvalConfig),
-    ]
+    layers = settings_layers(args, EvalConfig)
+    simulator = layers[1].get("simulator", EvalConfig().simulator)  # the short flags' value
     sections = COMMAND_SECTIONS[args.command]
-    for layer in layers[1:]:
+    for layer in layers:
         outside = [n for n in layer if n.split(".")[0] not in sections]
         if outside:
             raise ValueError(
                 f"tpp {args.command} reads no {', '.join(outside)} (its settings: "
                 f"{', '.join(sections)})"
             )
-    config = EvalConfig()
-    for layer in layers:
-        config = apply(config, layer)
-    return config
+    return apply_layers(EvalConfig(), [SIMULATOR_DEFAULTS.get(simulator, {}), *layers])
 
 
 def _plan(args: argparse.Namespace) -> int:

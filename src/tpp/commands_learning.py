@@ -32,14 +32,7 @@ from tpp.learning.predict_eval import (
 )
 from tpp.prediction.base import Predictor
 from tpp.registry import make_predictor
-from tpp.settings import (
-    Shorthand,
-    add_settings_arguments,
-    apply,
-    given_settings,
-    parse_assignments,
-    read_toml,
-)
+from tpp.settings import Shorthand, add_settings_arguments, apply_layers, settings_layers
 
 SETTINGS_HELP = (
     "Any setting: --set NAME=VALUE (repeatable) or --config FILE.toml with tables {tables}. "
@@ -105,30 +98,16 @@ PREDICT_EVAL_SHORTHANDS = (
 
 def train_settings_from_args(args: argparse.Namespace) -> TrainSettings:
     """The settings of `args`: defaults, then the scene encoder's, the file, flags and `--set`."""
-    layers = [
-        read_toml(args.config, TrainSettings) if args.config else {},
-        given_settings(args),
-        parse_assignments(args.set, TrainSettings),
-    ]
+    layers = settings_layers(args, TrainSettings)
     architecture = ModelConfig().architecture
     for layer in layers:
         architecture = layer.get("model.architecture", architecture)
-    settings = TrainSettings()
-    for layer in [ARCHITECTURE_SETTINGS.get(architecture, {}), *layers]:
-        settings = apply(settings, layer)
-    return settings
+    return apply_layers(TrainSettings(), [ARCHITECTURE_SETTINGS.get(architecture, {}), *layers])
 
 
 def predict_eval_settings_from_args(args: argparse.Namespace) -> PredictEvalSettings:
     """The settings of `args`: defaults, then the file, flags and `--set`."""
-    settings = PredictEvalSettings()
-    for layer in [
-        read_toml(args.config, PredictEvalSettings) if args.config else {},
-        given_settings(args),
-        parse_assignments(args.set, PredictEvalSettings),
-    ]:
-        settings = apply(settings, layer)
-    return settings
+    return apply_layers(PredictEvalSettings(), settings_layers(args, PredictEvalSettings))
 
 
 def _train(args: argparse.Namespace) -> int:

@@ -4,7 +4,8 @@ The command line and TOML files both land here, so a field is settable the momen
 typed from its annotation (float, int, bool, str, `X | None`, tuples of numbers). A TOML file has
 one table per dataclass (`[planner.cost]`, `[sim]`); unknown names are rejected by name.
 `add_settings_arguments` puts a command's short flags (`Shorthand`), `--set` and `--config` on an
-argparse parser; `given_settings` reads back what the short flags set.
+argparse parser; `settings_layers` reads back the file, the flags and `--set`, and `apply_layers`
+applies them in that order.
 """
 
 from __future__ import annotations
@@ -288,3 +289,20 @@ def given_settings(args: argparse.Namespace) -> dict[str, Any]:
         if dest.startswith(SETTING_DEST):
             values |= dict.fromkeys(dest.removeprefix(SETTING_DEST).split(","), value)
     return values
+
+
+def settings_layers(args: argparse.Namespace, root: type) -> list[dict[str, Any]]:
+    """The settings of dataclass `root` that `args` gives, lowest precedence first: the
+    `--config` file, the short flags, `--set` (`add_settings_arguments`)."""
+    return [
+        read_toml(args.config, root) if args.config else {},
+        given_settings(args),
+        parse_assignments(args.set, root),
+    ]
+
+
+def apply_layers(root: Any, layers: Iterable[dict[str, Any]]) -> Any:
+    """`root` with each layer of settings applied in turn (a later layer wins)."""
+    for layer in layers:
+        root = apply(root, layer)
+    return root
