@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import subprocess
 import sys
 
 import pytest
 
+import tpp.cli
 from tpp import __version__
 from tpp.cli import SHORTHANDS, build_parser, main, parse_seeds, settings_from_args
 from tpp.config import CostWeights, PlannerConfig
@@ -248,3 +250,75 @@ def test_cli_reads_the_training_settings_without_torch():
         "assert 'torch' not in sys.modules, 'the command line imported torch'\n"
     )
     subprocess.run([sys.executable, "-c", script], check=True)
+
+
+def test_eval_exits_non_zero_when_no_episode_succeeds(tmp_path, capsys):
+    bad = tmp_path / "text.pkl"
+    bad.write_text("not a pickle")
+    argv = ["eval", "--scenes", str(bad), "--planners", "tpp", "--predictor", "cv"]
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert f"failed: {bad}||tpp|cv|0: ValueError: cannot read {bad}" in err
+    assert "no episode succeeded (1 failed)" in err
+
+
+def test_eval_refuses_an_empty_folder_and_an_unknown_predictor_before_running(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    out = tmp_path / "out"
+    assert main(["eval", "--scenes", str(tmp_path / "empty"), "--out", str(out)]) == 2
+    assert "no scene files (.pkl, .xml, .xml.gz) in the folder" in capsys.readouterr().err
+    assert main(["eval", "--scenes", SCENE, "--predictor", "foo", "--out", str(out)]) == 2
+    assert "unknown predictor(s) foo" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_eval_interrupted_says_how_to_resume(tmp_path, monkeypatch, capsys):
+    def interrupted(*args, on_result, **kwargs):
+        on_result({})
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tpp.cli, "evaluate", interrupted)
+    (tmp_path / "episodes.jsonl").write_text('{"key": "a", "planner": "tpp"}\n')
+    assert main(["eval", "--scenes", SCENE, "--out", str(tmp_path)]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted: 1 episodes kept" in err and "rerun the same command to resume" in err
+
+
+def test_eval_progress_counts_what_is_left(tmp_path, monkeypatch):
+    starts = []
+    monkeypatch.setattr(tpp.cli.tqdm, "refresh", lambda bar, *a, **k: starts.append(bar.total))
+    argv = ["eval", "--scenes", SCENE, "--planners", "tpp,ncg", "--predictor", "cv"]
+    argv += ["--duration", "0.5", "--out", str(tmp_path)]
+    assert main([*argv, "--seeds", "0"]) == 0
+    assert main([*argv, "--seeds", "0,1,2"]) == 0  # two episodes done, four left
+    totals = [total for total in starts if total is not None]
+    assert totals[0] == 2 and 4 in totals and 6 not in totals
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["eval", "--scenes", SCENE, "--out", "x", "--workers", "0"], "--workers: must be >= 1"),
+        (["plan", "--png", "plan.jpgx"], "--png: plan.jpgx: want a .png file"),
+        (["sim", "--gif", "/no-such-folder/s.gif"], "no folder /no-such-folder"),
+        (["bench", "--out", "bench.txt"], "want a .json file"),
+    ],
+)
+def test_arguments_are_checked_when_parsed(argv, message, capsys):
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    assert done.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_unreadable_scene_files_name_the_file(tmp_path, capsys):
+    text = tmp_path / "text.pkl"
+    text.write_text("hello")
+    cut = tmp_path / "cut.xml.gz"
+    cut.write_bytes(gzip.compress(b"<CommonRoad>" * 100)[:30])
+    for path, what in ((text, "UnpicklingError"), (cut, "EOFError")):
+        assert main(["plan", "--scene", str(path)]) == 2
+        assert f"cannot read {path}: {what}" in capsys.readouterr().err
+    assert main(["plan", "--scene", str(tmp_path)]) == 2
+    assert f"{tmp_path} is a folder" in capsys.readouterr().err
+    assert main(["plan", "--scene", "synthetic:highway?seed=0&num_agents=-3"]) == 2
+    assert "num_agents must be >= 0, got -3" in capsys.readouterr().err

@@ -25,11 +25,13 @@ from tpp.data.sources import expand_sources, load_episode_log, load_scene
 from tpp.eval.experiment import add_experiment_command
 from tpp.eval.highway import evaluate_highway, summarize_highway
 from tpp.eval.runner import (
+    EPISODES_FILE,
     OWN_DRIVERS,
     SIMULATORS,
     EvalConfig,
     evaluate,
     markdown_table,
+    read_records,
     summarize,
 )
 from tpp.io import atomic_path, write_json
@@ -61,6 +63,31 @@ SETTINGS_HELP = (
     "Any setting: --set NAME=VALUE (repeatable) or --config FILE.toml; `tpp config show` lists "
     "every NAME with its default. Precedence: defaults < --config < the flags above < --set."
 )
+
+
+def positive_int(text: str) -> int:
+    """An argument that must be a whole number >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def output_file(*suffixes: str):
+    """An argument naming a file to write: one of `suffixes`, in a folder that exists."""
+
+    def check(text: str) -> str:
+        path = Path(text)
+        if not path.name.lower().endswith(suffixes):
+            raise argparse.ArgumentTypeError(f"{text}: want a {' or '.join(suffixes)} file")
+        if not path.parent.is_dir():
+            raise argparse.ArgumentTypeError(f"{text}: no folder {path.parent}")
+        return text
+
+    return check
 
 
 def parse_seeds(text: str) -> tuple[int, ...]:
@@ -180,11 +207,16 @@ def _plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_predictors(names: tuple[str, ...]) -> None:
+    """Refuse a predictor name that is neither known nor a checkpoint file."""
+    unknown = [n for n in names if n not in PREDICTOR_NAMES and not Path(n).is_file()]
+    if unknown:
+        raise ValueError(f"unknown predictor(s) {', '.join(unknown)}; {PREDICTOR_HELP}")
+
+
 def _bench(args: argparse.Namespace) -> int:
     predictors = tuple(name.strip() for name in args.predictors.split(",") if name.strip())
-    unknown = [n for n in predictors if n not in PREDICTOR_NAMES and not Path(n).is_file()]
-    if unknown:  # refused now, not after the standard benchmarks
-        raise ValueError(f"unknown predictor(s) {', '.join(unknown)}; {PREDICTOR_HELP}")
+    check_predictors(predictors)  # refused now, not after the standard benchmarks
     sources = recorded_sources(args.scenes) if args.scenes else []
     results: dict = run_benchmarks(repeats=args.repeats)
     if sources:
@@ -237,6 +269,8 @@ def _eval(args: argparse.Namespace) -> int:
     unknown = [p for p in planners if p not in known]
     if unknown:
         raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(known)}")
+    if any(p not in OWN_DRIVERS.get(config.simulator, ()) for p in planners):
+        check_predictors((args.predictor,))
     if args.ego == "all":
         config = replace(config, all_egos=True)
     if config.simulator == "sumo":  # settings SUMO cannot honour fail now, not once per episode
@@ -245,26 +279,55 @@ def _eval(args: argparse.Namespace) -> int:
         episode_config(config.sim)
         if args.ego:
             raise ValueError("--sim sumo drives the planning problem's ego only (no --ego)")
-    scenes = args.scenes if config.simulator == "highway" else expand_sources(args.scenes)
-    total = len(scenes) * len(planners) * len(config.seeds)
-    with tqdm(total=None if config.all_egos else total, desc="episodes", unit="ep") as bar:
-        summary = evaluate(
-            args.scenes,
-            planners,
-            args.predictor,
-            args.out,
-            config,
-            workers=args.workers,
-            ray_address=args.ray,
-            on_result=lambda record: bar.update(1),
+    if config.simulator != "highway":
+        expand_sources(args.scenes)  # a missing or empty source fails before any episode runs
+    with tqdm(desc="episodes", unit="ep") as bar:
+
+        def start(todo: int, done: int) -> None:
+            bar.total = todo
+            bar.set_postfix_str(f"{done} done before" if done else "")
+            bar.refresh()
+
+        try:
+            summary = evaluate(
+                args.scenes,
+                planners,
+                args.predictor,
+                args.out,
+                config,
+                workers=args.workers,
+                ray_address=args.ray,
+                on_result=lambda record: bar.update(1),
+                on_start=start,
+            )
+        except KeyboardInterrupt:
+            bar.close()
+            kept = len(read_records(Path(args.out) / EPISODES_FILE))
+            print(
+                f"interrupted: {kept} episodes kept in {args.out}/{EPISODES_FILE}; "
+                "rerun the same command to resume",
+                file=sys.stderr,
+            )
+            return 130
+    report = json.loads((Path(args.out) / "summary.json").read_text())
+    for failure in report["failures"]:
+        first_line = (failure["error"].strip().splitlines() or [""])[-1]
+        print(f"failed: {failure['key']}: {first_line}", file=sys.stderr)
+    if not summary:
+        print(
+            f"tpp eval: error: no episode succeeded ({len(report['failures'])} failed)",
+            file=sys.stderr,
         )
+        return 1
     print(markdown_table(summary), end="")
-    run = json.loads((Path(args.out) / "summary.json").read_text())["throughput"]
+    run = report["throughput"]
     if run["episodes"]:
         print(
             f"{run['episodes']} episodes in {run['wall_s'] / 60:.1f} min: "
             f"{run['episodes_per_minute']:.1f} episodes per minute ({run['workers']} worker(s))"
         )
+    if report["failures"]:
+        print(f"{len(report['failures'])} episodes failed (listed above, and in summary.json)")
     print(f"wrote {args.out}/summary.json, episodes.jsonl, summary.md, metrics.png")
     return 0
 
@@ -336,8 +399,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--scene", default="synthetic:highway?seed=0", help="scene source (SRC)")
     plan.add_argument("--planner", default="tpp", choices=PLANNER_NAMES, help="planner")
     plan.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
-    plan.add_argument("--json", help="write the plan as JSON here")
-    plan.add_argument("--png", help="draw the plan here")
+    plan.add_argument("--json", type=output_file(".json"), help="write the plan as JSON here")
+    plan.add_argument("--png", type=output_file(".png"), help="draw the plan here")
     add_settings(plan, "plan")
     plan.set_defaults(run=_plan)
 
@@ -346,8 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--planner", default="tpp", choices=PLANNER_NAMES, help="planner")
     sim.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
     sim.add_argument("--ego", default="", help="track id to drive ('': the logged ego)")
-    sim.add_argument("--gif", help="write an animation here")
-    sim.add_argument("--json", help="write the metrics here")
+    sim.add_argument("--gif", type=output_file(".gif"), help="write an animation here")
+    sim.add_argument("--json", type=output_file(".json"), help="write the metrics here")
     add_settings(sim, "sim")
     sim.set_defaults(run=_sim)
 
@@ -361,7 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument(
         "--ego", default="", help="track id to drive ('': the logged ego; 'all': every one)"
     )
-    evaluation.add_argument("--workers", type=int, default=1, help="parallel episodes here")
+    evaluation.add_argument(
+        "--workers", type=positive_int, default=1, help="parallel episodes here"
+    )
     evaluation.add_argument("--ray", help="run episodes on a Ray cluster ('auto', 'local')")
     add_settings(evaluation, "eval")
     evaluation.set_defaults(run=_eval)
@@ -376,7 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = _command(
         commands, "bench", "median timings at the standard size (and on recorded scenes)"
     )
-    bench.add_argument("--out", help="write the JSON here")
+    bench.add_argument("--out", type=output_file(".json"), help="write the JSON here")
     bench.add_argument("--repeats", type=int, default=50, help="timed calls per figure")
     bench.add_argument(
         "--scenes", nargs="+", help="also time TPP at a replan of these recorded scenes (SRC...)"
@@ -402,7 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     highway.add_argument("--predictor", default="reactive", help=PREDICTOR_HELP)
     highway.add_argument("--episodes", type=int, default=10)
     highway.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
-    highway.add_argument("--out", help="write the JSON here")
+    highway.add_argument("--out", type=output_file(".json"), help="write the JSON here")
     highway.add_argument("--duration", type=float, help="episode limit [s] (None: the env's)")
     highway.set_defaults(run=_highway)
 

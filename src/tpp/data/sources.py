@@ -43,15 +43,23 @@ def load_scene(source: str, step: int | None = None) -> Scene:
 def load_log(path: str | Path, **kwargs) -> SceneLog:
     """A `SceneLog` from a ScenarioNet `.pkl` or a CommonRoad `.xml` / `.xml.gz` file."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder: name one scene file in it (tpp eval takes folders)")
     if not path.is_file():
         raise ValueError(f"no such log file: {path}")
     name = path.name.lower()
     if name.endswith(".pkl"):
-        log = load_scenarionet(path, **kwargs)
+        loader = load_scenarionet
     elif name.endswith((".xml", ".xml.gz")):
-        log = load_commonroad(path, **kwargs)
+        loader = load_commonroad
     else:
         raise ValueError(f"cannot read {path}: expected a {', '.join(LOG_SUFFIXES)} file")
+    try:
+        log = loader(path, **kwargs)
+    except ValueError:
+        raise
+    except Exception as error:  # a malformed file fails in the parser's own way: say which file
+        raise ValueError(f"cannot read {path}: {type(error).__name__}: {error}") from None
     return replace(log, speed_limit=max(log.speed_limit, traffic_speed(log)))
 
 
@@ -69,6 +77,8 @@ def iter_sources(src: str | Path) -> list[str]:
     path = Path(src)
     if path.is_dir():
         files = [p for p in path.iterdir() if p.is_file() and p.name.lower().endswith(LOG_SUFFIXES)]
+        if not files:
+            raise ValueError(f"no scene files ({', '.join(LOG_SUFFIXES)}) in the folder {path}")
         return sorted(str(p) for p in files)
     if path.is_file():
         return [str(path)]

@@ -378,11 +378,30 @@ def make_scene(name: str, seed: int = 0, **overrides: float) -> Scene:
             f"unknown parameter(s) {', '.join(unknown)} for synthetic scene {name!r}; "
             f"valid: {', '.join(valid) or 'none'}"
         )
+    for key, value in overrides.items():
+        _check_parameter(name, key, value)
     scene, info = builder(np.random.default_rng(seed), **overrides)
     query = "".join(f"&{k}={v}" for k, v in sorted(overrides.items()))
     metadata = {"source": "synthetic", "scene": name, "seed": seed, "overrides": dict(overrides)}
     metadata.update(info)
     return replace(scene, goal=None, name=f"synthetic:{name}?seed={seed}{query}", metadata=metadata)
+
+
+POSITIVE_PARAMETERS = ("length", "lane_width", "speed_limit", "num_lanes")
+SIGNED_PARAMETERS = ("curvature", "ego_turn")  # any sign; every other parameter is >= 0
+
+
+def _check_parameter(scene: str, key: str, value: float) -> None:
+    """A synthetic scene's parameter is finite; counts (`num_*`) are whole; sizes and speed
+    limits are > 0, counts and speeds >= 0."""
+    if not np.isfinite(value):
+        raise ValueError(f"synthetic scene {scene!r}: {key} must be finite, got {value}")
+    if key.startswith("num_") and value != int(value):
+        raise ValueError(f"synthetic scene {scene!r}: {key} must be a whole number, got {value}")
+    if key in POSITIVE_PARAMETERS and value <= 0:
+        raise ValueError(f"synthetic scene {scene!r}: {key} must be > 0, got {value}")
+    if key not in SIGNED_PARAMETERS and value < 0:
+        raise ValueError(f"synthetic scene {scene!r}: {key} must be >= 0, got {value}")
 
 
 def _parse_number(key: str, text: str) -> int | float:

@@ -104,12 +104,14 @@ def evaluate(
     workers: int = 1,
     ray_address: str | None = None,
     on_result: Callable[[dict], None] | None = None,
+    on_start: Callable[[int, int], None] | None = None,
 ) -> dict[str, dict]:
     """Run every episode not yet in `out_dir/episodes.jsonl`, append each as it finishes, then
     write `summary.json`, `summary.md` and a bar chart per metric. Returns the summary.
 
-    `sources`: scene sources, or highway-env ids for `config.simulator == "highway"`; `on_result`
-    is called with every record as it is appended."""
+    `sources`: scene sources, or highway-env ids for `config.simulator == "highway"`; `on_start`
+    is called with the number of episodes to run and of those already done, `on_result` with every
+    record as it is appended."""
     config = config or EvalConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -123,6 +125,8 @@ def evaluate(
     )
     todo = [e for e in episodes if e.key not in done]
     log.info("%d episodes, %d already done", len(episodes), len(episodes) - len(todo))
+    if on_start is not None:
+        on_start(len(todo), len(episodes) - len(todo))
     start, ran = time.perf_counter(), 0
     try:
         for record in append_records(
