@@ -128,7 +128,12 @@ def test_setting_errors_name_the_field(tmp_path, capsys):
     assert main(["plan", "--scene", SCENE, "--set", "planner.cost.collision=abc"]) == 2
     assert "planner.cost.collision: cannot read 'abc' as float" in capsys.readouterr().err
     assert main(["plan", "--scene", SCENE, "--set", "planner.cost.collision=-1"]) == 2
-    assert "CostWeights.collision must be >= 0" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "planner.cost.collision=-1.0: CostWeights.collision must be >= 0" in err
+    assert main(["sim", "--scene", SCENE, "--duration", "-5"]) == 2
+    assert (
+        "sim.duration=-5.0: SimConfig.duration must be > 0 [s], got -5.0" in capsys.readouterr().err
+    )
     assert main(["plan", "--scene", SCENE, "--set", "sim.duration=2"]) == 2
     assert "tpp plan reads no sim.duration" in capsys.readouterr().err
     assert main(["plan", "--scene", SCENE, "--set", "planner.cost.collision"]) == 2

@@ -123,7 +123,10 @@ def apply(root: Any, values: dict[str, Any]) -> Any:
     if unknown:
         raise ValueError(unknown_message(unknown, known))
     for name, value in values.items():
-        root = _replace(root, name.split("."), value)
+        try:
+            root = _replace(root, name.split("."), value)
+        except ValueError as error:  # a check of the dataclass: say which setting broke it
+            raise ValueError(f"{name}={value!r}: {error}") from None
     return root
 
 

@@ -54,8 +54,9 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.agents not in AGENT_MODELS:
             raise ValueError(f"SimConfig.agents must be one of {AGENT_MODELS}, got {self.agents!r}")
-        if not (self.duration > 0 and self.replan_interval > 0):
-            raise ValueError("SimConfig.duration and replan_interval must be > 0")
+        for name in ("duration", "replan_interval"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SimConfig.{name} must be > 0 [s], got {getattr(self, name)}")
         if self.brake_rate < 0 or self.brake_decel <= 0:
             raise ValueError(
                 f"SimConfig.brake_rate must be >= 0 and brake_decel > 0, got {self.brake_rate} "
