@@ -31,7 +31,7 @@ PLANNERS = ["tpp", "nce", "ncr", "ncg"]
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", default="../shared/data")
-    parser.add_argument("--out", default="results/closed_loop")
+    parser.add_argument("--out", default="../runs/closed_loop")
     parser.add_argument("--predictors", default="kinematic,reactive")
     parser.add_argument("--replan", type=float, default=0.2)
     parser.add_argument("--no-policy", action="store_true")

@@ -79,7 +79,7 @@ def main() -> None:
     parser.add_argument("--data", default=DEFAULT_DATA_DIR)
     parser.add_argument("--model", default="behavior")
     parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--out", default="results/cvae/probe.json")
+    parser.add_argument("--out", default="../runs/cvae/probe.json")
     parser.add_argument("--objectives", nargs="+", default=list(OBJECTIVES), choices=OBJECTIVES)
     parser.add_argument(
         "--checkpoint", nargs="+", default=[], help="only the figures of trained checkpoints"

@@ -86,7 +86,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", default="../shared/data")
     parser.add_argument("--predictor", default="kinematic")
-    parser.add_argument("--out", default="results/agreement.json")
+    parser.add_argument("--out", default="../runs/agreement.json")
     args = parser.parse_args()
     report = {"predictor": args.predictor, "datasets": {}}
     for dataset, (folder, _all_egos, duration) in DATASETS.items():

@@ -165,7 +165,7 @@ def main() -> None:
     parser.add_argument(
         "--at", default="", help="TPP's weights to compare at, comma-separated (default: all)"
     )
-    parser.add_argument("--out", type=Path, default=Path("results/sweep_collision"))
+    parser.add_argument("--out", type=Path, default=Path("../runs/sweep_collision"))
     args = parser.parse_args()
     sweep = read_sweep(args.runs, args.weight)
     every = sorted({value for runs in sweep.values() for value in runs})

@@ -75,8 +75,8 @@ def main() -> None:
     parser.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay)
     parser.add_argument("--every", type=int, default=1000, help="steps between checkpoints")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--snapshots", default="results/training_curve_checkpoints")
-    parser.add_argument("--out", default="results/training_curve.json")
+    parser.add_argument("--snapshots", default="../runs/training_curve_checkpoints")
+    parser.add_argument("--out", default="../runs/training_curve.json")
     args = parser.parse_args()
 
     out = Path(args.out)
