@@ -34,6 +34,11 @@ def test_eval_appends_resumes_and_summarizes(tmp_path):
         assert key in data["planners"]["tpp"]
     assert (tmp_path / "metrics.png").exists() and (tmp_path / "summary.md").exists()
     assert (tmp_path / "bar_collision_rate.png").exists()
+    header = (tmp_path / "summary.md").read_text().splitlines()
+    assert header[0] == "# tpp eval: builtin simulator, predictor kinematic"
+    assert (
+        "planners ncg, tpp; seeds 0; 4 episodes on 2 scenes: synthetic:highway?seed=1" in header[2]
+    )
     run = data["throughput"]
     assert run["episodes"] == 4 and run["workers"] == 1 and run["wall_s"] > 0
     assert run["episodes_per_minute"] == pytest.approx(4 * 60 / run["wall_s"])

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tpp import __version__
 from tpp.io import atomic_path, write_json
 from tpp.viz.plot import pyplot
 
@@ -145,12 +146,28 @@ def write_report(
         },
     )
     with atomic_path(out / "summary.md") as tmp:
-        Path(tmp).write_text(markdown_table(summary))
+        Path(tmp).write_text(run_header(records, predictor, simulator) + markdown_table(summary))
     if summary:
         is_highway = summary_columns(summary) == HIGHWAY_SUMMARY_KEYS
         save_bar_charts(
             summary, out, HIGHWAY_BAR_CHART_METRICS if is_highway else BAR_CHART_METRICS
         )
+
+
+def run_header(records: list[dict], predictor: str, simulator: str) -> str:
+    """What an evaluation ran, for the top of `summary.md`: simulator, predictor, planners, seeds,
+    scenes and the package version."""
+    sources = sorted({record["source"] for record in records})
+    planners = sorted({record["planner"] for record in records})
+    seeds = sorted({record["seed"] for record in records})
+    shown = ", ".join(Path(source).name for source in sources[:10])
+    more = f" and {len(sources) - 10} more" if len(sources) > 10 else ""
+    return (
+        f"# tpp eval: {simulator} simulator, predictor {predictor or '-'}\n\n"
+        f"tpp {__version__}; planners {', '.join(planners)}; seeds {', '.join(map(str, seeds))}; "
+        f"{len(records)} episodes on {len(sources)} scenes: {shown}{more}. Rates are percent of "
+        "simulated steps (crash rate: of episodes); settings in settings.json.\n\n"
+    )
 
 
 def save_bar_charts(
@@ -163,8 +180,12 @@ def save_bar_charts(
     colors = ["tab:red", "tab:blue", "tab:green", "tab:orange"] * len(planners)
 
     def bars(ax, metric: str) -> None:
-        ax.bar(planners, [summary[p][metric] for p in planners], color=colors[: len(planners)])
-        ax.set_title(metric)
+        values = [summary[p][metric] for p in planners]
+        ax.bar(planners, values, color=colors[: len(planners)])
+        ax.set_title(HEADERS.get(metric, metric))
+        ax.set_xlabel("planner")
+        if not any(values):  # all zero: an axis from 0, not a band around it
+            ax.set_ylim(0.0, 1.0)
 
     figures = {"metrics.png": plt.subplots(1, len(metrics), figsize=(16, 3), dpi=100)}
     for ax, metric in zip(figures["metrics.png"][1], metrics):
