@@ -224,7 +224,9 @@ def test_cli_sim_writes_a_gif(tmp_path):
 def test_cli_demo(tmp_path):
     assert main(["demo", "--out", str(tmp_path), "--duration", "1.0"]) == 0
     assert (tmp_path / "demo.gif").exists()
-    assert "tpp" in (tmp_path / "demo.md").read_text()
+    text = (tmp_path / "demo.md").read_text()
+    assert text.startswith("# tpp demo: synthetic:merge?seed=0, predictor learned, 1 s")
+    assert "![TPP's drive](demo.gif)" in text and "| tpp |" in text and "percent of the" in text
 
 
 def test_cli_sim_refuses_a_negative_brake_rate(capsys):

@@ -332,6 +332,13 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+DEMO_COLUMNS = """Columns: collision % and off-road % are percent of the simulated steps (10 Hz) on
+which the ego touched another road user or left the drivable area; coverage is the number of 2 m
+cells the ego's positions cover (BITS); progress [m] is the distance along the route; plan p50 and
+p99 [ms] are percentiles of the planning time per replan (every 0.2 s).
+"""
+
+
 def _demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     records = []
@@ -347,7 +354,11 @@ def _demo(args: argparse.Namespace) -> int:
             save_rollout_gif(result, str(out / "demo.gif"))
     table = markdown_table(summarize(records))
     with atomic_path(out / "demo.md") as tmp:
-        Path(tmp).write_text(f"{args.scene}, predictor {args.predictor}\n\n" + table)
+        Path(tmp).write_text(
+            f"# tpp demo: {args.scene}, predictor {args.predictor}, {args.duration:g} s\n\n"
+            "![TPP's drive](demo.gif)\n\n*The animation is TPP's drive (the ego, its plan and "
+            "the other road users at each step).*\n\n" + table + "\n" + DEMO_COLUMNS
+        )
     print(table, end="")
     print(f"wrote {out / 'demo.gif'} and {out / 'demo.md'}")
     return 0
