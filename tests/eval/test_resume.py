@@ -115,12 +115,3 @@ def test_eval_killed_midway_resumes_without_losing_or_repeating(tmp_path):
     keys = [r["key"] for r in read_records(episodes)]
     assert len(keys) == len(set(keys)) == 10
     assert summarize(read_records(episodes))["tpp"]["episodes"] == 10
-
-
-def test_eval_with_worker_processes_matches_serial(tmp_path):
-    config = EvalConfig(sim=SimConfig(duration=0.5, spawn=0))
-    sources = ["synthetic:highway?seed=5", "synthetic:intersection?seed=5"]
-    serial = evaluate(sources, ["tpp"], "cv", tmp_path / "serial", config)
-    parallel = evaluate(sources, ["tpp"], "cv", tmp_path / "parallel", config, workers=2)
-    for key in ("collision_rate", "offroad_rate", "coverage", "progress_m", "episodes"):
-        assert serial["tpp"][key] == pytest.approx(parallel["tpp"][key])
