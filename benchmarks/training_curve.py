@@ -39,7 +39,6 @@ def scores(predictor, data: str) -> dict:
 
 
 def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
-
     windows, _ = split_windows(args.data, WindowConfig(seed=args.seed), progress=True)
     config = TrainConfig(
         minutes=args.minutes,
@@ -61,7 +60,6 @@ def train_run(args: argparse.Namespace, snapshots: Path) -> dict:
 
 
 def main() -> None:
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=DEFAULT_DATA_DIR)
     parser.add_argument("--name", required=True, help="the run's key in --out")

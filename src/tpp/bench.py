@@ -177,7 +177,12 @@ def scene_benchmark(
     if scene.lane_map is not None:
         scene.lane_map.prepare()  # map preprocessing, once per map: not part of planning
     config = PlannerConfig()
-    result: dict = {"source": source, "agents": int(scene.agents.num_agents)}
+    tree = sample_scene_tree(scene, config.sampler)  # the same for every predictor
+    result: dict = {
+        "source": source,
+        "agents": int(scene.agents.num_agents),
+        "ego_nodes": int(sum(stage.num_nodes for stage in tree.stages)),
+    }
     for key in ("plan_ms_p50", "plan_ms_p99", "steps_ms_p50", "steps_ms_p99"):
         result[key] = {}
     for name in predictors:
@@ -189,7 +194,6 @@ def scene_benchmark(
         result["steps_ms_p50"][name], result["steps_ms_p99"][name] = p50, p99
         if on_done is not None:
             on_done(name)
-    result["ego_nodes"] = int(sum(stage.num_nodes for stage in planner.plan(scene).ego_tree.stages))
     return result
 
 

@@ -198,7 +198,6 @@ def test_the_behaviour_checkpoint_loads_without_the_flag_and_the_raster_ones_wit
 
 
 def test_train_command_turns_the_posterior_on_for_the_raster_models(tmp_path, monkeypatch):
-
     seen = []
 
     def fake_train_and_save(out, train_windows, val_windows, model_config, config, **kw):

@@ -353,7 +353,6 @@ def test_affected_weight_reweighs_conditioned_windows_only():
 
 
 def test_train_refuses_a_bad_setting_before_building_windows(tmp_path, capsys):
-
     # the data directory does not exist: the setting is what is reported, at once
     args = ["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m.pt")]
     assert main([*args, "--affected-weight", "0"]) == 2
@@ -447,7 +446,6 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
 
 
 def test_shipped_checkpoint_predicts_and_plans():
-
     assert DEFAULT_CHECKPOINT.is_file(), "the shipped model src/tpp/models/learned.pt is missing"
     scene = make_scene("highway")
     predictor = make_predictor("learned")
@@ -462,7 +460,6 @@ def test_shipped_checkpoint_predicts_and_plans():
 
 
 def test_far_tiles_cover_every_far_agent_once():
-
     # 80 cars on 4 lanes, 15 m apart, 10 steps of history at 20 m/s
     lane, slot = np.divmod(np.arange(80), 20)
     x = (slot - 10) * 15.0 + 2.0 * lane
@@ -504,7 +501,6 @@ def test_split_is_by_scene_and_deterministic():
 
 
 def test_train_command_end_to_end(tmp_path, shared_data):
-
     data = tmp_path / "data"
     data.mkdir()
     source = shared_data / "commonroad_ngsim" / "USA_US101-1_1_T-1.xml.gz"
@@ -538,7 +534,6 @@ def test_train_command_end_to_end(tmp_path, shared_data):
 
 
 def test_agents_beyond_the_nearest_max_agents_are_predicted_by_the_model_in_tiles():
-
     scene = make_scene("highway", seed=1, num_agents=40, num_lanes=4, length=900.0)
     assert scene.agents.num_agents > MAX_AGENTS
     tree = sample_scene_tree(scene, PlannerConfig().sampler)
@@ -593,7 +588,6 @@ def test_integrate_gradients_match_the_step_by_step_unicycle():
 
 
 def test_split_windows_needs_a_training_log(tmp_path, shared_data):
-
     held_out = next(
         p for p in sorted((shared_data / "commonroad_ngsim").glob("*.xml.gz")) if is_validation(p)
     )

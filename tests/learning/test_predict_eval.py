@@ -161,7 +161,6 @@ def test_counterfactual_comparison_runs():
 
 
 def test_predict_eval_counterfactual_command(tmp_path, capsys):
-
     out = tmp_path / "conditioning.json"
     args = ["predict-eval", "--scenes", SYNTHETIC, "--predictor", "kinematic", "--out", str(out)]
     assert main([*args, "--counterfactual", "--per-log", "2"]) == 0
@@ -173,7 +172,6 @@ def test_predict_eval_counterfactual_command(tmp_path, capsys):
 
 
 def test_predict_eval_command(tmp_path):
-
     out = tmp_path / "eval.json"
     assert (
         main(["predict-eval", "--scenes", SYNTHETIC, "--predictor", "kinematic", "--out", str(out)])

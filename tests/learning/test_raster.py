@@ -214,7 +214,6 @@ def test_train_command_offers_every_architecture():
 
 @pytest.mark.parametrize("name", RASTERS)
 def test_shipped_checkpoints_predict_and_plan(name):
-
     path, architecture = SHIPPED[name]
     assert path.is_file(), f"the shipped model {path} is missing"
     assert path.stat().st_size < 4_000_000

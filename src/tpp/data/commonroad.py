@@ -218,7 +218,6 @@ def _extent(shape: object, kind: AgentType) -> tuple[float, float]:
 
 
 def _lane_map(network: object) -> LaneMap | None:
-
     lanelets = [ll for ll in network.lanelets if len(_distinct(ll.center_vertices)) >= 2]
     if not lanelets:
         return None

@@ -394,7 +394,6 @@ class WeightAverage:
     first steps: `min(decay, (1 + step) / (10 + step))`); `model` holds the average."""
 
     def __init__(self, model: StageModel, decay: float) -> None:
-
         self.model = copy.deepcopy(model).eval()
         self.decay = decay
         self.updates = 0

@@ -67,7 +67,6 @@ class Windows(SceneFeatures):
         return Windows(**arrays, sources=self.sources)
 
     def save(self, path: str | Path) -> None:
-
         arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "sources"}
         with atomic_path(path) as tmp, open(tmp, "wb") as handle:
             np.savez_compressed(handle, sources=np.array(self.sources, dtype=str), **arrays)
