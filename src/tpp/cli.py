@@ -38,7 +38,7 @@ from tpp.io import atomic_path, write_json
 from tpp.metrics.rollout import episode_metrics
 from tpp.planner.export import plan_to_dict
 from tpp.planner.tpp import PLANNER_NAMES
-from tpp.registry import PREDICTOR_HELP, PREDICTOR_NAMES, make_planner
+from tpp.registry import PREDICTOR_HELP, check_predictor_names, make_planner
 from tpp.settings import (
     Shorthand,
     add_settings_arguments,
@@ -207,16 +207,9 @@ def _plan(args: argparse.Namespace) -> int:
     return 0
 
 
-def check_predictors(names: tuple[str, ...]) -> None:
-    """Refuse a predictor name that is neither known nor a checkpoint file."""
-    unknown = [n for n in names if n not in PREDICTOR_NAMES and not Path(n).is_file()]
-    if unknown:
-        raise ValueError(f"unknown predictor(s) {', '.join(unknown)}; {PREDICTOR_HELP}")
-
-
 def _bench(args: argparse.Namespace) -> int:
     predictors = tuple(name.strip() for name in args.predictors.split(",") if name.strip())
-    check_predictors(predictors)  # refused now, not after the standard benchmarks
+    check_predictor_names(predictors)  # refused now, not after the standard benchmarks
     sources = recorded_sources(args.scenes) if args.scenes else []
     results: dict = run_benchmarks(repeats=args.repeats)
     if sources:
@@ -270,7 +263,7 @@ def _eval(args: argparse.Namespace) -> int:
     if unknown:
         raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(known)}")
     if any(p not in OWN_DRIVERS.get(config.simulator, ()) for p in planners):
-        check_predictors((args.predictor,))
+        check_predictor_names((args.predictor,))
     if args.ego == "all":
         config = replace(config, all_egos=True)
     if config.simulator == "sumo":  # settings SUMO cannot honour fail now, not once per episode

@@ -31,6 +31,14 @@ def _learned():
     return learned
 
 
+def check_predictor_names(names: tuple[str, ...]) -> None:
+    """Refuse, without building anything, a predictor name that is neither known nor a checkpoint
+    file (`make_predictor` would refuse it later, after work done for nothing)."""
+    unknown = [name for name in names if name not in PREDICTOR_NAMES and not Path(name).is_file()]
+    if unknown:
+        raise ValueError(f"unknown predictor(s) {', '.join(unknown)}; {PREDICTOR_HELP}")
+
+
 def make_predictor(name: str, config: PredictorConfig | None = None, **options) -> Predictor:
     """The predictor called `name` (built with `config` and `options`, e.g. `num_modes=4` for
     "reactive"), or a learned model loaded from a checkpoint path.
