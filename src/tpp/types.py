@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from tpp.errors import SceneError
+
 if TYPE_CHECKING:
     from tpp.maps.lanes import LaneMap
 
@@ -57,11 +59,11 @@ class EgoState:
         for name in ("x", "y", "speed", "yaw", "length", "width", "accel"):
             value = getattr(self, name)
             if not np.isfinite(value):
-                raise ValueError(f"EgoState.{name} must be finite, got {value!r}")
+                raise SceneError(f"EgoState.{name} must be finite, got {value!r}")
         if self.speed < 0:
-            raise ValueError(f"EgoState.speed must be >= 0 (no reversing), got {self.speed}")
+            raise SceneError(f"EgoState.speed must be >= 0 (no reversing), got {self.speed}")
         if self.length <= 0 or self.width <= 0:
-            raise ValueError(
+            raise SceneError(
                 f"EgoState.length and width must be > 0, got {self.length}, {self.width}"
             )
 
@@ -95,36 +97,36 @@ class Agents:
     def __post_init__(self) -> None:
         states = np.asarray(self.states, dtype=float)
         if states.ndim != 3 or states.shape[2] != len(State):
-            raise ValueError(
+            raise SceneError(
                 f"Agents.states must have shape (num_agents, num_hist, 4), got {states.shape}"
             )
         num_agents, num_hist = states.shape[:2]
         valid = np.asarray(self.valid, dtype=bool)
         if valid.shape != (num_agents, num_hist):
-            raise ValueError(
+            raise SceneError(
                 f"Agents.valid must have shape {(num_agents, num_hist)}, got {valid.shape}"
             )
         extent = (
             np.asarray(self.extent, dtype=float).reshape(-1, 2) if num_agents else np.zeros((0, 2))
         )
         if extent.shape != (num_agents, 2):
-            raise ValueError(f"Agents.extent must have shape {(num_agents, 2)}, got {extent.shape}")
+            raise SceneError(f"Agents.extent must have shape {(num_agents, 2)}, got {extent.shape}")
         kind = np.asarray(self.kind, dtype=int).reshape(num_agents)
         if num_agents and num_hist == 0:
-            raise ValueError("Agents.states must hold at least the current step (num_hist >= 1)")
+            raise SceneError("Agents.states must hold at least the current step (num_hist >= 1)")
         bad = valid & ~np.isfinite(states).all(axis=2)
         if bad.any():
             agent, step = np.argwhere(bad)[0]
-            raise ValueError(
+            raise SceneError(
                 f"Agents.states has a non-finite value at agent {agent} step {step} marked valid"
             )
         if valid.any() and (states[..., State.V][valid] < -1e-6).any():
-            raise ValueError("Agents.states speed (State.V) must be >= 0")
+            raise SceneError("Agents.states speed (State.V) must be >= 0")
         if not np.isfinite(extent).all() or (extent <= 0).any():
-            raise ValueError("Agents.extent must be finite and > 0")
+            raise SceneError("Agents.extent must be finite and > 0")
         ids = tuple(self.ids) if self.ids else tuple(str(i) for i in range(num_agents))
         if len(ids) != num_agents:
-            raise ValueError(f"Agents.ids has {len(ids)} names for {num_agents} agents")
+            raise SceneError(f"Agents.ids has {len(ids)} names for {num_agents} agents")
         object.__setattr__(self, "states", np.where(valid[..., None], states, 0.0))
         object.__setattr__(self, "valid", valid)
         object.__setattr__(self, "extent", extent)
@@ -191,20 +193,22 @@ class Scene:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.dt) and self.dt > 0):
-            raise ValueError(f"Scene.dt must be > 0, got {self.dt}")
+            raise SceneError(f"Scene.dt must be > 0, got {self.dt}")
+        if not (np.isfinite(self.speed_limit) and self.speed_limit >= 0):
+            raise SceneError(f"Scene.speed_limit must be finite and >= 0, got {self.speed_limit}")
         if self.route is not None:
             route = np.asarray(self.route, dtype=float)
             if route.ndim != 2 or route.shape[1] != 2 or len(route) < 2:
-                raise ValueError(
+                raise SceneError(
                     f"Scene.route must have shape (num_points >= 2, 2), got {route.shape}"
                 )
             if not np.isfinite(route).all():
-                raise ValueError("Scene.route has non-finite points")
+                raise SceneError("Scene.route has non-finite points")
             object.__setattr__(self, "route", route)
         if self.goal is not None:
             goal = np.asarray(self.goal, dtype=float).reshape(-1)
             if goal.shape != (2,) or not np.isfinite(goal).all():
-                raise ValueError(f"Scene.goal must be 2 finite numbers, got {self.goal!r}")
+                raise SceneError(f"Scene.goal must be 2 finite numbers, got {self.goal!r}")
             object.__setattr__(self, "goal", goal)
 
 
@@ -421,24 +425,24 @@ class SceneLog:
     def __post_init__(self) -> None:
         num_tracks, num_steps = self.states.shape[:2]
         if self.script is not None and self.script.accel_cap.shape != (num_tracks, num_steps):
-            raise ValueError(
+            raise SceneError(
                 f"SceneLog.script.accel_cap must be {(num_tracks, num_steps)}, "
                 f"got {self.script.accel_cap.shape}"
             )
         if self.states.shape != (num_tracks, num_steps, 4):
-            raise ValueError(
+            raise SceneError(
                 f"SceneLog.states must be (num_tracks, num_steps, 4), got {self.states.shape}"
             )
         if self.valid.shape != (num_tracks, num_steps):
-            raise ValueError(
+            raise SceneError(
                 f"SceneLog.valid must be {(num_tracks, num_steps)}, got {self.valid.shape}"
             )
         if not 0 <= self.ego_index < num_tracks:
-            raise ValueError(
+            raise SceneError(
                 f"SceneLog.ego_index {self.ego_index} is not a track (0..{num_tracks - 1})"
             )
         if not self.valid[self.ego_index].any():
-            raise ValueError(f"SceneLog ego track {self.ids[self.ego_index]!r} has no valid step")
+            raise SceneError(f"SceneLog ego track {self.ids[self.ego_index]!r} has no valid step")
 
     @property
     def num_tracks(self) -> int:

@@ -16,6 +16,7 @@ import numpy as np
 import shapely
 from scipy.spatial import cKDTree
 
+from tpp.errors import SceneError
 from tpp.geometry import wrap_angle
 from tpp.maps.drivable import DrivableField
 from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
@@ -133,21 +134,32 @@ class LaneMap:
     def __post_init__(self) -> None:
         num_lanes = len(self.centerlines)
         if num_lanes == 0:
-            raise ValueError("LaneMap needs at least one lane")
+            raise SceneError("LaneMap needs at least one lane")
         lines = tuple(np.asarray(c, dtype=float) for c in self.centerlines)
         for i, line in enumerate(lines):
             if line.ndim != 2 or line.shape[1] != 2 or len(line) < 2:
-                raise ValueError(
+                raise SceneError(
                     f"lane {i}: centreline must have shape (>= 2, 2), got {line.shape}"
                 )
+            if not np.isfinite(line).all():
+                raise SceneError(f"lane {i}: centreline has non-finite points")
+            if not (np.diff(line, axis=0) != 0).any():
+                raise SceneError(f"lane {i}: centreline has zero length (all points equal)")
         for name in ("widths", "left", "right", "speed_limits"):
             value = np.asarray(getattr(self, name))
             if value.shape != (num_lanes,):
-                raise ValueError(
+                raise SceneError(
                     f"LaneMap.{name} must have shape ({num_lanes},), got {value.shape}"
                 )
+        limits = np.asarray(self.speed_limits, dtype=float)
+        is_bad_limit = ~np.isnan(limits) & ~(np.isfinite(limits) & (limits >= 0))
+        if is_bad_limit.any():
+            bad = int(np.flatnonzero(is_bad_limit)[0])
+            raise SceneError(
+                f"lane {bad}: speed limit must be finite and >= 0 (NaN: unknown), got {limits[bad]}"
+            )
         if len(self.successors) != num_lanes or len(self.predecessors) != num_lanes:
-            raise ValueError("LaneMap.successors and predecessors need one entry per lane")
+            raise SceneError("LaneMap.successors and predecessors need one entry per lane")
         set_ = object.__setattr__
         set_(self, "centerlines", lines)
         set_(self, "widths", np.asarray(self.widths, dtype=float))
@@ -213,24 +225,24 @@ class LaneMap:
         """
         num_lanes = len(centerlines)
         if num_lanes == 0:
-            raise ValueError("LaneMap needs at least one lane")
+            raise SceneError("LaneMap needs at least one lane")
         lines = []
         for i, line in enumerate(centerlines):
             line = np.asarray(line, dtype=float)
             if line.ndim != 2 or line.shape[1] != 2:
-                raise ValueError(
+                raise SceneError(
                     f"lane {i}: centreline must have shape (num_points, 2), got {line.shape}"
                 )
             if not np.isfinite(line).all():
-                raise ValueError(f"lane {i}: centreline has non-finite points")
+                raise SceneError(f"lane {i}: centreline has non-finite points")
             line = dedupe(line)
             if len(line) < 2:
-                raise ValueError(f"lane {i}: centreline needs at least 2 distinct points")
+                raise SceneError(f"lane {i}: centreline needs at least 2 distinct points")
             lines.append(densify(line, MAX_SPACING))
         widths_arr = np.broadcast_to(np.asarray(widths, dtype=float), (num_lanes,)).copy()
         if not (np.isfinite(widths_arr) & (widths_arr > 0)).all():
             bad = int(np.flatnonzero(~(np.isfinite(widths_arr) & (widths_arr > 0)))[0])
-            raise ValueError(f"lane {bad}: width must be finite and > 0, got {widths_arr[bad]}")
+            raise SceneError(f"lane {bad}: width must be finite and > 0, got {widths_arr[bad]}")
         if speed_limits is None:
             limits = np.full(num_lanes, np.nan)
         else:
@@ -240,11 +252,11 @@ class LaneMap:
             succ = _infer_successors(lines, connect_tol)
         else:
             if len(successors) != num_lanes:
-                raise ValueError(f"successors needs {num_lanes} entries, got {len(successors)}")
+                raise SceneError(f"successors needs {num_lanes} entries, got {len(successors)}")
             succ = tuple(tuple(int(j) for j in s) for s in successors)
             for i, s in enumerate(succ):
                 if any(not 0 <= j < num_lanes for j in s):
-                    raise ValueError(f"lane {i}: successor index out of range in {s}")
+                    raise SceneError(f"lane {i}: successor index out of range in {s}")
         pred_lists: list[list[int]] = [[] for _ in range(num_lanes)]
         for i, s in enumerate(succ):
             for j in s:

@@ -25,6 +25,7 @@ import numpy as np
 
 from tpp.config import SamplerConfig
 from tpp.dynamics import HEADING_SPEED
+from tpp.errors import SceneError
 from tpp.maps.polyline import arc_length, segment_projection, stretch_near
 from tpp.sampler.spline import hermite_basis
 from tpp.types import EgoStage, EgoTree, State
@@ -84,12 +85,12 @@ def sample_scene_tree(scene, config: SamplerConfig) -> EgoTree:
 
 def _check_root(root: np.ndarray) -> None:
     if root.shape != (len(State),):
-        raise ValueError(f"root state must have shape (4,) [x, y, v, yaw], got {root.shape}")
+        raise SceneError(f"root state must have shape (4,) [x, y, v, yaw], got {root.shape}")
     for column in State:
         if not np.isfinite(root[column]):
-            raise ValueError(f"root state {column.name.lower()} must be finite, got {root[column]}")
+            raise SceneError(f"root state {column.name.lower()} must be finite, got {root[column]}")
     if root[State.V] < 0:
-        raise ValueError(f"root state v (speed) must be >= 0 (no reversing), got {root[State.V]}")
+        raise SceneError(f"root state v (speed) must be >= 0 (no reversing), got {root[State.V]}")
 
 
 @dataclass(frozen=True)
