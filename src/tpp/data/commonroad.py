@@ -1,7 +1,10 @@
 """Read CommonRoad scenarios (`.xml`, `.xml.gz`) into a `SceneLog` with `commonroad-io`.
 
-The planning problem's ego has no recording: it becomes a track valid only at step 0, and the
-log's goal is the centre of the goal region.
+Every track is resampled to `LOG_DT` (CommonRoad scenarios come at 0.1 s, 0.04 s (inD), 0.2 s,
+...). The chosen planning problem's ego has no recording: it becomes a track valid only at step 0;
+an obstacle standing where the ego starts is taken for the ego and dropped from the agents. Static
+obstacles stand at speed 0 over the whole log. The log's goal and the end of its route come from
+the problem's goal region.
 """
 
 from __future__ import annotations
@@ -14,17 +17,22 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import shapely
 
-from tpp.data.logs import lane_route, make_log, smooth_tracks
+from tpp.data.logs import FALLBACK_ROUTE_LENGTH, lane_route, make_log, smooth_tracks
+from tpp.geometry import wrap_angle
 from tpp.maps.lanes import LaneMap
-from tpp.types import AgentType, SceneLog
+from tpp.types import AgentType, SceneLog, State
 
+LOG_DT = 0.1  # [s] the step of every log read here: that of the other sources and the predictors
 EGO_ID = "ego"
 EGO_EXTENT = (4.5, 2.0)  # [m] length, width: the planning problem gives no ego shape
+EGO_MATCH_DISTANCE = 0.5  # [m] an obstacle this close to the ego's initial position ...
+EGO_MATCH_HEADING = 0.2  # [rad] ... and heading this close to its initial heading is the ego
 DEFAULT_EXTENT = {
     AgentType.VEHICLE: (4.5, 2.0),
     AgentType.PEDESTRIAN: (0.7, 0.7),
@@ -37,91 +45,254 @@ _KINDS = {
     "motorcycle": AgentType.CYCLIST,
     "parkedVehicle": AgentType.STATIC,
     "constructionZone": AgentType.STATIC,
-    "roadBoundary": AgentType.STATIC,
     "building": AgentType.STATIC,
     "pillar": AgentType.STATIC,
     "median_strip": AgentType.STATIC,
 }
+UNREAD_TYPES = ("roadBoundary",)  # obstacles the lane map's drivable area already stands for
 
 
-def load_commonroad(path: str | Path, *, smooth: bool = False, smooth_window: int = 9) -> SceneLog:
-    """A CommonRoad scenario as a `SceneLog`.
+def load_commonroad(
+    path: str | Path,
+    problem: int | str | None = None,
+    *,
+    smooth: bool = False,
+    smooth_window: int = 9,
+) -> SceneLog:
+    """A CommonRoad scenario as a `SceneLog`, at `LOG_DT` steps.
 
-    Tracks are the dynamic obstacles (time step = array index) plus the planning problem's ego,
-    which is last and valid only at step 0; its route follows the lane graph to the goal region's
-    centre when the goal lies ahead along successors (else `scene_at` heads straight for it). Lanes are the lanelets with their successor and
-    same-direction neighbour ids. `smooth`: Savitzky–Golay smoothing of the recorded tracks
-    (`tpp.data.logs.smooth_tracks`), for the noisy NGSIM recordings.
+    Tracks are the dynamic obstacles (time step = array index once resampled), the static ones
+    (valid at every step, speed 0) and last the ego of planning problem `problem` (an id, else an
+    index in id order; None: the lowest id), valid only at step 0. Obstacles of type
+    `UNREAD_TYPES` are left out, and so are the egos of the other planning problems. An obstacle
+    within `EGO_MATCH_DISTANCE` and `EGO_MATCH_HEADING` of the ego's initial state is the ego
+    itself (criticality scenarios list it among the obstacles): it is dropped, its shape kept as
+    the ego's, and its id noted in `metadata["ego_obstacle_dropped"]`. Lanes are the lanelets with
+    their successor and same-direction neighbour ids. The goal and the route's end come from the
+    goal region (`goal_and_route`). `smooth`: Savitzky–Golay smoothing (`smooth_window` steps of
+    `LOG_DT`) of the recorded tracks (`tpp.data.logs.smooth_tracks`), for the noisy NGSIM
+    recordings. `metadata` also names the planning problem and the scenario's own step [s].
     """
     path = Path(path)
     scenario, problems = read_scenario(path)
-    lane_map = _lane_map(scenario.lanelet_network)
-
-    obstacles = list(scenario.dynamic_obstacles)
-    problem = _first_problem(problems)
-    last_step = 0
-    for obstacle in obstacles:
-        last_step = max(last_step, int(obstacle.initial_state.time_step))
-        trajectory = getattr(obstacle.prediction, "trajectory", None)
-        if trajectory is not None and trajectory.state_list:
-            last_step = max(last_step, int(trajectory.state_list[-1].time_step))
-    num_tracks = len(obstacles) + (problem is not None)
-    num_steps = last_step + 1
-    states = np.zeros((num_tracks, num_steps, 4))
-    valid = np.zeros((num_tracks, num_steps), dtype=bool)
-    extent = np.zeros((num_tracks, 2))
-    kind = np.zeros(num_tracks, dtype=int)
-    ids: list[str] = []
-    for i, obstacle in enumerate(obstacles):
-        kind[i] = _kind(obstacle.obstacle_type)
-        extent[i] = _extent(obstacle.obstacle_shape, AgentType(kind[i]))
-        ids.append(str(obstacle.obstacle_id))
-        trajectory = getattr(obstacle.prediction, "trajectory", None)
-        track_states = [obstacle.initial_state, *(trajectory.state_list if trajectory else [])]
-        for state in track_states:
-            step = int(state.time_step)
-            if 0 <= step < num_steps:
-                packed = _pack(state)
-                if np.isfinite(packed).all():
-                    states[i, step], valid[i, step] = packed, True
-
+    lane_map, lanelet_ids = _lane_map(scenario.lanelet_network)
+    planning = planning_problem(problems, problem, path)
+    obstacles = [
+        obstacle
+        for obstacle in (*scenario.dynamic_obstacles, *scenario.static_obstacles)
+        if _type_name(obstacle.obstacle_type) not in UNREAD_TYPES
+    ]
+    scenario_dt = float(scenario.dt) if getattr(scenario, "dt", None) else LOG_DT
+    states, valid = _recorded_tracks(obstacles)
+    metadata: dict = {"scenario_dt": scenario_dt}
+    ego_extent = EGO_EXTENT
+    if planning is not None:
+        initial = planning.initial_state
+        if int(getattr(initial, "time_step", 0)) != 0:
+            raise ValueError(f"{path}: the planning problem's initial state is not at time step 0")
+        metadata["planning_problem"] = int(planning.planning_problem_id)
+        match = ego_obstacle(states[:, 0], valid[:, 0], _pack(initial))
+        if match is not None:
+            dropped = obstacles.pop(match)
+            metadata["ego_obstacle_dropped"] = str(dropped.obstacle_id)
+            ego_extent = _extent(dropped.obstacle_shape, AgentType.VEHICLE)
+            states, valid = np.delete(states, match, axis=0), np.delete(valid, match, axis=0)
+    elif not any(_is_dynamic(obstacle) for obstacle in obstacles):
+        raise ValueError(f"{path}: no planning problem and no dynamic obstacle to use as the ego")
+    states, valid = resample_tracks(states, valid, scenario_dt, LOG_DT)
     if smooth:
         states = smooth_tracks(states, valid, window=smooth_window)
 
-    goal = None
-    if problem is not None:
-        ego = num_tracks - 1
-        initial = problem.initial_state
-        states[ego, 0] = _pack(initial)
-        valid[ego, 0] = int(getattr(initial, "time_step", 0)) == 0
-        extent[ego] = EGO_EXTENT
-        kind[ego] = AgentType.VEHICLE
-        ids.append(EGO_ID if EGO_ID not in ids else f"{EGO_ID}_{problem.planning_problem_id}")
-        goal = _goal_centre(problem, scenario.lanelet_network)
-        if not valid[ego, 0]:
-            raise ValueError(f"{path}: the planning problem's initial state is not at time step 0")
-    elif not ids:
-        raise ValueError(f"{path}: no planning problem and no dynamic obstacle to use as the ego")
-    ego_index = num_tracks - 1 if problem is not None else int(np.argmax(valid.sum(axis=1)))
-    if goal is None:
-        goal = states[ego_index, np.flatnonzero(valid[ego_index])[-1], :2].copy()
-
-    route = None
-    if problem is not None and goal is not None and lane_map is not None:
-        ego_state = states[ego_index, 0]
-        route = lane_route(lane_map, ego_state[:2], float(ego_state[3]), goal)
-    dt = float(scenario.dt) if getattr(scenario, "dt", None) else 0.1
+    kind = np.array([_kind(obstacle) for obstacle in obstacles], dtype=int)
+    extent = np.array(
+        [_extent(o.obstacle_shape, AgentType(k)) for o, k in zip(obstacles, kind)], dtype=float
+    ).reshape(-1, 2)
+    ids = [str(obstacle.obstacle_id) for obstacle in obstacles]
+    goal = route = None
+    if planning is not None:
+        ego_row = np.zeros((1, states.shape[1], 4))
+        ego_row[0, 0] = _pack(planning.initial_state)
+        ego_valid = np.zeros((1, states.shape[1]), dtype=bool)
+        ego_valid[0, 0] = True
+        states, valid = np.concatenate([states, ego_row]), np.concatenate([valid, ego_valid])
+        extent = np.concatenate([extent, [ego_extent]])
+        kind = np.append(kind, int(AgentType.VEHICLE))
+        ids.append(EGO_ID if EGO_ID not in ids else f"{EGO_ID}_{planning.planning_problem_id}")
+        goal, route = goal_and_route(planning, scenario.lanelet_network, lane_map, lanelet_ids)
+    if planning is not None:
+        ego_index = len(ids) - 1
+    else:  # the dynamic obstacle recorded longest
+        recorded = np.array([_is_dynamic(obstacle) for obstacle in obstacles])
+        ego_index = int(np.argmax(np.where(recorded, valid.sum(axis=1), -1)))
     name = str(getattr(scenario, "scenario_id", "") or _stem(path))
-    return make_log(
+    log = make_log(
         (states, valid, extent, kind, ids),
         ego_index,
         lane_map=lane_map,
         speed_limits=lane_map.speed_limits if lane_map else np.empty(0),
-        dt=dt,
+        dt=LOG_DT,
         name=name,
         goal=goal,
         route=route,
     )
+    return replace(log, metadata=metadata)
+
+
+def planning_problem(problems: object, which: int | str | None, path: Path) -> object | None:
+    """The planning problem `which` of a scenario: the one with that id, else (a whole number
+    that is no id) the one at that index in id order; None: the lowest id (None when there is
+    none). An unknown `which` is an error that names the ids present."""
+    table = getattr(problems, "planning_problem_dict", None) or {}
+    ids = sorted(table)
+    if which is None:
+        return table[ids[0]] if ids else None
+    key = _whole_number(which)
+    if key in table:
+        return table[key]
+    if key is not None and 0 <= key < len(ids):
+        return table[ids[key]]
+    present = ", ".join(str(i) for i in ids) or "none"
+    raise ValueError(
+        f"{path}: no planning problem {which!r}; the ids present are {present}"
+        + (f" (or an index 0..{len(ids) - 1})" if ids else "")
+    )
+
+
+def _whole_number(value: int | str) -> int | None:
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    text = str(value).strip()
+    return int(text) if text.lstrip("-").isdigit() else None
+
+
+def ego_obstacle(start: np.ndarray, present: np.ndarray, ego: np.ndarray) -> int | None:
+    """The obstacle that is the ego: of the obstacles' states `start (num_obstacles, 4)` at the
+    ego's initial time step (`present (num_obstacles,)` where they exist), the closest within
+    `EGO_MATCH_DISTANCE` of the ego's initial state `ego (4,)` and `EGO_MATCH_HEADING` of its
+    heading; None when none is."""
+    distance = np.linalg.norm(start[:, :2] - ego[:2], axis=1)
+    heading = np.abs(wrap_angle(start[:, State.YAW] - ego[State.YAW]))
+    fits = present & (distance <= EGO_MATCH_DISTANCE) & (heading <= EGO_MATCH_HEADING)
+    if not fits.any():
+        return None
+    return int(np.flatnonzero(fits)[np.argmin(distance[fits])])
+
+
+def resample_tracks(
+    states: np.ndarray, valid: np.ndarray, dt_from: float, dt_to: float = LOG_DT
+) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks `states (num_tracks, num_steps, 4)`, `valid (num_tracks, num_steps)` at steps of
+    `dt_from` [s] resampled to steps of `dt_to` [s] over the same span (time 0 stays step 0).
+
+    x, y and speed are interpolated linearly between the two recorded steps around each new
+    time, the heading along the shorter turn between them (unwrapped); a new step is valid only
+    when both are (one recorded step at the same time: that one). Unchanged when the steps agree.
+    """
+    if dt_from <= 0 or dt_to <= 0:
+        raise ValueError(f"time steps must be positive, got {dt_from} s and {dt_to} s")
+    if abs(dt_from - dt_to) <= 1e-9 * dt_to or states.shape[1] == 0:
+        return states, valid
+    num_from = states.shape[1]
+    num_to = int(np.floor((num_from - 1) * dt_from / dt_to + 1e-6)) + 1
+    at = np.arange(num_to) * (dt_to / dt_from)  # each new time in recorded steps
+    nearest = np.rint(at)
+    on_step = np.abs(at - nearest) < 1e-6
+    lower = np.where(on_step, nearest, np.floor(at)).astype(int)
+    upper = np.where(on_step, lower, np.minimum(lower + 1, num_from - 1))
+    weight = np.where(on_step, 0.0, at - lower)
+    before, after = states[:, lower], states[:, upper]
+    out = before + weight[None, :, None] * (after - before)
+    turn = wrap_angle(after[..., State.YAW] - before[..., State.YAW])
+    out[..., State.YAW] = before[..., State.YAW] + weight[None] * turn
+    both = valid[:, lower] & valid[:, upper]
+    return np.where(both[..., None], out, 0.0), both
+
+
+def _recorded_tracks(obstacles: list) -> tuple[np.ndarray, np.ndarray]:
+    """`states (num_obstacles, num_steps, 4)` and `valid` of the obstacles at the scenario's own
+    step: a dynamic obstacle where it has a finite state, a static one at every step (speed 0)."""
+    moving = [o for o in obstacles if _is_dynamic(o)]
+    last_step = 0
+    for obstacle in moving:
+        last_step = max(last_step, int(obstacle.initial_state.time_step))
+        trajectory = getattr(obstacle.prediction, "trajectory", None)
+        if trajectory is not None and trajectory.state_list:
+            last_step = max(last_step, int(trajectory.state_list[-1].time_step))
+    num_steps = last_step + 1
+    states = np.zeros((len(obstacles), num_steps, 4))
+    valid = np.zeros((len(obstacles), num_steps), dtype=bool)
+    for i, obstacle in enumerate(obstacles):
+        if not _is_dynamic(obstacle):
+            packed = _pack(obstacle.initial_state)
+            packed[State.V] = 0.0
+            if np.isfinite(packed).all():
+                states[i], valid[i] = packed, True
+            continue
+        trajectory = getattr(obstacle.prediction, "trajectory", None)
+        for state in [obstacle.initial_state, *(trajectory.state_list if trajectory else [])]:
+            step = int(state.time_step)
+            packed = _pack(state)
+            if 0 <= step < num_steps and np.isfinite(packed).all():
+                states[i, step], valid[i, step] = packed, True
+    return states, valid
+
+
+def _is_dynamic(obstacle: object) -> bool:
+    return hasattr(obstacle, "prediction")
+
+
+def goal_and_route(
+    planning: object, network: object, lane_map: LaneMap | None, lanelet_ids: tuple[int, ...]
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The log's goal `(2,)` and the ego's route `(num_points, 2)` from a planning problem's goal
+    region (each None where it gives none).
+
+    The goal is the centre of the region's position (`_goal_centre`). With goal lanelets, the
+    route follows the lane graph through the region to the end of the goal lanelet farthest along
+    it; else to the lane nearest the goal, ending past it (`lane_route`). A region without a
+    position: the route follows the lanes ahead (the straightest successors) for
+    `2 * FALLBACK_ROUTE_LENGTH`, and the goal is its end. No route without a lane map.
+    """
+    initial = planning.initial_state
+    start = _pack(initial)
+    centre = _goal_centre(planning, network)
+    if lane_map is None:
+        return centre, None
+    lanes = {lanelet_id: lane for lane, lanelet_id in enumerate(lanelet_ids)}
+    yaw = float(start[State.YAW])
+    routes = [
+        lane_route(lane_map, start[:2], yaw, _middle(lane_map, lane), extra=lane_map.lengths[lane])
+        for lane in (lanes[i] for i in _goal_lanelets(planning) if i in lanes)
+    ]
+    reached = [route for route in routes if route is not None]
+    if reached:
+        return centre, max(reached, key=_path_length)
+    if centre is not None:
+        return centre, lane_route(lane_map, start[:2], float(start[State.YAW]), centre)
+    on = lane_map.project(start[None, :2], np.array([start[State.YAW]]))
+    if on.distance[0] > lane_map.widths[int(on.lane[0])] or abs(on.heading_error[0]) > np.pi / 3:
+        return None, None
+    route = lane_map.path_from(
+        int(on.lane[0]), float(on.s[0]), 2 * FALLBACK_ROUTE_LENGTH, by_turn=True
+    )
+    return route[-1].copy(), route
+
+
+def _middle(lane_map: LaneMap, lane: int) -> np.ndarray:
+    """The point halfway along a lane's centreline."""
+    return lane_map.pose_at(np.array([lane]), np.array([0.5 * lane_map.lengths[lane]]))[0][0]
+
+
+def _path_length(path: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+def _goal_lanelets(planning: object) -> list[int]:
+    """The goal region's lanelet ids, in the order of its goal states."""
+    table = getattr(planning.goal, "lanelets_of_goal_position", None) or {}
+    return [int(i) for key in sorted(table) for i in table[key]]
 
 
 def read_scenario(path: Path) -> tuple[object, object]:
@@ -176,11 +347,6 @@ def _stem(path: Path) -> str:
     return path.stem
 
 
-def _first_problem(problems: object) -> object | None:
-    table = getattr(problems, "planning_problem_dict", None) or {}
-    return table[min(table)] if table else None
-
-
 def _pack(state: object) -> np.ndarray:
     position = np.asarray(getattr(state, "position", (np.nan, np.nan)), dtype=float).reshape(-1)
     if position.size < 2:  # a shape, not a point: take its centre
@@ -200,8 +366,17 @@ def _number(value: object) -> float:
     return float(value)
 
 
-def _kind(obstacle_type: object) -> AgentType:
-    return _KINDS.get(str(getattr(obstacle_type, "value", obstacle_type)), AgentType.VEHICLE)
+def _type_name(obstacle_type: object) -> str:
+    return str(getattr(obstacle_type, "value", obstacle_type))
+
+
+def _kind(obstacle: object) -> AgentType:
+    """An obstacle's `AgentType` by its CommonRoad type (vehicles by default); a static obstacle
+    that is no pedestrian or cyclist is `STATIC` (a parked car included)."""
+    kind = _KINDS.get(_type_name(obstacle.obstacle_type), AgentType.VEHICLE)
+    if not _is_dynamic(obstacle) and kind == AgentType.VEHICLE:
+        return AgentType.STATIC
+    return kind
 
 
 def _extent(shape: object, kind: AgentType) -> tuple[float, float]:
@@ -209,6 +384,9 @@ def _extent(shape: object, kind: AgentType) -> tuple[float, float]:
     width = getattr(shape, "width", None)
     if length is None and getattr(shape, "radius", None) is not None:
         length = width = 2.0 * float(shape.radius)
+    if length is None and getattr(shape, "vertices", None) is not None:  # a polygon: its box
+        vertices = np.asarray(shape.vertices, dtype=float).reshape(-1, 2)
+        length, width = np.ptp(vertices, axis=0) if len(vertices) else (None, None)
     default = DEFAULT_EXTENT[kind]
     size = [
         float(v) if v is not None and np.isfinite(v) and v > 0.05 else d
@@ -217,10 +395,11 @@ def _extent(shape: object, kind: AgentType) -> tuple[float, float]:
     return size[0], size[1]
 
 
-def _lane_map(network: object) -> LaneMap | None:
+def _lane_map(network: object) -> tuple[LaneMap | None, tuple[int, ...]]:
+    """The lane map of a lanelet network and the lanelet id of each of its lanes."""
     lanelets = [ll for ll in network.lanelets if len(_distinct(ll.center_vertices)) >= 2]
     if not lanelets:
-        return None
+        return None, ()
     index = {ll.lanelet_id: i for i, ll in enumerate(lanelets)}
     centerlines = [_distinct(ll.center_vertices) for ll in lanelets]
     widths = []
@@ -239,7 +418,7 @@ def _lane_map(network: object) -> LaneMap | None:
     left = np.array([neighbour(ll, "left") for ll in lanelets], dtype=int)
     right = np.array([neighbour(ll, "right") for ll in lanelets], dtype=int)
     polygons = [shapely.make_valid(ll.polygon.shapely_object) for ll in lanelets]
-    return LaneMap.from_centerlines(
+    lane_map = LaneMap.from_centerlines(
         centerlines,
         np.array(widths),
         successors=successors,
@@ -248,6 +427,7 @@ def _lane_map(network: object) -> LaneMap | None:
         speed_limits=np.full(len(lanelets), np.nan),
         drivable=shapely.union_all(polygons),
     )
+    return lane_map, tuple(int(ll.lanelet_id) for ll in lanelets)
 
 
 def _distinct(vertices: object) -> np.ndarray:
