@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from tpp.config import PlannerConfig
 from tpp.data.fuzz import plan_violations, random_scene
 from tpp.data.synthetic import make_scene
+from tpp.maps import drivable
 from tpp.maps.lanes import LaneMap
 from tpp.planner.tpp import TreePlanner
 from tpp.prediction.kinematic import KinematicPredictor
@@ -145,3 +146,13 @@ def test_plan_violations_finds_what_is_broken():
     stages = (dataclasses.replace(stage, accel=accel), *plan.ego_tree.stages[1:])
     tree = dataclasses.replace(plan.ego_tree, stages=stages)
     assert plan_violations(dataclasses.replace(plan, ego_tree=tree), scene, LIMITS) == ["accel"]
+
+
+def test_a_map_too_large_for_the_off_road_grid_gets_coarser_cells(monkeypatch):
+    monkeypatch.setattr(drivable, "MAX_CELLS", 20_000)
+    strip = LaneMap.from_centerlines([[[0.0, 0.0], [2_000.0, 0.0]]], 3.5).drivable
+    field = drivable.DrivableField.from_geometry(strip)
+    assert field.resolution > drivable.RESOLUTION
+    assert field.signed.size <= 1.1 * 20_000
+    on_lane, beside = field.signed_distance(np.array([[1_000.0, 0.0], [1_000.0, 30.0]]))
+    assert on_lane > 0 > beside

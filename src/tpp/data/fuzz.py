@@ -21,7 +21,7 @@ MAX_AGENTS = 30
 MAX_HIST = 10  # history steps, the last one is now
 MAX_LANES = 6
 AREA = 60.0  # [m] half the side of the square the scene is drawn in
-DT = 0.1  # [s]
+HISTORY_STEPS = (0.1, 0.1, 0.04, 0.2)  # [s] the scene's history step, drawn from these
 FEASIBILITY_TOLERANCE = (
     1e-6  # [m/s, m/s^2, rad/s, rad] slack on every limit a plan is checked against
 )
@@ -36,10 +36,11 @@ def _bad_number(rng: np.random.Generator) -> float:
     return float(rng.choice([np.nan, np.inf, -np.inf, 0.0, -1.0]))
 
 
-def random_centerline(rng: np.random.Generator) -> np.ndarray:
-    """`(num_points, 2)` one lane centreline [m]: a straight line, an arc or a random walk, or a
-    degenerate one (two points, repeated points, all points equal, a non-finite point)."""
-    start = rng.uniform(-AREA, AREA, 2)
+def random_centerline(rng: np.random.Generator, origin: np.ndarray) -> np.ndarray:
+    """`(num_points, 2)` one lane centreline [m] near `origin` `(2,)`: a straight line, an arc or a
+    random walk, or a degenerate one (two points, repeated points, all points equal, a non-finite
+    point)."""
+    start = origin + rng.uniform(-AREA, AREA, 2)
     heading = rng.uniform(-np.pi, np.pi)
     length = rng.uniform(5.0, 150.0)
     num_points = int(rng.integers(2, 40))
@@ -69,10 +70,11 @@ def random_centerline(rng: np.random.Generator) -> np.ndarray:
     return line
 
 
-def random_lane_map(rng: np.random.Generator) -> LaneMap:
-    """A map of random centrelines (none, now and then); widths [m] now and then broken."""
+def random_lane_map(rng: np.random.Generator, origin: np.ndarray) -> LaneMap:
+    """A map of random centrelines near `origin` `(2,)` (none, now and then); widths [m] and speed
+    limits [m/s] now and then broken."""
     num_lanes = 0 if _is_faulty(rng) else int(rng.integers(1, MAX_LANES + 1))
-    centerlines = [random_centerline(rng) for _ in range(num_lanes)]
+    centerlines = [random_centerline(rng, origin) for _ in range(num_lanes)]
     widths = rng.uniform(2.5, 4.5, num_lanes)
     if num_lanes and _is_faulty(rng):
         widths[int(rng.integers(num_lanes))] = _bad_number(rng)
@@ -83,8 +85,9 @@ def random_lane_map(rng: np.random.Generator) -> LaneMap:
     return LaneMap.from_centerlines(centerlines, widths, speed_limits=speed_limits)
 
 
-def random_ego(rng: np.random.Generator, lane_map: LaneMap | None) -> EgoState:
-    """An ego on or near a lane (or anywhere), at any speed up to beyond the dynamic limits."""
+def random_ego(rng: np.random.Generator, lane_map: LaneMap | None, origin: np.ndarray) -> EgoState:
+    """An ego on or near a lane (or anywhere near `origin` `(2,)`), at any speed up to beyond the
+    dynamic limits."""
     if lane_map is not None and rng.random() < 0.7:
         lane = int(rng.integers(lane_map.num_lanes))
         s = rng.uniform(0.0, lane_map.lengths[lane])
@@ -92,7 +95,7 @@ def random_ego(rng: np.random.Generator, lane_map: LaneMap | None) -> EgoState:
         x, y = xy[0]
         yaw = heading[0] + rng.normal(0.0, 0.2)
     else:
-        x, y = rng.uniform(-AREA, AREA, 2)
+        x, y = origin + rng.uniform(-AREA, AREA, 2)
         yaw = rng.uniform(-4.0 * np.pi, 4.0 * np.pi)
     values = {
         "x": float(x),
@@ -108,16 +111,19 @@ def random_ego(rng: np.random.Generator, lane_map: LaneMap | None) -> EgoState:
     return EgoState(**values)
 
 
-def random_agents(rng: np.random.Generator, centre: np.ndarray) -> Agents:
-    """0..`MAX_AGENTS` agents around `centre` `(2,)` with constant-velocity histories; some absent
-    now or in the past (NaN there), some standing on the ego; extents and states now and then
-    broken."""
+def random_agents(rng: np.random.Generator, ego: EgoState, dt: float) -> Agents:
+    """0..`MAX_AGENTS` agents around the ego with constant-velocity histories at `dt` [s]; some
+    absent now or in the past (NaN there), now and then one on the ego; extents and states now
+    and then broken."""
     num_agents = int(rng.integers(0, MAX_AGENTS + 1))
     num_hist = int(rng.integers(1, MAX_HIST + 1))
+    centre = np.array([ego.x, ego.y])
     position = centre + rng.uniform(-AREA, AREA, (num_agents, 2)) * rng.uniform(0.0, 1.0)
+    if num_agents and rng.random() < 0.1:
+        position[0] = centre
     speed = rng.uniform(0.0, 30.0, num_agents) * (rng.random(num_agents) < 0.8)
     yaw = rng.uniform(-np.pi, np.pi, num_agents)
-    back = (num_hist - 1 - np.arange(num_hist)) * DT  # (num_hist,) seconds before now
+    back = (num_hist - 1 - np.arange(num_hist)) * dt  # (num_hist,) seconds before now
     direction = np.stack([np.cos(yaw), np.sin(yaw)], 1)  # (A, 2)
     states = np.empty((num_agents, num_hist, 4))
     states[..., :2] = position[:, None] - (speed[:, None] * back)[..., None] * direction[:, None]
@@ -155,14 +161,17 @@ def random_route(rng: np.random.Generator, lane_map: LaneMap | None, ego: EgoSta
 
 def random_scene(rng: np.random.Generator) -> Scene:
     """One random `Scene` from `rng`: a map of up to `MAX_LANES` lanes or none, an ego at any
-    state, up to `MAX_AGENTS` agents, a route and a goal or none.
+    state, up to `MAX_AGENTS` agents, a route and a goal or none; now and then far from the origin
+    (as in map coordinates), with a history step of 0.04 or 0.2 s instead of 0.1 s.
 
     Broken inputs raise `tpp.types.SceneError` here, as the constructors refuse them, or later,
     from the planner; every other exception is a fault of the code.
     """
-    lane_map = random_lane_map(rng) if rng.random() < 0.75 else None
-    ego = random_ego(rng, lane_map)
-    agents = random_agents(rng, np.array([ego.x, ego.y]))
+    origin = rng.uniform(-1e6, 1e6, 2) if rng.random() < 0.1 else np.zeros(2)  # map coordinates
+    dt = float(rng.choice(HISTORY_STEPS))
+    lane_map = random_lane_map(rng, origin) if rng.random() < 0.75 else None
+    ego = random_ego(rng, lane_map, origin)
+    agents = random_agents(rng, ego, dt)
     route = random_route(rng, lane_map, ego) if rng.random() < 0.6 else None
     goal = np.array([ego.x, ego.y]) + rng.uniform(-100.0, 100.0, 2) if rng.random() < 0.3 else None
     speed_limit = float(rng.uniform(1.0, 35.0))
@@ -174,7 +183,7 @@ def random_scene(rng: np.random.Generator) -> Scene:
         lane_map=lane_map,
         route=route,
         goal=goal,
-        dt=DT,
+        dt=dt,
         name="fuzz",
         speed_limit=speed_limit,
     )

@@ -9,6 +9,7 @@ indexings per point, however many points the planner asks about.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,12 +18,14 @@ RESOLUTION = 0.5  # [m] grid cell size
 BORDER = 10.0  # [m] grid margin around the drivable area
 OUTSIDE = -BORDER  # [m] the signed distance reported beyond the grid
 EXACT_BAND = 2.0  # [m] cells whose rasterised distance is within this get the exact distance
+MAX_CELLS = 8_000_000  # about the most cells: a larger area gets coarser ones, to fit in memory
 
 
 @dataclass(frozen=True)
 class DrivableField:
     """`signed`: `(nx, ny)` float32 distance to the drivable area's edge [m], positive inside,
-    negative outside, at cell centres `origin + (i + 0.5, j + 0.5) * resolution`."""
+    negative outside, at cell centres `origin + (i + 0.5, j + 0.5) * resolution`. Cells are
+    `RESOLUTION` wide, or wider where the area would need more than about `MAX_CELLS` of them."""
 
     origin: np.ndarray
     resolution: float
@@ -35,6 +38,16 @@ class DrivableField:
 
         low_x, low_y, high_x, high_y = shapely.bounds(drivable)
         origin = np.array([low_x - BORDER, low_y - BORDER])
+        span = np.array([high_x, high_y]) + BORDER - origin
+        if span.prod() / resolution**2 > MAX_CELLS:
+            coarse = float(np.sqrt(span.prod() / MAX_CELLS))
+            logging.getLogger(__name__).warning(
+                "drivable area of %.0f m x %.0f m: off-road distances on %.1f m cells, not %.1f m",
+                *span,
+                coarse,
+                resolution,
+            )
+            resolution = coarse
         shape = np.ceil((np.array([high_x, high_y]) + BORDER - origin) / resolution).astype(int)
         xs = origin[0] + (np.arange(shape[0]) + 0.5) * resolution
         ys = origin[1] + (np.arange(shape[1]) + 0.5) * resolution
