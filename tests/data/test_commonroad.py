@@ -11,6 +11,8 @@ import pytest
 
 from tpp.data.commonroad import LOG_DT, load_commonroad, resample_tracks
 from tpp.data.sources import load_log
+from tpp.eval.runner import EvalConfig, evaluate, read_records
+from tpp.sim.closed_loop import SimConfig
 from tpp.types import AgentType, State
 
 pytest.importorskip("commonroad")
@@ -209,6 +211,25 @@ def test_the_obstacle_where_the_ego_starts_is_the_ego_and_is_dropped(tmp_path: P
     plain = load_commonroad(_write(tmp_path / "plain.xml", LOG_DT, [_dynamic(43, wrong_heading)]))
     assert "ego_obstacle_dropped" not in plain.metadata
     np.testing.assert_allclose(plain.extent[plain.ego_index], (4.5, 2.0))
+
+
+def test_the_episode_record_names_the_obstacle_dropped_as_the_ego(tmp_path: Path) -> None:
+    x, y, v, yaw = EGO_START
+    drive = np.array([[x + v * t, y, v, yaw] for t in np.arange(20) * 0.1])
+    path = _write(tmp_path / "ego_listed.xml", LOG_DT, [_dynamic(42, drive)])
+    config = EvalConfig(sim=SimConfig(duration=0.3, spawn=0))
+    evaluate([str(path)], ["tpp"], "cv", tmp_path / "out", config)
+    (record,) = read_records(tmp_path / "out" / "episodes.jsonl")
+    assert "error" not in record, record.get("error")
+    assert record["ego_obstacle_dropped"] == "42"
+
+
+def test_sumo_refuses_a_scenario_at_another_step_before_it_starts(tmp_path: Path) -> None:
+    from tpp.integrations.commonroad_sumo import run_sumo_episode
+
+    path = _write(tmp_path / "fine_steps.xml", 0.04, [_dynamic(10, _truth(np.arange(5) * 0.04, 0))])
+    with pytest.raises(ValueError, match=r"SUMO runs scenarios at 0\.1 s steps, not 0\.04 s"):
+        run_sumo_episode(path, planner=None)
 
 
 # ---------------------------------------------------------------- obstacle kinds

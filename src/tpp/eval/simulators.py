@@ -34,7 +34,8 @@ class BuiltinSimulator:
     record has the nuPlan-style score (`tpp.metrics.score`) against the logged ego where the log
     holds its drive over the episode, else against the reference driver; the log's speed limit
     stands where a lane has none. A contingency scene's record names its family and the
-    intention drawn (`family`, `intent`)."""
+    intention drawn (`family`, `intent`); a CommonRoad scene's the obstacle taken for the ego
+    and dropped, if any (`ego_obstacle_dropped`, `tpp.data.commonroad`)."""
 
     sim: SimConfig = field(default_factory=SimConfig)
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)
@@ -47,6 +48,7 @@ class BuiltinSimulator:
             **episode_metrics(result),
             **episode_score(result, simulation.log, simulation.start),
             **drawn_intention(scene_log),
+            **{k: v for k, v in scene_log.metadata.items() if k == "ego_obstacle_dropped"},
             "plan_ms": np.round(result.plan_ms, 3).tolist(),
         }
 

@@ -120,6 +120,10 @@ def run_sumo_episode(
     scenario, problems = read_scenario(path)
     if not getattr(problems, "planning_problem_dict", None):
         raise ValueError(f"{path}: no planning problem, so no ego to drive in SUMO")
+    if abs(scenario.dt - scene_log.dt) > 1e-9:  # the log is resampled, SUMO runs the file's step
+        raise ValueError(
+            f"{path}: SUMO runs scenarios at {scene_log.dt} s steps, not {scenario.dt} s"
+        )
     replan_steps = round(config.replan_interval / scenario.dt)
     if replan_steps < 1 or abs(replan_steps * scenario.dt - config.replan_interval) > 1e-6:
         raise ValueError(
