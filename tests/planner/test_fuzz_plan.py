@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from tpp.config import PlannerConfig
 from tpp.data.fuzz import plan_violations, random_scene
+from tpp.data.sources import naming_the_source
 from tpp.data.synthetic import make_scene
 from tpp.maps import drivable
 from tpp.maps.lanes import LaneMap
@@ -156,3 +157,12 @@ def test_a_map_too_large_for_the_off_road_grid_gets_coarser_cells(monkeypatch):
     assert field.signed.size <= 1.1 * 20_000
     on_lane, beside = field.signed_distance(np.array([[1_000.0, 0.0], [1_000.0, 30.0]]))
     assert on_lane > 0 > beside
+
+
+def test_a_refused_scene_names_the_file_it_came_from():
+    with pytest.raises(SceneError, match=r"^scenes/a\.xml: lane 0: width"):
+        with naming_the_source("scenes/a.xml"):
+            LaneMap.from_centerlines([[[0, 0], [10, 0]]], 0.0)
+    with pytest.raises(SceneError, match=r"^scenes/a\.xml: bad$"):  # named once, not twice
+        with naming_the_source("scenes/a.xml"):
+            raise SceneError("scenes/a.xml: bad")

@@ -6,8 +6,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from tpp.data.commonroad import load_commonroad
 from tpp.data.logs import scene_at
 from tpp.data.scenarionet import load_scenarionet
 from tpp.data.synthetic import parse_source
-from tpp.types import AgentType, Scene, SceneLog, State, scene_context
+from tpp.types import AgentType, Scene, SceneError, SceneLog, State, scene_context
 
 LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
 SYNTHETIC_PREFIX = "synthetic:"
@@ -43,7 +44,20 @@ def load_scene(source: str, step: int | None = None) -> Scene:
     ego_steps = log.valid[log.ego_index].nonzero()[0]
     if step is None:
         step = int(ego_steps[ego_steps <= DEFAULT_STEP].max(initial=ego_steps[0]))
-    return scene_at(log, step)
+    with naming_the_source(source):
+        return scene_at(log, step)
+
+
+@contextlib.contextmanager
+def naming_the_source(source: str | Path) -> Iterator[None]:
+    """Re-raise a `SceneError` from the block with `source` in front of its message (unless the
+    message names it already), so that a refused scene says which file it came from."""
+    try:
+        yield
+    except SceneError as error:
+        if str(source) in str(error):
+            raise
+        raise SceneError(f"{source}: {error}") from None
 
 
 def load_log(path: str | Path, **kwargs) -> SceneLog:
@@ -61,7 +75,8 @@ def load_log(path: str | Path, **kwargs) -> SceneLog:
     else:
         raise ValueError(f"cannot read {path}: expected a {', '.join(LOG_SUFFIXES)} file")
     try:
-        log = loader(path, **kwargs)
+        with naming_the_source(path):
+            log = loader(path, **kwargs)
     except ValueError:
         raise
     except Exception as error:  # a malformed file fails in the parser's own way: say which file
