@@ -119,7 +119,6 @@ def load_commonroad(
         kind = np.append(kind, int(AgentType.VEHICLE))
         ids.append(EGO_ID if EGO_ID not in ids else f"{EGO_ID}_{planning.planning_problem_id}")
         goal, route = goal_and_route(planning, scenario.lanelet_network, lane_map, lanelet_ids)
-    if planning is not None:
         ego_index = len(ids) - 1
     else:  # the dynamic obstacle recorded longest
         recorded = np.array([_is_dynamic(obstacle) for obstacle in obstacles])
