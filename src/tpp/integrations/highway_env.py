@@ -280,8 +280,10 @@ class TrafficMapPredictor:
     def name(self) -> str:
         return self.inner.name
 
-    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
-        return self.inner.predict(replace(scene, lane_map=self.lane_map), ego_tree)
+    def predict(
+        self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
+    ) -> ScenarioTree:
+        return self.inner.predict(replace(scene, lane_map=self.lane_map), ego_tree, relevant)
 
 
 def road_fingerprint(network) -> tuple:

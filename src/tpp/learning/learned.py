@@ -38,7 +38,7 @@ from tpp.learning.frames import NUM_HIST, NUM_STAGES, featurize, from_frame, to_
 from tpp.learning.model import ContextBatch, MapBatch, PairBatch, StageModel
 from tpp.learning.raster_models import make_model
 from tpp.learning.windows import MAX_AGENTS
-from tpp.prediction.base import make_tree, present_agents
+from tpp.prediction.base import make_tree, present_agents, select_agents
 from tpp.types import Agents, EgoState, EgoTree, ScenarioStage, ScenarioTree, Scene
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
@@ -88,20 +88,27 @@ class LearnedPredictor:
         self.num_threads = num_threads
         self.generator = torch.Generator().manual_seed(int(self.config.seed))
 
-    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+    def predict(
+        self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
+    ) -> ScenarioTree:
         previous = torch.get_num_threads()
         if self.num_threads is not None and self.num_threads != previous:
             torch.set_num_threads(self.num_threads)
         try:
             with torch.inference_mode():
-                return self._predict_nearest(scene, ego_tree)
+                tree = self._predict_nearest(scene, ego_tree, relevant)
         finally:
             if torch.get_num_threads() != previous:
                 torch.set_num_threads(previous)
+        return tree if relevant is None else select_agents(tree, relevant)
 
-    def _predict_nearest(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+    def _predict_nearest(
+        self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None
+    ) -> ScenarioTree:
         """The model for the `MAX_AGENTS` agents nearest to the ego (as it was trained), ego
-        conditioned; the agents beyond them in `far_tiles`, each around its own centre."""
+        conditioned; the agents beyond them in `far_tiles`, each around its own centre. Only the
+        tiles that adopt a `relevant` agent (None: all) are run; the others' rows are left unset,
+        for `predict` to drop."""
         agents = present_agents(scene)
         if agents.num_agents <= MAX_AGENTS:
             return self._predict(scene, ego_tree)
@@ -116,8 +123,10 @@ class LearnedPredictor:
         for stage, near_stage in zip(stages, near.stages):
             stage[:, :, is_near] = near_stage.states
         for tile_scene, members, adopt in far_tiles(scene, agents, ~is_near, distance):
-            tile = self._predict(tile_scene, ego_tree, is_conditioned=False)
             rows = np.flatnonzero(members)
+            if relevant is not None and not relevant[rows[adopt]].any():
+                continue
+            tile = self._predict(tile_scene, ego_tree, is_conditioned=False)
             for stage, tile_stage in zip(stages, tile.stages):
                 stage[:, :, rows[adopt]] = tile_stage.states[:, :, adopt]
         return dataclasses.replace(

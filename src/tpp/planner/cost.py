@@ -124,6 +124,31 @@ def _equal_stage_terms(
     }
 
 
+def pair_reach(ego_tree: EgoTree, ego_extent, agent_extent: np.ndarray, weights: CostWeights):
+    """`(A,)` [m] the centre distance between the ego and each agent beyond which no pair term
+    (collision, headway) charges anything, at any node of `ego_tree`."""
+    reach = collision_reach(ego_extent, agent_extent, weights.collision_margin)
+    if weights.headway > 0:
+        top_speed = max(float(stage.states[..., State.V].max()) for stage in ego_tree.stages)
+        half_length, half_width = _headway_halves(ego_extent, agent_extent)
+        desired = max(HEADWAY_MIN_GAP, top_speed * weights.headway_time)
+        reach = np.maximum(reach, desired + half_length + half_width)
+    return reach
+
+
+def collision_reach(ego_extent, agent_extent: np.ndarray, margin: float) -> np.ndarray:
+    """`(A,)` [m] the centre distance under which the ego's and an agent's covering circles can be
+    closer than `margin`."""
+    return circle_reach(ego_extent) + circle_reach(agent_extent) + margin
+
+
+def _headway_halves(ego_extent, agent_extent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`(A,)` half the two lengths and half the two widths plus `HEADWAY_LATERAL_SLACK` [m]."""
+    half_length = 0.5 * (ego_extent[0] + agent_extent[:, 0])
+    half_width = 0.5 * (ego_extent[1] + agent_extent[:, 1]) + HEADWAY_LATERAL_SLACK
+    return half_length, half_width
+
+
 def collision_penalty(
     ego: np.ndarray,
     ego_extent: np.ndarray,
@@ -147,7 +172,7 @@ def collision_penalty(
     agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
     ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
     center_distance = np.abs(agent_xy - ego_xy)  # (n, M, A, T)
-    reach = circle_reach(ego_extent) + circle_reach(agent_extent) + margin  # (A,)
+    reach = collision_reach(ego_extent, agent_extent, margin)  # (A,)
     node, mode, agent, step = np.nonzero(center_distance < reach[:, None])
     if node.size == 0:
         return out
@@ -193,8 +218,7 @@ def headway_penalty(
     if num_agents == 0:
         return out
     desired = np.maximum(HEADWAY_MIN_GAP, ego[..., State.V] * time_gap)  # (n, T)
-    half_length = 0.5 * (ego_extent[0] + agent_extent[:, 0])  # (A,)
-    half_width = 0.5 * (ego_extent[1] + agent_extent[:, 1]) + HEADWAY_LATERAL_SLACK
+    half_length, half_width = _headway_halves(ego_extent, agent_extent)  # (A,) each
     agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
     ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
     offset = agent_xy - ego_xy  # (n, M, A, T)

@@ -13,11 +13,11 @@ from typing import Protocol
 import numpy as np
 
 from tpp.config import PlannerConfig
-from tpp.planner.cost import stage_costs
+from tpp.planner.cost import pair_reach, stage_costs
 from tpp.planner.dp import most_likely_child, solve, solve_open_loop
-from tpp.prediction.base import Predictor
+from tpp.prediction.base import Predictor, present_agents, reachable_agents
 from tpp.sampler.tree import sample_scene_tree
-from tpp.types import Plan, Scene
+from tpp.types import EgoTree, Plan, Scene
 
 OPEN_LOOP_MODES = {"nce": "expected", "ncr": "robust", "ncg": "greedy"}
 PLANNER_NAMES = ("tpp", *OPEN_LOOP_MODES)
@@ -66,7 +66,8 @@ class TreePlanner:
         timing = lap.ms
         ego_tree = sample_scene_tree(scene, self.config.sampler)  # 1. sample the ego tree
         lap("sample")
-        scenario_tree = self.predictor.predict(scene, ego_tree)  # 2. predict the scenario tree
+        relevant = relevant_agents(scene, ego_tree, self.config)  # 2. predict the scenario tree
+        scenario_tree = self.predictor.predict(scene, ego_tree, relevant)
         lap("predict")
         costs = stage_costs(scene, ego_tree, scenario_tree, self.config.cost)  # 3. stage costs
         lap("cost")
@@ -106,6 +107,15 @@ class TreePlanner:
             cost_terms=terms,
             timing_ms=timing,
         )
+
+
+def relevant_agents(scene: Scene, ego_tree: EgoTree, config: PlannerConfig) -> np.ndarray:
+    """`(A,)` bool over the scene's present agents: those that can come near enough to some ego
+    node within the horizon for a cost term to see them. Only they are predicted and costed; the
+    others leave every stage cost as it is, so the plan is the one made with all of them."""
+    agents = present_agents(scene)
+    margin = pair_reach(ego_tree, scene.ego.extent, agents.extent, config.cost)
+    return reachable_agents(agents, ego_tree, margin)
 
 
 def expected_cost(

@@ -8,24 +8,37 @@ row-major, so the children of scenario node `m` of stage `k-1` are `m·B_k + j`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 BRAKING_WINDOW = 0.3  # [s] of history over which an agent's deceleration is measured
 BRAKING_THRESHOLD = -2.0  # [m/s^2] decelerating harder than this is braking under way
 BRAKING_CARRY = 1.0  # [s] after the prediction time that braking under way is carried on
+REACH_ACCEL = 4.0  # [m/s^2] no predictor speeds an agent up harder than this (tested)
+REACH_LATERAL = 4.0  # [m] beside its path an agent may end up: a lane change, a drift, the path's
+# blend from the agent's exact position into its lane
 
 
 class Predictor(Protocol):
-    """Maps a scene and an ego trajectory tree to a scenario tree with one stage per ego stage."""
+    """Maps a scene and an ego trajectory tree to a scenario tree with one stage per ego stage.
+
+    `relevant`: `(A,)` bool over the scene's present agents (`present_agents`), the ones the tree
+    must hold (None: all). The agents left out are still read where they shape a relevant one's
+    future (a leader, the context of a learned model), so each relevant agent's prediction is
+    the one it gets without `relevant`.
+    """
 
     name: str
 
-    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree: ...
+    def predict(
+        self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
+    ) -> ScenarioTree: ...
 
 
 PREDICTORS: dict[str, Callable[..., Predictor]] = {}
@@ -39,6 +52,42 @@ def present_agents(scene: Scene) -> Agents:
     if agents.is_present.all():
         return agents
     return agents.select(agents.is_present)
+
+
+def agent_reach(agents: Agents, horizon: float) -> np.ndarray:
+    """`(A,)` [m] how far each agent can get from where it is now within `horizon` [s]: at its
+    speed now, speeding up at `REACH_ACCEL`, and `REACH_LATERAL` to the side."""
+    speed = np.maximum(np.nan_to_num(agents.current[:, State.V]), 0.0)
+    return speed * horizon + 0.5 * REACH_ACCEL * horizon**2 + REACH_LATERAL
+
+
+def reachable_agents(agents: Agents, ego_tree: EgoTree, margin: np.ndarray | float) -> np.ndarray:
+    """`(A,)` bool: the agents that can come within `margin` [m] (per agent or one for all) of a
+    point the ego tree passes through, within the tree's horizon (`agent_reach`). The others
+    cannot touch any ego node, so costs against them are zero whatever they do."""
+    if agents.num_agents == 0:
+        return np.zeros(0, dtype=bool)
+    horizon = sum(stage.num_steps for stage in ego_tree.stages) * ego_tree.dt
+    points = np.concatenate(
+        [ego_tree.root[None, :2]]
+        + [stage.states[:, 1:, :2].reshape(-1, 2) for stage in ego_tree.stages]
+    )
+    distance, _ = cKDTree(points).query(np.nan_to_num(agents.current[:, :2], nan=np.inf))
+    return distance <= agent_reach(agents, horizon) + margin
+
+
+def select_agents(tree: ScenarioTree, keep: np.ndarray) -> ScenarioTree:
+    """`tree` with only the agents `keep` (bool `(A,)` or indices, in order)."""
+    keep = np.flatnonzero(keep) if np.asarray(keep).dtype == bool else np.asarray(keep)
+    return dataclasses.replace(
+        tree,
+        stages=tuple(
+            dataclasses.replace(stage, states=stage.states[:, :, keep]) for stage in tree.stages
+        ),
+        agent_extent=tree.agent_extent[keep],
+        agent_kind=tree.agent_kind[keep],
+        agent_ids=tuple(tree.agent_ids[i] for i in keep),
+    )
 
 
 def braking_under_way(agents: Agents, dt: float) -> np.ndarray:

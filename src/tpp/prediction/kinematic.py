@@ -47,11 +47,16 @@ class _AccelModePredictor:
         probabilities `(B,)`."""
         raise NotImplementedError
 
-    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+    def predict(
+        self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
+    ) -> ScenarioTree:
         agents = present_agents(scene)
-        current = agents.current  # (A, 4)
         yaw_rates = self.yaw_rates(agents, scene.dt)
-        accel_table, mode_prob = self.mode_accel_table(scene, agents)
+        accel_table, mode_prob = self.mode_accel_table(scene, agents)  # of all: who brakes
+        if relevant is not None:
+            agents, yaw_rates = agents.select(relevant), yaw_rates[relevant]
+            accel_table = accel_table[:, relevant]
+        current = agents.current  # (A, 4)
         num_modes = len(mode_prob)
         stages = []
         end = None

@@ -195,6 +195,25 @@ def _with_leaders(leader: np.ndarray, chosen: np.ndarray) -> np.ndarray:
         closed = grown
 
 
+def _integrated_agents(
+    ctx: _Context | None,
+    egos: list[_EgoOnPaths | None],
+    relevant: np.ndarray | None,
+    num_agents: int,
+) -> np.ndarray:
+    """Indices of the agents `predict` integrates so that every `relevant` one (bool `(A,)`,
+    None: all) moves as it does among all: those, the agents whose end state a later stage's
+    yield probability reads (the ego is on their path then), and the agents ahead of any of
+    them along leader chains."""
+    if relevant is None or ctx is None:
+        return np.arange(num_agents)
+    needed = np.asarray(relevant, dtype=bool).copy()
+    for ego in egos[1:]:
+        if ego is not None:
+            needed |= ego.is_on_path.any(axis=(0, 2)) & (ctx.max_accel > 0)
+    return np.flatnonzero(_with_leaders(ctx.leader, needed))
+
+
 def _polyline_to_grid(
     poly: np.ndarray,
     s_start: np.ndarray,
@@ -457,7 +476,9 @@ class ReactivePredictor:
         self.brake_mode = brake_mode  # mode 3 brakes (BRAKE) instead of hurrying (HURRY)
         self.idm = IDMParams() if idm is None else idm
 
-    def predict(self, scene: Scene, ego_tree: EgoTree) -> ScenarioTree:
+    def predict(
+        self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
+    ) -> ScenarioTree:
         agents = present_agents(scene)
         num_agents = agents.num_agents
         is_conditioned = self.config.is_ego_conditioned
@@ -465,11 +486,17 @@ class ReactivePredictor:
         dt = ego_tree.dt
         horizon = sum(stage.num_steps for stage in ego_tree.stages) * dt
         ctx = _build_context(scene, agents, scene.ego, horizon, self.idm) if num_agents else None
+        egos = [
+            _ego_on_paths(ctx, stage.states) if is_conditioned and ctx is not None else None
+            for stage in ego_tree.stages
+        ]
+        keep = _integrated_agents(ctx, egos, relevant, num_agents)
+        sub = ctx if ctx is None or len(keep) == num_agents else _context_of(ctx, keep)
         initial = np.zeros((num_agents, len(Carry)))
         initial[:, Carry.V] = agents.current[:, State.V]
         stages = []
         end = None
-        for stage in ego_tree.stages:
+        for stage, ego in zip(ego_tree.stages, egos):
             num_ego = stage.num_nodes if is_conditioned else 1
             start = stage_start(end, initial, stage.parent, num_modes, num_ego)  # (E, M, A, 4)
             num_scen = start.shape[1]
@@ -480,7 +507,6 @@ class ReactivePredictor:
                 stages.append(ScenarioStage(num_modes, states, prob))
                 end = start
                 continue
-            ego = _ego_on_paths(ctx, stage.states) if is_conditioned else None
             is_deviate = (mode == Mode.DEVIATE)[None, :, None]
             start[..., Carry.D_TARGET] = np.where(
                 is_deviate, ctx.lateral_target, start[..., Carry.D_TARGET]
@@ -490,6 +516,8 @@ class ReactivePredictor:
                 is_deviate & (start[..., Carry.S] < ctx.fork_s), 1.0, start[..., Carry.ROUTE]
             )
             prob = self._stage_prob(ctx, start[:, ::num_modes], ego, dt)
+            sub_ego = ego if ego is None or sub is ctx else _ego_of(ego, keep)
+            sub_start = start if sub is ctx else start[:, :, keep]
             # jobs per distinct (start state, parameters, ego node it reacts to) in `_solve`:
             # many (ego node, scenario node) pairs share one, since a mode that ignores the ego,
             # an ego node on no agent's path, or an agent the ego never meets does not depend on
@@ -497,27 +525,33 @@ class ReactivePredictor:
             is_fourth = np.broadcast_to(mode == Mode.HURRY, (num_ego, num_scen))
             is_hurry = is_fourth & (not self.brake_mode)
             is_brake = is_fourth & self.brake_mode
-            is_braking = np.isfinite(ctx.braking).any()
+            is_braking = np.isfinite(sub.braking).any()
             keeps_braking = np.broadcast_to((mode == Mode.YIELD) & is_braking, is_hurry.shape)
             ego_index = np.full((num_ego, num_scen), -1)
-            if ego is not None:
+            if sub_ego is not None:
                 # the ego is a leader only where it is on an agent's path ahead of the agent
-                ego_front = np.where(ego.is_on_path, ego.row_s, -np.inf).max(axis=-1)  # (E, A)
-                reacts = (ego_front[:, None, :] > start[..., Carry.S]).any(axis=-1)  # (E, M)
+                ego_front = np.where(sub_ego.is_on_path, sub_ego.row_s, -np.inf).max(axis=-1)
+                reacts = (ego_front[:, None, :] > sub_start[..., Carry.S]).any(axis=-1)  # (E, M)
                 reacts &= mode == Mode.YIELD
                 ego_index = np.where(reacts, np.arange(num_ego)[:, None], -1)
-            states, end = self._solve(
-                ctx,
-                start.reshape(num_ego * num_scen, num_agents, -1),
+            states, sub_end = self._solve(
+                sub,
+                sub_start.reshape(num_ego * num_scen, len(keep), len(Carry)),
                 np.stack([is_hurry, is_brake, keeps_braking], -1).reshape(-1, 3),
                 ego_index.reshape(-1),
-                ego,
+                sub_ego,
                 stage.times[1:],
                 dt,
             )
-            shape = (num_ego, num_scen, num_agents, stage.num_steps, len(State))
-            stages.append(ScenarioStage(num_modes, states.reshape(shape), prob))
-            end = end.reshape(num_ego, num_scen, num_agents, len(Carry))
+            shape = (num_ego, num_scen, len(keep), stage.num_steps, len(State))
+            states = states.reshape(shape)
+            if relevant is not None:
+                states = states[:, :, np.asarray(relevant)[keep]]
+            stages.append(ScenarioStage(num_modes, states, prob))
+            end = start.copy()  # agents not integrated keep their start (never read again)
+            end[:, :, keep] = sub_end.reshape(num_ego, num_scen, len(keep), len(Carry))
+        if relevant is not None:
+            agents = agents.select(relevant)
         return make_tree(stages, agents, is_ego_conditioned=is_conditioned)
 
     def _solve(
