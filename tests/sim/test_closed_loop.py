@@ -277,3 +277,70 @@ def test_braking_events_need_reactive_agents():
         SimConfig(agents="log", brake_rate=0.1, spawn=0)
     with pytest.raises(ValueError, match="brake_seconds"):
         SimConfig(brake_seconds=(2.0, 1.0), spawn=0)
+
+
+def _leaders_full_search(paths, s, others_pose, others_half_extent, half_width, is_self, searching):
+    """`tpp.sim.agents.leaders` as it reads in words: every pair, every one of the `LOOK_AHEAD`
+    path points ahead searched."""
+    from tpp.sim.agents import LOOK_AHEAD, PATH_SPACING
+
+    gap = np.full(len(s), np.inf)
+    leader = np.zeros(len(s), dtype=int)
+    here, heading = paths.segment_pose(s)
+    for a in np.flatnonzero(searching):
+        start = int(s[a] / PATH_SPACING)
+        window = np.minimum(start + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
+        for o in range(len(others_pose)):
+            offset = others_pose[o, :2] - here[a]
+            along = offset @ np.array([np.cos(heading[a]), np.sin(heading[a])])
+            if is_self[a, o] or np.hypot(*offset) >= LOOK_AHEAD * PATH_SPACING + 5 or along <= -5:
+                continue
+            squared = ((paths.points[a, window] - others_pose[o, :2]) ** 2).sum(-1)
+            nearest = int(squared.argmin())
+            relative = others_pose[o, 2] - paths.heading[a, window[nearest]]
+            length, width = others_half_extent[o]
+            across = length * abs(np.sin(relative)) + width * abs(np.cos(relative))
+            lengthwise = length * abs(np.cos(relative)) + width * abs(np.sin(relative))
+            ahead = nearest * PATH_SPACING - (s[a] - start * PATH_SPACING)
+            is_on = np.sqrt(squared[nearest]) < half_width[a] + across + 0.3
+            if is_on and ahead > 0 and nearest < LOOK_AHEAD - 1 and ahead - lengthwise < gap[a]:
+                gap[a], leader[a] = ahead - lengthwise, o
+    return gap, leader
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_leaders_are_those_a_search_of_every_path_point_finds(seed):
+    """Bodies on curving paths, near and far, across and along: the narrowed search
+    (`tpp.sim.agents._nearest_points`) finds the same leader at the same gap."""
+    from tpp.maps.paths import AgentPaths
+    from tpp.sim.agents import LOOK_AHEAD, PATH_SPACING, leaders
+
+    rng = np.random.default_rng(seed)
+    num_agents, num_points = 30, 160
+    curvature = rng.uniform(-0.06, 0.06, num_agents)  # [1/m], down to 17 m radius
+    heading = rng.uniform(-np.pi, np.pi, num_agents)[:, None] + curvature[:, None] * np.arange(
+        num_points
+    )
+    steps = np.stack([np.cos(heading), np.sin(heading)], -1) * PATH_SPACING
+    origin = rng.uniform(-40, 40, (num_agents, 1, 2))
+    vertices = origin + np.cumsum(steps, axis=1)
+    paths = AgentPaths.padded(list(vertices), PATH_SPACING, LOOK_AHEAD)
+    s = rng.uniform(0, 100, num_agents)
+    # the other bodies: some on the paths ahead (at a point, pushed aside a little), some anywhere
+    on_path = rng.integers(0, num_agents, 40)
+    index = np.minimum((s[on_path] / PATH_SPACING).astype(int) + rng.integers(0, 70, 40), 159)
+    placed = vertices[on_path, index] + rng.normal(0, 1.2, (40, 2))
+    anywhere = rng.uniform(-80, 80, (40, 2))
+    xy = np.concatenate([placed, anywhere])
+    others_pose = np.column_stack([xy, rng.uniform(-np.pi, np.pi, len(xy))])
+    others_half_extent = rng.uniform([0.3, 0.3], [3.0, 1.3], (len(xy), 2))
+    half_width = rng.uniform(0.4, 1.1, num_agents)
+    is_self = rng.random((num_agents, len(xy))) < 0.05
+    searching = rng.random(num_agents) < 0.9
+    args = (paths, s, others_pose, others_half_extent, half_width, is_self, searching)
+    gap, leader = leaders(*args)
+    want_gap, want_leader = _leaders_full_search(*args)
+    assert np.isfinite(want_gap).sum() >= 8  # leaders found: the test sees on-path bodies
+    np.testing.assert_allclose(gap, want_gap, rtol=0, atol=1e-9)
+    found = np.isfinite(want_gap)
+    np.testing.assert_array_equal(leader[found], want_leader[found])

@@ -97,6 +97,12 @@ class AgentPaths:
         """The vertices `(num_agents, num_points, 2)` [m]."""
         return np.stack([self.x, self.y], axis=-1)
 
+    @cached_property
+    def complex_points(self) -> np.ndarray:
+        """The vertices as `x + iy` `(num_agents, num_points)` [m]: gathering one number per
+        vertex is several times faster than gathering a pair."""
+        return self.x + 1j * self.y
+
     def rows(self, index: np.ndarray) -> AgentPaths:
         """The paths `index` alone, in that order."""
         return replace(

@@ -57,10 +57,10 @@ def leaders(
         return gap, leader
     start = (s[agent] / PATH_SPACING).astype(int)
     window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
-    path = paths.points[agent[:, None], window]  # (pairs, W, 2)
-    squared = ((path - others_xy[other][:, None]) ** 2).sum(-1)  # (pairs, W)
-    nearest = squared.argmin(-1)
-    lateral = np.sqrt(squared[np.arange(agent.size), nearest])
+    path = paths.complex_points[agent[:, None], window]  # (pairs, W) x + iy
+    distance = np.abs(path - (others_xy[other] @ np.array([1.0, 1j]))[:, None])  # (pairs, W)
+    nearest = distance.argmin(-1)
+    lateral = distance[np.arange(agent.size), nearest]
     path_heading = paths.heading[agent, window[np.arange(agent.size), nearest]]
     relative = others_pose[other, 2] - path_heading
     sin, cos = np.abs(np.sin(relative)), np.abs(np.cos(relative))
