@@ -427,14 +427,19 @@ def times_to_collision(
         if len(agent):
             ego_future = _moved(ego[drive, step], times)  # (P, K, 4)
             other_future = _moved(agents[drive, agent, step], times)
-            touching = boxes_overlap(
-                ego_future[..., :2],
-                ego_future[..., State.YAW],
+            # boxes whose circumcircles are apart cannot touch: test the others only
+            radii = np.hypot(*ego_extent) / 2 + np.hypot(*agent_extent[agent].T) / 2  # (P,)
+            centre_gap = np.linalg.norm(ego_future[..., :2] - other_future[..., :2], axis=-1)
+            pair, when = np.nonzero(centre_gap <= radii[:, None])
+            touching = np.zeros(centre_gap.shape, dtype=bool)  # (P, K)
+            touching[pair, when] = boxes_overlap(
+                ego_future[pair, when, :2],
+                ego_future[pair, when, State.YAW],
                 ego_extent,
-                other_future[..., :2],
-                other_future[..., State.YAW],
-                agent_extent[agent][:, None],
-            )  # (P, K)
+                other_future[pair, when, :2],
+                other_future[pair, when, State.YAW],
+                agent_extent[agent[pair]],
+            )
             pair_ttc = np.where(touching.any(axis=1), times[touching.argmax(axis=1)], np.inf)
             np.minimum.at(ttc, (drive, step), pair_ttc)
     drive, agent = np.nonzero(at_fault)

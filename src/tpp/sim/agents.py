@@ -44,15 +44,16 @@ def leaders(
     leader = np.zeros(num_agents, dtype=int)
     here, heading = paths.segment_pose(s)
     others_xy = others_pose[:, :2]
-    offset = others_xy[None] - here[:, None]  # (A, O, 2)
-    along = offset[..., 0] * np.cos(heading)[:, None] + offset[..., 1] * np.sin(heading)[:, None]
+    searching = np.flatnonzero(is_searching)
+    offset = (others_xy @ np.array([1.0, 1j]))[None] - (here[searching] @ np.array([1.0, 1j]))[
+        :, None
+    ]  # (searching, O) x + iy
+    along = (offset * np.exp(-1j * heading[searching])[:, None]).real
     is_candidate = (
-        (np.hypot(offset[..., 0], offset[..., 1]) < LOOK_AHEAD * PATH_SPACING + 5)
-        & (along > -5.0)
-        & ~is_self
-        & is_searching[:, None]
+        (np.abs(offset) < LOOK_AHEAD * PATH_SPACING + 5) & (along > -5.0) & ~is_self[searching]
     )
-    agent, other = np.nonzero(is_candidate)  # candidate pairs only: cheap on big logs
+    row, other = np.nonzero(is_candidate)  # candidate pairs only: cheap on big logs
+    agent = searching[row]
     if agent.size == 0:
         return gap, leader
     start = (s[agent] / PATH_SPACING).astype(int)
