@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 from dataclasses import dataclass, field
 
 
@@ -148,13 +149,15 @@ class CostWeights:
 
 @dataclass(frozen=True)
 class PredictorConfig:
-    """Settings shared by the scenario-tree predictors."""
+    """Settings shared by the scenario-tree predictors. `device`: where the learned predictors
+    run their model ("cpu", "cuda" or "cuda:N"; the numpy predictors ignore it)."""
 
     is_ego_conditioned: bool = True
     brake_decel: float = 3.0  # [m/s^2] the kinematic model's braking mode
     keep_prob: float = 0.6  # kinematic model: probability of the keep-speed mode
     single_brake_agents: int = 3  # "kinematic-single": agents ahead with a braking mode each
     seed: int = 0
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         _require(
@@ -168,15 +171,57 @@ class PredictorConfig:
             self.single_brake_agents >= 1,
             f"PredictorConfig.single_brake_agents must be >= 1, got {self.single_brake_agents}",
         )
+        check_device_name(self.device, "PredictorConfig.device")
+
+
+DEVICE_NAME = re.compile(r"cpu|cuda(:\d+)?")
+"""The torch devices a setting may name: "cpu", "cuda" (the current CUDA device) or "cuda:N"."""
+
+
+def check_device_name(name: str, setting: str) -> None:
+    """Raise ValueError naming `setting` unless `name` is one of `DEVICE_NAME`'s."""
+    _require(
+        isinstance(name, str) and DEVICE_NAME.fullmatch(name) is not None,
+        f"{setting} must be 'cpu', 'cuda' or 'cuda:N', got {name!r}",
+    )
+
+
+@dataclass(frozen=True)
+class PeerConfig:
+    """The rule-based peers' own settings (`pdm`, `idm`: `tpp.planner.rule_based`): `pdm`'s
+    proposals (each speed fraction with each lateral offset; `idm` drives the first of each) and
+    the Intelligent Driver Model both follow their leader with."""
+
+    speed_fractions: tuple[float, ...] = (1.0, 0.8, 0.6, 0.4, 0.2)  # of the speed limit
+    lateral_offsets: tuple[float, ...] = (0.0, -1.0, 1.0)  # [m] from the centreline, left positive
+    max_accel: float = 1.5  # [m/s^2]
+    comfort_decel: float = 3.0  # [m/s^2]
+    time_headway: float = 1.5  # [s]
+    min_gap: float = 1.0  # [m]
+
+    def __post_init__(self) -> None:
+        _require(
+            bool(self.speed_fractions) and min(self.speed_fractions) > 0,
+            f"PeerConfig.speed_fractions must be > 0, got {self.speed_fractions}",
+        )
+        _require(
+            bool(self.lateral_offsets),
+            f"PeerConfig.lateral_offsets must not be empty, got {self.lateral_offsets}",
+        )
+        for name in ("max_accel", "comfort_decel", "time_headway", "min_gap"):
+            value = getattr(self, name)
+            _require(value > 0, f"PeerConfig.{name} must be > 0, got {value}")
 
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Everything one planning call is configured by: the ego tree, the cost and the predictor."""
+    """Everything one planning call is configured by: the ego tree, the cost, the predictor and
+    the rule-based peers' own settings."""
 
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     cost: CostWeights = field(default_factory=CostWeights)
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    peers: PeerConfig = field(default_factory=PeerConfig)
 
 
 HIGHWAY_PLANNER = PlannerConfig(

@@ -226,3 +226,29 @@ def test_a_route_that_runs_off_the_map_goes_on_along_the_lanes() -> None:
     kept = on_the_road(route, 0.0, _road(), 200.0)
     assert np.abs(kept[:, 1]).max() < 1e-6 and kept[-1, 0] >= 299.0
     np.testing.assert_allclose(on_the_road(route[:2], 0.0, _road(), 200.0), route[:2])
+
+
+def test_the_peers_settings_reach_their_proposals_and_bad_ones_are_named() -> None:
+    from tpp.settings import apply, parse_assignments
+
+    assignments = [
+        "peers.speed_fractions=1,0.5",
+        "peers.lateral_offsets=0,1.5",
+        "peers.time_headway=2.5",
+    ]
+    config = apply(PlannerConfig(), parse_assignments(assignments, PlannerConfig))
+    pdm = make_planner("pdm", "cv", config)
+    fractions, offsets = pdm.proposal_grid()
+    np.testing.assert_array_equal(fractions, [1.0, 1.0, 0.5, 0.5])
+    np.testing.assert_array_equal(offsets, [0.0, 1.5, 0.0, 1.5])
+    assert pdm.idm.time_headway == 2.5
+    idm = make_planner("idm", "cv", config)
+    assert [a.tolist() for a in idm.proposal_grid()] == [[1.0], [0.0]]
+    scene = _scene(8.0, [(30.0, 0.0, 0.0)])
+    # a longer headway keeps further back from the same leader
+    default_gap = make_planner("idm", "cv").plan(scene).trajectory[-1, State.X]
+    assert idm.plan(scene).trajectory[-1, State.X] < default_gap
+    with pytest.raises(ValueError, match=r"PeerConfig\.speed_fractions must be > 0"):
+        apply(PlannerConfig(), parse_assignments(["peers.speed_fractions=1,0"], PlannerConfig))
+    with pytest.raises(ValueError, match=r"PeerConfig\.min_gap must be > 0"):
+        apply(PlannerConfig(), parse_assignments(["peers.min_gap=-1"], PlannerConfig))

@@ -4,7 +4,7 @@ PDM-Closed, Dauner et al., CoRL 2023).
 Both drive the route's centreline (`Scene.route`) with the Intelligent Driver Model toward the
 leader on it: the nearest agent of the predictor's most likely future whose box overlaps the
 ego's corridor ahead. `idm` drives one proposal, at the speed limit on the centreline. `pdm`
-drives `SPEED_FRACTIONS` of the speed limit x `LATERAL_OFFSETS` from the centreline, forecasts
+drives `PeerConfig.speed_fractions` of the speed limit x `lateral_offsets` from the centreline, forecasts
 every proposal against the most likely future, scores each with the closed-loop score's parts
 (`tpp.metrics.score.forecast_scores`) and follows the best one.
 
@@ -34,9 +34,6 @@ from tpp.prediction.base import Predictor
 from tpp.types import EgoStage, EgoTree, Plan, ScenarioStage, ScenarioTree, Scene, State
 
 RULE_BASED_NAMES = ("pdm", "idm")
-SPEED_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2)  # of the speed limit, the fastest first
-LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # [m] left positive; the centreline first (it wins ties)
-PEER_IDM = IDMParams(max_accel=1.5, comfort_decel=3.0, time_headway=1.5, min_gap=1.0)
 LOOKAHEAD_TIME = 1.0  # [s] pure pursuit aims this far ahead at the current speed ...
 MIN_LOOKAHEAD = 4.0  # [m] ... and at least this far
 CORRIDOR_MARGIN = 0.2  # [m] beyond the ego's half width: an agent this close is in its way
@@ -105,28 +102,33 @@ class RuleBasedPlanner:
     name: str
     predictor: Predictor
     config: PlannerConfig = field(default_factory=PlannerConfig)
-    speed_fractions: tuple[float, ...] = SPEED_FRACTIONS
-    lateral_offsets: tuple[float, ...] = LATERAL_OFFSETS  # [m]
-    idm: IDMParams = PEER_IDM
 
     def __post_init__(self) -> None:
         if self.name not in RULE_BASED_NAMES:
             raise ValueError(
                 f"unknown rule-based planner {self.name!r}; choose from {', '.join(RULE_BASED_NAMES)}"
             )
-        if not self.speed_fractions or min(self.speed_fractions) <= 0:
-            raise ValueError(
-                f"RuleBasedPlanner.speed_fractions must be > 0, got {self.speed_fractions}"
-            )
-        if not self.lateral_offsets:
-            raise ValueError("RuleBasedPlanner.lateral_offsets must not be empty")
+
+    @property
+    def idm(self) -> IDMParams:
+        """The Intelligent Driver Model of `config.peers`."""
+        peers = self.config.peers
+        return IDMParams(
+            max_accel=peers.max_accel,
+            comfort_decel=peers.comfort_decel,
+            time_headway=peers.time_headway,
+            min_gap=peers.min_gap,
+        )
 
     def proposal_grid(self) -> tuple[np.ndarray, np.ndarray]:
         """`(num_proposals,)` speed fractions and lateral offsets [m], offsets varying fastest
-        within a speed: `idm` has the one proposal (1, 0)."""
+        within a speed: `idm` has the one proposal of the first of each."""
+        peers = self.config.peers
         if self.name == "idm":
-            return np.ones(1), np.zeros(1)
-        fractions, offsets = np.meshgrid(self.speed_fractions, self.lateral_offsets, indexing="ij")
+            return np.array(peers.speed_fractions[:1], float), np.array(peers.lateral_offsets[:1])
+        fractions, offsets = np.meshgrid(
+            peers.speed_fractions, peers.lateral_offsets, indexing="ij"
+        )
         return fractions.ravel().astype(float), offsets.ravel().astype(float)
 
     def plan(self, scene: Scene) -> Plan:
