@@ -8,6 +8,7 @@ per stage (16 scenario leaves), 12 agents, on the synthetic highway. Run it pinn
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
@@ -71,14 +72,15 @@ def sim_realtime_factor(duration: float = 8.0) -> float:
     return duration / (time.perf_counter() - start)
 
 
-def _learned_ms(scene, tree, config, repeats: int) -> dict[str, float]:
-    """`predict_learned_ms` (the whole tree) and `plan_learned_ms`; empty without torch."""
+def learned_ms(scene, tree, config, repeats: int, device: str = "cpu") -> dict[str, float]:
+    """`predict_learned_ms` (the whole tree) and `plan_learned_ms`, the model on torch `device`
+    ("cpu", "cuda", "cuda:N"); empty without torch."""
     try:
         from tpp.learning.learned import default_predictor
     except ImportError:
         return {}
 
-    predictor = default_predictor(config.predictor)
+    predictor = default_predictor(dataclasses.replace(config.predictor, device=device))
     planner = TreePlanner("tpp", predictor, config)
     count = max(5, repeats // 5)
     return {
@@ -87,15 +89,17 @@ def _learned_ms(scene, tree, config, repeats: int) -> dict[str, float]:
     }
 
 
-def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
+def train_step_ms(repeats: int = 10, batch_size: int = 32, device: str = "cpu") -> float:
     """Median time [ms] of one `training_step` of the default learned model (forward over both
     stages, the losses, backward, the optimiser) on `batch_size` windows of the synthetic
-    highway, padded to `MAX_AGENTS` agents as in training; nan without torch."""
+    highway, padded to `MAX_AGENTS` agents as in training, on torch `device` ("cpu", "cuda",
+    "cuda:N"; a CUDA step is timed to its end); nan without torch."""
     try:
         import torch
     except ImportError:
         return float("nan")
     from tpp.learning.config import TrainConfig
+    from tpp.learning.device import resolve_device
     from tpp.learning.frames import FUTURE_STEPS
     from tpp.learning.predict_eval import synthetic_log
     from tpp.learning.raster_models import make_model
@@ -104,12 +108,19 @@ def train_step_ms(repeats: int = 10, batch_size: int = 32) -> float:
 
     scene_log = synthetic_log("synthetic:highway?seed=0&num_agents=20", FUTURE_STEPS + 8)
     samples = log_windows(scene_log, stride=1, egos_per_step=4)[:batch_size]
-    batch = WindowBatch.from_windows(stack_windows(samples, ("synthetic",)))
+    torch_device = resolve_device(device)
+    batch = WindowBatch.from_windows(stack_windows(samples, ("synthetic",))).to(torch_device)
     torch.manual_seed(0)
-    model = make_model()
+    model = make_model().to(torch_device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     config = TrainConfig()
-    return median_ms(lambda: training_step(model, optimizer, batch, config), repeats)
+
+    def step() -> None:
+        training_step(model, optimizer, batch, config)
+        if torch_device.type == "cuda":
+            torch.cuda.synchronize(torch_device)
+
+    return median_ms(step, repeats)
 
 
 def predictor_ms(names, repeats: int = 20) -> dict[str, float]:
@@ -134,14 +145,14 @@ def run_benchmarks(repeats: int = 50) -> dict[str, float]:
     total = list(costs.total)
     kinematic = make_planner("tpp", "kinematic", config)
     reactive = make_planner("tpp", "reactive", config)
-    learned_ms = _learned_ms(scene, tree, config, repeats)
+    learned = learned_ms(scene, tree, config, repeats)
     results = {
         "sample_ms": median_ms(lambda: sample_scene_tree(scene, config.sampler), repeats),
         "cost_ms": median_ms(lambda: stage_costs(scene, tree, scenarios, config.cost), repeats),
         "solve_ms": median_ms(lambda: solve(parents, prob, total), repeats * 4),
         "plan_kinematic_ms": median_ms(lambda: kinematic.plan(scene), repeats),
         "plan_reactive_ms": median_ms(lambda: reactive.plan(scene), max(5, repeats // 5)),
-        **learned_ms,
+        **learned,
         "train_step_ms": train_step_ms(max(3, repeats // 5)),
         "sim_realtime_factor": sim_realtime_factor(),
         "ego_nodes": int(sum(stage.num_nodes for stage in tree.stages)),

@@ -34,6 +34,7 @@ from tpp.prediction.base import Predictor
 from tpp.registry import make_predictor
 from tpp.settings import Shorthand, add_settings_arguments, apply_layers, settings_layers
 
+DEVICE_HELP = "torch device of the learned models: cpu, cuda or cuda:N"
 SETTINGS_HELP = (
     "Any setting: --set NAME=VALUE (repeatable) or --config FILE.toml with tables {tables}. "
     "Precedence: defaults < --config < the flags above < --set."
@@ -76,6 +77,7 @@ TRAIN_SHORTHANDS = (
         "counterfactual windows per log",
     ),
     Shorthand("--threads", "train.num_threads", "torch threads (None: torch's default)"),
+    Shorthand("--device", "train.device", DEVICE_HELP),
     Shorthand(
         "--latent-posterior",
         "model.latent_posterior",
@@ -93,7 +95,17 @@ PREDICT_EVAL_SHORTHANDS = (
     Shorthand(
         "--seed", "predictor.seed", "seed of the predictor and of the counterfactual windows"
     ),
+    Shorthand("--device", "predictor.device", DEVICE_HELP),
 )
+
+
+def check_device(name: str) -> None:
+    """Refuse now, before any work, a device setting this machine cannot run
+    (`tpp.learning.device.resolve_device`); "cpu" is taken without importing torch."""
+    if name != "cpu":
+        from tpp.learning.device import resolve_device
+
+        resolve_device(name)
 
 
 def train_settings_from_args(args: argparse.Namespace) -> TrainSettings:
@@ -114,6 +126,7 @@ def _train(args: argparse.Namespace) -> int:
     from tpp.learning.training import train_and_save
 
     settings = train_settings_from_args(args)  # checked before the windows are built
+    check_device(settings.train.device)
     started = time.perf_counter()
     cache = None if args.cache == "none" else (args.cache or DEFAULT_CACHE_DIR)
     train_windows, val_windows = split_windows(
@@ -149,6 +162,7 @@ def _predict_eval(args: argparse.Namespace) -> int:
     if not sources:
         raise ValueError(f"no scenes in {args.scenes} for split {args.split!r}")
     settings = predict_eval_settings_from_args(args).predictor
+    check_device(settings.device)
     options = {"latent": args.latent} if args.latent else {}
 
     def make(is_conditioned: bool) -> Predictor:

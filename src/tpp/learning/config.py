@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
-from tpp.config import PredictorConfig
+from tpp.config import PredictorConfig, check_device_name
 
 MODEL_VERSION = 1
 EGO_SAMPLES = (0, 2, 4, 6, 8, 10)  # rows of the ego's stage segment the conditioning reads
@@ -65,7 +65,8 @@ class ModelConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings. `minutes` bounds the wall time of the loop (data building aside);
-    `max_steps` stops earlier when given."""
+    `max_steps` stops earlier when given. `device`: where the model trains ("cpu", "cuda" or
+    "cuda:N"); the checkpoint holds CPU tensors either way."""
 
     minutes: float = 18.0
     max_steps: int | None = None
@@ -92,12 +93,14 @@ class TrainConfig:
     val_every: int = 250  # steps between validation losses
     val_windows: int = 256
     num_threads: int | None = None  # torch threads (None: torch's default)
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if not self.affected_weight > 0.0:
             raise ValueError(f"TrainConfig.affected_weight must be > 0, got {self.affected_weight}")
+        check_device_name(self.device, "TrainConfig.device")
 
 
 @dataclass(frozen=True)

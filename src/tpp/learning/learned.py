@@ -34,6 +34,7 @@ import torch
 from tpp.config import PredictorConfig
 from tpp.io import atomic_path
 from tpp.learning.config import MODEL_VERSION, ModelConfig
+from tpp.learning.device import resolve_device
 from tpp.learning.frames import NUM_HIST, NUM_STAGES, featurize, from_frame, to_frame
 from tpp.learning.model import ContextBatch, MapBatch, PairBatch, StageModel
 from tpp.learning.raster_models import make_model
@@ -66,7 +67,9 @@ class LearnedPredictor:
 
     `latent`: "discrete" (the trained joint modes and their probabilities) or "gaussian" (`B`
     Gaussian samples per stage, equal probabilities). `num_threads`: torch threads used inside
-    `predict` (restored afterwards); None keeps the caller's setting.
+    `predict` (restored afterwards); None keeps the caller's setting. The model is moved once to
+    `config.device` (`tpp.learning.device.resolve_device`), and runs there; the trees it returns
+    hold numpy arrays.
     """
 
     name = "learned"
@@ -80,13 +83,14 @@ class LearnedPredictor:
     ) -> None:
         if latent not in LATENTS:
             raise ValueError(f"latent must be one of {LATENTS}, got {latent!r}")
-        self.model = model.eval()
+        self.config = PredictorConfig() if config is None else config
+        self.device = resolve_device(self.config.device)
+        self.model = model.to(self.device).eval()
         architecture = model.config.architecture
         self.name = "learned" if architecture == "behavior" else architecture
-        self.config = PredictorConfig() if config is None else config
         self.latent = latent
         self.num_threads = num_threads
-        self.generator = torch.Generator().manual_seed(int(self.config.seed))
+        self.generator = torch.Generator(self.device).manual_seed(int(self.config.seed))
 
     def predict(
         self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
@@ -153,10 +157,12 @@ class LearnedPredictor:
         origin = features.origin
         if is_conditioned is None:
             is_conditioned = self.config.is_ego_conditioned
-        tensor = functools.partial(torch.as_tensor, dtype=torch.float32)
+        device = self.device
+        tensor = functools.partial(torch.as_tensor, dtype=torch.float32, device=device)
+        flags = functools.partial(torch.as_tensor, device=device)
         maps = MapBatch(
             points=tensor(features.map_points)[None],
-            valid=torch.as_tensor(features.map_valid)[None],
+            valid=flags(features.map_valid)[None],
         )
         map_tokens = model.encode_map(maps)
         ego_hist = np.zeros((1, NUM_HIST, 4))
@@ -165,14 +171,14 @@ class LearnedPredictor:
         ego_hist_valid[0, -1] = True
         ctx = ContextBatch(
             hist=tensor(features.agent_hist)[None],
-            hist_valid=torch.as_tensor(features.agent_hist_valid)[None],
-            agent_valid=torch.as_tensor(features.agent_valid)[None],
+            hist_valid=flags(features.agent_hist_valid)[None],
+            agent_valid=flags(features.agent_valid)[None],
             extent=tensor(features.agent_extent)[None],
-            kind=torch.as_tensor(features.agent_kind, dtype=torch.long)[None],
+            kind=flags(features.agent_kind, dtype=torch.long)[None],
             ego_hist=tensor(ego_hist),
-            ego_hist_valid=torch.as_tensor(ego_hist_valid),
+            ego_hist_valid=flags(ego_hist_valid),
             ego_extent=tensor(features.ego_extent)[None],
-            scene=torch.zeros(1, dtype=torch.long),
+            scene=torch.zeros(1, dtype=torch.long, device=device),
             stage=0,
         )
         num_modes = config.num_modes
@@ -192,17 +198,17 @@ class LearnedPredictor:
             # pair (r, m) reads context parent(r) * M_{k-1} + m, row r * M_{k-1} + m
             context = (parent[:, None] * num_prev + np.arange(num_prev)[None]).reshape(-1)
             pairs = PairBatch(
-                context=torch.as_tensor(context, dtype=torch.long),
+                context=flags(context, dtype=torch.long),
                 ego_segment=tensor(np.repeat(segment, num_prev, axis=0)),
-                is_conditioned=torch.full((len(context),), float(is_conditioned)),
+                is_conditioned=torch.full((len(context),), float(is_conditioned), device=device),
             )
             latent = model.latent(self.latent, 1, self.generator)
             output = model.stage(ctx, pairs, maps, map_tokens, latent)
-            states = output.states[:, :, :num_agents].double().numpy()  # (n*M, B, A, T, 4)
+            states = output.states[:, :, :num_agents].double().cpu().numpy()  # (n*M, B, A, T, 4)
             shape = (num_ego, num_prev * num_modes, num_agents, stage.num_steps, 4)
             states = from_frame(states.reshape(shape), origin)
             if self.latent == "discrete":
-                prob = torch.softmax(output.logits.double(), -1).numpy()
+                prob = torch.softmax(output.logits.double(), -1).cpu().numpy()
             else:
                 prob = np.full((len(context), num_modes), 1.0 / num_modes)
             prob = prob.reshape(num_ego, num_prev * num_modes)
@@ -268,7 +274,7 @@ def save_checkpoint(path: str | Path, model: StageModel, metadata: dict | None =
         "format": CHECKPOINT_FORMAT,
         "version": MODEL_VERSION,
         "model_config": model.config.to_dict(),
-        "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
+        "state_dict": {k: v.detach().to("cpu", copy=True) for k, v in model.state_dict().items()},
         "metadata": dict(metadata or {}),
     }
     with atomic_path(path) as tmp:

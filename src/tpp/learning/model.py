@@ -303,7 +303,9 @@ class StageModel(nn.Module):
         seen = future_valid & is_target.unsqueeze(-1)  # (Q, A, T)
         rel = relative_pose(future, start.unsqueeze(2))  # (Q, A, T, 5)
         # and the offset [m] from holding the start's speed and heading, where modes differ
-        time = self.config.dt * torch.arange(1, future.shape[2] + 1, dtype=rel.dtype)
+        time = self.config.dt * torch.arange(
+            1, future.shape[2] + 1, dtype=rel.dtype, device=rel.device
+        )
         ahead = start[..., 2:3] * time / POS_SCALE  # (Q, A, T)
         offset = torch.stack([rel[..., 0] - ahead, rel[..., 1]], -1) * POS_SCALE / OFFSET_SCALE
         steps = torch.cat([rel, offset, seen.unsqueeze(-1).to(rel.dtype)], -1)
@@ -318,14 +320,16 @@ class StageModel(nn.Module):
     # -- 3. decode -----------------------------------------------------------------------------
     def latent(self, kind: str, num_pairs: int, generator: torch.Generator | None = None) -> Tensor:
         """`(Q or 1, B, d)` the mode embeddings ("discrete") or `B` Gaussian samples per pair
-        ("gaussian"; `num_pairs` 1 shares them across pairs)."""
+        ("gaussian"; `num_pairs` 1 shares them across pairs), drawn on `generator`'s device and
+        moved to the model's."""
+        weight = self.mode_embedding.weight
         if kind == "discrete":
-            return self.mode_embedding.weight.unsqueeze(0)
+            return weight.unsqueeze(0)
         if kind == "gaussian":
-            z = torch.randn(
-                num_pairs, self.config.num_modes, self.config.gaussian_dim, generator=generator
-            )
-            return self.gaussian(z)
+            shape = (num_pairs, self.config.num_modes, self.config.gaussian_dim)
+            device = weight.device if generator is None else generator.device
+            z = torch.randn(shape, generator=generator, device=device)
+            return self.gaussian(z.to(weight.device))
         raise ValueError(f"latent must be 'discrete' or 'gaussian', got {kind!r}")
 
     def decode(
@@ -363,7 +367,9 @@ class StageModel(nn.Module):
         raw = self.decoder(hidden).view(*hidden.shape[:3], config.stage_steps, 2)
         is_static = (ctx.kind[index] == STATIC_KIND).view(-1, 1, valid.shape[1], 1, 1)
         begin = torch.where(
-            is_static.view(-1, valid.shape[1], 1), start * torch.tensor([1.0, 1.0, 0.0, 1.0]), start
+            is_static.view(-1, valid.shape[1], 1),
+            start * start.new_tensor([1.0, 1.0, 0.0, 1.0]),
+            start,
         )  # (Q, A, 4)
         base = None
         if config.base_head:  # the modes are offsets of one base motion per agent
@@ -500,7 +506,9 @@ class BehaviorModel(StageModel):
         token = self.agent_encoder(torch.cat([static, steps.flatten(-2)], -1))
         token = self.token_dropout(token) + self.stage_embedding.weight[ctx.stage]
         # attention across time: step tokens pooled by a query from the agent's token
-        position = torch.eye(num_hist, dtype=steps.dtype).expand(c, n, num_hist, num_hist)
+        position = torch.eye(num_hist, dtype=steps.dtype, device=steps.device).expand(
+            c, n, num_hist, num_hist
+        )
         step_tokens = F.relu(self.step_encoder(torch.cat([steps, position], -1)))  # (C,A+1,H,d)
         logits = (self.time_q(token).unsqueeze(2) * step_tokens).sum(-1) / math.sqrt(d)
         weight = torch.softmax(logits.masked_fill(~hist_valid, NEG), -1)
@@ -515,7 +523,7 @@ class BehaviorModel(StageModel):
                 gap = (probe.unsqueeze(1) - current[:, :, None, None, :2]).square().sum(-1)
                 gap = gap.amin(-1).masked_fill(~seg_valid.unsqueeze(1), 1e18)  # (C, A+1, L)
                 nearest = gap.topk(num_neighbours, dim=-1, largest=False).indices  # (C, A+1, K)
-            row = torch.arange(c).view(c, 1, 1)
+            row = torch.arange(c, device=nearest.device).view(c, 1, 1)
             near_points = points[row, nearest]  # (C, A+1, K, P, 2)
             near_valid = seg_valid[row, nearest] & token_valid.unsqueeze(-1)
             map_kv = self.map_attention.project(map_tokens)  # (W, L, 2d), once per scene
@@ -552,7 +560,7 @@ def token_inputs(ctx: ContextBatch) -> TokenInputs:
     current = hist[:, :, -1]  # (C, A+1, 4)
     extent = torch.cat([ctx.extent, ctx.ego_extent.unsqueeze(1)], 1)
     kind = torch.cat([ctx.kind, torch.zeros_like(ctx.kind[:, :1])], 1)
-    is_ego = torch.zeros(c, n, 1, dtype=hist.dtype)
+    is_ego = hist.new_zeros(c, n, 1)
     is_ego[:, -1] = 1.0
     static = torch.cat(
         [
@@ -584,7 +592,9 @@ def leader_features(current: Tensor, valid: Tensor) -> Tensor:
     with torch.no_grad():
         rel = relative_pose(current.unsqueeze(1), current.unsqueeze(2))  # (C, i, j, 5)
         along, across = rel[..., 0] * POS_SCALE, rel[..., 1] * POS_SCALE
-        other = valid.unsqueeze(1) & ~torch.eye(n, dtype=torch.bool).unsqueeze(0)
+        other = valid.unsqueeze(1) & ~torch.eye(n, dtype=torch.bool, device=valid.device).unsqueeze(
+            0
+        )
         speed = current[..., 2]
         out = []
         for half_width in LEADER_LANES:

@@ -59,9 +59,9 @@ class RasterSpec:
         """[m] the side length."""
         return self.size * self.resolution
 
-    def centres(self) -> Tensor:
-        """`(size, size, 2)` pixel centres `[x, y]` [m], indexed `[row, col]`."""
-        axis = (torch.arange(self.size, dtype=torch.float32) + 0.5) * self.resolution
+    def centres(self, device: torch.device | str = "cpu") -> Tensor:
+        """`(size, size, 2)` pixel centres `[x, y]` [m], indexed `[row, col]`, on `device`."""
+        axis = (torch.arange(self.size, dtype=torch.float32, device=device) + 0.5) * self.resolution
         y, x = torch.meshgrid(axis + self.y_min, axis + self.x_min, indexing="ij")
         return torch.stack([x, y], -1)
 
@@ -88,18 +88,20 @@ def map_raster(points: Tensor, valid: Tensor, spec: RasterSpec) -> Tensor:
     start, end = points[:, :, :-1], points[:, :, 1:]  # (W, L, P-1, 2)
     step = end - start
     direction = step / step.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-    fraction = (torch.arange(DENSIFY, dtype=points.dtype) / DENSIFY).view(-1, 1)
+    fraction = (torch.arange(DENSIFY, dtype=points.dtype, device=points.device) / DENSIFY).view(
+        -1, 1
+    )
     dense = start.unsqueeze(-2) + fraction * step.unsqueeze(-2)  # (W, L, P-1, DENSIFY, 2)
     col = torch.floor((dense[..., 0] - spec.x_min) / spec.resolution).long()
     row = torch.floor((dense[..., 1] - spec.y_min) / spec.resolution).long()
-    image = torch.arange(num_scenes).view(-1, 1, 1, 1).expand_as(row)
+    image = torch.arange(num_scenes, device=row.device).view(-1, 1, 1, 1).expand_as(row)
     flat, inside = _scatter(num_scenes, spec, row, col, image)
     inside &= valid[:, :, None, None] & (step.norm(dim=-1) > 1e-6).unsqueeze(-1)
     flat = flat[inside]
     pixels = num_scenes * spec.size * spec.size
-    centreline = torch.zeros(pixels, dtype=points.dtype)
+    centreline = points.new_zeros(pixels)
     centreline[flat] = 1.0
-    heading = torch.zeros(pixels, 2, dtype=points.dtype)
+    heading = points.new_zeros(pixels, 2)
     heading.index_put_(
         (flat,), direction.unsqueeze(-2).expand(*inside.shape, 2)[inside], accumulate=True
     )
@@ -118,13 +120,13 @@ def paint_boxes(
     """Occupancy images `(num_images, size, size)` (1 inside any box, else 0) of boxes with
     centre and heading `poses` `(num_images, N, 4)` `[x, y, v, yaw]`, `extent` `(num_images, N,
     2)` `[length, width]` [m] (at least one pixel each) and `valid` `(num_images, N)`."""
-    out = torch.zeros(num_images * spec.size * spec.size, dtype=poses.dtype)
+    out = poses.new_zeros(num_images * spec.size * spec.size)
     if poses.shape[1] == 0 or not bool(valid.any()):
         return out.view(num_images, spec.size, spec.size)
     extent = extent.clamp(min=spec.resolution)
     half_diagonal = float((extent.masked_fill(~valid.unsqueeze(-1), 0.0) / 2).norm(dim=-1).max())
     reach = math.ceil(half_diagonal / spec.resolution) + 1
-    offset = torch.arange(-reach, reach + 1)
+    offset = torch.arange(-reach, reach + 1, device=poses.device)
     col0 = torch.floor((poses[..., 0] - spec.x_min) / spec.resolution).long()  # (I, N)
     row0 = torch.floor((poses[..., 1] - spec.y_min) / spec.resolution).long()
     row = row0[..., None, None] + offset.view(-1, 1)  # (I, N, K, 1)
@@ -138,7 +140,7 @@ def paint_boxes(
     is_in = (along.abs() <= extent[..., 0, None, None] / 2) & (
         across.abs() <= extent[..., 1, None, None] / 2
     )
-    image = torch.arange(num_images).view(-1, 1, 1, 1)
+    image = torch.arange(num_images, device=poses.device).view(-1, 1, 1, 1)
     flat, inside = _scatter(num_images, spec, row, col, image)
     is_in &= inside & valid[..., None, None]
     out[flat.expand_as(is_in)[is_in]] = 1.0
@@ -184,7 +186,7 @@ def crop_patches(image: Tensor, poses: Tensor, spec: RasterSpec, patch: RasterSp
     `(C, channels, size, size)` (laid out by `spec`), one per pose `(C, N, 4)`: `patch` is laid
     out in the pose's frame (x along its heading), sampled bilinearly (zero outside)."""
     c, n = poses.shape[:2]
-    local = patch.centres().view(1, 1, -1, 2)  # (1, 1, P*P, 2) in the agent frame
+    local = patch.centres(poses.device).view(1, 1, -1, 2)  # (1, 1, P*P, 2) in the agent frame
     cos = torch.cos(poses[..., 3])[..., None]
     sin = torch.sin(poses[..., 3])[..., None]
     x = poses[..., 0, None] + cos * local[..., 0] - sin * local[..., 1]  # (C, N, P*P)

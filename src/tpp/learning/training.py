@@ -37,7 +37,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,7 @@ from tqdm import tqdm
 
 from tpp.io import atomic_path
 from tpp.learning.config import ModelConfig, TrainConfig
+from tpp.learning.device import resolve_device
 from tpp.learning.frames import NUM_HIST, STAGE_STEPS
 from tpp.learning.learned import save_checkpoint
 from tpp.learning.model import ContextBatch, MapBatch, PairBatch, StageModel
@@ -76,6 +77,12 @@ class WindowBatch:
     ego_future: torch.Tensor
     is_conditioned: torch.Tensor  # (N,) float
     agent_affected: torch.Tensor  # (N, A) bool
+
+    def to(self, device: torch.device | str) -> WindowBatch:
+        """The same windows on `device`."""
+        return WindowBatch(
+            **{field.name: getattr(self, field.name).to(device) for field in fields(self)}
+        )
 
     @staticmethod
     def from_windows(
@@ -140,13 +147,14 @@ def forward_tree(
 ) -> TreeOutput:
     """Both stages of every window's scenario tree under its ego future."""
     n = batch.agent_hist.shape[0]
+    device = batch.agent_hist.device
     steps = model.config.stage_steps
     num_modes = model.config.num_modes
     maps = MapBatch(batch.map_points, batch.map_valid)
     map_tokens = model.encode_map(maps)
-    ego_hist = torch.zeros(n, NUM_HIST, 4)
+    ego_hist = batch.ego_current.new_zeros(n, NUM_HIST, 4)
     ego_hist[:, -1] = batch.ego_current
-    ego_hist_valid = torch.zeros(n, NUM_HIST, dtype=torch.bool)
+    ego_hist_valid = torch.zeros(n, NUM_HIST, dtype=torch.bool, device=device)
     ego_hist_valid[:, -1] = True
     ctx = ContextBatch(
         hist=batch.agent_hist,
@@ -157,20 +165,20 @@ def forward_tree(
         ego_hist=ego_hist,
         ego_hist_valid=ego_hist_valid,
         ego_extent=batch.ego_extent,
-        scene=torch.arange(n),
+        scene=torch.arange(n, device=device),
         stage=0,
     )
     cond = batch.is_conditioned
     segment1 = torch.cat([batch.ego_current[:, None], batch.ego_future[:, :steps]], 1)
     segment2 = batch.ego_future[:, steps - 1 : 2 * steps]
     mask = cond.view(-1, 1, 1)
-    pairs1 = PairBatch(torch.arange(n), segment1 * mask, cond)
+    pairs1 = PairBatch(torch.arange(n, device=device), segment1 * mask, cond)
     out1 = model.stage(
         ctx, pairs1, maps, map_tokens, model.latent(latent, n, generator)
     )  # (N, B, A, T, 4)
     ctx2 = model.advance(ctx, pairs1, out1.states, out1.features)
     pairs2 = PairBatch(
-        torch.arange(n * num_modes),
+        torch.arange(n * num_modes, device=device),
         (segment2 * mask).repeat_interleave(num_modes, 0),
         cond.repeat_interleave(num_modes),
     )
@@ -241,7 +249,7 @@ def _circles(states: torch.Tensor, extent: torch.Tensor) -> tuple[torch.Tensor, 
     length, width = extent[..., 0], extent[..., 1]
     offset = (length / 2 - width / 2).clamp(min=0.0)
     heading = torch.stack([torch.cos(states[..., 3]), torch.sin(states[..., 3])], -1)
-    steps = torch.tensor([-1.0, 0.0, 1.0])
+    steps = states.new_tensor([-1.0, 0.0, 1.0])
     centres = (
         states[..., None, :2] + (offset[..., None, None] * steps[:, None]) * heading[..., None, :]
     )
@@ -274,7 +282,7 @@ def tree_losses(
     has = count > 0
     per_leaf = (disp * mask.unsqueeze(1)).sum((2, 3)) / count.clamp(min=1.0).unsqueeze(1)
     winner = per_leaf.detach().argmin(1)  # (N,)
-    rows = torch.arange(n)
+    rows = torch.arange(n, device=states.device)
     best = per_leaf[rows, winner]
     weight = has.float() / has.float().sum().clamp(min=1.0)
     regression = (best * weight).sum()
@@ -286,14 +294,14 @@ def tree_losses(
         per_window = (base_disp * mask).sum((1, 2)) / count.clamp(min=1.0)
         terms["base_regression"] = (per_window * weight).sum()
     else:
-        terms["base_regression"] = torch.zeros(())
+        terms["base_regression"] = states.new_zeros(())
     if latent == "discrete":
         first, second = winner // num_modes, winner % num_modes
         ce1 = -output.log_prob1[rows, first]
         ce2 = -output.log_prob2[rows, first, second]
         terms["classification"] = ((ce1 + ce2) * weight).sum()
     else:
-        terms["classification"] = torch.zeros(())
+        terms["classification"] = states.new_zeros(())
     is_cvae = output.log_post1 is not None
     if is_cvae:
         expected, kl = elbo_terms(output, per_leaf)
@@ -329,7 +337,9 @@ def tree_losses(
         xy = sub[..., :2].transpose(2, 3)  # (N, L, T', A, 2)
         centre_gap = torch.cdist(xy.flatten(0, 2), xy.flatten(0, 2)).view(*xy.shape[:-1], -1)
         pair_ok = is_road_user[:, :, None] & is_road_user[:, None, :]
-        pair_ok &= torch.triu(torch.ones(num_agents, num_agents, dtype=torch.bool), 1)
+        pair_ok &= torch.triu(
+            torch.ones(num_agents, num_agents, dtype=torch.bool, device=states.device), 1
+        )
         near = centre_gap < (reach[:, :, None] + reach[:, None, :])[:, None, None]
         near &= pair_ok[:, None, None]
     w, leaf, step, i, j = near.nonzero(as_tuple=True)
@@ -375,14 +385,16 @@ class TrainResult:
 
 
 def evaluate_loss(model: StageModel, windows: Windows, config: TrainConfig) -> float:
-    """The mean total loss over `windows` (eval mode, discrete latent, conditioned)."""
+    """The mean total loss over `windows` (eval mode, discrete latent, conditioned), on the
+    model's device."""
+    device = next(model.parameters()).device
     was_training = model.training
     model.eval()
     totals, weights = [], []
     with torch.no_grad():
         for first in range(0, len(windows), 64):
             part = windows.take(np.arange(first, min(first + 64, len(windows))))
-            batch = WindowBatch.from_windows(part)
+            batch = WindowBatch.from_windows(part).to(device)
             totals.append(float(tree_losses(forward_tree(model, batch), batch, config)["total"]))
             weights.append(len(part))
     model.train(was_training)
@@ -441,7 +453,8 @@ def train(
 ) -> TrainResult:
     """Train a fresh model for `config.minutes` (or `config.max_steps`). `on_validation(step,
     model)` is called at every validation point with the model as it would be returned then
-    (the weight average where `config.ema_decay` is set; eval mode, not to be changed)."""
+    (the weight average where `config.ema_decay` is set; eval mode, not to be changed). The model
+    trains on `config.device` (`tpp.learning.device.resolve_device`) and is returned on the CPU."""
     config = TrainConfig() if config is None else config
     previous = torch.get_num_threads()
     if config.num_threads:
@@ -460,10 +473,11 @@ def _train(
     progress: bool,
     on_validation: Snapshot | None = None,
 ) -> TrainResult:
+    device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
-    model = make_model(model_config)
+    generator = torch.Generator(device).manual_seed(config.seed)
+    model = make_model(model_config).to(device)
     model.train()
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
@@ -520,7 +534,7 @@ def _train(
         size = len(part)
         is_conditioned = (rng.random(size) >= config.uncond_fraction).astype(float)
         mirror = rng.random(size) < config.mirror_fraction
-        batch = WindowBatch.from_windows(part, is_conditioned, mirror)
+        batch = WindowBatch.from_windows(part, is_conditioned, mirror).to(device)
         latent = "gaussian" if rng.random() < config.gaussian_fraction else "discrete"
         terms = training_step(model, optimizer, batch, config, latent, generator)
         if average is not None:
@@ -541,8 +555,8 @@ def _train(
     if bar is not None:
         bar.close()
     model.eval()
-    current().eval()
-    return TrainResult(current(), step, time.perf_counter() - start, train_curve, val_curve)
+    trained = current().eval().cpu()
+    return TrainResult(trained, step, time.perf_counter() - start, train_curve, val_curve)
 
 
 def save_curves(result: TrainResult, path: str | Path) -> None:
