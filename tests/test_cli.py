@@ -222,11 +222,17 @@ def test_cli_sim_writes_a_gif(tmp_path):
 
 
 def test_cli_demo(tmp_path):
+    from PIL import Image
+
     assert main(["demo", "--out", str(tmp_path), "--duration", "1.0"]) == 0
-    assert (tmp_path / "demo.gif").exists()
+    with Image.open(tmp_path / "demo.gif") as gif:
+        assert gif.size == (1500, 700) and gif.n_frames == 6  # steps 0, 2, ..., 10
     text = (tmp_path / "demo.md").read_text()
-    assert text.startswith("# tpp demo: synthetic:merge?seed=0, predictor learned, 1 s")
-    assert "![TPP's drive](demo.gif)" in text and "| tpp |" in text and "percent of the" in text
+    assert text.startswith("# tpp demo: contingency:cut-in?seed=6, predictor learned, 1 s")
+    assert "![TPP, NCR and NCG side by side](demo.gif)" in text
+    assert all(f"| {name} |" in text for name in ("tpp", "ncr", "ncg"))
+    assert "one panel per planner: TPP" in text and "NCR" in text and "NCG" in text
+    assert "percent of the" in text
 
 
 def test_cli_sim_refuses_a_negative_brake_rate(capsys):

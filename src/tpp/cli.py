@@ -19,8 +19,8 @@ from tqdm import tqdm
 
 from tpp import __version__
 from tpp.bench import SCENE_PREDICTORS, recorded_sources, run_benchmarks, scene_benchmark
-from tpp.commands_learning import DEVICE_HELP, add_learning_commands, check_device
-from tpp.config import PlannerConfig, PredictorConfig
+from tpp.commands_learning import add_learning_commands
+from tpp.config import PlannerConfig
 from tpp.data.sources import expand_sources, load_episode_log, load_scene
 from tpp.eval.experiment import add_experiment_command
 from tpp.eval.highway import evaluate_highway, summarize_highway
@@ -52,7 +52,7 @@ from tpp.settings import (
     to_toml,
 )
 from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout
-from tpp.viz.animate import save_rollout_gif
+from tpp.viz.film import save_side_by_side
 from tpp.viz.plot import save_plan_png
 
 # the settings each command reads (a dotted name outside them is an error, never ignored)
@@ -149,12 +149,6 @@ SHORTHANDS = (
         commands=("plan", "sim", "eval"),
         const=False,
     ),
-    Shorthand(
-        "--device",
-        "planner.predictor.device",
-        DEVICE_HELP,
-        commands=("plan", "sim", "eval", "bench"),
-    ),
     Shorthand("--seed", "planner.sampler.seed", "sampler seed", commands=("plan",)),
     Shorthand(
         "--seed", "sim.seed", "seed for spawning, braking events, inattention", commands=("sim",)
@@ -194,10 +188,7 @@ def settings_from_args(args: argparse.Namespace) -> EvalConfig:
                 f"tpp {args.command} reads no {', '.join(outside)} (its settings: "
                 f"{', '.join(sections)})"
             )
-    config = apply_layers(EvalConfig(), [SIMULATOR_DEFAULTS.get(simulator, {}), *layers])
-    if args.command != "config":  # a device this machine lacks fails before any work
-        check_device(config.planner.predictor.device)
-    return config
+    return apply_layers(EvalConfig(), [SIMULATOR_DEFAULTS.get(simulator, {}), *layers])
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -268,7 +259,7 @@ def _sim(args: argparse.Namespace) -> int:
     result = rollout(simulation, make_planner(args.planner, args.predictor, config.planner))
     metrics = episode_metrics(result)
     if args.gif:
-        save_rollout_gif(result, args.gif)
+        save_side_by_side({args.planner: result}, args.gif)
     if args.json:
         write_json(args.json, metrics)
     print(json.dumps(metrics, indent=1))
@@ -345,6 +336,7 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+DEMO_SCENE = "contingency:cut-in?seed=6"  # TPP keeps its speed where NCR and NCG brake hard
 DEMO_COLUMNS = """Columns: collision % and off-road % are percent of the simulated steps (10 Hz) on
 which the ego touched another road user or left the drivable area; coverage is the number of 2 m
 cells the ego's positions cover (BITS); progress [m] is the distance along the route; plan p50 and
@@ -352,27 +344,38 @@ p99 [ms] are percentiles of the planning time per replan (every 0.2 s).
 """
 
 
+DEMO_FILM = """The film [demo.gif](demo.gif) drives the same episode three times on one clock,
+one panel per planner: TPP (the tree policy: at each replan it keeps one branch per predicted
+scenario and takes the one the traffic turns out to need), NCR (open loop on the same tree, the
+plan of least worst-case cost) and NCG (open loop, the plan for the most likely scenario). Each
+panel shows the ego (red) and its trail, the other road users (blue), and at the latest replan
+(every 0.2 s) the ego tree (grey), the predicted scenario branches (green, darker where more
+likely), the policy's branches (dashed orange), the branch it then drove (thick orange) and the
+most likely plan (red); axes in metres. Its title names the moments the planner brakes harder than
+3 m/s^2 or collides. The strips give, one line per planner, the ego's speed
+[m/s], the gap to the nearest road user [m] (capped at 10 m) and the chosen plan's cost at each
+replan, with the current time as a black cursor.
+"""
+
+
 def _demo(args: argparse.Namespace) -> int:
-    check_device(args.device)
     out = Path(args.out)
-    records = []
+    records, results = [], {}
     for name in ("tpp", "ncr", "ncg"):
         simulation = Simulation.create(
             load_episode_log(args.scene),
-            SimConfig(duration=args.duration, keep_plans=name == "tpp", spawn=0),
+            SimConfig(duration=args.duration, keep_plans=True, spawn=0),
         )
-        config = PlannerConfig(predictor=PredictorConfig(device=args.device))
-        result = rollout(simulation, make_planner(name, args.predictor, config))
+        result = rollout(simulation, make_planner(name, args.predictor, PlannerConfig()))
         metrics = episode_metrics(result)
         records.append({"planner": name, **metrics, "plan_ms": result.plan_ms.tolist()})
-        if name == "tpp":
-            save_rollout_gif(result, str(out / "demo.gif"))
+        results[name] = result
+    save_side_by_side(results, str(out / "demo.gif"))
     table = markdown_table(summarize(records))
     with atomic_path(out / "demo.md") as tmp:
         Path(tmp).write_text(
             f"# tpp demo: {args.scene}, predictor {args.predictor}, {args.duration:g} s\n\n"
-            "![TPP's drive](demo.gif)\n\n*The animation is TPP's drive (the ego, its plan and "
-            "the other road users at each step).*\n\n" + table + "\n" + DEMO_COLUMNS
+            f"![TPP, NCR and NCG side by side](demo.gif)\n\n{DEMO_FILM}\n{table}\n{DEMO_COLUMNS}"
         )
     print(table, end="")
     print(f"wrote {out / 'demo.gif'} and {out / 'demo.md'}")
@@ -463,11 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.set_defaults(run=_eval)
 
     demo = _command(commands, "demo", "the main job: a closed-loop drive on a synthetic scene")
-    demo.add_argument("--scene", default="synthetic:merge?seed=0", help="scene source (SRC)")
+    demo.add_argument("--scene", default=DEMO_SCENE, help="scene source (SRC)")
     demo.add_argument("--predictor", default="learned", help=PREDICTOR_HELP)
     demo.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
     demo.add_argument("--out", default="out", help="output directory")
-    demo.add_argument("--device", default="cpu", help=DEVICE_HELP)
     demo.set_defaults(run=_demo)
 
     bench = _command(

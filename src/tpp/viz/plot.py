@@ -1,4 +1,7 @@
-"""Pictures of a planning call: map, agents, ego tree, scenario branches and the chosen policy."""
+"""Pictures of a planning call: map, agents, ego tree, scenario branches and the chosen policy.
+
+The `draw_*` helpers each add a few collections to an axis and return the artists they added, so
+that an animation can remove them again (`tpp.viz.film`)."""
 
 from __future__ import annotations
 
@@ -7,6 +10,13 @@ import numpy as np
 from tpp.geometry import box_corners
 from tpp.io import atomic_path
 from tpp.types import Plan, Scene, State
+
+MIN_BRANCH_PROB = 1e-3  # scenario branches less likely than this are not drawn
+EGO_COLOR = "tab:red"
+AGENT_COLOR = "tab:blue"
+TREE_COLOR = "0.55"
+SCENARIO_COLOR = "tab:green"
+POLICY_COLOR = "tab:orange"
 
 
 def pyplot():
@@ -51,6 +61,116 @@ def draw_box(ax, center, yaw, extent, **style) -> None:
     ax.fill(corners[:, 0], corners[:, 1], **style)
 
 
+def draw_boxes(ax, states: np.ndarray, extent: np.ndarray, **style):
+    """Boxes of `states` `(N, 4)` with `extent` `(N, 2)` [m], as one collection."""
+    from matplotlib.collections import PolyCollection
+
+    corners = box_corners(states[:, :2], states[:, State.YAW], extent)
+    return ax.add_collection(PolyCollection(corners, **style))
+
+
+def draw_ego_tree(ax, plan: Plan, **style):
+    """Every node's segment of the ego tree, as one collection (light grey unless `style` says)."""
+    from matplotlib.collections import LineCollection
+
+    lines = [line for stage in plan.ego_tree.stages for line in stage.states[..., :2]]
+    style = {"colors": TREE_COLOR, "linewidths": 0.4, "alpha": 0.6, "zorder": 2} | style
+    return ax.add_collection(LineCollection(lines, **style))
+
+
+def draw_scenarios(ax, plan: Plan) -> list:
+    """Predicted agent motion per scenario node along the chosen ego path, alpha ~ the branch's
+    probability (the product of the conditional probabilities from the root)."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import to_rgba
+
+    artists = []
+    path_prob = np.ones(1)
+    for k, stage in enumerate(plan.scenario_tree.stages):
+        node = plan.stage_nodes[k] if stage.states.shape[0] > 1 else 0
+        path_prob = np.repeat(path_prob, stage.branching) * stage.prob[node]
+        states = stage.states[node]  # (M, A, T, 4)
+        shown = path_prob >= MIN_BRANCH_PROB
+        if not shown.any() or states.shape[1] == 0:
+            continue
+        lines = states[shown, ..., :2].reshape(-1, states.shape[2], 2)  # (M' * A, T, 2)
+        alpha = np.repeat(np.clip(0.15 + 0.85 * path_prob[shown], 0, 1), states.shape[1])
+        colors = np.tile(to_rgba(SCENARIO_COLOR), (len(alpha), 1))
+        colors[:, 3] = alpha
+        artists.append(
+            ax.add_collection(LineCollection(lines, colors=colors, linewidths=1.2, zorder=3))
+        )
+    return artists
+
+
+def policy_branches(plan: Plan) -> list[np.ndarray]:
+    """The ego nodes the policy can reach at each stage, stage 1 first: the chosen first node,
+    then its choices under every scenario branch (whatever the number of stages). The plan's own
+    path alone for a plan without a policy."""
+    if plan.policy is None:
+        return [np.array([node]) for node in plan.stage_nodes]
+    first = plan.stage_nodes[0]
+    reached = [np.array([first])]
+    # (ego node, scenario node) pairs the policy can reach at stage k, stage 1 first
+    nodes = np.full(plan.scenario_tree.stages[0].num_modes, first)
+    modes = np.arange(len(nodes))
+    for k in range(1, plan.ego_tree.num_stages):
+        chosen = plan.policy.choice[k - 1][nodes, modes]
+        reached.append(np.unique(chosen))
+        branching = plan.scenario_tree.stages[k].branching
+        nodes = np.repeat(chosen, branching)
+        modes = (modes[:, None] * branching + np.arange(branching)).reshape(-1)
+    return reached
+
+
+def draw_policy(ax, plan: Plan) -> list:
+    """The policy's first node (solid orange) and its contingent branches at every later stage
+    (dashed orange); nothing for a plan without a policy."""
+    from matplotlib.collections import LineCollection
+
+    if plan.policy is None or plan.ego_tree.num_stages < 2:
+        return []
+    branches = policy_branches(plan)
+    stages = plan.ego_tree.stages
+    first = stages[0].states[branches[0], :, :2]
+    later = [
+        line
+        for stage, nodes in zip(stages[1:], branches[1:])
+        for line in stage.states[nodes, :, :2]
+    ]
+    return [
+        ax.add_collection(LineCollection(first, colors=POLICY_COLOR, linewidths=1.6, zorder=5)),
+        ax.add_collection(
+            LineCollection(
+                later,
+                colors=POLICY_COLOR,
+                linewidths=2.0,
+                linestyles="--",
+                zorder=8,
+            )
+        ),
+    ]
+
+
+def draw_trajectory(ax, plan: Plan) -> list:
+    """The most likely plan (thick red)."""
+    trajectory = plan.trajectory
+    return ax.plot(trajectory[:, 0], trajectory[:, 1], color=EGO_COLOR, linewidth=2.2, zorder=7)
+
+
+def plan_legend_handles() -> list:
+    """Legend entries for what `draw_ego_tree`, `draw_scenarios`, `draw_policy` and
+    `draw_trajectory` draw."""
+    from matplotlib.lines import Line2D
+
+    return [
+        Line2D([], [], color=TREE_COLOR, linewidth=0.8, label="ego tree"),
+        Line2D([], [], color=SCENARIO_COLOR, linewidth=1.2, label="predicted agents"),
+        Line2D([], [], color=POLICY_COLOR, linewidth=2.0, linestyle="--", label="policy branches"),
+        Line2D([], [], color=EGO_COLOR, linewidth=2.2, label="most likely plan"),
+    ]
+
+
 def draw_plan(ax, scene: Scene, plan: Plan) -> None:
     """Everything on one axis: see `save_plan_png`."""
     draw_map(ax, scene.lane_map)
@@ -59,88 +179,23 @@ def draw_plan(ax, scene: Scene, plan: Plan) -> None:
         history = agents.states[i][agents.valid[i]]
         if len(history):
             ax.plot(
-                history[:, 0], history[:, 1], color="tab:blue", linewidth=1, alpha=0.6, zorder=3
+                history[:, 0], history[:, 1], color=AGENT_COLOR, linewidth=1, alpha=0.6, zorder=3
             )
-        if agents.is_present[i]:
-            state = agents.current[i]
-            draw_box(
-                ax,
-                state[:2],
-                state[State.YAW],
-                agents.extent[i],
-                color="tab:blue",
-                alpha=0.8,
-                zorder=4,
-            )
-    tree = plan.ego_tree
-    for stage in tree.stages:
-        xy = stage.states[..., :2]
-        ax.plot(xy[..., 0].T, xy[..., 1].T, color="0.55", linewidth=0.4, alpha=0.6, zorder=2)
-    _draw_scenarios(ax, plan)
-    _draw_policy(ax, plan)
+    present = agents.is_present
+    draw_boxes(
+        ax,
+        agents.current[present],
+        agents.extent[present],
+        facecolors=AGENT_COLOR,
+        alpha=0.8,
+        zorder=4,
+    )
+    draw_ego_tree(ax, plan)
+    draw_scenarios(ax, plan)
+    draw_policy(ax, plan)
     ego = scene.ego
-    draw_box(ax, [ego.x, ego.y], ego.yaw, ego.extent, color="tab:red", zorder=6)
-    trajectory = plan.trajectory
-    ax.plot(
-        trajectory[:, 0], trajectory[:, 1], color="tab:red", linewidth=2.2, zorder=7, label="plan"
-    )
-
-
-def _draw_scenarios(ax, plan: Plan) -> None:
-    """Predicted agent motion per scenario node along the chosen ego path, alpha ~ probability."""
-    scenario = plan.scenario_tree
-    path_prob = np.ones(1)
-    for k, stage in enumerate(scenario.stages):
-        node = plan.stage_nodes[k] if stage.states.shape[0] > 1 else 0
-        conditional = stage.prob[node]
-        path_prob = np.repeat(path_prob, stage.branching) * conditional
-        states = stage.states[node]  # (M, A, T, 4)
-        for m in range(states.shape[0]):
-            if path_prob[m] < 1e-3:
-                continue
-            alpha = float(np.clip(0.15 + 0.85 * path_prob[m], 0, 1))
-            ax.plot(
-                states[m, :, :, 0].T,
-                states[m, :, :, 1].T,
-                color="tab:green",
-                alpha=alpha,
-                linewidth=1.2,
-                zorder=3,
-            )
-
-
-def _draw_policy(ax, plan: Plan) -> None:
-    """The policy's stage-2.. choices under every scenario branch of the chosen first node, at
-    every later stage (whatever the number of stages)."""
-    policy = plan.policy
-    if policy is None or plan.ego_tree.num_stages < 2:
-        return
-    first = plan.stage_nodes[0]
-    stage1 = plan.ego_tree.stages[0]
-    ax.plot(
-        stage1.states[first, :, 0],
-        stage1.states[first, :, 1],
-        color="tab:orange",
-        linewidth=1.6,
-        zorder=5,
-    )
-    # (ego node, scenario node) pairs the policy can reach at stage k, stage 1 first
-    nodes = np.full(plan.scenario_tree.stages[0].num_modes, first)
-    modes = np.arange(len(nodes))
-    for k, stage in enumerate(plan.ego_tree.stages[1:], start=1):
-        chosen = policy.choice[k - 1][nodes, modes]
-        for node in np.unique(chosen):
-            ax.plot(
-                stage.states[node, :, 0],
-                stage.states[node, :, 1],
-                color="tab:orange",
-                linewidth=2.0,
-                linestyle="--",
-                zorder=8,
-            )
-        branching = plan.scenario_tree.stages[k].branching
-        nodes = np.repeat(chosen, branching)
-        modes = (modes[:, None] * branching + np.arange(branching)).reshape(-1)
+    draw_box(ax, [ego.x, ego.y], ego.yaw, ego.extent, color=EGO_COLOR, zorder=6)
+    draw_trajectory(ax, plan)
 
 
 def save_plan_png(scene: Scene, plan: Plan, path: str, title: str | None = None) -> None:
@@ -160,15 +215,7 @@ def save_plan_png(scene: Scene, plan: Plan, path: str, title: str | None = None)
     ax.set_xlim(center[0] - half[0], center[0] + half[0])
     ax.set_ylim(center[1] - half[1], center[1] + half[1])
     ax.set_aspect("equal")
-    from matplotlib.lines import Line2D
-
-    handles = [
-        Line2D([], [], color="0.55", linewidth=0.8, label="ego tree"),
-        Line2D([], [], color="tab:green", linewidth=1.2, label="predicted agents"),
-        Line2D([], [], color="tab:orange", linewidth=2.0, linestyle="--", label="policy branches"),
-        Line2D([], [], color="tab:red", linewidth=2.2, label="most likely plan"),
-    ]
-    ax.legend(handles=handles, loc="upper left", fontsize=8)
+    ax.legend(handles=plan_legend_handles(), loc="upper left", fontsize=8)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{scene.name}: {plan.planner} plan, value {plan.value:.1f}")
