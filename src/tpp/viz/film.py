@@ -34,7 +34,7 @@ DPI = 100
 CAMERA_MARGIN = 3.0  # [m] around the ego and its tree
 MIN_HALF_VIEW = (15.0, 6.0)  # [m] the camera shows at least this much either side of its centre
 PLANNER_COLORS = ("tab:red", "tab:purple", "tab:brown", "tab:cyan", "tab:olive", "tab:pink")
-TOP_BAND = 0.12  # share of the frame's height above the panels (title and legend)
+TOP_BAND = 0.15  # share of the frame's height above the panels (title and legend)
 
 
 @dataclass(frozen=True)
