@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tpp.geometry import box_corners
 from tpp.io import atomic_path
 from tpp.metrics.rollout import GAP_CAP, clearance, collision_steps, offroad_steps
 from tpp.types import Plan, Rollout, State
@@ -104,24 +105,23 @@ def taken_branch(plan: Plan, driven: np.ndarray, dt: float) -> list[int]:
 
 
 def camera_centres(rollout: Rollout, steps: np.ndarray, plans: list) -> tuple[np.ndarray, list]:
-    """`(F, 2)` the middle of what each frame must show (the ego and its tree), smoothed over five
-    frames, and the points of each frame that must be in view."""
-    points = [
-        np.concatenate([rollout.ego[t, None, :2], plan_points(plan)])
-        for t, plan in zip(steps, plans)
-    ]
+    """`(F, 2)` the middle of what each frame must show (the ego's box and its tree), smoothed
+    over five frames, and the points of each frame that must be in view."""
+    ego = rollout.ego[steps]
+    corners = box_corners(ego[:, :2], ego[:, State.YAW], rollout.ego_extent)  # (F, 4, 2)
+    points = [np.concatenate([box, plan_points(plan)]) for box, plan in zip(corners, plans)]
     raw = np.array([(p.min(0) + p.max(0)) / 2 for p in points])
     padded = np.pad(raw, ((2, 2), (0, 0)), mode="edge")
     smooth = np.mean([padded[i : i + len(raw)] for i in range(5)], axis=0)
     return smooth, points
 
 
-def content_reach(centres: list, points: list, ego_extent: list) -> np.ndarray:
-    """`(2,)` [m] the farthest any frame's points (and the ego's box) lie from its centre, along
-    x and y, over every planner's frames."""
+def content_reach(centres: list, points: list) -> np.ndarray:
+    """`(2,)` [m] the farthest any frame's points lie from its centre, along x and y, over every
+    planner's frames."""
     reach = [
-        np.abs(p - c).max(axis=0) + np.linalg.norm(extent) / 2
-        for centre, frames, extent in zip(centres, points, ego_extent)
+        np.abs(p - c).max(axis=0)
+        for centre, frames in zip(centres, points)
         for c, p in zip(centre, frames)
     ]
     return np.max(reach, axis=0)
@@ -165,9 +165,7 @@ def film_figure(
     steps = np.arange(0, num_steps + 1, every)
     plans = tuple(latest_plans(r, steps) for r in rollouts)
     framed = [camera_centres(r, steps, p) for r, p in zip(rollouts, plans)]
-    reach = content_reach(
-        [c for c, _ in framed], [p for _, p in framed], [r.ego_extent for r in rollouts]
-    )
+    reach = content_reach([c for c, _ in framed], [p for _, p in framed])
     half = np.maximum(reach + CAMERA_MARGIN, MIN_HALF_VIEW)
     plt = pyplot()
     fig = plt.figure(figsize=(size_px[0] / DPI, size_px[1] / DPI), dpi=DPI)
