@@ -465,7 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_settings(evaluation, "eval")
     evaluation.set_defaults(run=_eval)
 
-    demo = _command(commands, "demo", "the main job: a closed-loop drive on a synthetic scene")
+    demo = _command(
+        commands, "demo", "the main job: TPP, NCR and NCG side by side on one scene, filmed"
+    )
     demo.add_argument("--scene", default=DEMO_SCENE, help="scene source (SRC)")
     demo.add_argument("--predictor", default="learned", help=PREDICTOR_HELP)
     demo.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
