@@ -69,6 +69,11 @@ def test_eval_refuses_to_resume_with_other_settings(tmp_path):
     evaluate(sources, ["ncg"], "cv", tmp_path, config)
     with pytest.raises(ValueError, match="lane_heading"):
         evaluate(sources, ["ncg"], "cv", tmp_path, other)
+    # where the learned models ran is no other setting: a run may resume on another device
+    recorded["planner"]["predictor"]["device"] = "cuda"
+    (tmp_path / "settings.json").write_text(json.dumps(recorded))
+    evaluate(sources, ["ncg"], "cv", tmp_path, replace(config, seeds=(2,)))
+    assert len(read_records(tmp_path / "episodes.jsonl")) == 5
 
 
 def test_eval_reports_a_bad_scene_and_goes_on(tmp_path):

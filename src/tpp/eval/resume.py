@@ -56,6 +56,11 @@ def latest_records(records: list[dict]) -> list[dict]:
     return list(best.values())
 
 
+WHERE_IT_RUNS = ("planner.predictor.device",)
+"""Settings that choose where an episode is computed, not what it computes: a run may resume on
+another device."""
+
+
 def episode_settings(config: EvalConfig) -> dict:
     """`tpp.eval.simulators.simulator_settings` as JSON values."""
     return json.loads(json.dumps(simulator_settings(config)))
@@ -76,6 +81,7 @@ def check_settings(out: Path, config: EvalConfig) -> None:
     changed = [
         f"{name} {before!r} -> {after!r}"
         for name, before, after in _differences(recorded, settings, episode_settings(EvalConfig()))
+        if name not in WHERE_IT_RUNS
     ]
     if changed:
         raise ValueError(
