@@ -21,6 +21,7 @@ def test_scene_benchmark_times_every_step_of_each_predictor(shared_data):
     assert done == ["cv", "kinematic"]
     assert row["source"] == source
     assert row["agents"] == load_scene(source).agents.num_agents > 12
+    assert 0 < row["agents_kept"] < row["agents"]  # the scene's far agents are culled
     assert 0 < row["ego_nodes"] <= 110
     for name in ("cv", "kinematic"):
         p50, p99 = row["steps_ms_p50"][name], row["steps_ms_p99"][name]

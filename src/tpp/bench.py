@@ -19,7 +19,7 @@ from tpp.data.sources import expand_sources, is_synthetic, load_scene, log_from_
 from tpp.data.synthetic import parse_source
 from tpp.planner.cost import stage_costs
 from tpp.planner.dp import solve
-from tpp.planner.tpp import TreePlanner
+from tpp.planner.tpp import TreePlanner, relevant_agents
 from tpp.prediction.reactive import ReactivePredictor
 from tpp.registry import make_planner, make_predictor
 from tpp.sampler.tree import sample_scene_tree
@@ -184,7 +184,8 @@ def scene_benchmark(
     """TPP's planning time at the replan `tpp plan` makes on a recorded scene (1 s into the log),
     per predictor: `{"source", "agents", "ego_nodes", "plan_ms_p50": {predictor: ms}, "plan_ms_p99":
     {...}, "steps_ms_p50": {predictor: {step: ms}}, "steps_ms_p99": {...}}` (the learned predictors
-    run on one torch thread). `on_done(predictor)` is called as each predictor finishes. `config`:
+    run on one torch thread), with `"agents_kept"` the agents the plan predicts and costs
+    (`tpp.planner.tpp.relevant_agents`). `on_done(predictor)` is called as each predictor finishes. `config`:
     the planner's settings (default `PlannerConfig()`), e.g. another stage layout."""
     scene = load_scene(source)
     if scene.lane_map is not None:
@@ -194,6 +195,7 @@ def scene_benchmark(
     result: dict = {
         "source": source,
         "agents": int(scene.agents.num_agents),
+        "agents_kept": int(relevant_agents(scene, tree, config).sum()),  # predicted and costed
         "ego_nodes": int(sum(stage.num_nodes for stage in tree.stages)),
     }
     for key in ("plan_ms_p50", "plan_ms_p99", "steps_ms_p50", "steps_ms_p99"):
