@@ -19,8 +19,8 @@ from tqdm import tqdm
 
 from tpp import __version__
 from tpp.bench import SCENE_PREDICTORS, recorded_sources, run_benchmarks, scene_benchmark
-from tpp.commands_learning import add_learning_commands
-from tpp.config import PlannerConfig
+from tpp.commands_learning import DEVICE_HELP, add_learning_commands, check_device
+from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.sources import expand_sources, load_episode_log, load_scene
 from tpp.eval.experiment import add_experiment_command
 from tpp.eval.highway import evaluate_highway, summarize_highway
@@ -149,6 +149,12 @@ SHORTHANDS = (
         commands=("plan", "sim", "eval"),
         const=False,
     ),
+    Shorthand(
+        "--device",
+        "planner.predictor.device",
+        DEVICE_HELP,
+        commands=("plan", "sim", "eval", "bench"),
+    ),
     Shorthand("--seed", "planner.sampler.seed", "sampler seed", commands=("plan",)),
     Shorthand(
         "--seed", "sim.seed", "seed for spawning, braking events, inattention", commands=("sim",)
@@ -188,7 +194,10 @@ def settings_from_args(args: argparse.Namespace) -> EvalConfig:
                 f"tpp {args.command} reads no {', '.join(outside)} (its settings: "
                 f"{', '.join(sections)})"
             )
-    return apply_layers(EvalConfig(), [SIMULATOR_DEFAULTS.get(simulator, {}), *layers])
+    config = apply_layers(EvalConfig(), [SIMULATOR_DEFAULTS.get(simulator, {}), *layers])
+    if args.command != "config":  # a device this machine lacks fails before any work
+        check_device(config.planner.predictor.device)
+    return config
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -359,6 +368,7 @@ replan, with the current time as a black cursor.
 
 
 def _demo(args: argparse.Namespace) -> int:
+    check_device(args.device)
     out = Path(args.out)
     records, results = [], {}
     for name in ("tpp", "ncr", "ncg"):
@@ -366,7 +376,8 @@ def _demo(args: argparse.Namespace) -> int:
             load_episode_log(args.scene),
             SimConfig(duration=args.duration, keep_plans=True, spawn=0),
         )
-        result = rollout(simulation, make_planner(name, args.predictor, PlannerConfig()))
+        config = PlannerConfig(predictor=PredictorConfig(device=args.device))
+        result = rollout(simulation, make_planner(name, args.predictor, config))
         metrics = episode_metrics(result)
         records.append({"planner": name, **metrics, "plan_ms": result.plan_ms.tolist()})
         results[name] = result
@@ -472,6 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--predictor", default="learned", help=PREDICTOR_HELP)
     demo.add_argument("--duration", type=float, default=8.0, help="simulated seconds")
     demo.add_argument("--out", default="out", help="output directory")
+    demo.add_argument("--device", default="cpu", help=DEVICE_HELP)
     demo.set_defaults(run=_demo)
 
     bench = _command(
