@@ -468,24 +468,37 @@ class LaneMap:
         `choose % count` at each junction, of `successors_by_turn` if `by_turn` (the straightest
         first), else in the lane graph's order; stopping at a dead end or a loop back to the start
         lane after 1000 lanes), at least `length` [m] long when the lane graph allows."""
+        return self.path_through(self.successor_chain(lane, s, length, choose, by_turn), s)
+
+    def successor_chain(
+        self, lane: int, s: float, length: float, choose: int = 0, by_turn: bool = False
+    ) -> list[int]:
+        """The lanes `path_from` with the same arguments runs through, `lane` first."""
         successors = self.successors_by_turn if by_turn else self.successors
         lane = int(lane)
-        line = self.centerlines[lane]
-        s_cum = arc_length(line)
-        s = float(np.clip(s, 0.0, self._lengths[lane]))
-        start, _ = self.pose_at(np.array([lane]), np.array([s]))
-        pieces = [start, line[s_cum > s + 1e-6]]
-        covered = self._lengths[lane] - s
+        chain = [lane]
+        covered = self._lengths[lane] - float(np.clip(s, 0.0, self._lengths[lane]))
         for _ in range(1000):
             if covered >= length or not successors[lane]:
                 break
             nexts = successors[lane]
             lane = nexts[choose % len(nexts)]
-            pieces.append(self.centerlines[lane][1:])
+            chain.append(lane)
             covered += self._lengths[lane]
+        return chain
+
+    def path_through(self, chain: list[int], s: float) -> np.ndarray:
+        """`(num_points, 2)` the centreline of the lanes `chain` (each a successor of the one
+        before) from arc length `s` [m] on the first."""
+        lane = chain[0]
+        line = self.centerlines[lane]
+        s_cum = arc_length(line)
+        s = float(np.clip(s, 0.0, self._lengths[lane]))
+        start, _ = self.pose_at(np.array([lane]), np.array([s]))
+        pieces = [start, line[s_cum > s + 1e-6]] + [self.centerlines[k][1:] for k in chain[1:]]
         path = dedupe(np.concatenate(pieces, axis=0))
         if len(path) < 2:  # s at the very end of a dead-end lane: step back along its last segment
-            path = np.concatenate([self.centerlines[lane][-2:-1], path])
+            path = np.concatenate([self.centerlines[chain[-1]][-2:-1], path])
         return path
 
     def speed_limit_at(self, lane: np.ndarray) -> np.ndarray:

@@ -267,8 +267,15 @@ def _route_grids(
     for lane_index in np.unique(lane[lane >= 0]):
         users = np.flatnonzero(lane == lane_index)
         length = float((s_start[users] + reach[users]).max())
-        for route in range(NUM_ROUTES):
-            poly = lane_map.path_from(int(lane_index), 0.0, length, choose=route, by_turn=True)
+        chains = [
+            lane_map.successor_chain(int(lane_index), 0.0, length, choose=route, by_turn=True)
+            for route in range(NUM_ROUTES)
+        ]
+        for route, chain in enumerate(chains):
+            if route and chain == chains[0]:  # no fork within reach: the same path
+                out[route, users] = out[0, users]
+                continue
+            poly = lane_map.path_through(chain, 0.0)
             seg_len = np.hypot(*np.diff(poly, axis=0).T)
             if (seg_len > 1e-9).any():
                 out[route, users] = _polyline_to_grid(
