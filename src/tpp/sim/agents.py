@@ -45,12 +45,21 @@ def leaders(
     here, heading = paths.segment_pose(s)
     others_xy = others_pose[:, :2]
     searching = np.flatnonzero(is_searching)
-    offset = (others_xy @ np.array([1.0, 1j]))[None] - (here[searching] @ np.array([1.0, 1j]))[
-        :, None
-    ]  # (searching, O) x + iy
+    others_z = others_xy @ np.array([1.0, 1j])  # (O,) x + iy
+    offset = others_z[None] - (here[searching] @ np.array([1.0, 1j]))[:, None]  # (searching, O)
     along = (offset * np.exp(-1j * heading[searching])[:, None]).real
+    # a body is on the path only within `reach` of one of its points ahead: outside the box
+    # around them, grown by that, it cannot be
+    ahead_points = _window_points(paths, searching, s[searching])  # (searching, W)
+    reach = half_width[searching, None] + np.hypot(*others_half_extent.T)[None] + 0.3
+    near_x = _within(others_z.real, ahead_points.real, reach)
+    near_y = _within(others_z.imag, ahead_points.imag, reach)
     is_candidate = (
-        (np.abs(offset) < LOOK_AHEAD * PATH_SPACING + 5) & (along > -5.0) & ~is_self[searching]
+        (np.abs(offset) < LOOK_AHEAD * PATH_SPACING + 5)
+        & (along > -5.0)
+        & ~is_self[searching]
+        & near_x
+        & near_y
     )
     row, other = np.nonzero(is_candidate)  # candidate pairs only: cheap on big logs
     agent = searching[row]
@@ -58,8 +67,8 @@ def leaders(
         return gap, leader
     start = (s[agent] / PATH_SPACING).astype(int)
     window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
-    path = paths.complex_points[agent[:, None], window]  # (pairs, W) x + iy
-    distance = np.abs(path - (others_xy[other] @ np.array([1.0, 1j]))[:, None])  # (pairs, W)
+    path = ahead_points[row]  # (pairs, W) x + iy
+    distance = np.abs(path - others_z[other][:, None])  # (pairs, W)
     nearest = distance.argmin(-1)
     lateral = distance[np.arange(agent.size), nearest]
     path_heading = paths.heading[agent, window[np.arange(agent.size), nearest]]
@@ -80,6 +89,21 @@ def leaders(
     gap[agent[chosen]] = distance[chosen]
     leader[agent[chosen]] = other[chosen]
     return gap, leader
+
+
+def _window_points(paths: AgentPaths, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """`(len(rows), LOOK_AHEAD)` the vertices (`x + iy`) of the paths `rows` searched for a
+    leader from arc lengths `s` `(len(rows),)` [m] on."""
+    start = (s / PATH_SPACING).astype(int)
+    window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
+    return paths.complex_points[rows[:, None], window]
+
+
+def _within(value: np.ndarray, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """`(A, O)` whether each of `value` `(O,)` lies within `reach` `(A, O)` of the span of each
+    row of `points` `(A, W)`."""
+    low, high = points.min(axis=1), points.max(axis=1)
+    return (value[None] >= low[:, None] - reach) & (value[None] <= high[:, None] + reach)
 
 
 def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> AgentPaths:
