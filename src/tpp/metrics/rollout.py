@@ -18,21 +18,28 @@ def contacts(rollout: Rollout) -> np.ndarray:
     (symmetric SAT test)."""
     if rollout.agents.shape[0] == 0:
         return np.zeros((0, rollout.num_steps + 1), dtype=bool)
-    return _ego_against_agents(boxes_overlap, rollout) & rollout.agent_valid
+    return _ego_against_agents(boxes_overlap, rollout, False) & rollout.agent_valid
 
 
-def _ego_against_agents(pairwise, rollout: Rollout) -> np.ndarray:
+def _ego_against_agents(pairwise, rollout: Rollout, apart, within: float = 0.0) -> np.ndarray:
     """`pairwise(center, yaw, extent, other center, other yaw, other extent)` of the ego's box
-    against every agent's at every step: `(num_agents, num_steps + 1)`."""
-    ego = rollout.ego[None]  # (1, T+1, 4)
-    return pairwise(
-        ego[..., :2],
-        ego[..., State.YAW],
+    against every agent's at every step: `(num_agents, num_steps + 1)`, evaluated where the two
+    boxes' circumcircles come within `within` [m] of each other and `apart` elsewhere (the value
+    the caller takes for boxes at least that far apart)."""
+    ego, agents = rollout.ego, rollout.agents  # (T+1, 4), (A, T+1, 4)
+    radii = np.hypot(*rollout.ego_extent[:2]) / 2 + np.hypot(*rollout.agent_extent.T) / 2  # (A,)
+    centre_gap = np.linalg.norm(agents[..., :2] - ego[None, :, :2], axis=-1)  # (A, T+1)
+    agent, step = np.nonzero(centre_gap <= radii[:, None] + within)  # NaN (invalid) never is
+    out = np.full(centre_gap.shape, apart)
+    out[agent, step] = pairwise(
+        ego[step, :2],
+        ego[step, State.YAW],
         rollout.ego_extent,
-        rollout.agents[..., :2],
-        rollout.agents[..., State.YAW],
-        rollout.agent_extent[:, None],
+        agents[agent, step, :2],
+        agents[agent, step, State.YAW],
+        rollout.agent_extent[agent],
     )
+    return out
 
 
 def collision_steps(rollout: Rollout) -> np.ndarray:
@@ -46,7 +53,8 @@ def clearance(rollout: Rollout) -> np.ndarray:
     out = np.full(rollout.num_steps + 1, GAP_CAP)
     if rollout.agents.shape[0] == 0:
         return out
-    gap = np.where(rollout.agent_valid, _ego_against_agents(box_gap, rollout), np.inf)
+    gap = _ego_against_agents(box_gap, rollout, np.inf, within=GAP_CAP)
+    gap = np.where(rollout.agent_valid, gap, np.inf)
     gap = gap.min(axis=0)
     return np.minimum(gap, GAP_CAP)
 
