@@ -93,6 +93,9 @@ class LaneProjection:
     heading_error: np.ndarray
 
 
+MAX_KEPT_PATHS = 4096  # lane paths a map keeps (`LaneMap.path_through`)
+
+
 @dataclass(frozen=True, eq=False)
 class LaneMap:
     """Lanes and the drivable area. Build it with `LaneMap.from_centerlines`.
@@ -468,7 +471,7 @@ class LaneMap:
         `choose % count` at each junction, of `successors_by_turn` if `by_turn` (the straightest
         first), else in the lane graph's order; stopping at a dead end or a loop back to the start
         lane after 1000 lanes), at least `length` [m] long when the lane graph allows."""
-        return self.path_through(self.successor_chain(lane, s, length, choose, by_turn), s)
+        return self.path_through(self.successor_chain(lane, s, length, choose, by_turn), s).copy()
 
     def successor_chain(
         self, lane: int, s: float, length: float, choose: int = 0, by_turn: bool = False
@@ -489,7 +492,22 @@ class LaneMap:
 
     def path_through(self, chain: list[int], s: float) -> np.ndarray:
         """`(num_points, 2)` the centreline of the lanes `chain` (each a successor of the one
-        before) from arc length `s` [m] on the first."""
+        before) from arc length `s` [m] on the first; read-only, kept per map (a closed loop asks
+        for the same lanes at every replan)."""
+        key = (tuple(chain), float(s))
+        path = self._paths_through.get(key)
+        if path is None:
+            path = self._path_through(chain, float(s))
+            path.setflags(write=False)
+            if len(self._paths_through) < MAX_KEPT_PATHS:
+                self._paths_through[key] = path
+        return path
+
+    @cached_property
+    def _paths_through(self) -> dict[tuple, np.ndarray]:
+        return {}
+
+    def _path_through(self, chain: list[int], s: float) -> np.ndarray:
         lane = chain[0]
         line = self.centerlines[lane]
         s_cum = arc_length(line)
