@@ -398,6 +398,66 @@ class TrafficScript:
         )
 
 
+class LightState(IntEnum):
+    """A traffic light's state at one step, as `TrafficLights.state` stores it."""
+
+    UNKNOWN = 0
+    RED = 1
+    YELLOW = 2
+    GREEN = 3
+
+
+@dataclass(frozen=True)
+class TrafficLights:
+    """The traffic lights of a log: where each one's stop line is and its state at every step.
+
+    `stop_point`: `(num_lights, 2)` [m] the point on the controlled lane where traffic stops;
+    `lane`: `(num_lights,)` the controlled lane's index in the log's `LaneMap` (-1: unknown);
+    `state`: `(num_lights, num_steps)` `LightState` ints over the log's steps.
+    """
+
+    stop_point: np.ndarray
+    lane: np.ndarray
+    state: np.ndarray
+
+    def __post_init__(self) -> None:
+        stop_point = np.asarray(self.stop_point, dtype=float).reshape(-1, 2)
+        num_lights = len(stop_point)
+        lane = np.asarray(self.lane, dtype=int).reshape(-1)
+        state = np.asarray(self.state, dtype=np.int8)
+        if lane.shape != (num_lights,):
+            raise SceneError(
+                f"TrafficLights.lane must have shape ({num_lights},), got {lane.shape}"
+            )
+        if state.ndim != 2 or state.shape[0] != num_lights:
+            raise SceneError(
+                f"TrafficLights.state must have shape ({num_lights}, num_steps), got {state.shape}"
+            )
+        if not np.isfinite(stop_point).all():
+            raise SceneError("TrafficLights.stop_point has non-finite points")
+        if not np.isin(state, [int(s) for s in LightState]).all():
+            raise SceneError(
+                f"TrafficLights.state holds values outside {[int(s) for s in LightState]}"
+            )
+        object.__setattr__(self, "stop_point", stop_point)
+        object.__setattr__(self, "lane", lane)
+        object.__setattr__(self, "state", state)
+
+    @property
+    def num_lights(self) -> int:
+        return self.stop_point.shape[0]
+
+    def at(self, step: int) -> np.ndarray:
+        """`(num_lights,)` every light's state at log step `step` (the last one past the end)."""
+        return self.state[:, min(max(step, 0), self.state.shape[1] - 1)]
+
+    def steps(self, first: int, count: int) -> TrafficLights:
+        """The lights over log steps `first .. first + count - 1` (the last state held past the
+        end), as a rollout starting at `first` sees them."""
+        columns = np.clip(np.arange(first, first + count), 0, self.state.shape[1] - 1)
+        return TrafficLights(self.stop_point, self.lane, self.state[:, columns])
+
+
 @dataclass(frozen=True)
 class SceneLog:
     """A whole recording: every track over every step, the map, and which track is the ego.
@@ -421,9 +481,16 @@ class SceneLog:
     route: np.ndarray | None = None  # (P, 2) the ego's intended path; None: its logged path
     script: TrafficScript | None = None  # what scripted tracks intend (generated scenes only)
     metadata: dict = field(default_factory=dict)  # what made the log (a generated scene's draw)
+    traffic_lights: TrafficLights | None = None  # the recorded lights' states (None: none known)
 
     def __post_init__(self) -> None:
         num_tracks, num_steps = self.states.shape[:2]
+        lights = self.traffic_lights
+        if lights is not None and lights.state.shape[1] != num_steps:
+            raise SceneError(
+                f"SceneLog.traffic_lights.state must have {num_steps} steps (columns), "
+                f"got {lights.state.shape[1]}"
+            )
         if self.script is not None and self.script.accel_cap.shape != (num_tracks, num_steps):
             raise SceneError(
                 f"SceneLog.script.accel_cap must be {(num_tracks, num_steps)}, "
@@ -479,6 +546,7 @@ class Rollout:
     name: str = "episode"
     planner: str = ""
     plans: tuple = ()
+    traffic_lights: TrafficLights | None = None  # over the rollout's num_steps + 1 steps
 
     @property
     def num_steps(self) -> int:

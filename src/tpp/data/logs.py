@@ -7,7 +7,16 @@ import numpy as np
 from tpp.geometry import box_corners
 from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import dedupe
-from tpp.types import Agents, AgentType, EgoState, Scene, SceneLog, State, scene_context
+from tpp.types import (
+    Agents,
+    AgentType,
+    EgoState,
+    Scene,
+    SceneLog,
+    State,
+    TrafficLights,
+    scene_context,
+)
 
 FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
 MIN_ON_ROAD = 0.95  # share of an ego candidate's logged footprints inside the drivable area
@@ -26,11 +35,12 @@ def make_log(
     name: str,
     goal: np.ndarray | None = None,
     route: np.ndarray | None = None,
+    traffic_lights: TrafficLights | None = None,
 ) -> SceneLog:
     """The `SceneLog` of what a loader read: `tracks` (states `(num_tracks, num_steps, 4)`, valid,
     extent `(num_tracks, 2)`, kind, ids) and the map. Its speed limit is the median of the known
     (finite) `speed_limits` [m/s], else `DEFAULT_SPEED_LIMIT`; the goal by default the ego's last
-    valid position."""
+    valid position. `traffic_lights` are passed on as they are."""
     states, valid, extent, kind, ids = tracks
     if goal is None:
         goal = states[ego_index, np.flatnonzero(valid[ego_index])[-1], :2].copy()
@@ -48,6 +58,7 @@ def make_log(
         goal=goal,
         speed_limit=float(np.median(known)) if len(known) else DEFAULT_SPEED_LIMIT,
         route=route,
+        traffic_lights=traffic_lights,
     )
 
 

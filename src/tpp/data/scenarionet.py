@@ -3,6 +3,12 @@
 A ScenarioNet file is a pickled dict of numpy arrays and builtin containers. Pickle runs code on
 load, so files are read with `RestrictedUnpickler`, which admits only the classes such a dict
 needs and refuses everything else with `UnsafePickleError`.
+
+Files of every origin ScenarioNet converts (Waymo, nuPlan, Argoverse 2, nuScenes) share one
+layout, but not every field: the lane graph (`entry_lanes` / `exit_lanes`, `left_neighbor` /
+`right_neighbor`), lane polygons, road edges (`ROAD_EDGE_*`) and traffic lights
+(`dynamic_map_states`) are read where a file has them, and filled in from the lane geometry where
+it does not.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import shapely
 
 from tpp.data.logs import make_log
 from tpp.maps.lanes import LaneMap
-from tpp.types import AgentType, SceneLog
+from tpp.types import AgentType, LightState, SceneLog, TrafficLights
 
 logger = logging.getLogger(__name__)
 
@@ -27,12 +33,42 @@ MAX_LANE_WIDTH = 5.0  # [m]
 CONNECT_TOL = 0.5  # [m] lane end to successor start
 DEFAULT_DT = 0.1  # [s]
 
+ROAD_EDGE_CUT = 0.1  # [m] half the width of the cut a road edge makes in buffered centrelines
+
+# track types with a kind of their own; every other type (TRAFFIC_CONE, TRAFFIC_BARRIER,
+# TRAFFIC_OBJECT, UNSET, OTHER, none) is a static obstacle
 TRACK_KINDS = {
     "VEHICLE": AgentType.VEHICLE,
+    "CAR": AgentType.VEHICLE,
+    "BUS": AgentType.VEHICLE,
+    "TRUCK": AgentType.VEHICLE,
     "PEDESTRIAN": AgentType.PEDESTRIAN,
     "CYCLIST": AgentType.CYCLIST,
-    "TRAFFIC_CONE": AgentType.STATIC,
-    "TRAFFIC_BARRIER": AgentType.STATIC,
+    "BICYCLE": AgentType.CYCLIST,
+    "MOTORCYCLIST": AgentType.CYCLIST,
+    "MOTORCYCLE": AgentType.CYCLIST,
+}
+KNOWN_STATIC_KINDS = frozenset({"TRAFFIC_CONE", "TRAFFIC_BARRIER", "TRAFFIC_OBJECT"})
+# a traffic light's state, by ScenarioNet's names (the four simplified ones, and Waymo's lane
+# states, also as Waymo's enum numbers); anything else is UNKNOWN
+LIGHT_STATES = {
+    "TRAFFIC_LIGHT_RED": LightState.RED,
+    "TRAFFIC_LIGHT_YELLOW": LightState.YELLOW,
+    "TRAFFIC_LIGHT_GREEN": LightState.GREEN,
+    "LANE_STATE_STOP": LightState.RED,
+    "LANE_STATE_ARROW_STOP": LightState.RED,
+    "LANE_STATE_CAUTION": LightState.YELLOW,
+    "LANE_STATE_ARROW_CAUTION": LightState.YELLOW,
+    "LANE_STATE_FLASHING_CAUTION": LightState.YELLOW,
+    "LANE_STATE_GO": LightState.GREEN,
+    "LANE_STATE_ARROW_GO": LightState.GREEN,
+    1: LightState.RED,
+    2: LightState.YELLOW,
+    3: LightState.GREEN,
+    4: LightState.RED,
+    5: LightState.YELLOW,
+    6: LightState.GREEN,
+    8: LightState.YELLOW,
 }
 # [length, width] [m] where a track gives no usable size
 DEFAULT_EXTENT = {
@@ -105,11 +141,14 @@ def restricted_load(path: str | Path) -> Any:
 
 
 def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> SceneLog:
-    """A ScenarioNet scenario as a `SceneLog`: every track, the lanes and the ego (`sdc_id`).
+    """A ScenarioNet scenario as a `SceneLog`: every track, the lanes, the traffic lights and the
+    ego (`sdc_id`).
 
-    Lanes are the `map_features` of a type starting with "LANE"; successors are rebuilt from lane
-    end and start points within `connect_tol` [m] (the files store no connectivity). The goal is
-    the ego's last valid position.
+    Lanes are the `map_features` of a type starting with "LANE", their graph as `_read_lanes`
+    reads it (the file's links where it states them, else lane end and start points within
+    `connect_tol` [m]). Tracks of a type other than a vehicle, pedestrian or cyclist are static
+    obstacles. Traffic lights are `dynamic_map_states` (`_read_lights`). The goal is the ego's
+    last valid position.
     """
     path = Path(path)
     data = restricted_load(path)
@@ -131,8 +170,11 @@ def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> S
     ego_index = ids.index(sdc_id)
 
     dataset = str(metadata.get("dataset", "")).lower()
-    lane_map, limits = _read_lanes(
+    lane_map, limits, lane_index = _read_lanes(
         data["map_features"], connect_tol, use_limits=dataset not in _PLACEHOLDER_LIMIT_DATASETS
+    )
+    lights = _read_lights(
+        data.get("dynamic_map_states") or {}, lane_index, lane_map, states.shape[1]
     )
     return make_log(
         (states, valid, extent, kind, ids),
@@ -141,6 +183,7 @@ def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> S
         speed_limits=limits,
         dt=_read_dt(metadata),
         name=str(metadata.get("scenario_id", data.get("id", path.stem))),
+        traffic_lights=lights,
     )
 
 
@@ -151,6 +194,7 @@ def _read_tracks(
 
     Tracks without a valid step are left out."""
     rows = []
+    read_as_static: set[str] = set()
     for track_id, track in tracks.items():
         try:
             state = track["state"]
@@ -165,9 +209,16 @@ def _read_tracks(
         is_valid &= np.isfinite(packed).all(axis=1)
         if not is_valid.any():
             continue
-        kind = TRACK_KINDS.get(str(track.get("type", "")).upper(), AgentType.VEHICLE)
+        type_name = str(track.get("type", "")).upper()
+        kind = TRACK_KINDS.get(type_name, AgentType.STATIC)
+        if kind == AgentType.STATIC and type_name not in KNOWN_STATIC_KINDS:
+            read_as_static.add(type_name or "(none)")
         first = int(np.flatnonzero(is_valid)[0])
         rows.append((str(track_id), packed, is_valid, _extent(state, first, kind), kind))
+    if read_as_static:
+        logger.debug(
+            "%s: tracks of types %s read as static obstacles", path, sorted(read_as_static)
+        )
     if not rows:
         raise ValueError(f"{path}: no track has a valid step")
     num_steps = max(len(r[1]) for r in rows)
@@ -211,43 +262,251 @@ def _read_dt(metadata: dict) -> float:
 
 def _read_lanes(
     features: dict, connect_tol: float, *, use_limits: bool
-) -> tuple[LaneMap | None, np.ndarray]:
-    """The `LaneMap` of the lane features (None when there is none) and each lane's limit [m/s]."""
+) -> tuple[LaneMap | None, np.ndarray, dict[str, int]]:
+    """The `LaneMap` of the lane features (None when there is none), each lane's limit [m/s] and
+    each lane feature's id -> its lane index.
 
-    centerlines, widths, limits, pieces = [], [], [], []
+    The lane graph is the file's where it states one: lane j follows lane i when i's `exit_lanes`
+    or j's `entry_lanes` say so, and a lane that has either field, or that another lane's
+    fields name, gets no other successor or predecessor, even where its end meets another
+    lane's start (the file wins). Only between two lanes the file says nothing about is a
+    successor inferred, from end and start points within `connect_tol` [m]. Likewise `left_neighbor` / `right_neighbor` (the first known lane listed,
+    by id or as `{"feature_id": id}`) where a lane has them, else the neighbour the geometry
+    shows. Ids that name no lane are ignored (one debug line).
+
+    A lane's width is its polygon's area over its length, else twice the median of its half
+    widths (`width`, `(P, 2)` left and right), else `DEFAULT_LANE_WIDTH`. The drivable area is
+    the union of the lane polygons, and of the other lanes' centrelines buffered by half their
+    width; where the file has road edges (`ROAD_EDGE_*` polylines), those buffered centrelines
+    are cut along the edges and what lies beyond an edge, holding no centreline, is left out.
+    """
+    lanes, edges = [], []
     skipped = 0
-    for feature in features.values():
-        if not str(feature.get("type", "")).startswith("LANE") or "polyline" not in feature:
+    for feature_id, feature in features.items():
+        kind = str(feature.get("type", ""))
+        if kind.startswith("ROAD_EDGE") and "polyline" in feature:
+            edge = _distinct(np.asarray(feature["polyline"], dtype=float))
+            if edge is not None:
+                edges.append(edge)
+        if not kind.startswith("LANE") or "polyline" not in feature:
             continue
         line = _distinct(np.asarray(feature["polyline"], dtype=float))
         if line is None:
             skipped += 1
             continue
+        lanes.append((str(feature_id), feature, line))
+    if skipped:
+        logger.debug("skipped %d degenerate lane polylines", skipped)
+    if not lanes:
+        return None, np.zeros(0), {}
+    lane_index = {feature_id: i for i, (feature_id, _, _) in enumerate(lanes)}
+
+    centerlines, widths, limits, polygons, buffered = [], [], [], [], []
+    for _, feature, line in lanes:
         length = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
         polygon = _polygon(feature.get("polygon"))
         if polygon is not None:
             width = float(np.clip(polygon.area / length, MIN_LANE_WIDTH, MAX_LANE_WIDTH))
-            pieces.append(polygon)
+            polygons.append(polygon)
         else:
-            width = DEFAULT_LANE_WIDTH
-            pieces.append(shapely.LineString(line).buffer(0.5 * width))
+            width = _width(feature.get("width"))
+            buffered.append(shapely.LineString(line).buffer(0.5 * width))
         limit_kmh = feature.get("speed_limit_kmh") if use_limits else None
         limit = float(limit_kmh) / 3.6 if limit_kmh is not None else np.nan
         centerlines.append(line)
         widths.append(width)
         limits.append(limit if np.isfinite(limit) and limit > 0 else np.nan)
-    if skipped:
-        logger.debug("skipped %d degenerate lane polylines", skipped)
-    if not centerlines:
-        return None, np.zeros(0)
+    if buffered and edges:
+        buffered = [_inside_road_edges(shapely.union_all(buffered), edges, centerlines)]
+    drivable = shapely.union_all(polygons + buffered)
+
+    successors, left, right = _stated_graph([feature for _, feature, _ in lanes], lane_index)
+    stated = [s is not None for s in successors] + [n is not None for n in (*left, *right)]
+    if not any(stated):  # a file without links (nuScenes): all from the geometry
+        successors = left = right = None
+    elif not all(stated):
+        geometric = LaneMap.from_centerlines(
+            centerlines, np.array(widths), drivable=drivable, connect_tol=connect_tol
+        )
+        unstated = {i for i, s in enumerate(successors) if s is None}
+        unstated = {i for i in unstated if not any(i in s for s in successors if s is not None)}
+        successors = [
+            tuple(j for j in geometric.successors[i] if j in unstated) if s is None else s
+            for i, s in enumerate(successors)
+        ]
+        left = [int(geometric.left[i]) if n is None else n for i, n in enumerate(left)]
+        right = [int(geometric.right[i]) if n is None else n for i, n in enumerate(right)]
     lane_map = LaneMap.from_centerlines(
         centerlines,
         np.array(widths),
+        successors=successors,
+        left=left,
+        right=right,
         speed_limits=np.array(limits),
-        drivable=shapely.union_all(pieces),
+        drivable=drivable,
         connect_tol=connect_tol,
     )
-    return lane_map, np.array(limits)
+    return lane_map, np.array(limits), lane_index
+
+
+def _stated_graph(
+    features: list[dict], lane_index: dict[str, int]
+) -> tuple[list[tuple[int, ...] | None], list[int | None], list[int | None]]:
+    """The successors, left and right neighbours the lane features state, per lane (None where a
+    lane states none: no `entry_lanes` / `exit_lanes` and named by no other lane's, no
+    `left_neighbor` / `right_neighbor`). Ids naming no lane are left out."""
+    num_lanes = len(features)
+    unknown: set[str] = set()
+
+    def indices(ids: object) -> list[int]:
+        out = []
+        for item in _id_list(ids):
+            if item in lane_index:
+                out.append(lane_index[item])
+            else:
+                unknown.add(item)
+        return out
+
+    states_links = [("exit_lanes" in f) or ("entry_lanes" in f) for f in features]
+    successor_sets: list[list[int]] = [[] for _ in range(num_lanes)]
+    for i, feature in enumerate(features):
+        for j in indices(feature.get("exit_lanes")):
+            if j != i and j not in successor_sets[i]:
+                successor_sets[i].append(j)
+        for j in indices(feature.get("entry_lanes")):
+            if j != i and i not in successor_sets[j]:
+                successor_sets[j].append(i)
+    successors = [
+        tuple(successor_sets[i]) if states_links[i] or successor_sets[i] else None
+        for i in range(num_lanes)
+    ]
+    neighbours = []
+    for side in ("left", "right"):
+        side_lanes: list[int | None] = []
+        for i, feature in enumerate(features):
+            names = [f"{side}_neighbor", f"{side}_neighbors"]
+            stated = [name for name in names if name in feature]
+            if not stated:
+                side_lanes.append(None)
+                continue
+            found = [j for name in stated for j in indices(feature[name]) if j != i]
+            side_lanes.append(found[0] if found else -1)
+        neighbours.append(side_lanes)
+    if unknown:
+        logger.debug("ignored %d lane ids that name no lane: %s", len(unknown), sorted(unknown)[:5])
+    return successors, neighbours[0], neighbours[1]
+
+
+def _id_list(ids: object) -> list[str]:
+    """Feature ids as strings from one id, a list (or array) of ids, or of `{"feature_id": id}`
+    dicts (Waymo's neighbours)."""
+    if ids is None:
+        return []
+    if isinstance(ids, (str, bytes, int, np.integer, dict)):
+        ids = [ids]
+    elif isinstance(ids, np.ndarray):
+        ids = ids.reshape(-1).tolist()
+    out = []
+    for item in ids:
+        if isinstance(item, dict):
+            item = item.get("feature_id", item.get("id"))
+        if item is not None:
+            out.append(str(item))
+    return out
+
+
+def _width(half_widths: object) -> float:
+    """A lane's width [m] from its half widths `(P, 2)` [m] (left, right), else the default."""
+    if half_widths is None:
+        return DEFAULT_LANE_WIDTH
+    try:
+        values = np.asarray(half_widths, dtype=float)
+    except (TypeError, ValueError):
+        return DEFAULT_LANE_WIDTH
+    if values.ndim != 2 or values.shape[1] != 2:
+        return DEFAULT_LANE_WIDTH
+    total = values.sum(axis=1)
+    total = total[np.isfinite(total) & (total > 0)]
+    if not len(total):
+        return DEFAULT_LANE_WIDTH
+    return float(np.clip(np.median(total), MIN_LANE_WIDTH, MAX_LANE_WIDTH))
+
+
+def _inside_road_edges(
+    area: shapely.Geometry, edges: list[np.ndarray], centerlines: list[np.ndarray]
+) -> shapely.Geometry:
+    """`area` cut along the road edges (each widened to `2 * ROAD_EDGE_CUT`), keeping only the
+    pieces a lane centreline runs through: what spills past a kerb is dropped."""
+    cut = shapely.union_all([shapely.LineString(edge).buffer(ROAD_EDGE_CUT) for edge in edges])
+    pieces = shapely.get_parts(shapely.difference(area, cut))
+    lines = shapely.MultiLineString([line for line in centerlines])
+    kept = [piece for piece in pieces if piece.intersects(lines)]
+    # the cut itself, where it runs between two kept pieces, stays drivable (a lane marking
+    # drawn as an edge, a median's end)
+    return shapely.union_all(kept).buffer(ROAD_EDGE_CUT).intersection(area) if kept else area
+
+
+def _read_lights(
+    states: dict, lane_index: dict[str, int], lane_map: LaneMap | None, num_steps: int
+) -> TrafficLights | None:
+    """The traffic lights of `dynamic_map_states` (None when there is none).
+
+    Each entry of type TRAFFIC_LIGHT (or without a type) gives its `stop_point` (else the start
+    of its `lane`), the `lane` it controls (-1 where the id names no lane) and its state at each
+    step (`state.object_state`, one name per step, `LIGHT_STATES`; padded with UNKNOWN to the
+    log's `num_steps`). An entry with neither a stop point nor a known lane is left out."""
+    points, lanes, rows = [], [], []
+    dropped = 0
+    for entry in states.values():
+        if (
+            not isinstance(entry, dict)
+            or str(entry.get("type", "TRAFFIC_LIGHT")) != "TRAFFIC_LIGHT"
+        ):
+            continue
+        lane_ids = _id_list(entry.get("lane"))
+        lane = lane_index.get(lane_ids[0], -1) if lane_ids else -1
+        point = _stop_point(entry.get("stop_point"))
+        if point is None and lane >= 0 and lane_map is not None:
+            point = lane_map.centerlines[lane][0]
+        if point is None:
+            dropped += 1
+            continue
+        state = entry.get("state", {})
+        names = state.get("object_state", []) if isinstance(state, dict) else state
+        row = np.full(num_steps, int(LightState.UNKNOWN), dtype=np.int8)
+        for step, name in enumerate(list(names)[:num_steps]):
+            key = name if isinstance(name, str) else _int_or_none(name)
+            row[step] = int(LIGHT_STATES.get(key, LightState.UNKNOWN))
+        points.append(point)
+        lanes.append(lane)
+        rows.append(row)
+    if dropped:
+        logger.debug("left out %d traffic lights with no stop point and no known lane", dropped)
+    if not rows:
+        return None
+    return TrafficLights(stop_point=np.array(points), lane=np.array(lanes), state=np.array(rows))
+
+
+def _stop_point(value: object) -> np.ndarray | None:
+    """The xy of a stop point `(>=2,)` (or the first finite row of `(N, >=2)`), or None."""
+    if value is None:
+        return None
+    try:
+        xy = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    xy = xy.reshape(-1, xy.shape[-1]) if xy.ndim >= 1 and xy.size else np.zeros((0, 2))
+    if xy.shape[1] < 2:
+        return None
+    xy = xy[np.isfinite(xy[:, :2]).all(axis=1), :2]
+    return xy[0].copy() if len(xy) else None
+
+
+def _int_or_none(value: object) -> int | None:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return None
 
 
 def _distinct(points: np.ndarray) -> np.ndarray | None:
