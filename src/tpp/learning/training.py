@@ -53,6 +53,7 @@ from tpp.learning.learned import save_checkpoint
 from tpp.learning.model import ContextBatch, MapBatch, PairBatch, StageModel
 from tpp.learning.raster_models import make_model
 from tpp.learning.windows import Windows
+from tpp.viz.plot import pyplot
 
 log = logging.getLogger(__name__)
 
@@ -504,8 +505,12 @@ def _train(
         val_windows = val_windows.take(pick)
     budget = config.minutes * 60.0
     bar = None
-    if progress:
-        bar = tqdm(total=config.max_steps or None, desc="train", unit="step")
+    if progress and config.max_steps is not None:
+        bar = tqdm(total=config.max_steps, desc="train", unit="step")
+    elif progress:  # a time budget: the bar counts seconds, so it shows the time left
+        bar = tqdm(
+            total=budget, desc="train", bar_format="{l_bar}{bar}| {elapsed}<{remaining}{postfix}"
+        )
     start = time.perf_counter()
     train_curve: list[tuple[int, float]] = []
     val_curve: list[tuple[int, float]] = []
@@ -545,8 +550,10 @@ def _train(
         if step % 10 == 0:
             train_curve.append((step, running))
         if bar is not None:
-            bar.update(1)
+            spent = min(time.perf_counter() - start, budget)
+            bar.update(1 if config.max_steps is not None else spent - bar.n)
             bar.set_postfix(
+                step=step,
                 loss=f"{running:.3f}",
                 ade=f"{float(terms['regression'].detach()):.2f}",
                 val=f"{val_curve[-1][1]:.3f}" if val_curve else "-",
@@ -559,30 +566,92 @@ def _train(
     return TrainResult(trained, step, time.perf_counter() - start, train_curve, val_curve)
 
 
-def save_curves(result: TrainResult, path: str | Path) -> None:
-    """Train (running mean) and validation loss against steps, as a PNG (written atomically)."""
-    import matplotlib
+LOSS_LABEL = "total loss (displacement [m] + weighted terms)"
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    figure, axis = plt.subplots(figsize=(6, 4))
+def curves_figure(
+    result: TrainResult,
+    config: TrainConfig,
+    model_config: ModelConfig | None = None,
+    data: str = "",
+):
+    """The training curve as a matplotlib figure: the train loss (running mean, every 10 steps)
+    and the validation loss against the optimisation step, titled with the model and the
+    settings (`data` says what it trained on). The y axis is logarithmic where every loss is
+    positive and they span more than a factor of 10."""
+    plt = pyplot()
+    model_config = ModelConfig() if model_config is None else model_config
+    figure, axis = plt.subplots(figsize=(7, 4.4), dpi=100)
+    values: list[float] = []
     if result.train_curve:
-        steps, values = zip(*result.train_curve)
-        axis.plot(steps, values, label="train (running mean)")
+        steps, losses = zip(*result.train_curve)
+        axis.plot(steps, losses, label="train (running mean)")
+        values += losses
     if result.val_curve:
-        steps, values = zip(*result.val_curve)
-        axis.plot(steps, values, "o-", label="validation")
-    axis.set_xlabel("step")
-    axis.set_ylabel("loss")
-    axis.set_yscale("log")
+        steps, losses = zip(*result.val_curve)
+        axis.plot(steps, losses, "o-", label="validation")
+        values += losses
+    finite = np.asarray([v for v in values if np.isfinite(v)], dtype=float)
+    if len(finite) and finite.min() > 0 and finite.max() > 10 * finite.min():
+        axis.set_yscale("log")
+    axis.set_xlabel("optimisation step")
+    axis.set_ylabel(LOSS_LABEL)
+    axis.set_xlim(left=0)
     axis.grid(True, alpha=0.3)
-    if result.train_curve or result.val_curve:
+    if values:
         axis.legend()
-    figure.tight_layout()
+    kind = "CVAE" if model_config.latent_posterior else "mixture"
+    axis.set_title(
+        f"tpp train: {model_config.architecture} model ({kind}, hidden {model_config.hidden}, "
+        f"{model_config.num_modes} modes per stage)",
+        fontsize=10,
+    )
+    budget = (
+        f"{config.max_steps} steps at most"
+        if config.max_steps is not None
+        else f"{config.minutes:g} min budget"
+    )
+    settings = (
+        f"{result.steps} steps in {result.seconds / 60:.1f} min ({budget}), batch "
+        f"{config.batch_size}, learning rate {config.learning_rate:g} (cosine), weight decay "
+        f"{config.weight_decay:g}, seed {config.seed}, device {config.device}"
+    )
+    figure.text(
+        0.5,
+        0.01,
+        settings + (f"\ndata: {data}" if data else ""),
+        ha="center",
+        va="bottom",
+        fontsize=7.5,
+        wrap=True,
+    )
+    figure.tight_layout(rect=(0, 0.07 if data else 0.05, 1, 1))
+    return figure
+
+
+def save_curves(
+    result: TrainResult,
+    path: str | Path,
+    config: TrainConfig | None = None,
+    model_config: ModelConfig | None = None,
+    data: str = "",
+) -> None:
+    """`curves_figure` as a PNG (written atomically)."""
+    figure = curves_figure(result, TrainConfig() if config is None else config, model_config, data)
     with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=100)
-    plt.close(figure)
+        figure.savefig(tmp, format="png")
+    pyplot().close(figure)
+
+
+def data_description(train_windows: Windows, val_windows: Windows | None) -> str:
+    """What a model trained on, for the chart: window counts, logs and their folders."""
+    sources = set(train_windows.sources) | set(() if val_windows is None else val_windows.sources)
+    folders = sorted({Path(source).parent.name or source for source in sources})
+    shown = ", ".join(folders[:4]) + (f" and {len(folders) - 4} more" if len(folders) > 4 else "")
+    val = 0 if val_windows is None else len(val_windows)
+    return f"{len(train_windows)} training / {val} validation windows from {len(sources)} logs" + (
+        f" in {shown}" if shown else ""
+    )
 
 
 def train_and_save(
@@ -610,5 +679,11 @@ def train_and_save(
     }
     info.update(metadata or {})
     save_checkpoint(out, result.model, info)
-    save_curves(result, Path(out).with_suffix(".png"))
+    save_curves(
+        result,
+        Path(out).with_suffix(".png"),
+        config,
+        model_config,
+        data_description(train_windows, val_windows),
+    )
     return result
