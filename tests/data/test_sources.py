@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tpp.data.logs import candidate_egos, lane_route, scene_at, smooth_tracks
+from tpp.data.logs import ROUTE_AHEAD, candidate_egos, lane_route, scene_at, smooth_tracks
 from tpp.data.scenarionet import UnsafePickleError, load_scenarionet, restricted_load
 from tpp.data.sources import iter_sources, load_log
 from tpp.maps.lanes import LaneMap
@@ -144,11 +144,11 @@ def test_scene_at_history_and_route() -> None:
     assert scene.agents.valid[0].tolist() == [False] * 4 + [True] * 6
     np.testing.assert_allclose(scene.route[0], [5.0, 0.0])
     np.testing.assert_allclose(scene.route[-2], [29.0, 0.0])  # the logged end,
-    np.testing.assert_allclose(scene.route[-1], [129.0, 0.0])  # then straight on
+    np.testing.assert_allclose(scene.route[-1], [29.0 + ROUTE_AHEAD, 0.0])  # then straight on
     np.testing.assert_allclose(scene.goal, [50.0, 0.0])
     # the last step: no future, so a straight route toward the goal
     scene = scene_at(log, 29)
-    np.testing.assert_allclose(scene.route[1], [129.0, 0.0])
+    np.testing.assert_allclose(scene.route[1], [29.0 + ROUTE_AHEAD, 0.0])
     with pytest.raises(ValueError, match="not valid at step 20"):
         scene_at(log, 20, ego_index=1)
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from tpp.geometry import box_corners
 from tpp.maps.lanes import LaneMap
-from tpp.maps.polyline import dedupe
+from tpp.maps.polyline import arc_length, dedupe, interpolate
 from tpp.types import (
     Agents,
     AgentType,
@@ -18,7 +18,12 @@ from tpp.types import (
     scene_context,
 )
 
-FALLBACK_ROUTE_LENGTH = 100.0  # [m] straight route for an ego without a logged future
+FALLBACK_ROUTE_LENGTH = 100.0  # [m] half the lanes-ahead route of a goal region without a position
+# [m] a route from a log runs on this far past what the log gives: 20 s at 15 m/s, 10 s at 30 m/s
+ROUTE_AHEAD = 300.0
+ROUTE_JOIN = 10.0  # [m] a route's continuation joins its lane's centreline this far on
+LANE_JOIN_DISTANCE = 3.0  # [m] a route point this near a lane's centreline (heading within
+LANE_JOIN_HEADING = np.pi / 3  # [rad] this of the lane's) continues along that lane
 MIN_ON_ROAD = 0.95  # share of an ego candidate's logged footprints inside the drivable area
 MIN_ROUTE_TRAVEL = 5.0  # [m] a logged future shorter than this does not make a route
 MIN_ROUTE_STEP = 0.1  # [m] route points closer than this to the previous one are dropped
@@ -66,8 +71,7 @@ def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: i
     """The planning `Scene` at time index `step` with track `ego_index` (default the logged ego).
 
     Agents are the other tracks with `num_hist` steps of history ending at `step` (tracks invalid
-    over all of them are dropped). The route is the ego's logged path from `step` on; without one,
-    a straight line of `FALLBACK_ROUTE_LENGTH` toward `log.goal` or along the ego's heading.
+    over all of them are dropped). The route is `ego_route`'s.
     """
     ego_index = log.ego_index if ego_index is None else int(ego_index)
     if not 0 <= ego_index < log.num_tracks:
@@ -119,33 +123,75 @@ def ego_route(
     log: SceneLog, ego_index: int, step: int, goal: np.ndarray | None = None
 ) -> np.ndarray:
     """`(num_points, 2)` the path the ego should drive from log step `step`: the log's route for the
-    logged ego when it has one; else its logged future when it moves (extended straight past its
-    end); else along the lanes (to the goal's lane, or following successors); else a straight line
-    toward the goal or along its heading."""
+    logged ego when it has one (a CommonRoad goal region's, which ends where the region says); else
+    its logged future when it moves; else along the lanes (to the goal's lane, or following the
+    straightest successors); else a straight line of `ROUTE_AHEAD` toward the goal or along its
+    heading. A logged future or lane route runs on `ROUTE_AHEAD` past its end (`extend_route`), so
+    a drive longer than the log is measured whole."""
     if ego_index == log.ego_index and log.route is not None:
         return np.asarray(log.route, dtype=float)
+    lane_map = log.lane_map
     start = log.states[ego_index, step, :2]
     yaw = float(log.states[ego_index, step, State.YAW])
     future = _dedupe(log.states[ego_index, step:, :2][log.valid[ego_index, step:]])
     if len(future) >= 2 and np.linalg.norm(future[-1] - start) > MIN_ROUTE_TRAVEL:
-        direction = future[-1] - future[-2]
-        direction = direction / np.linalg.norm(direction)
-        return np.vstack([future, future[-1] + FALLBACK_ROUTE_LENGTH * direction])
-    lane_map = log.lane_map
+        return extend_route(future, lane_map)
     if lane_map is not None:
         route = lane_route(lane_map, start, yaw, goal) if goal is not None else None
         if route is None:
             on = lane_map.project(start[None], np.array([yaw]))
-            if on.distance[0] < 3.0 and abs(on.heading_error[0]) < np.pi / 3:
+            if on.distance[0] < LANE_JOIN_DISTANCE and abs(on.heading_error[0]) < LANE_JOIN_HEADING:
                 route = lane_map.path_from(
-                    int(on.lane[0]), float(on.s[0]), 2 * FALLBACK_ROUTE_LENGTH
+                    int(on.lane[0]), float(on.s[0]), ROUTE_AHEAD, by_turn=True
                 )
         if route is not None and len(route) >= 2:
-            return np.vstack([start, route]) if np.linalg.norm(route[0] - start) > 0.1 else route
+            route = np.vstack([start, route]) if np.linalg.norm(route[0] - start) > 0.1 else route
+            return extend_route(route, lane_map)
     direction = np.array([np.cos(yaw), np.sin(yaw)])
     if goal is not None and np.linalg.norm(goal - start) > 1.0:
         direction = (goal - start) / np.linalg.norm(goal - start)
-    return np.stack([start, start + FALLBACK_ROUTE_LENGTH * direction])
+    return np.stack([start, start + ROUTE_AHEAD * direction])
+
+
+def extend_route(
+    path: np.ndarray, lane_map: LaneMap | None, length: float = ROUTE_AHEAD
+) -> np.ndarray:
+    """`path` `(num_points >= 2, 2)` [m] continued at least `length` [m] past its last point.
+
+    Where the end lies on a lane (within `LANE_JOIN_DISTANCE`, heading within
+    `LANE_JOIN_HEADING`), the continuation follows that lane and its successors, the straightest
+    at each fork (`LaneMap.path_from(..., by_turn=True)`), joining the centreline `ROUTE_JOIN`
+    ahead of the end's projection so that a path beside the centreline does not step sideways.
+    What the lane graph does not give (no map, off the lanes, a dead end) goes straight on along
+    the last heading.
+    """
+    path = np.asarray(path, dtype=float)
+    end = path[-1]
+    pieces = [path]
+    if lane_map is not None:
+        heading = _heading(path)
+        on = lane_map.project(end[None], np.array([heading]))
+        if on.distance[0] < LANE_JOIN_DISTANCE and abs(on.heading_error[0]) < LANE_JOIN_HEADING:
+            lanes = lane_map.path_from(
+                int(on.lane[0]), float(on.s[0]), length + ROUTE_JOIN, by_turn=True
+            )
+            s_lanes = arc_length(lanes)
+            join = min(ROUTE_JOIN, float(s_lanes[-1]))
+            joint, _ = interpolate(lanes, s_lanes, np.array([join]))
+            pieces += [joint, lanes[s_lanes > join]]
+    route = dedupe(np.concatenate(pieces))
+    added = float(arc_length(route)[-1] - arc_length(path)[-1])
+    if added < length:
+        heading = _heading(route)
+        direction = np.array([np.cos(heading), np.sin(heading)])
+        route = np.vstack([route, route[-1] + (length - added) * direction])
+    return route
+
+
+def _heading(path: np.ndarray) -> float:
+    """The heading [rad] of a polyline's last segment."""
+    delta = path[-1] - path[-2]
+    return float(np.arctan2(delta[1], delta[0]))
 
 
 def lane_route(
