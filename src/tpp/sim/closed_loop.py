@@ -10,6 +10,9 @@ may also brake hard unprompted (`SimConfig.brake_rate`, `braking_events`), so th
 traffic does is not fixed by the ego's motion alone. A generated scene's `TrafficScript`
 (`SceneLog.script`: acceleration caps, stop lines, desired speeds, who ignores the ego) bounds
 its scripted agents the same way; such a scene holds all its traffic, so nothing is spawned.
+Reactive vehicles and cyclists obey a log's traffic lights (`SceneLog.traffic_lights`) on their
+paths: a red light ahead, or a yellow one they can stop for at `LIGHT_STOP_DECEL`, is a stop line
+like a script's.
 """
 
 from __future__ import annotations
@@ -23,16 +26,20 @@ from tpp.dynamics import IDMParams, controls_from_states, idm_accel
 from tpp.dynamics import step as unicycle_step
 from tpp.geometry import wrap_angle
 from tpp.maps.paths import AgentPaths
+from tpp.maps.polyline import project
 from tpp.sim.agents import leaders, paths_from_log
 from tpp.sim.spawn import spawn_agents
 from tpp.types import (
     Agents,
+    AgentType,
     EgoState,
+    LightState,
     Plan,
     Rollout,
     Scene,
     SceneLog,
     State,
+    TrafficLights,
     TrafficScript,
     scene_context,
 )
@@ -41,6 +48,11 @@ AGENT_MODELS = ("log", "reactive")
 EGO_LOOKAHEAD = 1.0  # [s] reactive agents also yield to where the ego will be this soon
 OBSERVATION_SCALE = 10.0  # [m] agents this far from the ego count half when matching a branch
 SAME_WAY = np.radians(30.0)  # [rad] headings this close count as driving the same way
+LIGHT_STOP_DECEL = 3.0  # [m/s^2] an agent stops for a yellow light when it can brake this gently
+LIGHT_OVERRUN = 1.0  # [m] a front this little past a stop line is still at it (and stays)
+LIGHT_ON_PATH = 1.5  # [m] a stop point this near an agent's path lies on it
+LIGHT_LANE_CHECK = 8.0  # [m] the path this far past a stop point runs along the light's lane
+LIGHT_KINDS = (AgentType.VEHICLE, AgentType.CYCLIST)  # who obeys traffic lights
 
 
 @dataclass(frozen=True)
@@ -133,6 +145,7 @@ class Simulation:
     braking: np.ndarray | None = None  # (A, num_steps) agents in a braking event (None: none)
     inattentive: np.ndarray | None = None  # (A,) agents that do not yield to the ego (None: none)
     script: TrafficScript | None = None  # the log's script, rows for `tracks` (None: none)
+    light_s: np.ndarray | None = None  # (A, L) each light's stop point along each path (inf: off)
 
     @staticmethod
     def create(log: SceneLog, config: SimConfig) -> Simulation:
@@ -177,6 +190,10 @@ class Simulation:
                 np.isfinite(script.desired_speed), script.desired_speed, desired_speed
             )
             inattentive = script.ignores_ego | (False if inattentive is None else inattentive)
+        light_s = None
+        if config.agents == "reactive" and log.traffic_lights is not None and len(tracks):
+            obeys = np.isin(log.kind[tracks], LIGHT_KINDS)
+            light_s = lights_on_paths(paths, log.traffic_lights, log.lane_map, obeys)
         return Simulation(
             log,
             config,
@@ -190,6 +207,7 @@ class Simulation:
             braking,
             inattentive,
             script,
+            light_s,
         )
 
     def reset(self) -> SimState:
@@ -385,6 +403,9 @@ class Simulation:
             accel = np.where(is_braking, np.minimum(accel, -self.config.brake_decel), accel)
         if self.script is not None:
             accel = self._scripted_accel(state, accel, speed, extent[:, 0] / 2)
+        if self.light_s is not None:
+            stop_s = self._light_stop(state, speed, extent[:, 0] / 2)
+            accel = self._stop_line_accel(state, accel, speed, extent[:, 0] / 2, stop_s)
         new_speed = np.maximum(speed + accel * dt, 0.0)
         agent_s = np.where(state.agent_valid, state.agent_s + (speed + new_speed) / 2 * dt, 0.0)
         xy, heading = self.paths.segment_pose(agent_s)
@@ -405,8 +426,8 @@ class Simulation:
     def _scripted_accel(
         self, state: SimState, accel: np.ndarray, speed: np.ndarray, half_length: np.ndarray
     ) -> np.ndarray:
-        """`accel` `(A,)` bounded by the script: its cap at this step, and IDM toward its stop
-        line (a standing leader whose near edge is the stop) while that is up."""
+        """`accel` `(A,)` bounded by the script: its cap at this step, and its stop line while
+        that is up (`_stop_line_accel`)."""
         script = self.script
         column = min(state.step, script.accel_cap.shape[1] - 1)
         accel = np.minimum(accel, script.accel_cap[:, column])
@@ -415,12 +436,42 @@ class Simulation:
             & (state.step >= script.stop_from)
             & (state.step < script.stop_until)
         )
+        stop_s = np.where(is_stopping, script.stop_s, np.inf)
+        return self._stop_line_accel(state, accel, speed, half_length, stop_s)
+
+    def _stop_line_accel(
+        self,
+        state: SimState,
+        accel: np.ndarray,
+        speed: np.ndarray,
+        half_length: np.ndarray,
+        stop_s: np.ndarray,
+    ) -> np.ndarray:
+        """`accel` `(A,)` bounded by IDM toward a stop line at arc length `stop_s` `(A,)` [m]
+        along each path (inf: none): a standing leader whose near edge is the line, so that the
+        agent's front stops at it."""
+        is_stopping = np.isfinite(stop_s)
         if not is_stopping.any():
             return accel
         idm = self.config.idm
-        gap = script.stop_s + idm.min_gap - state.agent_s - half_length
+        gap = np.where(is_stopping, stop_s, 0.0) + idm.min_gap - state.agent_s - half_length
         stop_accel = idm_accel(speed, self.desired_speed, gap, speed, idm)
         return np.where(is_stopping, np.minimum(accel, stop_accel), accel)
+
+    def _light_stop(
+        self, state: SimState, speed: np.ndarray, half_length: np.ndarray
+    ) -> np.ndarray:
+        """`(A,)` the arc length [m] of the nearest light ahead each agent must stop at now (inf:
+        none): red, or yellow while the agent can still stop before it at `LIGHT_STOP_DECEL`; a
+        front up to `LIGHT_OVERRUN` past the line counts as before it."""
+        light = self.log.traffic_lights.at(state.step)  # (L,)
+        room = self.light_s - (state.agent_s + half_length)[:, None]  # (A, L) front to the line
+        can_stop = room + LIGHT_OVERRUN >= (speed**2 / (2.0 * LIGHT_STOP_DECEL))[:, None]
+        must_stop = (room >= -LIGHT_OVERRUN) & (
+            (light == LightState.RED)[None] | ((light == LightState.YELLOW)[None] & can_stop)
+        )
+        must_stop &= state.agent_valid[:, None]
+        return np.where(must_stop, self.light_s, np.inf).min(axis=1, initial=np.inf)
 
 
 def _script_rows(script: TrafficScript | None, tracks: np.ndarray) -> TrafficScript | None:
@@ -435,6 +486,32 @@ def _script_rows(script: TrafficScript | None, tracks: np.ndarray) -> TrafficScr
         stop_until=script.stop_until[tracks],
         ignores_ego=script.ignores_ego[tracks],
     )
+
+
+def lights_on_paths(
+    paths: AgentPaths, lights: TrafficLights, lane_map, obeys: np.ndarray
+) -> np.ndarray:
+    """`(A, L)` the arc length [m] along each agent's path at which it meets each light's stop
+    point, inf where it does not: the point lies within `LIGHT_ON_PATH` of the path, and where
+    the light's lane is known, the path `LIGHT_LANE_CHECK` on (at most to the lane's end) runs
+    within `LIGHT_ON_PATH` of that lane (a light for the left turn stops no one going straight).
+    Agents not `obeys` `(A,)` meet none."""
+    on = paths.project(lights.stop_point)  # (L, A)
+    s, lateral = on.s.T, on.lateral.T  # (A, L)
+    meets = (
+        obeys[:, None] & (np.abs(lateral) < LIGHT_ON_PATH) & (s >= 0) & (s <= paths.length[:, None])
+    )
+    if lane_map is not None:
+        for light in np.flatnonzero(lights.lane >= 0):
+            lane = lane_map.centerlines[int(lights.lane[light])]
+            lane_s, _, _ = project(lights.stop_point[light][None], lane)
+            ahead = min(
+                LIGHT_LANE_CHECK, float(lane_map.lengths[int(lights.lane[light])] - lane_s[0])
+            )
+            x, y, _ = paths.pose(s[:, light] + max(ahead, 0.0))
+            _, offset, _ = project(np.stack([x, y], axis=1), lane)
+            meets[:, light] &= np.abs(offset) < LIGHT_ON_PATH
+    return np.where(meets, s, np.inf)
 
 
 def logged_accel(log: SceneLog, step: int) -> float:
@@ -510,4 +587,9 @@ def rollout(simulation: Simulation, planner, progress=None) -> Rollout:
         name=log.name,
         planner=getattr(planner, "name", ""),
         plans=tuple(plans),
+        traffic_lights=(
+            None
+            if log.traffic_lights is None
+            else log.traffic_lights.steps(simulation.start, len(ego))
+        ),
     )

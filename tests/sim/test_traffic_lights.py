@@ -1,0 +1,94 @@
+"""Reactive agents obey a log's traffic lights: they stop before a red one on their path, go on
+green, stop for yellow only where they can do so gently, and ignore a light of another lane."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tpp.maps.lanes import LaneMap
+from tpp.sim.closed_loop import SimConfig, Simulation
+from tpp.types import AgentType, LightState, SceneLog, State, TrafficLights
+
+DT = 0.1
+NUM_STEPS = 150
+STOP_X = 40.0  # [m] the stop point, on the lane along +x
+LENGTH = 4.5  # [m] every car's
+
+
+def _log(lights: TrafficLights, starts: list[tuple[float, float]]) -> SceneLog:
+    """A straight lane along +x (lane 0) with a left turn starting at the stop point (lane 1),
+    the ego standing 60 m off to the side, and one car per `(x, speed)` driving along the lane
+    in the log at its speed."""
+    arc = np.linspace(0, np.pi / 2, 20)
+    lane_map = LaneMap.from_centerlines(
+        [
+            np.array([[-50.0, 0.0], [300.0, 0.0]]),
+            np.stack([STOP_X + 15 * np.sin(arc), 15 - 15 * np.cos(arc)], axis=1),
+        ],
+        3.5,
+    )
+    t = np.arange(NUM_STEPS) * DT
+    states = np.zeros((1 + len(starts), NUM_STEPS, 4))
+    states[0, :, State.Y] = 60.0
+    for i, (x, speed) in enumerate(starts, start=1):
+        states[i, :, State.X] = x + speed * t
+        states[i, :, State.V] = speed
+    return SceneLog(
+        states=states,
+        valid=np.ones(states.shape[:2], bool),
+        extent=np.tile([LENGTH, 2.0], (len(states), 1)),
+        kind=np.full(len(states), int(AgentType.VEHICLE)),
+        ids=tuple(f"car{i}" for i in range(len(states))),
+        ego_index=0,
+        lane_map=lane_map,
+        dt=DT,
+        traffic_lights=lights,
+    )
+
+
+def _lights(states: list[LightState], lane: int = 0) -> TrafficLights:
+    row = np.array([int(s) for s in states], dtype=int)[None]
+    return TrafficLights(np.array([[STOP_X, 0.0]]), np.array([lane]), row)
+
+
+def _front_x(log: SceneLog) -> np.ndarray:
+    """`(agents, steps)` each car's front [m] along +x over a reactive run (the ego standing)."""
+    simulation = Simulation.create(
+        log, SimConfig(duration=(NUM_STEPS - 1) * DT, spawn=0, start_step=0)
+    )
+    state = simulation.reset()
+    fronts = [state.agents[:, State.X] + LENGTH / 2]
+    for _ in range(simulation.num_steps):
+        state = simulation.step(state, control=np.zeros(2))
+        fronts.append(state.agents[:, State.X] + LENGTH / 2)
+    return np.array(fronts).T
+
+
+def test_an_agent_stops_before_a_red_light_and_goes_on_green() -> None:
+    green_at = 80
+    light = [LightState.RED] * green_at + [LightState.GREEN] * (NUM_STEPS - green_at)
+    front = _front_x(_log(_lights(light), [(0.0, 10.0)]))[0]
+    assert front[:green_at].max() <= STOP_X + 0.05  # never past the line while red
+    assert front[green_at - 1] > STOP_X - 1.0  # waiting at it
+    assert front[-1] > STOP_X + 20.0  # and gone once green
+
+
+def test_the_same_agent_without_the_light_drives_through() -> None:
+    """The light alone made it stop (and an unknown state stops no one)."""
+    front = _front_x(_log(_lights([LightState.UNKNOWN] * NUM_STEPS), [(0.0, 10.0)]))[0]
+    assert front[60] > STOP_X + 10.0
+
+
+def test_yellow_stops_only_those_that_can_stop_gently() -> None:
+    """Far back at 10 m/s (38 m to the line, 17 m to stop at 3 m/s^2): stops. Close at 15 m/s
+    (8 m to the line, 38 m needed): goes through."""
+    cars = [(0.0, 10.0), (30.0, 15.0)]
+    front = _front_x(_log(_lights([LightState.YELLOW] * NUM_STEPS), cars))
+    assert front[0].max() <= STOP_X + 0.05
+    assert front[1, 30] > STOP_X + 20.0
+
+
+def test_a_red_light_of_another_lane_stops_no_one_going_straight() -> None:
+    """The red is the left turn's (lane 1), whose stop point the straight car passes over."""
+    front = _front_x(_log(_lights([LightState.RED] * NUM_STEPS, lane=1), [(0.0, 10.0)]))[0]
+    assert front[60] > STOP_X + 10.0
