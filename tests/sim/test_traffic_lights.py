@@ -1,13 +1,17 @@
-"""Reactive agents obey a log's traffic lights: they stop before a red one on their path, go on
-green, stop for yellow only where they can do so gently, and ignore a light of another lane."""
+"""Traffic lights in closed loop: reactive agents stop before a red one on their path, go on
+green, stop for yellow only where they can do so gently, and ignore a light of another lane; the
+episode record counts the red lights the ego drove through."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
 from tpp.maps.lanes import LaneMap
+from tpp.metrics.rollout import episode_metrics, red_light_violations
 from tpp.sim.closed_loop import SimConfig, Simulation
-from tpp.types import AgentType, LightState, SceneLog, State, TrafficLights
+from tpp.types import AgentType, LightState, Rollout, SceneLog, State, TrafficLights
 
 DT = 0.1
 NUM_STEPS = 150
@@ -92,3 +96,51 @@ def test_a_red_light_of_another_lane_stops_no_one_going_straight() -> None:
     """The red is the left turn's (lane 1), whose stop point the straight car passes over."""
     front = _front_x(_log(_lights([LightState.RED] * NUM_STEPS, lane=1), [(0.0, 10.0)]))[0]
     assert front[60] > STOP_X + 10.0
+
+
+# ---------------------------------------------------------------- the red-light metric
+
+
+def _rollout(lights: TrafficLights, y: float = 0.0, yaw: float = 0.0) -> Rollout:
+    """The ego driving at 10 m/s along +x (or the way `yaw` says) from x = 20 for 3 s, its front
+    reaching the stop point at step 18."""
+    steps = 31
+    ego = np.zeros((steps, 4))
+    ego[:, State.X] = 20.0 + np.cos(yaw) * 10.0 * DT * np.arange(steps)
+    ego[:, State.Y] = y
+    ego[:, State.V] = 10.0
+    ego[:, State.YAW] = yaw
+    return Rollout(
+        ego=ego,
+        ego_extent=np.array([4.0, 2.0]),
+        ego_accel=np.zeros(steps - 1),
+        ego_yaw_rate=np.zeros(steps - 1),
+        agents=np.zeros((0, steps, 4)),
+        agent_valid=np.zeros((0, steps), bool),
+        agent_extent=np.zeros((0, 2)),
+        agent_kind=np.zeros(0, int),
+        dt=DT,
+        lane_map=_log(_lights([LightState.RED] * NUM_STEPS), []).lane_map,
+        route=None,
+        plan_ms=np.zeros(0),
+        traffic_lights=TrafficLights(lights.stop_point, lights.lane, lights.state[:, :steps]),
+    )
+
+
+def test_red_light_violations_count_the_reds_driven_through() -> None:
+    red, green = [LightState.RED] * NUM_STEPS, [LightState.GREEN] * NUM_STEPS
+    turned_red = [LightState.GREEN] * 18 + [LightState.RED] * (NUM_STEPS - 18)
+    assert episode_metrics(_rollout(_lights(red)))["red_light_violations"] == 1
+    assert episode_metrics(_rollout(_lights(green)))["red_light_violations"] == 0
+    assert red_light_violations(_rollout(_lights(turned_red))) == 1  # red as it crossed
+    assert red_light_violations(_rollout(_lights(red, lane=-1))) == 1  # lane unknown
+    assert red_light_violations(_rollout(_lights(red), y=4.0)) == 0  # the lane beside it
+    assert red_light_violations(_rollout(_lights(red), yaw=np.pi)) == 0  # driving away from it
+    two = TrafficLights(
+        np.array([[STOP_X, 0.0], [STOP_X, 0.0]]),
+        np.array([0, 1]),
+        np.array([[int(LightState.RED)] * NUM_STEPS, [int(LightState.GREEN)] * NUM_STEPS]),
+    )
+    assert red_light_violations(_rollout(two)) == 1
+    no_lights = replace(_rollout(_lights(red)), traffic_lights=None)
+    assert episode_metrics(no_lights)["red_light_violations"] == 0

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from tpp.geometry import box_corners, box_gap, boxes_overlap
+from tpp.geometry import box_corners, box_gap, boxes_overlap, wrap_angle
 from tpp.maps.polyline import project
-from tpp.types import Rollout, State
+from tpp.types import LightState, Rollout, State
 
 APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
 CLOSE_GAP = 0.5  # [m] a step with another road user's box nearer than this is a close call
 GAP_CAP = 10.0  # [m] clearances are capped at this (and "no one near" reads as it)
+STOP_LINE_HALF_WIDTH = 2.0  # [m] a stop line's reach either side of its stop point (lane unknown)
+STOP_LINE_HEADING = np.radians(60.0)  # [rad] an ego heading this near a light's lane faces it
 
 
 def contacts(rollout: Rollout) -> np.ndarray:
@@ -142,10 +144,49 @@ def progress_along(positions: np.ndarray, route: np.ndarray | None) -> float:
     return float(s[1] - s[0])
 
 
+def red_light_violations(rollout: Rollout) -> int:
+    """How many traffic lights the ego's front crossed the stop line of while red (0 without
+    lights). A stop line runs across the light's lane at its stop point, half the lane's width
+    either side (`STOP_LINE_HALF_WIDTH` where the lane is unknown, across the ego's heading),
+    and is crossed by a front driving the lane's way (within `STOP_LINE_HEADING`) from before it
+    to on or past it between two steps, the light red at the second."""
+    lights = rollout.traffic_lights
+    if lights is None or lights.num_lights == 0:
+        return 0
+    ego = rollout.ego
+    yaw = ego[:, State.YAW]
+    front = ego[:, :2] + 0.5 * rollout.ego_extent[0] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+    heading = np.full(lights.num_lights, np.nan)
+    half_width = np.full(lights.num_lights, STOP_LINE_HALF_WIDTH)
+    lane_map = rollout.lane_map
+    if lane_map is not None:
+        for light in np.flatnonzero(lights.lane >= 0):
+            lane = int(lights.lane[light])
+            _, _, lane_heading = project(lights.stop_point[light][None], lane_map.centerlines[lane])
+            heading[light] = lane_heading[0]
+            half_width[light] = 0.5 * lane_map.widths[lane]
+    known = np.isfinite(heading)[:, None]
+    line_heading = np.where(known, heading[:, None], yaw[None])  # (L, T + 1)
+    rel = front[None] - lights.stop_point[:, None]  # (L, T + 1, 2)
+    cos, sin = np.cos(line_heading), np.sin(line_heading)
+    along = rel[..., 0] * cos + rel[..., 1] * sin
+    across = rel[..., 1] * cos - rel[..., 0] * sin
+    facing = ~known | (np.abs(wrap_angle(yaw[None] - line_heading)) < STOP_LINE_HEADING)
+    crossed = (
+        (along[:, :-1] < 0.0)
+        & (along[:, 1:] >= 0.0)
+        & (np.abs(across[:, 1:]) <= half_width[:, None])
+        & facing[:, 1:]
+        & (lights.state[:, 1 : ego.shape[0]] == LightState.RED)
+    )
+    return int(crossed.any(axis=1).sum())
+
+
 def episode_metrics(rollout: Rollout) -> dict[str, float]:
     """Named metrics of one episode. Rates are percent of simulated steps; `close_rate` counts
     the steps with another road user's box nearer than `CLOSE_GAP` (contact included) and
-    `min_clearance_m` is the smallest gap to one (`clearance`)."""
+    `min_clearance_m` is the smallest gap to one (`clearance`); `red_light_violations` counts
+    the red lights the ego drove through (`red_light_violations`, 0 without lights)."""
     collided = collision_steps(rollout)
     offroad = offroad_steps(rollout)
     gap = clearance(rollout)
@@ -164,6 +205,7 @@ def episode_metrics(rollout: Rollout) -> dict[str, float]:
         "min_clearance_m": float(gap.min()),
         "coverage": coverage(rollout.ego[:, :2]),
         "progress_m": route_progress(rollout),
+        "red_light_violations": red_light_violations(rollout),
         "mean_speed": float(speed.mean()),
         "jerk_rms": float(np.sqrt(np.mean(jerk**2))),
         "lat_accel_rms": float(np.sqrt(np.mean(lat_accel**2))),
