@@ -13,7 +13,7 @@ import pytest
 
 from tpp.data.logs import ROUTE_AHEAD, candidate_egos, lane_route, scene_at, smooth_tracks
 from tpp.data.scenarionet import UnsafePickleError, load_scenarionet, restricted_load
-from tpp.data.sources import iter_sources, load_log
+from tpp.data.sources import expand_sources, iter_sources, load_log, load_scene
 from tpp.maps.lanes import LaneMap
 from tpp.types import AgentType, SceneLog, State
 
@@ -303,3 +303,65 @@ def test_episodes_of_one_scene_read_it_once_and_cannot_change_it(shared_data: Pa
     assert as_other.ids[as_other.ego_index] == other and as_other.states is first.states
     with pytest.raises(ValueError, match="read-only"):
         first.states[0, 0, State.X] += 1.0
+
+
+# ---------------------------------------------------------------- CommonRoad planning problems
+
+
+def _two_problems(folder: Path) -> tuple[Path, tuple[float, ...]]:
+    """A CommonRoad file of planning problems 5 (the first) and 9 (starting at the second state
+    returned), written with commonroad-io's writer."""
+    pytest.importorskip("commonroad")
+    from test_commonroad import _problem, _write
+
+    second_start = (60.0, 0.0, 5.0, 0.0)
+    problems = [_problem(9, second_start, goal_at=(250.0, 0.0)), _problem(5, goal_at=(150.0, 0.0))]
+    return _write(folder / "two_problems.xml", 0.1, problems=problems), second_start
+
+
+def test_a_file_source_names_its_planning_problem(tmp_path: Path) -> None:
+    path, second_start = _two_problems(tmp_path)
+    assert iter_sources(f"{path}?problem=9") == [f"{path}?problem=9"]
+    assert iter_sources(tmp_path) == [str(path)]  # a folder: each file's first problem
+    assert expand_sources([f"{path}?problem=9", str(tmp_path)]) == [f"{path}?problem=9", str(path)]
+    assert load_log(path).metadata["planning_problem"] == 5
+    for which in ("9", "1"):  # the id, the index in id order
+        log = load_log(f"{path}?problem={which}")
+        assert log.metadata["planning_problem"] == 9
+        np.testing.assert_allclose(log.states[log.ego_index, 0], second_start)
+    scene = load_scene(f"{path}?problem=9", step=0)
+    assert (scene.ego.x, scene.ego.speed) == pytest.approx(second_start[::2])
+    with pytest.raises(ValueError, match="the ids present are 5, 9"):
+        load_log(f"{path}?problem=7")
+
+
+@pytest.mark.parametrize(
+    ("source", "message"),
+    [
+        ("two_problems.xml?problm=9", r"unknown key 'problm' \(a file takes problem=\)"),
+        ("two_problems.xml?problem=", "problem= needs a value"),
+        ("two_problems.xml?problem=5&problem=9", "problem= is given twice"),
+        ("scene.pkl?problem=1", r"only a CommonRoad file \(.xml, .xml.gz\) takes a query"),
+        ("?problem=1", "only a CommonRoad file"),  # the folder itself
+        ("missing.xml.gz?problem=1", "no such file"),
+    ],
+)
+def test_a_bad_file_query_is_refused_by_name(tmp_path: Path, source: str, message: str) -> None:
+    _two_problems(tmp_path)
+    with pytest.raises(ValueError, match=message):
+        iter_sources(f"{tmp_path}/{source}")
+
+
+def test_the_episode_record_carries_the_planning_problem(tmp_path: Path) -> None:
+    from tpp.eval.runner import EvalConfig, evaluate, read_records
+    from tpp.sim.closed_loop import SimConfig
+
+    path, _ = _two_problems(tmp_path)
+    sources = [f"{path}?problem=5", f"{path}?problem=9"]
+    evaluate(
+        sources, ["tpp"], "cv", tmp_path / "out", EvalConfig(sim=SimConfig(duration=0.3, spawn=0))
+    )
+    records = read_records(tmp_path / "out" / "episodes.jsonl")
+    assert sorted(record["source"] for record in records) == sources
+    assert len({record["key"] for record in records}) == 2  # resumed per problem
+    assert all("error" not in record for record in records), records

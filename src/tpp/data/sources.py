@@ -1,7 +1,9 @@
 """Scene sources: every `SRC` of the command line resolved in one place.
 
 `SRC` is `synthetic:NAME?seed=S`, `contingency:FAMILY?seed=S&count=N[&map=SRC]`, a ScenarioNet
-`.pkl` or CommonRoad `.xml` / `.xml.gz` file, or a directory of such files.
+`.pkl` or CommonRoad `.xml` / `.xml.gz` file, or a directory of such files. A CommonRoad file may
+name one of its planning problems, `FILE.xml?problem=ID` (an id, else an index in id order); without
+it (and for every file of a directory) the file's first problem, the lowest id.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from tpp.data.synthetic import parse_source
 from tpp.types import AgentType, Scene, SceneError, SceneLog, State, scene_context
 
 LOG_SUFFIXES = (".pkl", ".xml", ".xml.gz")
+COMMONROAD_SUFFIXES = (".xml", ".xml.gz")
+FILE_QUERY_KEYS = ("problem",)  # what `FILE?KEY=V` may set (CommonRoad files only)
 SYNTHETIC_PREFIX = "synthetic:"
 DEFAULT_STEP = 9  # the log step a file source is planned at: 1 s of history at 10 Hz
 
@@ -60,9 +64,47 @@ def naming_the_source(source: str | Path) -> Iterator[None]:
         raise SceneError(f"{source}: {error}") from None
 
 
+def split_file_source(source: str | Path) -> tuple[Path, dict[str, str]]:
+    """A file source's path and its query: `FILE.xml?problem=ID` (or `.xml.gz`) names one planning
+    problem of a CommonRoad file. A query on anything else, a key not in `FILE_QUERY_KEYS`, a key
+    twice or without a value is an error that names it. A file whose name holds `?` is itself."""
+    text = str(source)
+    if "?" not in text or Path(text).is_file():
+        return Path(text), {}
+    path_text, query = text.split("?", 1)
+    if not path_text.lower().endswith(COMMONROAD_SUFFIXES):
+        raise ValueError(
+            f"scene source {text!r}: only a CommonRoad file ({', '.join(COMMONROAD_SUFFIXES)}) "
+            "takes a query (FILE.xml?problem=ID)"
+        )
+    params: dict[str, str] = {}
+    for item in query.split("&"):
+        key, _, value = item.partition("=")
+        if key not in FILE_QUERY_KEYS:
+            known = ", ".join(f"{name}=" for name in FILE_QUERY_KEYS)
+            raise ValueError(f"scene source {text!r}: unknown key {key!r} (a file takes {known})")
+        if key in params:
+            raise ValueError(f"scene source {text!r}: {key}= is given twice")
+        if not value.strip():
+            raise ValueError(
+                f"scene source {text!r}: {key}= needs a value (a planning problem id or index)"
+            )
+        params[key] = value.strip()
+    return Path(path_text), params
+
+
 def load_log(path: str | Path, **kwargs) -> SceneLog:
-    """A `SceneLog` from a ScenarioNet `.pkl` or a CommonRoad `.xml` / `.xml.gz` file."""
-    path = Path(path)
+    """A `SceneLog` from a ScenarioNet `.pkl` or a CommonRoad `.xml` / `.xml.gz` file, the latter
+    with the planning problem its `?problem=ID` query names (`split_file_source`); `kwargs` go to
+    the file's reader."""
+    source = str(path)
+    path, query = split_file_source(path)
+    if "problem" in query:
+        if str(kwargs.get("problem", query["problem"])) != query["problem"]:
+            raise ValueError(
+                f"{source}: problem={kwargs['problem']!r} differs from the source's ?problem="
+            )
+        kwargs["problem"] = query["problem"]
     if path.is_dir():
         raise ValueError(f"{path} is a folder: name one scene file in it (tpp eval takes folders)")
     if not path.is_file():
@@ -94,8 +136,13 @@ def traffic_speed(log: SceneLog, quantile: float = 85.0) -> float:
 
 
 def iter_sources(src: str | Path) -> list[str]:
-    """The log files a source names: the file itself, or a directory's log files (sorted)."""
-    path = Path(src)
+    """The log files a source names: the file itself (with its `?problem=` query, if any), or a
+    directory's log files (sorted)."""
+    path, query = split_file_source(src)
+    if query:
+        if not path.is_file():
+            raise ValueError(f"scene source {str(src)!r}: no such file {str(path)!r}")
+        return [str(src)]
     if path.is_dir():
         files = [p for p in path.iterdir() if p.is_file() and p.name.lower().endswith(LOG_SUFFIXES)]
         if not files:
