@@ -399,7 +399,15 @@ def _highway(args: argparse.Namespace) -> int:
     config = HighwayConfig(
         env_id=args.env, planner=args.planner, predictor=args.predictor, duration=args.duration
     )
-    records = evaluate_highway(config, args.episodes, args.seed)
+    crashes: list[bool] = []
+    with tqdm(total=args.episodes, desc="episodes", unit="ep") as bar:
+
+        def finished(record: dict) -> None:
+            crashes.append(bool(record["has_crash"]))
+            bar.set_postfix_str(f"{sum(crashes)} crashed", refresh=False)
+            bar.update(1)
+
+        records = evaluate_highway(config, args.episodes, args.seed, on_result=finished)
     summary = {
         "env": args.env,
         "planner": args.planner,

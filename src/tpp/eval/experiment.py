@@ -25,9 +25,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+import numpy as np
+from tqdm import tqdm
+
 from tpp.bench import predictor_ms, run_benchmarks
 from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.sources import expand_sources
+from tpp.eval.report import current_commit, version_line
 from tpp.eval.runner import (
     SUMMARY_KEYS,
     EvalConfig,
@@ -40,6 +44,7 @@ from tpp.io import DEFAULT_DATA_DIR, atomic_path, write_json
 from tpp.metrics.stats import paired_difference
 from tpp.registry import make_predictor
 from tpp.sim.closed_loop import SimConfig
+from tpp.viz.plot import pyplot
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +152,14 @@ def closed_loop_sources(config: ExperimentConfig, folder: str) -> list[str]:
     return sources
 
 
+def closed_loop_scenes(config: ExperimentConfig) -> dict[str, list[str]]:
+    """`{dataset: the scenes its closed loop drives}` (`closed_loop_sources`)."""
+    return {
+        dataset: closed_loop_sources(config, folder)
+        for dataset, (folder, _, _) in _datasets(config).items()
+    }
+
+
 def _datasets(config: ExperimentConfig) -> dict[str, tuple[str, bool, float]]:
     if config.quick:
         return {"synthetic": ("synthetic", False, QUICK_DURATION)}
@@ -207,9 +220,22 @@ def closed_loop_table(
         )
         for name in predictors:
             run_dir = _run_dir(out, folder, name, suffix)
-            summary = evaluate(
-                sources, list(planners), name, run_dir, eval_config, workers=config.workers
-            )
+            with tqdm(desc=f"{dataset} {name}{suffix}", unit="ep", leave=False) as bar:
+
+                def start(todo: int, done: int, bar=bar) -> None:
+                    bar.total = todo
+                    bar.refresh()
+
+                summary = evaluate(
+                    sources,
+                    list(planners),
+                    name,
+                    run_dir,
+                    eval_config,
+                    workers=config.workers,
+                    on_result=lambda record, bar=bar: bar.update(1),
+                    on_start=start,
+                )
             table.setdefault(dataset, {})[name] = summary
     return table
 
@@ -297,8 +323,6 @@ def run_paper(config: ExperimentConfig, out: str | Path) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     steps = ["Table II", "Table III", "Table IV", "Table V"]
-    from tqdm import tqdm
-
     results: dict = {}
     with tqdm(steps, desc="experiment paper", unit="table") as bar:
         for step in bar:
@@ -315,10 +339,11 @@ def run_paper(config: ExperimentConfig, out: str | Path) -> Path:
             else:
                 results["runtime"] = runtime_table(config, out)
 
-    save_closed_loop_chart(results["closed_loop"], out / "table3_collision.png")
+    scenes = closed_loop_scenes(config)
+    save_closed_loop_chart(results["closed_loop"], out / "table3_collision.png", config, scenes)
     report = out / "report.md"
     with atomic_path(report) as tmp:
-        Path(tmp).write_text(render_report(results, config))
+        Path(tmp).write_text(render_report(results, config, scenes))
     return report
 
 
@@ -351,7 +376,7 @@ def prediction_markdown(table: dict[str, dict[str, dict]]) -> str:
                 )
             metrics = [f"{result[m]:.3f}" for m in PREDICTION_METRICS]
             lines.append(_cells([dataset, name, *metrics, ratio, str(result["num_samples"])]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def _summary_cells(row: dict, with_plan_time: bool) -> list[str]:
@@ -373,7 +398,7 @@ def closed_loop_markdown(table: dict[str, dict[str, dict]]) -> str:
             for planner, row in summary.items():
                 cells = _summary_cells(row, with_plan_time=True)
                 lines.append(_cells([dataset, predictor, planner, *cells]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def closed_loop_verdicts(paired: dict[str, dict[str, dict]]) -> str:
@@ -404,7 +429,7 @@ def closed_loop_verdicts(paired: dict[str, dict[str, dict]]) -> str:
                 cells = [_interval(metrics[m]) for m in names]
                 pairs = str(metrics["collision_rate"]["pairs"])
                 lines.append(_cells([dataset, predictor, baseline.upper(), *cells, pairs]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def _interval(result: dict[str, float]) -> str:
@@ -445,7 +470,7 @@ def conditioning_markdown(result: dict) -> str:
                     continue
                 cells = _summary_cells(row, with_plan_time=False)
                 lines.append(_cells([dataset, variant, *cells]))
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def runtime_markdown(runtime: dict[str, float]) -> str:
@@ -476,23 +501,55 @@ def runtime_markdown(runtime: dict[str, float]) -> str:
                 ["closed loop (kinematic)", f"{runtime['sim_realtime_factor']:.1f}× real time", "–"]
             )
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
-def render_report(results: dict, config: ExperimentConfig) -> str:
-    scenes = "a synthetic scene (quick run)" if config.quick else f"the data under `{config.data}`"
-    seeds = ",".join(str(s) for s in config.seeds)
-    sections = [
-        "# The paper's experiments on the data at hand\n",
-        f"Made by `tpp experiment paper` on {scenes}; closed loop with reactive agents, "
-        f"{config.spawn} spawned, replanning every {config.replan_interval} s, seeds {seeds}"
+def scene_list(sources: list[str], shown: int = 6) -> str:
+    """`sources` by file name, the first `shown` of them: "3 scenes: a.json, b.json, c.json"."""
+    names = [Path(source).name if Path(source).suffix else source for source in sources]
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return f"{len(names)} scene{'s' if len(names) != 1 else ''}: {', '.join(names[:shown])}{more}"
+
+
+def experiment_header(config: ExperimentConfig, scenes: dict[str, list[str]]) -> str:
+    """What `tpp experiment paper` ran, for the top of `report.md`: the package version and
+    commit, the closed loop's scenes per dataset, planners, predictors, seeds and settings."""
+    data = "a synthetic scene (quick run)" if config.quick else f"the data under `{config.data}`"
+    egos = "every qualifying vehicle as the ego" if config.all_egos else "the logged ego"
+    lines = [
+        "# The paper's experiments on the data at hand",
+        "",
+        f"Made by `tpp experiment paper` with {version_line()} on {data}.",
+        "",
+        "- closed-loop scenes: "
+        + "; ".join(f"{dataset} {scene_list(found)}" for dataset, found in scenes.items()),
+        "- planners: " + ", ".join(p.upper() for p in config.planners),
+        "- predictors: closed loop (Table III) "
+        + ", ".join(config.closed_loop_predictors)
+        + "; open loop (Table II) "
+        + ", ".join(config.prediction_predictors)
+        + f"; ego-conditioning (Table IV) {config.conditioning_predictor}",
+        "- seeds: " + ", ".join(str(seed) for seed in config.seeds),
+        f"- closed loop: reactive agents, {config.spawn} spawned, replanning every "
+        f"{config.replan_interval} s"
         + (
             ""
             if config.quick
-            else f", {config.ngsim_scenes or 'all'} NGSIM scenes, nuScenes "
-            + ("every qualifying vehicle as the ego" if config.all_egos else "the logged ego")
-        )
-        + ".\n",
+            else f"; nuScenes: {egos}; NGSIM: {config.ngsim_scenes or 'all'} scenes"
+        ),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def render_report(
+    results: dict, config: ExperimentConfig, scenes: dict[str, list[str]] | None = None
+) -> str:
+    """The report's Markdown: what was run (`experiment_header`; `scenes` per dataset, by
+    default the closed loop's), then Tables II to V."""
+    scenes = closed_loop_scenes(config) if scenes is None else scenes
+    sections = [
+        experiment_header(config, scenes),
         "## Table II: open-loop prediction [m], validation scenes, moving vehicles, 2 s\n",
         prediction_markdown(results["prediction"]),
         "## Table III: closed loop\n",
@@ -512,29 +569,62 @@ def render_report(results: dict, config: ExperimentConfig) -> str:
     return "\n".join(sections)
 
 
-def save_closed_loop_chart(table: dict[str, dict[str, dict]], path: Path) -> None:
-    """Collision rate per planner, grouped by (dataset, predictor)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
+def closed_loop_chart(
+    table: dict[str, dict[str, dict]],
+    config: ExperimentConfig,
+    scenes: dict[str, list[str]] | None = None,
+):
+    """Table III's collision rate per planner, grouped by (dataset, predictor), as a matplotlib
+    figure titled and captioned with the settings it came from (scenes, seeds, predictors)."""
+    plt = pyplot()
+    scenes = {} if scenes is None else scenes
     groups = [(d, p, s) for d, by_predictor in table.items() for p, s in by_predictor.items()]
     planners = sorted({planner for _, _, s in groups for planner in s}, key=planner_order)
     width = 0.8 / max(len(planners), 1)
-    figure, axes = plt.subplots(figsize=(max(4.0, 1.4 * len(groups) + 1), 3.2))
+    figure, axes = plt.subplots(figsize=(max(6.0, 1.4 * len(groups) + 2), 4.0), dpi=120)
     x = np.arange(len(groups))
+    values_seen = []
     for i, planner in enumerate(planners):
         values = [s.get(planner, {}).get("collision_rate", np.nan) for _, _, s in groups]
-        axes.bar(x + (i - (len(planners) - 1) / 2) * width, values, width, label=planner.upper())
+        values_seen += values
+        bars = axes.bar(
+            x + (i - (len(planners) - 1) / 2) * width, values, width, label=planner.upper()
+        )
+        axes.bar_label(bars, fmt="%.2f", fontsize=6)
     axes.set_xticks(x, [f"{d}\n{p}" for d, p, _ in groups], fontsize=7)
-    axes.set_ylabel("collision [% of steps]")
-    axes.legend(fontsize=7)
-    figure.tight_layout()
+    axes.set_xlabel("dataset / predictor")
+    axes.set_ylabel("collision [% of simulated steps]")
+    finite = [v for v in values_seen if np.isfinite(v)]
+    axes.set_ylim(0.0, max(finite) * 1.2 if finite and max(finite) > 0 else 1.0)
+    axes.set_title("Table III: collision rate in closed loop", fontsize=10)
+    if planners:
+        axes.legend(fontsize=7, title="planner", title_fontsize=7)
+    counts = ", ".join(
+        f"{dataset} {len(found)} scene{'s' if len(found) != 1 else ''}"
+        for dataset, found in scenes.items()
+    )
+    caption = (
+        (f"{counts}; " if counts else "")
+        + f"seeds {', '.join(str(seed) for seed in config.seeds)}; predictors "
+        + f"{', '.join(config.closed_loop_predictors)}; reactive agents, {config.spawn} spawned, "
+        + f"replanning every {config.replan_interval} s; {version_line()}"
+    )
+    figure.text(0.5, 0.01, caption, ha="center", va="bottom", fontsize=7, wrap=True)
+    figure.tight_layout(rect=(0, 0.05, 1, 1))
+    return figure
+
+
+def save_closed_loop_chart(
+    table: dict[str, dict[str, dict]],
+    path: Path,
+    config: ExperimentConfig,
+    scenes: dict[str, list[str]] | None = None,
+) -> None:
+    """`closed_loop_chart` as a PNG (written atomically)."""
+    figure = closed_loop_chart(table, config, scenes)
     with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=120)
-    plt.close(figure)
+        figure.savefig(tmp, format="png")
+    pyplot().close(figure)
 
 
 def planner_order(name: str) -> int:
@@ -606,17 +696,6 @@ class Manifest:
             settings=data.get("settings", {}),
             out=data.get("out", ""),
         )
-
-
-def current_commit() -> str:
-    """The checkout's HEAD commit, or "" where git cannot tell."""
-    try:
-        done = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return ""
-    return done.stdout.strip()
 
 
 def commit_warning(manifest: Manifest, head: str) -> str:

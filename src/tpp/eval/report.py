@@ -6,6 +6,7 @@ records have it (`tpp.metrics.score`), and the planning time."""
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -195,9 +196,31 @@ def write_report(
         )
 
 
+def current_commit() -> str:
+    """The git commit (HEAD) of the checkout the package runs from, or "" where git cannot tell
+    (an install outside a checkout, no git)."""
+    try:
+        done = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).parent,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+    return done.stdout.strip()
+
+
+def version_line() -> str:
+    """The package version and, in a checkout, its commit: "tpp 0.3.0 (commit 0123456789ab)"."""
+    commit = current_commit()
+    return f"tpp {__version__}" + (f" (commit {commit[:12]})" if commit else "")
+
+
 def run_header(records: list[dict], predictor: str, simulator: str) -> str:
     """What an evaluation ran, for the top of `summary.md`: simulator, predictor, planners, seeds,
-    scenes and the package version."""
+    scenes, the package version and commit."""
     sources = sorted({record["source"] for record in records})
     planners = sorted({record["planner"] for record in records})
     seeds = sorted({record["seed"] for record in records})
@@ -205,7 +228,7 @@ def run_header(records: list[dict], predictor: str, simulator: str) -> str:
     more = f" and {len(sources) - 10} more" if len(sources) > 10 else ""
     return (
         f"# tpp eval: {simulator} simulator, predictor {predictor or '-'}\n\n"
-        f"tpp {__version__}; planners {', '.join(planners)}; seeds {', '.join(map(str, seeds))}; "
+        f"{version_line()}; planners {', '.join(planners)}; seeds {', '.join(map(str, seeds))}; "
         f"{len(records)} episodes on {len(sources)} scenes: {shown}{more}. Rates are percent of "
         "simulated steps (crash rate: of episodes); settings in settings.json.\n\n"
     )
