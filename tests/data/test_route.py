@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from tpp.data.logs import ROUTE_AHEAD, ROUTE_JOIN, ego_route, extend_route
+from tpp.data.logs import ROUTE_AHEAD, ROUTE_JOIN, ego_route, extend_route, scene_at
 from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import arc_length, interpolate
 from tpp.metrics.rollout import progress_along
@@ -115,12 +115,15 @@ def test_a_stationary_ego_gets_a_route_along_the_lanes() -> None:
     assert progress_along(_along_lanes(lane_map, 40.0), route) == pytest.approx(40.0, abs=0.5)
 
 
-def test_a_stated_route_is_kept() -> None:
+def test_a_stated_route_is_followed_then_runs_on_and_the_goal_stays() -> None:
     lane_map = _bend_map()
-    stated = np.array([[0.0, 0.0], [15.0, 0.0]])
-    log = _log(lane_map, track_m=10.0)
-    log = replace(log, route=stated)
-    np.testing.assert_array_equal(ego_route(log, 0, 0), stated)
+    stated = np.array([[0.0, 0.0], [5.0, 0.0], [15.0, 0.0]])  # a goal region's route, say
+    log = replace(_log(lane_map, track_m=10.0), route=stated, goal=np.array([15.0, 0.0]))
+    route = ego_route(log, 0, 0)
+    np.testing.assert_array_equal(route[:3], stated)
+    assert arc_length(route)[-1] >= 15.0 + ROUTE_AHEAD
+    assert progress_along(_along_lanes(lane_map, 40.0), route) == pytest.approx(40.0, abs=0.5)
+    np.testing.assert_array_equal(scene_at(log, 0).goal, [15.0, 0.0])
 
 
 def test_extend_route_leaves_a_long_enough_path_alone() -> None:

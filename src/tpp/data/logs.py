@@ -123,14 +123,14 @@ def ego_route(
     log: SceneLog, ego_index: int, step: int, goal: np.ndarray | None = None
 ) -> np.ndarray:
     """`(num_points, 2)` the path the ego should drive from log step `step`: the log's route for the
-    logged ego when it has one (a CommonRoad goal region's, which ends where the region says); else
-    its logged future when it moves; else along the lanes (to the goal's lane, or following the
-    straightest successors); else a straight line of `ROUTE_AHEAD` toward the goal or along its
-    heading. A logged future or lane route runs on `ROUTE_AHEAD` past its end (`extend_route`), so
-    a drive longer than the log is measured whole."""
-    if ego_index == log.ego_index and log.route is not None:
-        return np.asarray(log.route, dtype=float)
+    logged ego when it has one (a CommonRoad goal region's); else its logged future when it moves;
+    else along the lanes (to the goal's lane, or following the straightest successors); else a
+    straight line of `ROUTE_AHEAD` toward the goal or along its heading. Each runs on `ROUTE_AHEAD`
+    past its end (`extend_route`), so a drive longer than the log, or past its goal, is measured
+    whole; the goal itself stays where the log puts it."""
     lane_map = log.lane_map
+    if ego_index == log.ego_index and log.route is not None:
+        return extend_route(np.asarray(log.route, dtype=float), lane_map)
     start = log.states[ego_index, step, :2]
     yaw = float(log.states[ego_index, step, State.YAW])
     future = _dedupe(log.states[ego_index, step:, :2][log.valid[ego_index, step:]])
