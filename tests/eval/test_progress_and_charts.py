@@ -5,7 +5,14 @@ from __future__ import annotations
 
 from tpp.cli import main
 from tpp.eval.experiment import closed_loop_chart, experiment_header, quick_config
-from tpp.eval.report import current_commit, run_header, version_line
+from tpp.eval.report import (
+    BAR_CHART_METRICS,
+    current_commit,
+    run_caption,
+    run_header,
+    save_bar_charts,
+    version_line,
+)
 from tpp.viz.plot import pyplot
 
 
@@ -57,3 +64,20 @@ def test_the_report_and_summary_start_with_what_was_run():
     else:
         assert "commit" not in version_line()
     assert version_line() in summary_header
+
+
+def test_the_eval_bar_charts_carry_the_run_settings(tmp_path, monkeypatch):
+    plt = pyplot()
+    closed = []
+    monkeypatch.setattr(plt, "close", closed.append)
+    records = [{"source": "x/a.json", "planner": "tpp", "seed": 2}]
+    summary = {"tpp": {metric: 0.0 for metric in BAR_CHART_METRICS}}
+    save_bar_charts(summary, tmp_path, BAR_CHART_METRICS, run_caption(records, "cv", "builtin"))
+    assert len(closed) == 1 + len(BAR_CHART_METRICS)
+    for figure in closed:
+        caption = "\n".join(t.get_text() for t in figure.texts)
+        assert "builtin simulator, predictor cv, 1 episodes on 1 scenes, seeds 2" in caption
+        assert "% of simulated steps" in caption and version_line() in caption
+        assert all(axis.get_title() and axis.get_xlabel() == "planner" for axis in figure.axes)
+        figure.clear()
+    assert (tmp_path / "metrics.png").stat().st_size > 0

@@ -192,7 +192,10 @@ def write_report(
     if summary:
         is_highway = summary_columns(summary) == HIGHWAY_SUMMARY_KEYS
         save_bar_charts(
-            summary, out, HIGHWAY_BAR_CHART_METRICS if is_highway else BAR_CHART_METRICS
+            summary,
+            out,
+            HIGHWAY_BAR_CHART_METRICS if is_highway else BAR_CHART_METRICS,
+            run_caption(records, predictor, simulator),
         )
 
 
@@ -234,11 +237,25 @@ def run_header(records: list[dict], predictor: str, simulator: str) -> str:
     )
 
 
+def run_caption(records: list[dict], predictor: str, simulator: str) -> str:
+    """The settings of an evaluation in one line, for its charts."""
+    num_scenes = len({record["source"] for record in records})
+    seeds = sorted({record["seed"] for record in records})
+    return (
+        f"{simulator} simulator, predictor {predictor or '-'}, {len(records)} episodes on "
+        f"{num_scenes} scenes, seeds {', '.join(map(str, seeds))}; rates in % of simulated "
+        f"steps (crash rate: of episodes); {version_line()}"
+    )
+
+
 def save_bar_charts(
-    summary: dict[str, dict], out: Path, metrics: tuple[str, ...] = BAR_CHART_METRICS
+    summary: dict[str, dict],
+    out: Path,
+    metrics: tuple[str, ...] = BAR_CHART_METRICS,
+    caption: str = "",
 ) -> None:
     """One bar chart per metric (`bar_<metric>.png`, planners side by side) and all of them in
-    one figure (`metrics.png`)."""
+    one figure (`metrics.png`), each with `caption` (the run's settings) below."""
     plt = pyplot()
     planners = list(summary)
     colors = ["tab:red", "tab:blue", "tab:green", "tab:orange"] * len(planners)
@@ -258,7 +275,8 @@ def save_bar_charts(
         figures[f"bar_{metric}.png"] = plt.subplots(figsize=(4, 3), dpi=100)
         bars(figures[f"bar_{metric}.png"][1], metric)
     for name, (fig, _) in figures.items():
-        fig.tight_layout()
+        fig.text(0.5, 0.01, caption, ha="center", va="bottom", fontsize=7, wrap=True)
+        fig.tight_layout(rect=(0, 0.12 if caption else 0, 1, 1))
         with atomic_path(out / name) as tmp:
             fig.savefig(tmp, format="png")
         plt.close(fig)
