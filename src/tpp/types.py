@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from tpp.errors import SceneError
+from tpp.maps.polyline import project
 
 if TYPE_CHECKING:
     from tpp.maps.lanes import LaneMap
@@ -179,6 +180,7 @@ class Scene:
     `lane_map` may be None (no map: grid terminals only, no lane or off-road cost).
     `route`: `(num_points, 2)` polyline the ego should drive along [m], or None.
     `goal`: `(2,)` a goal position [m], or None.
+    `traffic_lights`: the lights as they are now (`state` `(num_lights, 1)`), or None.
     """
 
     ego: EgoState
@@ -190,6 +192,7 @@ class Scene:
     name: str = "scene"
     speed_limit: float = 15.0  # [m/s] default desired speed where the map gives none
     metadata: dict = field(default_factory=dict, compare=False)
+    traffic_lights: TrafficLights | None = None
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.dt) and self.dt > 0):
@@ -450,6 +453,24 @@ class TrafficLights:
     def at(self, step: int) -> np.ndarray:
         """`(num_lights,)` every light's state at log step `step` (the last one past the end)."""
         return self.state[:, min(max(step, 0), self.state.shape[1] - 1)]
+
+    def stop_lines(
+        self, lane_map: LaneMap | None, default_half_width: float = 2.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """`(num_lights,)` each stop line's heading [rad], the way its lane runs at the stop point
+        (NaN where the lane is unknown), and half its width [m]: half its lane's, else
+        `default_half_width`."""
+        heading = np.full(self.num_lights, np.nan)
+        half_width = np.full(self.num_lights, float(default_half_width))
+        if lane_map is not None:
+            for light in np.flatnonzero(self.lane >= 0):
+                lane = int(self.lane[light])
+                _, _, lane_heading = project(
+                    self.stop_point[light][None], lane_map.centerlines[lane]
+                )
+                heading[light] = lane_heading[0]
+                half_width[light] = 0.5 * lane_map.widths[lane]
+        return heading, half_width
 
     def steps(self, first: int, count: int) -> TrafficLights:
         """The lights over log steps `first .. first + count - 1` (the last state held past the

@@ -1,6 +1,6 @@
 """Traffic lights in closed loop: reactive agents stop before a red one on their path, go on
 green, stop for yellow only where they can do so gently, and ignore a light of another lane; the
-episode record counts the red lights the ego drove through."""
+episode record counts the red lights the ego drove through, and the ego's planner stops at one."""
 
 from __future__ import annotations
 
@@ -8,9 +8,11 @@ from dataclasses import replace
 
 import numpy as np
 
+from tpp.config import CostWeights, PlannerConfig
 from tpp.maps.lanes import LaneMap
 from tpp.metrics.rollout import episode_metrics, red_light_violations
-from tpp.sim.closed_loop import SimConfig, Simulation
+from tpp.registry import make_planner
+from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 from tpp.types import AgentType, LightState, Rollout, SceneLog, State, TrafficLights
 
 DT = 0.1
@@ -144,3 +146,29 @@ def test_red_light_violations_count_the_reds_driven_through() -> None:
     assert red_light_violations(_rollout(two)) == 1
     no_lights = replace(_rollout(_lights(red)), traffic_lights=None)
     assert episode_metrics(no_lights)["red_light_violations"] == 0
+
+
+# ---------------------------------------------------------------- the ego's planner
+
+
+def _ego_run(lights: TrafficLights, red_light_weight: float) -> Rollout:
+    """The TPP planner driving the ego from x = 0 at 10 m/s along the lane for 6 s."""
+    log = _log(lights, [])
+    states = log.states.copy()
+    states[0, :, State.X] = 10.0 * DT * np.arange(NUM_STEPS)
+    states[0, :, State.Y] = 0.0
+    states[0, :, State.V] = 10.0
+    config = PlannerConfig(cost=replace(CostWeights(), red_light=red_light_weight))
+    simulation = Simulation.create(
+        replace(log, states=states), SimConfig(duration=6.0, spawn=0, start_step=0)
+    )
+    return rollout(simulation, make_planner("tpp", "kinematic", config))
+
+
+def test_the_ego_stops_at_a_red_light_on_its_route() -> None:
+    red = _lights([LightState.RED] * NUM_STEPS)
+    stopped = _ego_run(red, CostWeights().red_light)
+    front = stopped.ego[:, State.X] + stopped.ego_extent[0] / 2
+    assert red_light_violations(stopped) == 0
+    assert front.max() <= STOP_X + 0.5 and stopped.ego[-1, State.V] < 1.0
+    assert red_light_violations(_ego_run(red, 0.0)) == 1  # the cost alone made it stop

@@ -156,15 +156,7 @@ def red_light_violations(rollout: Rollout) -> int:
     ego = rollout.ego
     yaw = ego[:, State.YAW]
     front = ego[:, :2] + 0.5 * rollout.ego_extent[0] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
-    heading = np.full(lights.num_lights, np.nan)
-    half_width = np.full(lights.num_lights, STOP_LINE_HALF_WIDTH)
-    lane_map = rollout.lane_map
-    if lane_map is not None:
-        for light in np.flatnonzero(lights.lane >= 0):
-            lane = int(lights.lane[light])
-            _, _, lane_heading = project(lights.stop_point[light][None], lane_map.centerlines[lane])
-            heading[light] = lane_heading[0]
-            half_width[light] = 0.5 * lane_map.widths[lane]
+    heading, half_width = lights.stop_lines(rollout.lane_map, STOP_LINE_HALF_WIDTH)
     known = np.isfinite(heading)[:, None]
     line_heading = np.where(known, heading[:, None], yaw[None])  # (L, T + 1)
     rel = front[None] - lights.stop_point[:, None]  # (L, T + 1, 2)

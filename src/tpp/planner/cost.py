@@ -12,13 +12,18 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import box_corners, circle_gaps, circle_reach
+from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
 from tpp.maps.polyline import project, stretch_near
-from tpp.types import EgoStage, EgoTree, ScenarioTree, Scene, StageCosts, State
+from tpp.types import EgoStage, EgoTree, LightState, ScenarioTree, Scene, StageCosts, State
 
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
 ROUTE_MARGIN = 20.0  # [m] the route is projected onto within this of the states (progress only
 # takes differences of arc length, so where the stretch starts does not matter)
+STOP_LINE_RAMP = (
+    1.0  # [m] the red-light penalty rises from 0 this far before a stop line to 1 at it
+)
+STOP_LINE_DECEL = 3.0  # [m/s^2] a yellow light is a stop line when the ego can stop this gently
+STOP_LINE_HEADING = np.radians(60.0)  # [rad] an ego heading this near a light's lane faces it
 
 TERM_NAMES = (
     "collision",
@@ -32,6 +37,7 @@ TERM_NAMES = (
     "jerk",
     "lat_accel",
     "yaw_rate",
+    "red_light",
 )
 
 
@@ -121,7 +127,46 @@ def _equal_stage_terms(
         "jerk": integral("jerk"),
         "lat_accel": integral("lat_accel"),
         "yaw_rate": integral("yaw_rate"),
+        "red_light": red_light_penalty(scene, ego) * dt,
     }
+
+
+def red_light_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
+    """`(N,)` the steps of each node's states `ego` `(N, T, 4)` its front spends at or past a
+    stop line it must stop at, summed (rising from 0 `STOP_LINE_RAMP` before the line to 1 at it).
+
+    The lights are `scene.traffic_lights` as they are now, held over the horizon: a red light,
+    or a yellow one the ego can still stop for at `STOP_LINE_DECEL`, whose stop line lies ahead
+    of the ego's front now. A front is at a line where it lies within the line's half width
+    across it, heading within `STOP_LINE_HEADING` of the line's lane (of the ego's heading now,
+    where the lane is unknown). 0 without lights."""
+    lights = scene.traffic_lights
+    if lights is None or lights.num_lights == 0:
+        return np.zeros(len(ego))
+    heading, half_width = lights.stop_lines(scene.lane_map)
+    heading = np.where(np.isfinite(heading), heading, scene.ego.yaw)  # (L,)
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (L, 2)
+    root = scene.ego
+    root_front = np.array([root.x, root.y]) + 0.5 * root.length * np.array(
+        [np.cos(root.yaw), np.sin(root.yaw)]
+    )
+    room = ((lights.stop_point - root_front) * direction).sum(1)  # (L,) to the line, ahead > 0
+    state = lights.state[:, 0]
+    stops = (room > 0.0) & (
+        (state == LightState.RED)
+        | ((state == LightState.YELLOW) & (room >= root.speed**2 / (2.0 * STOP_LINE_DECEL)))
+    )
+    if not stops.any():
+        return np.zeros(len(ego))
+    yaw = ego[..., State.YAW]  # (N, T)
+    front = ego[..., :2] + 0.5 * root.length * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    rel = front[:, :, None] - lights.stop_point[stops]  # (N, T, L', 2)
+    along = (rel * direction[stops]).sum(-1)
+    across = rel[..., 1] * direction[stops, 0] - rel[..., 0] * direction[stops, 1]
+    facing = np.abs(wrap_angle(yaw[..., None] - heading[stops])) < STOP_LINE_HEADING
+    at_line = facing & (np.abs(across) <= half_width[stops])
+    ramp = np.clip((along + STOP_LINE_RAMP) / STOP_LINE_RAMP, 0.0, 1.0)
+    return np.where(at_line, ramp, 0.0).sum(axis=(1, 2))
 
 
 def pair_reach(ego_tree: EgoTree, ego_extent, agent_extent: np.ndarray, weights: CostWeights):

@@ -249,7 +249,15 @@ class Simulation:
             kind=log.kind[self.tracks[keep]],
             ids=tuple(log.ids[i] for i in self.tracks[keep]),
         )
-        return Scene(ego=ego, agents=agents, route=self.route, goal=log.goal, **scene_context(log))
+        lights = log.traffic_lights
+        return Scene(
+            ego=ego,
+            agents=agents,
+            route=self.route,
+            goal=log.goal,
+            traffic_lights=None if lights is None else lights.steps(state.step, 1),
+            **scene_context(log),
+        )
 
     def needs_plan(self, state: SimState) -> bool:
         every = max(1, round(self.config.replan_interval / self.log.dt))
