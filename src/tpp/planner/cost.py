@@ -19,9 +19,7 @@ from tpp.types import EgoStage, EgoTree, LightState, ScenarioTree, Scene, StageC
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
 ROUTE_MARGIN = 20.0  # [m] the route is projected onto within this of the states (progress only
 # takes differences of arc length, so where the stretch starts does not matter)
-STOP_LINE_RAMP = (
-    1.0  # [m] the red-light penalty rises from 0 this far before a stop line to 1 at it
-)
+STOP_LINE_RAMP = 1.0  # [m] the red-light penalty rises from 0 this far before a line to 1 at it
 STOP_LINE_DECEL = 3.0  # [m/s^2] a yellow light is a stop line when the ego can stop this gently
 STOP_LINE_HEADING = np.radians(60.0)  # [rad] an ego heading this near a light's lane faces it
 
