@@ -172,3 +172,15 @@ def test_the_ego_stops_at_a_red_light_on_its_route() -> None:
     assert red_light_violations(stopped) == 0
     assert front.max() <= STOP_X + 0.5 and stopped.ego[-1, State.V] < 1.0
     assert red_light_violations(_ego_run(red, 0.0)) == 1  # the cost alone made it stop
+
+
+def test_the_planning_scene_of_a_log_holds_its_lights_at_that_step() -> None:
+    """`tpp plan` plans on `scene_at`: the lights as they are at the step it plans from."""
+    from tpp.data.logs import scene_at
+
+    lights = _lights([LightState.GREEN] * 30 + [LightState.RED] * (NUM_STEPS - 30))
+    log = _log(lights, [(0.0, 8.0)])
+    for step, state in ((10, LightState.GREEN), (40, LightState.RED)):
+        scene = scene_at(log, step)
+        assert scene.traffic_lights.state.tolist() == [[int(state)]]
+    assert scene_at(replace(log, traffic_lights=None), 40).traffic_lights is None

@@ -109,12 +109,14 @@ def scene_at(log: SceneLog, step: int, ego_index: int | None = None, num_hist: i
         ids=tuple(i for i, k in zip(log.ids, keep) if k),
     )
     goal = None if log.goal is None else np.asarray(log.goal, dtype=float)
+    lights = log.traffic_lights
     return Scene(
         ego=ego,
         agents=agents,
         route=ego_route(log, ego_index, step, goal),
         goal=goal,
         metadata={"step": step, "ego_id": log.ids[ego_index]},
+        traffic_lights=None if lights is None else lights.steps(step, 1),
         **scene_context(log),
     )
 
