@@ -221,10 +221,11 @@ def test_cli_sim_writes_a_gif(tmp_path):
     assert code == 0 and gif.stat().st_size > 10_000
 
 
-def test_cli_demo(tmp_path):
+def test_cli_demo(tmp_path, capsys):
     from PIL import Image
 
     assert main(["demo", "--out", str(tmp_path), "--duration", "1.0"]) == 0
+    assert "score missing" not in capsys.readouterr().out  # every drive is scored
     with Image.open(tmp_path / "demo.gif") as gif:
         assert gif.size == (1500, 700) and gif.n_frames == 6  # steps 0, 2, ..., 10
     text = (tmp_path / "demo.md").read_text()
@@ -233,6 +234,7 @@ def test_cli_demo(tmp_path):
     assert all(f"| {name} |" in text for name in ("tpp", "ncr", "ncg"))
     assert "one panel per planner: TPP" in text and "NCR" in text and "NCG" in text
     assert "percent of the" in text
+    assert "| planner | score |" in text and "nuPlan-style closed-loop score" in text
 
 
 def test_cli_sim_refuses_a_negative_brake_rate(capsys):

@@ -36,6 +36,7 @@ from tpp.eval.runner import (
 )
 from tpp.io import atomic_path, write_json
 from tpp.metrics.rollout import episode_metrics
+from tpp.metrics.score import episode_score
 from tpp.planner.export import plan_to_dict
 from tpp.registry import (
     PLANNER_HELP,
@@ -346,7 +347,10 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 DEMO_SCENE = "contingency:cut-in?seed=6"  # TPP keeps its speed where NCR and NCG brake hard
-DEMO_COLUMNS = """Columns: collision % and off-road % are percent of the simulated steps (10 Hz) on
+DEMO_COLUMNS = """Columns: score is the nuPlan-style closed-loop score, 0-100 (at-fault collisions,
+the drivable area, direction and progress multiply; time to collision, speed-limit compliance,
+progress against a reference driver and comfort are weighted; docs/score.md); collision % and
+off-road % are percent of the simulated steps (10 Hz) on
 which the ego touched another road user or left the drivable area; coverage is the number of 2 m
 cells the ego's positions cover (BITS); progress [m] is the distance along the route; plan p50 and
 p99 [ms] are percentiles of the planning time per replan (every 0.2 s).
@@ -378,7 +382,10 @@ def _demo(args: argparse.Namespace) -> int:
         )
         config = PlannerConfig(predictor=PredictorConfig(device=args.device))
         result = rollout(simulation, make_planner(name, args.predictor, config))
-        metrics = episode_metrics(result)
+        metrics = {
+            **episode_metrics(result),
+            **episode_score(result, simulation.log, simulation.start),
+        }
         records.append({"planner": name, **metrics, "plan_ms": result.plan_ms.tolist()})
         results[name] = result
     save_side_by_side(results, str(out / "demo.gif"))
