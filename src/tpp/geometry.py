@@ -133,6 +133,13 @@ def _corners_to_edges(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
     return np.sqrt(((offset - nearest) ** 2).sum(-1)).min(axis=(-1, -2))
 
 
+def circumradius(extent: np.ndarray) -> np.ndarray:
+    """Half a box's diagonal [m]: `(..., 2)` length, width -> `(...)`. Boxes whose centres are
+    farther apart than the sum of theirs cannot touch."""
+    extent = np.asarray(extent, dtype=float)
+    return np.hypot(extent[..., 0], extent[..., 1]) / 2
+
+
 def circle_reach(extent: np.ndarray, num_circles: int = 3) -> np.ndarray:
     """How far from a box's centre its covering circles reach [m]: `(..., 2)` -> `(...)`."""
     extent = np.asarray(extent)

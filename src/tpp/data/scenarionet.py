@@ -417,13 +417,8 @@ def _id_list(ids: object) -> list[str]:
 
 def _width(half_widths: object) -> float:
     """A lane's width [m] from its half widths `(P, 2)` [m] (left, right), else the default."""
-    if half_widths is None:
-        return DEFAULT_LANE_WIDTH
-    try:
-        values = np.asarray(half_widths, dtype=float)
-    except (TypeError, ValueError):
-        return DEFAULT_LANE_WIDTH
-    if values.ndim != 2 or values.shape[1] != 2:
+    values = _float_array(half_widths)
+    if values is None or values.ndim != 2 or values.shape[1] != 2:
         return DEFAULT_LANE_WIDTH
     total = values.sum(axis=1)
     total = total[np.isfinite(total) & (total > 0)]
@@ -489,17 +484,24 @@ def _read_lights(
 
 def _stop_point(value: object) -> np.ndarray | None:
     """The xy of a stop point `(>=2,)` (or the first finite row of `(N, >=2)`), or None."""
-    if value is None:
-        return None
-    try:
-        xy = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    xy = _float_array(value)
+    if xy is None:
         return None
     xy = xy.reshape(-1, xy.shape[-1]) if xy.ndim >= 1 and xy.size else np.zeros((0, 2))
     if xy.shape[1] < 2:
         return None
     xy = xy[np.isfinite(xy[:, :2]).all(axis=1), :2]
     return xy[0].copy() if len(xy) else None
+
+
+def _float_array(value: object) -> np.ndarray | None:
+    """`value` as a float array, or None where it is None or holds no numbers."""
+    if value is None:
+        return None
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return None
 
 
 def _int_or_none(value: object) -> int | None:

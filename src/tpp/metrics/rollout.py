@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tpp.geometry import box_corners, box_gap, boxes_overlap, wrap_angle
+from tpp.geometry import box_corners, box_gap, boxes_overlap, circumradius, wrap_angle
 from tpp.maps.polyline import project
 from tpp.types import LightState, Rollout, State
 
@@ -29,7 +29,7 @@ def _ego_against_agents(pairwise, rollout: Rollout, apart, within: float = 0.0) 
     boxes' circumcircles come within `within` [m] of each other and `apart` elsewhere (the value
     the caller takes for boxes at least that far apart)."""
     ego, agents = rollout.ego, rollout.agents  # (T+1, 4), (A, T+1, 4)
-    radii = np.hypot(*rollout.ego_extent[:2]) / 2 + np.hypot(*rollout.agent_extent.T) / 2  # (A,)
+    radii = circumradius(rollout.ego_extent) + circumradius(rollout.agent_extent)  # (A,)
     centre_gap = np.linalg.norm(agents[..., :2] - ego[None, :, :2], axis=-1)  # (A, T+1)
     agent, step = np.nonzero(centre_gap <= radii[:, None] + within)  # NaN (invalid) never is
     out = np.full(centre_gap.shape, apart)

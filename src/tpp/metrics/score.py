@@ -28,7 +28,7 @@ import numpy as np
 import shapely
 from scipy.signal import savgol_filter
 
-from tpp.geometry import box_corners, boxes_overlap, wrap_angle
+from tpp.geometry import box_corners, boxes_overlap, circumradius, wrap_angle
 from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import arc_length, project
 from tpp.metrics.rollout import contacts, progress_along, route_progress
@@ -420,17 +420,17 @@ def times_to_collision(
         counted |= (bearing <= BEHIND_ANGLE) & (~in_lane[:, None] | (crossing > CROSSING_ANGLE))
         counted &= valid & (ego_b[..., State.V] > MOVING_EGO_SPEED)
         counted &= (first[..., None] < 0) | (np.arange(num_states) < first[..., None])
+        radii = circumradius(ego_extent) + circumradius(agent_extent)  # (A,)
         reach = horizon * (ego_b[..., State.V] + agents[..., State.V])
-        reach += np.hypot(*ego_extent) / 2 + np.hypot(*agent_extent.T)[:, None] / 2
+        reach += radii[:, None]
         gap = np.linalg.norm(agents[..., :2] - ego_b[..., :2], axis=-1)
         drive, agent, step = np.nonzero(counted & (gap <= reach))
         if len(agent):
             ego_future = _moved(ego[drive, step], times)  # (P, K, 4)
             other_future = _moved(agents[drive, agent, step], times)
             # boxes whose circumcircles are apart cannot touch: test the others only
-            radii = np.hypot(*ego_extent) / 2 + np.hypot(*agent_extent[agent].T) / 2  # (P,)
             centre_gap = np.linalg.norm(ego_future[..., :2] - other_future[..., :2], axis=-1)
-            pair, when = np.nonzero(centre_gap <= radii[:, None])
+            pair, when = np.nonzero(centre_gap <= radii[agent][:, None])
             touching = np.zeros(centre_gap.shape, dtype=bool)  # (P, K)
             touching[pair, when] = boxes_overlap(
                 ego_future[pair, when, :2],

@@ -50,7 +50,9 @@ def leaders(
     along = (offset * np.exp(-1j * heading[searching])[:, None]).real
     # a body is on the path only within `reach` of one of its points ahead: outside the box
     # around them, grown by that, it cannot be
-    ahead_points = _window_points(paths, searching, s[searching])  # (searching, W)
+    start = (s[searching] / PATH_SPACING).astype(int)
+    window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
+    ahead_points = paths.complex_points[searching[:, None], window]  # (searching, W) x + iy
     reach = half_width[searching, None] + np.hypot(*others_half_extent.T)[None] + 0.3
     near_x = _within(others_z.real, ahead_points.real, reach)
     near_y = _within(others_z.imag, ahead_points.imag, reach)
@@ -65,9 +67,7 @@ def leaders(
     agent = searching[row]
     if agent.size == 0:
         return gap, leader
-    start = (s[agent] / PATH_SPACING).astype(int)
-    window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
-    path = ahead_points[row]  # (pairs, W) x + iy
+    start, window, path = start[row], window[row], ahead_points[row]  # per pair
     distance = np.abs(path - others_z[other][:, None])  # (pairs, W)
     nearest = distance.argmin(-1)
     lateral = distance[np.arange(agent.size), nearest]
@@ -89,14 +89,6 @@ def leaders(
     gap[agent[chosen]] = distance[chosen]
     leader[agent[chosen]] = other[chosen]
     return gap, leader
-
-
-def _window_points(paths: AgentPaths, rows: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """`(len(rows), LOOK_AHEAD)` the vertices (`x + iy`) of the paths `rows` searched for a
-    leader from arc lengths `s` `(len(rows),)` [m] on."""
-    start = (s / PATH_SPACING).astype(int)
-    window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
-    return paths.complex_points[rows[:, None], window]
 
 
 def _within(value: np.ndarray, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
