@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from tpp.data.logs import FALLBACK_ROUTE_LENGTH, lane_route, make_log, smooth_tracks
+from tpp.data.logs import lane_route, make_log, smooth_tracks
 from tpp.geometry import wrap_angle
 from tpp.maps.lanes import LaneMap
 from tpp.types import AgentType, SceneLog, State
@@ -33,6 +33,7 @@ EGO_ID = "ego"
 EGO_EXTENT = (4.5, 2.0)  # [m] length, width: the planning problem gives no ego shape
 EGO_MATCH_DISTANCE = 0.5  # [m] an obstacle this close to the ego's initial position ...
 EGO_MATCH_HEADING = 0.2  # [rad] ... and heading this close to its initial heading is the ego
+GOALLESS_ROUTE_LENGTH = 200.0  # [m] the lanes-ahead route of a goal region without a position
 DEFAULT_EXTENT = {
     AgentType.VEHICLE: (4.5, 2.0),
     AgentType.PEDESTRIAN: (0.7, 0.7),
@@ -252,7 +253,7 @@ def goal_and_route(
     route follows the lane graph through the region to the end of the goal lanelet farthest along
     it; else to the lane nearest the goal, ending past it (`lane_route`). A region without a
     position: the route follows the lanes ahead (the straightest successors) for
-    `2 * FALLBACK_ROUTE_LENGTH`, and the goal is its end. No route without a lane map.
+    `GOALLESS_ROUTE_LENGTH`, and the goal is its end. No route without a lane map.
     """
     initial = planning.initial_state
     start = _pack(initial)
@@ -273,9 +274,7 @@ def goal_and_route(
     on = lane_map.project(start[None, :2], np.array([start[State.YAW]]))
     if on.distance[0] > lane_map.widths[int(on.lane[0])] or abs(on.heading_error[0]) > np.pi / 3:
         return None, None
-    route = lane_map.path_from(
-        int(on.lane[0]), float(on.s[0]), 2 * FALLBACK_ROUTE_LENGTH, by_turn=True
-    )
+    route = lane_map.path_from(int(on.lane[0]), float(on.s[0]), GOALLESS_ROUTE_LENGTH, by_turn=True)
     return route[-1].copy(), route
 
 

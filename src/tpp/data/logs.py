@@ -18,7 +18,6 @@ from tpp.types import (
     scene_context,
 )
 
-FALLBACK_ROUTE_LENGTH = 100.0  # [m] half the lanes-ahead route of a goal region without a position
 # [m] a route from a log runs on this far past what the log gives: 20 s at 15 m/s, 10 s at 30 m/s
 ROUTE_AHEAD = 300.0
 ROUTE_JOIN = 10.0  # [m] a route's continuation joins its lane's centreline this far on
