@@ -130,6 +130,7 @@ class CostWeights:
     offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
+    wrong_way: float = 50.0  # per metre driven against the lane one is in (`against_lane_speed`)
     progress: float = 1.0
     speed: float = 0.5
     accel: float = 0.05

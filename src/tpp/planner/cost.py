@@ -13,6 +13,7 @@ import numpy as np
 
 from tpp.config import CostWeights
 from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
+from tpp.maps.lanes import LaneProjection
 from tpp.maps.polyline import project, stretch_near
 from tpp.types import EgoStage, EgoTree, LightState, ScenarioTree, Scene, StageCosts, State
 
@@ -29,6 +30,7 @@ TERM_NAMES = (
     "offroad",
     "lane_distance",
     "lane_heading",
+    "wrong_way",
     "progress",
     "speed",
     "accel",
@@ -287,7 +289,7 @@ def _map_terms(
     lane_map = scene.lane_map
     if lane_map is None:
         zeros = np.zeros(num_nodes)
-        return {"offroad": zeros, "lane_distance": zeros, "lane_heading": zeros}
+        return {"offroad": zeros, "lane_distance": zeros, "lane_heading": zeros, "wrong_way": zeros}
     flat = ego.reshape(-1, 4)
     outline = _footprint_outline(flat, scene.ego.extent, 2 * offroad_margin)  # (N, P, 2)
     signed = lane_map.drivable_field.signed_distance(outline.reshape(-1, 2))
@@ -304,7 +306,29 @@ def _map_terms(
         "offroad": per_node(offroad, dt),
         "lane_distance": per_node(np.square(projection.offset), lane_dt),
         "lane_heading": per_node(np.square(projection.heading_error), lane_dt),
+        "wrong_way": per_node(against_lane_speed(lane_map, sampled, projection), lane_dt),
     }
+
+
+def against_lane_speed(lane_map, states: np.ndarray, own: LaneProjection) -> np.ndarray:
+    """`(N,)` [m/s] how fast each state `(N, 4)` drives against the direction of the lane it is
+    in: its speed times minus the cosine of its heading error, where it lies within half the
+    width of a lane headed more than 90 degrees away from it and within half the width of no lane
+    of its own direction (`own`: the states' projection with their headings); else 0. Summed over
+    time it is the metres driven the wrong way that the score's driving-direction check counts
+    (`tpp.metrics.score.wrong_way_distance`)."""
+    out = np.zeros(len(states))
+    is_own = (own.distance <= lane_map.widths[own.lane] / 2) & (
+        np.abs(own.heading_error) <= np.pi / 2
+    )
+    rows = np.flatnonzero(~is_own)
+    if not len(rows):
+        return out
+    closest = lane_map.project(states[rows, :2])
+    along = np.cos(states[rows, State.YAW] - closest.lane_heading)
+    inside = closest.distance <= lane_map.widths[closest.lane] / 2
+    out[rows] = np.where(inside, np.maximum(0.0, -along) * states[rows, State.V], 0.0)
+    return out
 
 
 def _lane_samples(ego: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
