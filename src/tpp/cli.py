@@ -34,6 +34,7 @@ from tpp.eval.runner import (
     read_records,
     summarize,
 )
+from tpp.eval.view import DEFAULT_REPLAYS, view_eval, view_scenes
 from tpp.io import atomic_path, write_json
 from tpp.metrics.rollout import episode_metrics
 from tpp.metrics.score import episode_score
@@ -62,6 +63,7 @@ COMMAND_SECTIONS = {
     "bench": ("planner",),  # the --scenes rows; the standard size is fixed
     "sim": ("planner", "sim"),
     "eval": tuple(field.name for field in fields(EvalConfig)),
+    "view": ("planner", "sim", "seeds"),  # with --scene; DIR replays with DIR/settings.json
     "config": tuple(field.name for field in fields(EvalConfig)),
 }
 # settings that differ from the dataclass default for one simulator (file and flags still win)
@@ -111,7 +113,7 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     return tuple(seeds)
 
 
-SIM_EVAL = ("sim", "eval")  # the commands that run closed-loop episodes
+SIM_EVAL = ("sim", "eval", "view")  # the commands that run closed-loop episodes
 SHORTHANDS = (
     Shorthand("--duration", "sim.duration", "simulated seconds", commands=SIM_EVAL),
     Shorthand("--replan", "sim.replan_interval", "replanning interval [s]", commands=SIM_EVAL),
@@ -147,14 +149,14 @@ SHORTHANDS = (
         "--unconditioned",
         "planner.predictor.is_ego_conditioned",
         "predict without ego-conditioning (ablation)",
-        commands=("plan", "sim", "eval"),
+        commands=("plan", "sim", "eval", "view"),
         const=False,
     ),
     Shorthand(
         "--device",
         "planner.predictor.device",
         DEVICE_HELP,
-        commands=("plan", "sim", "eval", "bench"),
+        commands=("plan", "sim", "eval", "bench", "view"),
     ),
     Shorthand("--seed", "planner.sampler.seed", "sampler seed", commands=("plan",)),
     Shorthand(
@@ -164,7 +166,7 @@ SHORTHANDS = (
         "--seeds",
         "seeds",
         "one episode per seed (spawning, braking, inattention): 0,1,2 or a range 0-4",
-        commands=("eval",),
+        commands=("eval", "view"),
         parse=parse_seeds,
     ),
     Shorthand("--sim", "simulator", "the simulator", commands=("eval",), choices=SIMULATORS),
@@ -346,6 +348,71 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _view(args: argparse.Namespace) -> int:
+    if bool(args.dir) == bool(args.scene):
+        raise ValueError("give an eval folder (tpp view DIR) or --scene SRC..., not both")
+    given = [name for layer in settings_layers(args, EvalConfig) for name in layer]
+    if args.dir and given:
+        raise ValueError(
+            f"DIR is replayed with {args.dir}/settings.json; settings ({', '.join(given)}) "
+            "apply to --scene"
+        )
+    if args.dir and (args.planner or args.predictor):
+        raise ValueError("--planner and --predictor apply to --scene (DIR names its own)")
+    if args.scene and args.episode:
+        raise ValueError("--episode names episodes of DIR, not of --scene")
+    options = {"workers": args.workers, "inline_bytes": int(args.inline_mb * 1e6)}
+    try:
+        import bokeh  # noqa: F401  (checked before any replay)
+    except ImportError:
+        raise ValueError("tpp view needs Bokeh: pip install 'tpp[view]'") from None
+    with tqdm(desc="replays", unit="ep") as bar:
+
+        def start(total: int) -> None:
+            bar.total = total
+            bar.refresh()
+
+        def finished(record: dict) -> None:
+            if "error" in record:
+                bar.write(f"failed: {record['key']}: {record['error'].strip().splitlines()[-1]}")
+            bar.update(1)
+
+        if args.dir:
+            report = view_eval(
+                args.dir, args.out, args.replay, tuple(args.episode), **options,
+                on_start=start, on_result=finished,
+            )  # fmt: skip
+        else:
+            planners = [p.strip() for p in (args.planner or "tpp").split(",") if p.strip()]
+            unknown = [p for p in planners if p not in PLANNER_NAMES]
+            if unknown:
+                raise ValueError(
+                    f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}"
+                )
+            predictor = args.predictor or "reactive"
+            check_predictor_names((predictor,))
+            report = view_scenes(
+                args.scene, planners, predictor, args.out, settings_from_args(args), **options,
+                on_start=start, on_result=finished,
+            )  # fmt: skip
+    beside = (
+        f" and {report['files']} files ({report['files_bytes'] / 1e6:.1f} MB) in "
+        + str(Path(args.out).with_name(Path(args.out).stem + "_files"))
+        if report["files"]
+        else ""
+    )
+    print(
+        f"wrote {args.out} ({report['page_bytes'] / 1e6:.1f} MB){beside}: "
+        f"{report['episodes']} episodes, {report['replayed']} replayed"
+    )
+    if report["mismatched"]:
+        print(
+            f"{report['mismatched']} replays differ from their stored records (noted on the page)",
+            file=sys.stderr,
+        )
+    return 0
+
+
 DEMO_SCENE = "contingency:cut-in?seed=6"  # TPP keeps its speed where NCR and NCG brake hard
 DEMO_COLUMNS = """Columns: score is the nuPlan-style closed-loop score, 0-100 (at-fault collisions,
 the drivable area, direction and progress multiply; time to collision, speed-limit compliance,
@@ -490,6 +557,45 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("--ray", help="run episodes on a Ray cluster ('auto', 'local')")
     add_settings(evaluation, "eval")
     evaluation.set_defaults(run=_eval)
+
+    view = _command(
+        commands, "view", "a self-contained HTML page to browse and replay an eval's episodes"
+    )
+    view.add_argument("dir", nargs="?", help="an eval output folder (tpp eval --out DIR)")
+    view.add_argument(
+        "--out", required=True, type=output_file(".html"), help="write the page here (FILE.html)"
+    )
+    view.add_argument(
+        "--scene", nargs="+", help="instead of DIR: run fresh episodes of these sources (SRC...)"
+    )
+    view.add_argument(
+        "--planner", help=f"with --scene: comma-separated (default tpp); {PLANNER_HELP}"
+    )
+    view.add_argument("--predictor", help=f"with --scene (default reactive); {PREDICTOR_HELP}")
+    view.add_argument(
+        "--replay",
+        type=positive_int,
+        default=DEFAULT_REPLAYS,
+        help="with DIR: replay at most this many episodes, whole groups of one scene, ego and "
+        "seed, collisions and the lowest scores first",
+    )
+    view.add_argument(
+        "--episode",
+        action="append",
+        default=[],
+        metavar="KEY",
+        help="with DIR: replay this episode (its key in episodes.jsonl) and its group instead "
+        "(repeatable)",
+    )
+    view.add_argument("--workers", type=positive_int, default=1, help="parallel replays here")
+    view.add_argument(
+        "--inline-mb",
+        type=float,
+        default=3.0,
+        help="replay data up to this many MB goes into the page, the rest into FILE_files/",
+    )
+    add_settings(view, "view")
+    view.set_defaults(run=_view)
 
     demo = _command(
         commands, "demo", "the main job: TPP, NCR and NCG side by side on one scene, filmed"

@@ -23,6 +23,7 @@ from tpp.planner.tpp import Planner
 from tpp.registry import make_planner
 from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 from tpp.sim.protocol import Episode, Simulator
+from tpp.types import Rollout
 
 OWN_DRIVERS = {"highway": ("idm",)}  # planners a simulator drives itself (no planner object)
 
@@ -41,10 +42,18 @@ class BuiltinSimulator:
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)
 
     def run(self, episode: Episode, planner: Planner | None) -> dict:
+        return self.simulate(episode, planner)[1]
+
+    def simulate(
+        self, episode: Episode, planner: Planner | None, keep_plans: bool = False
+    ) -> tuple[Rollout, dict]:
+        """`run`'s episode and its metrics; with `keep_plans` the rollout keeps every replan's
+        `Plan` (for `tpp view`; the metrics are the same)."""
         scene_log = load_episode_log(episode.source, episode.ego)
-        simulation = Simulation.create(scene_log, replace(self.sim, seed=episode.seed))
+        sim = replace(self.sim, seed=episode.seed, keep_plans=keep_plans or self.sim.keep_plans)
+        simulation = Simulation.create(scene_log, sim)
         result = rollout(simulation, planner)
-        return {
+        return result, {
             **episode_metrics(result),
             **episode_score(result, simulation.log, simulation.start),
             **drawn_intention(scene_log),
