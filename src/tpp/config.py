@@ -138,6 +138,7 @@ class CostWeights:
     lat_accel: float = 0.1
     yaw_rate: float = 0.5
     red_light: float = 500.0  # being past the stop line of a red light (`red_light_penalty`)
+    stop_sign: float = 500.0  # past a stop sign's line before stopping (`stop_sign_penalty`)
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
     headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from tpp.errors import SceneError
+from tpp.geometry import wrap_angle
 from tpp.maps.polyline import project
 
 if TYPE_CHECKING:
@@ -44,9 +45,10 @@ class AgentType(IntEnum):
 
 @dataclass(frozen=True)
 class EgoState:
-    """The ego's current state and footprint, and the acceleration it is driving at (the
-    simulator's last applied one; 0 where unknown), from which the planner charges the jerk of a
-    new plan's first step (`tpp.planner.cost.start_jerk`)."""
+    """The ego's current state and footprint, and the acceleration and yaw rate it is driving at
+    (the simulator's last applied ones; 0 where unknown), at which a new plan's first splines
+    start (`tpp.sampler.tree.start_acceleration`) and from which the planner charges the jerk of
+    its first step (`tpp.planner.cost.start_jerk`)."""
 
     x: float  # [m]
     y: float  # [m]
@@ -55,9 +57,10 @@ class EgoState:
     length: float = 4.5  # [m]
     width: float = 2.0  # [m]
     accel: float = 0.0  # [m/s^2] along the heading
+    yaw_rate: float = 0.0  # [rad/s]
 
     def __post_init__(self) -> None:
-        for name in ("x", "y", "speed", "yaw", "length", "width", "accel"):
+        for name in ("x", "y", "speed", "yaw", "length", "width", "accel", "yaw_rate"):
             value = getattr(self, name)
             if not np.isfinite(value):
                 raise SceneError(f"EgoState.{name} must be finite, got {value!r}")
@@ -402,21 +405,35 @@ class TrafficScript:
 
 
 class LightState(IntEnum):
-    """A traffic light's state at one step, as `TrafficLights.state` stores it."""
+    """A traffic light's state at one step, as `TrafficLights.state` stores it. `STOP` is a stop
+    sign's: traffic stops at its line (below `STOP_SIGN_SPEED` within `STOP_SIGN_ZONE` before
+    it), then goes on."""
 
     UNKNOWN = 0
     RED = 1
     YELLOW = 2
     GREEN = 3
+    STOP = 4
+
+
+STOP_SIGN_SPEED = 0.5  # [m/s] below this a front within STOP_SIGN_ZONE of a stop sign's line stops
+STOP_SIGN_ZONE = 3.0  # [m] before a stop sign's line (and STOP_SIGN_OVERRUN past it)
+STOP_SIGN_OVERRUN = 0.5  # [m]
+STOP_LINE_HEADING = np.radians(60.0)  # [rad] a heading this near a line's lane faces the line
 
 
 @dataclass(frozen=True)
 class TrafficLights:
-    """The traffic lights of a log: where each one's stop line is and its state at every step.
+    """The traffic lights and stop signs of a log: where each one's stop line is and its state at
+    every step.
 
     `stop_point`: `(num_lights, 2)` [m] the point on the controlled lane where traffic stops;
     `lane`: `(num_lights,)` the controlled lane's index in the log's `LaneMap` (-1: unknown);
-    `state`: `(num_lights, num_steps)` `LightState` ints over the log's steps.
+    `state`: `(num_lights, num_steps)` `LightState` ints over the log's steps. A stop sign is an
+    entry whose state is `LightState.STOP` at every step, one entry per lane it controls: it
+    rides along wherever the lights go (log, planning scene, rollout), and who has already
+    stopped at it is the simulator's to remember (its planning scene shows a sign the ego has
+    stopped at as GREEN).
     """
 
     stop_point: np.ndarray
@@ -471,6 +488,36 @@ class TrafficLights:
                 heading[light] = lane_heading[0]
                 half_width[light] = 0.5 * lane_map.widths[lane]
         return heading, half_width
+
+    @property
+    def is_stop_sign(self) -> np.ndarray:
+        """`(num_lights,)` which entries are stop signs (`LightState.STOP` at their first step)."""
+        if self.state.shape[1] == 0:
+            return np.zeros(self.num_lights, dtype=bool)
+        return self.state[:, 0] == LightState.STOP
+
+    def line_offsets(
+        self,
+        front: np.ndarray,
+        yaw: np.ndarray,
+        lane_map: LaneMap | None,
+        default_half_width: float = 2.0,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Where fronts `front` `(N, 2)` [m] heading `yaw` `(N,)` [rad] lie against each stop
+        line: `(num_lights, N)` how far past it [m] (negative before it), along the way its lane
+        runs at the stop point, and whether they are at it: within its half width across it
+        (`stop_lines`) and heading within `STOP_LINE_HEADING` of its lane. The line of an unknown
+        lane runs across each front's own heading."""
+        heading, half_width = self.stop_lines(lane_map, default_half_width)
+        known = np.isfinite(heading)[:, None]
+        line_heading = np.where(known, heading[:, None], np.asarray(yaw)[None])  # (L, N)
+        rel = np.asarray(front)[None] - self.stop_point[:, None]  # (L, N, 2)
+        cos, sin = np.cos(line_heading), np.sin(line_heading)
+        along = rel[..., 0] * cos + rel[..., 1] * sin
+        across = rel[..., 1] * cos - rel[..., 0] * sin
+        turn = np.abs(wrap_angle(np.asarray(yaw)[None] - line_heading))
+        is_at = (~known | (turn < STOP_LINE_HEADING)) & (np.abs(across) <= half_width[:, None])
+        return along, is_at
 
     def steps(self, first: int, count: int) -> TrafficLights:
         """The lights over log steps `first .. first + count - 1` (the last state held past the

@@ -239,3 +239,51 @@ def test_lights_must_cover_the_log() -> None:
         )
     with pytest.raises(SceneError, match="state"):
         TrafficLights(np.zeros((1, 2)), np.array([-1]), np.full((1, 5), 9))
+
+
+# ---------------------------------------------------------------- stop signs
+
+
+def test_stop_signs_read_as_stop_entries_on_the_lanes_they_control(tmp_path: Path) -> None:
+    """Waymo's layout: `lane` a list of int ids, `position` (x, y, z) beside the road. One entry
+    per known lane, its stop point the lane's point nearest the sign; after the lights."""
+    features = {
+        "101": _lane(0, 20),
+        "102": _lane(0, 20, y=4.0),
+        "103": _lane(20, 40),
+        "s1": {
+            "type": "STOP_SIGN",
+            "lane": [101, 102, 999],  # 999 names no lane
+            "position": np.array([18.0, -3.0, 0.5], dtype=np.float32),
+        },
+        "s2": {"type": "STOP_SIGN", "lane": [103]},  # no position: the lane's end
+        "s3": {"type": "STOP_SIGN", "lane": [999], "position": [1.0, 1.0, 0.0]},  # left out
+    }
+    lights = {
+        "l": {"state": {"object_state": ["TRAFFIC_LIGHT_RED"] * NUM_STEPS}, "stop_point": [5, 0]}
+    }
+    log = load_scenarionet(_write(tmp_path, features, dynamic_map_states=lights))
+    got = log.traffic_lights
+    assert got.num_lights == 4
+    stop = int(LightState.STOP)
+    assert got.state[0].tolist() == [int(LightState.RED)] * NUM_STEPS
+    assert (got.state[1:] == stop).all() and got.state.shape == (4, NUM_STEPS)
+    assert got.is_stop_sign.tolist() == [False, True, True, True]
+    np.testing.assert_allclose(got.stop_point[1:], [[18.0, 0.0], [18.0, 4.0], [40.0, 0.0]])
+    assert got.lane[1:].tolist() == [_index(log, 10), _index(log, 10, 4.0), _index(log, 30)]
+
+
+def test_a_file_with_only_stop_signs_has_them_as_its_lights(tmp_path: Path) -> None:
+    features = {"1": _lane(0, 40), "s": {"type": "STOP_SIGN", "lane": ["1"], "position": [30, 2]}}
+    got = load_scenarionet(_write(tmp_path, features)).traffic_lights
+    assert got.num_lights == 1 and got.is_stop_sign.all()
+    np.testing.assert_allclose(got.stop_point, [[30.0, 0.0]])
+    signless = {"1": _lane(0, 40), "s": {"type": "STOP_SIGN", "lane": [5]}}
+    assert load_scenarionet(_write(tmp_path, signless)).traffic_lights is None
+
+
+def test_stop_sign_entries_are_checked_like_lights() -> None:
+    with pytest.raises(SceneError, match="non-finite"):
+        TrafficLights(np.array([[np.nan, 0.0]]), np.array([0]), np.full((1, 5), 4))
+    with pytest.raises(SceneError, match="lane"):
+        TrafficLights(np.zeros((2, 2)), np.array([0]), np.full((2, 5), 4))

@@ -8,7 +8,8 @@ Files of every origin ScenarioNet converts (Waymo, nuPlan, Argoverse 2, nuScenes
 layout, but not every field: the lane graph (`entry_lanes` / `exit_lanes`, `left_neighbor` /
 `right_neighbor`), lane polygons, road edges (`ROAD_EDGE_*`) and traffic lights
 (`dynamic_map_states`) are read where a file has them, and filled in from the lane geometry where
-it does not.
+it does not. Stop signs (`STOP_SIGN` map features) join the traffic lights as entries in the
+`LightState.STOP` state (`_read_stop_signs`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import shapely
 
 from tpp.data.logs import make_log
 from tpp.maps.lanes import LaneMap
+from tpp.maps.polyline import arc_length, interpolate, project
 from tpp.types import AgentType, LightState, SceneLog, TrafficLights
 
 logger = logging.getLogger(__name__)
@@ -147,8 +149,8 @@ def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> S
     Lanes are the `map_features` of a type starting with "LANE", their graph as `_read_lanes`
     reads it (the file's links where it states them, else lane end and start points within
     `connect_tol` [m]). Tracks of a type other than a vehicle, pedestrian or cyclist are static
-    obstacles. Traffic lights are `dynamic_map_states` (`_read_lights`). The goal is the ego's
-    last valid position.
+    obstacles. Traffic lights are `dynamic_map_states` (`_read_lights`), followed by the stop
+    signs (`_read_stop_signs`). The goal is the ego's last valid position.
     """
     path = Path(path)
     data = restricted_load(path)
@@ -173,8 +175,9 @@ def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> S
     lane_map, limits, lane_index = _read_lanes(
         data["map_features"], connect_tol, use_limits=dataset not in _PLACEHOLDER_LIMIT_DATASETS
     )
-    lights = _read_lights(
-        data.get("dynamic_map_states") or {}, lane_index, lane_map, states.shape[1]
+    lights = _joined(
+        _read_lights(data.get("dynamic_map_states") or {}, lane_index, lane_map, states.shape[1]),
+        _read_stop_signs(data["map_features"], lane_index, lane_map, states.shape[1]),
     )
     return make_log(
         (states, valid, extent, kind, ids),
@@ -480,6 +483,54 @@ def _read_lights(
     if not rows:
         return None
     return TrafficLights(stop_point=np.array(points), lane=np.array(lanes), state=np.array(rows))
+
+
+def _read_stop_signs(
+    features: dict, lane_index: dict[str, int], lane_map: LaneMap | None, num_steps: int
+) -> TrafficLights | None:
+    """The stop signs of the `STOP_SIGN` map features, as `TrafficLights` entries in the
+    `LightState.STOP` state at every step (None when there is none).
+
+    A sign gives one entry per lane of its `lane` list (ids of the lanes it controls) that the
+    map holds; its stop point is the point of that lane's centreline nearest the sign's
+    `position` (x, y[, z]), else the lane's end where the position is missing or not finite.
+    A sign that names no known lane is left out (one debug line)."""
+    points, lanes = [], []
+    dropped = 0
+    for feature in features.values():
+        if not isinstance(feature, dict) or str(feature.get("type", "")) != "STOP_SIGN":
+            continue
+        controlled = [lane_index[i] for i in _id_list(feature.get("lane")) if i in lane_index]
+        if lane_map is None or not controlled:
+            dropped += 1
+            continue
+        position = _stop_point(feature.get("position"))
+        for lane in dict.fromkeys(controlled):
+            line = lane_map.centerlines[lane]
+            if position is None:
+                points.append(line[-1])
+            else:
+                s, _, _ = project(position[None], line)
+                points.append(interpolate(line, arc_length(line), s)[0][0])
+            lanes.append(lane)
+    if dropped:
+        logger.debug("left out %d stop signs that name no known lane", dropped)
+    if not points:
+        return None
+    state = np.full((len(points), num_steps), int(LightState.STOP), dtype=np.int8)
+    return TrafficLights(stop_point=np.array(points), lane=np.array(lanes), state=state)
+
+
+def _joined(*parts: TrafficLights | None) -> TrafficLights | None:
+    """The entries of every `TrafficLights` in `parts`, in order (None when there is none)."""
+    present = [part for part in parts if part is not None]
+    if len(present) <= 1:
+        return present[0] if present else None
+    return TrafficLights(
+        stop_point=np.concatenate([part.stop_point for part in present]),
+        lane=np.concatenate([part.lane for part in present]),
+        state=np.concatenate([part.state for part in present]),
+    )
 
 
 def _stop_point(value: object) -> np.ndarray | None:

@@ -94,6 +94,7 @@ def rollout_figures(rows: list[dict]) -> dict:
         "episodes_with_collision": int(sum(r["has_collision"] for r in rows)),
         "episodes_with_offroad": int(sum(r["has_offroad"] for r in rows)),
         "red_light_violations": int(sum(r.get("red_light_violations", 0) for r in rows)),
+        "stop_sign_violations": int(sum(r.get("stop_sign_violations", 0) for r in rows)),
         "mean_speed": float(np.mean([r["mean_speed"] for r in rows])),
         "jerk_rms": float(np.mean([r["jerk_rms"] for r in rows])),
         "lat_accel_rms": float(np.mean([r["lat_accel_rms"] for r in rows])),

@@ -4,15 +4,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from tpp.geometry import box_corners, box_gap, boxes_overlap, circumradius, wrap_angle
+from tpp.geometry import box_corners, box_gap, boxes_overlap, circumradius
 from tpp.maps.polyline import project
-from tpp.types import LightState, Rollout, State
+from tpp.types import (
+    STOP_SIGN_OVERRUN,
+    STOP_SIGN_SPEED,
+    STOP_SIGN_ZONE,
+    LightState,
+    Rollout,
+    State,
+)
 
 APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
 CLOSE_GAP = 0.5  # [m] a step with another road user's box nearer than this is a close call
 GAP_CAP = 10.0  # [m] clearances are capped at this (and "no one near" reads as it)
 STOP_LINE_HALF_WIDTH = 2.0  # [m] a stop line's reach either side of its stop point (lane unknown)
-STOP_LINE_HEADING = np.radians(60.0)  # [rad] an ego heading this near a light's lane faces it
 
 
 def contacts(rollout: Rollout) -> np.ndarray:
@@ -148,37 +154,59 @@ def red_light_violations(rollout: Rollout) -> int:
     """How many traffic lights the ego's front crossed the stop line of while red (0 without
     lights). A stop line runs across the light's lane at its stop point, half the lane's width
     either side (`STOP_LINE_HALF_WIDTH` where the lane is unknown, across the ego's heading),
-    and is crossed by a front driving the lane's way (within `STOP_LINE_HEADING`) from before it
+    and is crossed by a front driving the lane's way (within `tpp.types.STOP_LINE_HEADING`) from before it
     to on or past it between two steps, the light red at the second."""
     lights = rollout.traffic_lights
     if lights is None or lights.num_lights == 0:
         return 0
-    ego = rollout.ego
-    yaw = ego[:, State.YAW]
-    front = ego[:, :2] + 0.5 * rollout.ego_extent[0] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
-    heading, half_width = lights.stop_lines(rollout.lane_map, STOP_LINE_HALF_WIDTH)
-    known = np.isfinite(heading)[:, None]
-    line_heading = np.where(known, heading[:, None], yaw[None])  # (L, T + 1)
-    rel = front[None] - lights.stop_point[:, None]  # (L, T + 1, 2)
-    cos, sin = np.cos(line_heading), np.sin(line_heading)
-    along = rel[..., 0] * cos + rel[..., 1] * sin
-    across = rel[..., 1] * cos - rel[..., 0] * sin
-    facing = ~known | (np.abs(wrap_angle(yaw[None] - line_heading)) < STOP_LINE_HEADING)
-    crossed = (
-        (along[:, :-1] < 0.0)
-        & (along[:, 1:] >= 0.0)
-        & (np.abs(across[:, 1:]) <= half_width[:, None])
-        & facing[:, 1:]
-        & (lights.state[:, 1 : ego.shape[0]] == LightState.RED)
-    )
+    crossed = _crossed_lines(*_front_lines(rollout))
+    crossed &= lights.state[:, 1 : rollout.ego.shape[0]] == LightState.RED
     return int(crossed.any(axis=1).sum())
+
+
+def stop_sign_violations(rollout: Rollout) -> int:
+    """How many stop signs' lines the ego's front crossed (as `red_light_violations` tells a
+    crossing) without having stood at them first: slower than `STOP_SIGN_SPEED` with its front
+    from `STOP_SIGN_ZONE` before the line to `STOP_SIGN_OVERRUN` past it, at some step up to the
+    crossing (0 without stop signs)."""
+    lights = rollout.traffic_lights
+    if lights is None or not lights.is_stop_sign.any():
+        return 0
+    along, is_at = _front_lines(rollout)
+    speed = rollout.ego[:, State.V]
+    stood = (
+        is_at
+        & (along >= -STOP_SIGN_ZONE)
+        & (along <= STOP_SIGN_OVERRUN)
+        & (speed < STOP_SIGN_SPEED)[None]
+    )
+    has_stood = np.logical_or.accumulate(stood, axis=1)  # (L, T + 1)
+    ran = _crossed_lines(along, is_at) & ~has_stood[:, 1:] & lights.is_stop_sign[:, None]
+    return int(ran.any(axis=1).sum())
+
+
+def _front_lines(rollout: Rollout) -> tuple[np.ndarray, np.ndarray]:
+    """`(L, T + 1)` the ego's front past each stop line [m] and whether it is at it
+    (`TrafficLights.line_offsets`)."""
+    yaw = rollout.ego[:, State.YAW]
+    front = rollout.ego[:, :2] + 0.5 * rollout.ego_extent[0] * np.stack(
+        [np.cos(yaw), np.sin(yaw)], axis=1
+    )
+    return rollout.traffic_lights.line_offsets(front, yaw, rollout.lane_map, STOP_LINE_HALF_WIDTH)
+
+
+def _crossed_lines(along: np.ndarray, is_at: np.ndarray) -> np.ndarray:
+    """`(L, T)` whether the ego's front crossed each stop line between steps t and t + 1 (of
+    `_front_lines`): from before it to on or past it, at it at t + 1."""
+    return (along[:, :-1] < 0.0) & (along[:, 1:] >= 0.0) & is_at[:, 1:]
 
 
 def episode_metrics(rollout: Rollout) -> dict[str, float]:
     """Named metrics of one episode. Rates are percent of simulated steps; `close_rate` counts
     the steps with another road user's box nearer than `CLOSE_GAP` (contact included) and
     `min_clearance_m` is the smallest gap to one (`clearance`); `red_light_violations` counts
-    the red lights the ego drove through (`red_light_violations`, 0 without lights)."""
+    the red lights the ego drove through (`red_light_violations`, 0 without lights) and
+    `stop_sign_violations` the stop signs it drove through without stopping."""
     collided = collision_steps(rollout)
     offroad = offroad_steps(rollout)
     gap = clearance(rollout)
@@ -198,6 +226,7 @@ def episode_metrics(rollout: Rollout) -> dict[str, float]:
         "coverage": coverage(rollout.ego[:, :2]),
         "progress_m": route_progress(rollout),
         "red_light_violations": red_light_violations(rollout),
+        "stop_sign_violations": stop_sign_violations(rollout),
         "mean_speed": float(speed.mean()),
         "jerk_rms": float(np.sqrt(np.mean(jerk**2))),
         "lat_accel_rms": float(np.sqrt(np.mean(lat_accel**2))),

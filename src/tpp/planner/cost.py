@@ -15,14 +15,25 @@ from tpp.config import CostWeights
 from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
 from tpp.maps.lanes import LaneProjection
 from tpp.maps.polyline import project, stretch_near
-from tpp.types import EgoStage, EgoTree, LightState, ScenarioTree, Scene, StageCosts, State
+from tpp.types import (
+    STOP_LINE_HEADING,
+    STOP_SIGN_OVERRUN,
+    STOP_SIGN_SPEED,
+    STOP_SIGN_ZONE,
+    EgoStage,
+    EgoTree,
+    LightState,
+    ScenarioTree,
+    Scene,
+    StageCosts,
+    State,
+)
 
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
 ROUTE_MARGIN = 20.0  # [m] the route is projected onto within this of the states (progress only
 # takes differences of arc length, so where the stretch starts does not matter)
 STOP_LINE_RAMP = 1.0  # [m] the red-light penalty rises from 0 this far before a line to 1 at it
 STOP_LINE_DECEL = 3.0  # [m/s^2] a yellow light is a stop line when the ego can stop this gently
-STOP_LINE_HEADING = np.radians(60.0)  # [rad] an ego heading this near a light's lane faces it
 
 TERM_NAMES = (
     "collision",
@@ -38,6 +49,7 @@ TERM_NAMES = (
     "lat_accel",
     "yaw_rate",
     "red_light",
+    "stop_sign",
 )
 
 
@@ -128,6 +140,7 @@ def _equal_stage_terms(
         "lat_accel": integral("lat_accel"),
         "yaw_rate": integral("yaw_rate"),
         "red_light": red_light_penalty(scene, ego) * dt,
+        "stop_sign": stop_sign_penalty(scene, ego) * dt,
     }
 
 
@@ -143,6 +156,38 @@ def red_light_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
     lights = scene.traffic_lights
     if lights is None or lights.num_lights == 0:
         return np.zeros(len(ego))
+    heading, half_width, room = _lines_ahead(scene)
+    state = lights.state[:, 0]
+    stops = (room > 0.0) & (
+        (state == LightState.RED)
+        | ((state == LightState.YELLOW) & (room >= scene.ego.speed**2 / (2.0 * STOP_LINE_DECEL)))
+    )
+    return _past_lines(scene, ego, stops, heading, half_width)
+
+
+def stop_sign_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
+    """`(N,)` as `red_light_penalty`, for the stop signs (`LightState.STOP`) whose line lies
+    ahead of the ego's front now, unless the ego stands at it now (slower than `STOP_SIGN_SPEED`,
+    its front within `STOP_SIGN_ZONE` before the line or `STOP_SIGN_OVERRUN` past it): a sign is
+    a stop line until the ego has stopped at it (the simulator shows a sign the ego has stopped
+    at as GREEN, so it stays passed). 0 without signs."""
+    lights = scene.traffic_lights
+    if lights is None or not lights.is_stop_sign.any():
+        return np.zeros(len(ego))
+    heading, half_width, room = _lines_ahead(scene)
+    is_standing = (
+        (room <= STOP_SIGN_ZONE)
+        & (room >= -STOP_SIGN_OVERRUN)
+        & (scene.ego.speed < STOP_SIGN_SPEED)
+    )
+    stops = lights.is_stop_sign & (room > 0.0) & ~is_standing
+    return _past_lines(scene, ego, stops, heading, half_width)
+
+
+def _lines_ahead(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(L,)` each stop line's heading [rad] (the ego's heading now where its lane is unknown),
+    half width [m] and how far ahead of the ego's front it lies now along that heading [m]."""
+    lights = scene.traffic_lights
     heading, half_width = lights.stop_lines(scene.lane_map)
     heading = np.where(np.isfinite(heading), heading, scene.ego.yaw)  # (L,)
     direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (L, 2)
@@ -151,16 +196,21 @@ def red_light_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
         [np.cos(root.yaw), np.sin(root.yaw)]
     )
     room = ((lights.stop_point - root_front) * direction).sum(1)  # (L,) to the line, ahead > 0
-    state = lights.state[:, 0]
-    stops = (room > 0.0) & (
-        (state == LightState.RED)
-        | ((state == LightState.YELLOW) & (room >= root.speed**2 / (2.0 * STOP_LINE_DECEL)))
-    )
+    return heading, half_width, room
+
+
+def _past_lines(
+    scene: Scene, ego: np.ndarray, stops: np.ndarray, heading: np.ndarray, half_width: np.ndarray
+) -> np.ndarray:
+    """`(N,)` the steps of `ego` `(N, T, 4)` whose front is at or past one of the stop lines
+    `stops` `(L,)` of `scene.traffic_lights` picks, summed, each rising from 0
+    `STOP_LINE_RAMP` before the line to 1 at it."""
     if not stops.any():
         return np.zeros(len(ego))
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (L, 2)
     yaw = ego[..., State.YAW]  # (N, T)
-    front = ego[..., :2] + 0.5 * root.length * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
-    rel = front[:, :, None] - lights.stop_point[stops]  # (N, T, L', 2)
+    front = ego[..., :2] + 0.5 * scene.ego.length * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    rel = front[:, :, None] - scene.traffic_lights.stop_point[stops]  # (N, T, L', 2)
     along = (rel * direction[stops]).sum(-1)
     across = rel[..., 1] * direction[stops, 0] - rel[..., 0] * direction[stops, 1]
     facing = np.abs(wrap_angle(yaw[..., None] - heading[stops])) < STOP_LINE_HEADING

@@ -12,7 +12,10 @@ traffic does is not fixed by the ego's motion alone. A generated scene's `Traffi
 its scripted agents the same way; such a scene holds all its traffic, so nothing is spawned.
 Reactive vehicles and cyclists obey a log's traffic lights (`SceneLog.traffic_lights`) on their
 paths: a red light ahead, or a yellow one they can stop for at `LIGHT_STOP_DECEL`, is a stop line
-like a script's.
+like a script's. A stop sign on a reactive agent's path is a stop line until the agent has stood at
+it for `STOP_SIGN_WAIT`; the simulator also remembers which stop signs the ego has stood at
+(`tpp.types.STOP_SIGN_SPEED` within `STOP_SIGN_ZONE` before the line), and shows those to the
+planner as GREEN.
 """
 
 from __future__ import annotations
@@ -30,6 +33,9 @@ from tpp.maps.polyline import project
 from tpp.sim.agents import leaders, paths_from_log
 from tpp.sim.spawn import spawn_agents
 from tpp.types import (
+    STOP_SIGN_OVERRUN,
+    STOP_SIGN_SPEED,
+    STOP_SIGN_ZONE,
     Agents,
     AgentType,
     EgoState,
@@ -52,7 +58,8 @@ LIGHT_STOP_DECEL = 3.0  # [m/s^2] an agent stops for a yellow light when it can 
 LIGHT_OVERRUN = 1.0  # [m] a front this little past a stop line is still at it (and stays)
 LIGHT_ON_PATH = 1.5  # [m] a stop point this near an agent's path lies on it
 LIGHT_LANE_CHECK = 8.0  # [m] the path this far past a stop point runs along the light's lane
-LIGHT_KINDS = (AgentType.VEHICLE, AgentType.CYCLIST)  # who obeys traffic lights
+LIGHT_KINDS = (AgentType.VEHICLE, AgentType.CYCLIST)  # who obeys traffic lights and stop signs
+STOP_SIGN_WAIT = 1.0  # [s] a reactive agent stands this long at a stop sign before going on
 
 
 @dataclass(frozen=True)
@@ -111,7 +118,10 @@ class SimState:
     `(num_hist, 4)`. `reference`: `(R, 4)` the states the ego is following, `reference_step` the
     index into it; `plan` the plan that made it, `plan_step` steps since that plan. `accel`: the
     ego's acceleration over the last step [m/s^2] (at the start, the log's over the step before
-    it, 0 where the log does not hold it).
+    it, 0 where the log does not hold it); `yaw_rate`: its yaw rate over the last step [rad/s]
+    (0 at the start). `sign_wait`: `(A, L)` [s] how long each reactive agent
+    has stood at each stop sign of the log's lights (None: no lights on reactive paths);
+    `ego_stopped`: `(L,)` whether the ego has stood at each stop sign (None: no stop signs).
     """
 
     step: int
@@ -127,6 +137,9 @@ class SimState:
     reference_step: int = 0
     stage_nodes: tuple[int, ...] = ()
     accel: float = 0.0
+    yaw_rate: float = 0.0
+    sign_wait: np.ndarray | None = None
+    ego_stopped: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -220,7 +233,11 @@ class Simulation:
         history_valid[:, in_log] = log.valid[self.tracks][:, window[in_log]]
         ego = log.states[log.ego_index, start].copy()
         ego[State.V] = max(ego[State.V], 0.0)
+        lights = log.traffic_lights
+        has_signs = lights is not None and lights.is_stop_sign.any()
         return SimState(
+            sign_wait=None if self.light_s is None else np.zeros(self.light_s.shape),
+            ego_stopped=self._ego_at_stop_signs(ego) if has_signs else None,
             accel=logged_accel(log, start),
             step=start,
             ego=ego,
@@ -240,6 +257,7 @@ class Simulation:
             length=float(length),
             width=float(width),
             accel=float(state.accel),
+            yaw_rate=float(state.yaw_rate),
         )
         keep = state.agent_valid
         agents = Agents(
@@ -250,12 +268,17 @@ class Simulation:
             ids=tuple(log.ids[i] for i in self.tracks[keep]),
         )
         lights = log.traffic_lights
+        if lights is not None:
+            lights = lights.steps(state.step, 1)
+        if state.ego_stopped is not None and state.ego_stopped.any():
+            passed = np.where(state.ego_stopped[:, None], int(LightState.GREEN), lights.state)
+            lights = TrafficLights(lights.stop_point, lights.lane, passed)
         return Scene(
             ego=ego,
             agents=agents,
             route=self.route,
             goal=log.goal,
-            traffic_lights=None if lights is None else lights.steps(state.step, 1),
+            traffic_lights=lights,
             **scene_context(log),
         )
 
@@ -287,7 +310,7 @@ class Simulation:
             reference = state.reference[state.reference_step : state.reference_step + 2]
             control = controls_from_states(reference, self.log.dt)[0]
         ego = unicycle_step(state.ego, np.asarray(control, dtype=float), self.log.dt)
-        agents, valid, agent_s = self._step_agents(state)
+        agents, valid, agent_s, sign_wait = self._step_agents(state)
         history = np.concatenate([state.history[:, 1:], agents[:, None]], axis=1)
         history_valid = np.concatenate([state.history_valid[:, 1:], valid[:, None]], axis=1)
         return replace(
@@ -302,6 +325,29 @@ class Simulation:
             plan_step=state.plan_step + 1,
             reference_step=state.reference_step + 1,
             accel=float(ego[State.V] - state.ego[State.V]) / self.log.dt,
+            yaw_rate=float(control[1]),
+            sign_wait=sign_wait,
+            ego_stopped=(
+                None
+                if state.ego_stopped is None
+                else state.ego_stopped | self._ego_at_stop_signs(ego)
+            ),
+        )
+
+    def _ego_at_stop_signs(self, ego: np.ndarray) -> np.ndarray:
+        """`(L,)` whether the ego `(4,)` stands at each stop sign of the log's lights now: slower
+        than `STOP_SIGN_SPEED`, its front from `STOP_SIGN_ZONE` before the line to
+        `STOP_SIGN_OVERRUN` past it (`TrafficLights.line_offsets`)."""
+        lights = self.log.traffic_lights
+        heading = np.array([np.cos(ego[State.YAW]), np.sin(ego[State.YAW])])
+        front = ego[:2] + 0.5 * self.log.extent[self.log.ego_index, 0] * heading
+        along, is_at = lights.line_offsets(front[None], ego[None, State.YAW], self.log.lane_map)
+        return (
+            lights.is_stop_sign
+            & is_at[:, 0]
+            & (along[:, 0] >= -STOP_SIGN_ZONE)
+            & (along[:, 0] <= STOP_SIGN_OVERRUN)
+            & (ego[State.V] < STOP_SIGN_SPEED)
         )
 
     def _extend_reference(self, state: SimState) -> SimState:
@@ -357,7 +403,11 @@ class Simulation:
             parent = int(observed)
         return parent
 
-    def _step_agents(self, state: SimState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _step_agents(
+        self, state: SimState
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The agents' states `(A, 4)`, valid `(A,)`, arc lengths `(A,)` and stop-sign waits
+        `(A, L)` (or None) at the next step."""
         log, next_step = self.log, state.step + 1
         if self.config.agents == "log" or len(self.tracks) == 0:
             in_log = next_step < log.num_steps
@@ -365,7 +415,7 @@ class Simulation:
             valid = (
                 log.valid[self.tracks, next_step] if in_log else np.zeros(len(self.tracks), bool)
             )
-            return agents.copy(), valid.copy(), state.agent_s
+            return agents.copy(), valid.copy(), state.agent_s, state.sign_wait
         dt = log.dt
         speed = state.agents[:, State.V]
         extent = log.extent[self.tracks]
@@ -429,7 +479,25 @@ class Simulation:
         waiting = ~state.agent_valid & ~appearing  # not on the road yet: nothing moves
         agents[waiting] = state.agents[waiting]
         valid = state.agent_valid | appearing
-        return agents, valid, agent_s
+        return agents, valid, agent_s, self._sign_wait(state, agent_s, new_speed, extent[:, 0] / 2)
+
+    def _sign_wait(
+        self, state: SimState, agent_s: np.ndarray, speed: np.ndarray, half_length: np.ndarray
+    ) -> np.ndarray | None:
+        """`state.sign_wait` `(A, L)` [s] with this step added where an agent now stands at a
+        stop sign on its path: slower than `STOP_SIGN_SPEED`, its front from `STOP_SIGN_ZONE`
+        before the line to `STOP_SIGN_OVERRUN` past it."""
+        if state.sign_wait is None:
+            return None
+        room = self.light_s - (agent_s + half_length)[:, None]  # (A, L) front to the line
+        standing = (
+            self.log.traffic_lights.is_stop_sign[None]
+            & (room <= STOP_SIGN_ZONE)
+            & (room >= -STOP_SIGN_OVERRUN)
+            & (speed < STOP_SIGN_SPEED)[:, None]
+            & state.agent_valid[:, None]
+        )
+        return state.sign_wait + np.where(standing, self.log.dt, 0.0)
 
     def _scripted_accel(
         self, state: SimState, accel: np.ndarray, speed: np.ndarray, half_length: np.ndarray
@@ -470,13 +538,17 @@ class Simulation:
         self, state: SimState, speed: np.ndarray, half_length: np.ndarray
     ) -> np.ndarray:
         """`(A,)` the arc length [m] of the nearest light ahead each agent must stop at now (inf:
-        none): red, or yellow while the agent can still stop before it at `LIGHT_STOP_DECEL`; a
-        front up to `LIGHT_OVERRUN` past the line counts as before it."""
+        none): red, yellow while the agent can still stop before it at `LIGHT_STOP_DECEL`, or a
+        stop sign it has not yet stood at for `STOP_SIGN_WAIT`; a front up to `LIGHT_OVERRUN` past
+        the line counts as before it."""
         light = self.log.traffic_lights.at(state.step)  # (L,)
         room = self.light_s - (state.agent_s + half_length)[:, None]  # (A, L) front to the line
         can_stop = room + LIGHT_OVERRUN >= (speed**2 / (2.0 * LIGHT_STOP_DECEL))[:, None]
+        is_waiting = (light == LightState.STOP)[None] & (state.sign_wait < STOP_SIGN_WAIT - 1e-9)
         must_stop = (room >= -LIGHT_OVERRUN) & (
-            (light == LightState.RED)[None] | ((light == LightState.YELLOW)[None] & can_stop)
+            (light == LightState.RED)[None]
+            | ((light == LightState.YELLOW)[None] & can_stop)
+            | is_waiting
         )
         must_stop &= state.agent_valid[:, None]
         return np.where(must_stop, self.light_s, np.inf).min(axis=1, initial=np.inf)
