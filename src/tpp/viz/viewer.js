@@ -12,6 +12,7 @@ window.tppViewer = (function () {
   let doc = null;
   let timer = null;
   let shownRow = -1;
+  let shownGroup = null;
   const TREE_POINTS = 8; // points drawn along each ego-tree segment
 
   function setup(value) {
@@ -129,7 +130,8 @@ window.tppViewer = (function () {
     const slider = model("cursor");
     const steps = Math.max(1, ...shown.map((s) => sides[s].data.steps - 1));
     slider.setv({ end: steps, value: Math.min(slider.value, steps), disabled: !shown.length });
-    if (side === "a" && sides.a) {
+    if (side === "a" && sides.a && sides.a.info.group !== shownGroup) {
+      shownGroup = sides.a.info.group; // a new scene starts at its start; a partner keeps the time
       slider.value = 0;
       fit();
     }

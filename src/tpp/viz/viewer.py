@@ -53,22 +53,23 @@ LAYERS = (  # the toggles, in order: (renderer name, label)
     ("lanes", "lanes"),
     ("route", "route"),
 )
-TABLE_COLUMNS = (  # (record field, header, number format or "" for text); those present are shown
-    ("planner", "planner", ""),
-    ("predictor", "predictor", ""),
-    ("scene", "scene", ""),
-    ("ego", "ego", ""),
-    ("seed", "seed", "0"),
-    ("has_collision", "collision", ""),
-    ("score", "score", "0.0"),
-    ("collision_rate", "collision %", "0.0"),
-    ("offroad_rate", "off-road %", "0.0"),
-    ("progress_m", "progress [m]", "0.0"),
-    ("min_clearance_m", "min gap [m]", "0.00"),
-    ("mean_speed", "speed [m/s]", "0.0"),
-    ("jerk_rms", "jerk rms", "0.0"),
-    ("plan_ms_p50", "plan p50 [ms]", "0.0"),
-    ("replay", "replay", ""),
+TABLE_COLUMNS = (  # (record field, header, number format or "" for text, relative width);
+    # those some record has are shown
+    ("planner", "planner", "", 60),
+    ("predictor", "predictor", "", 70),
+    ("scene", "scene", "", 200),
+    ("ego", "ego", "", 50),
+    ("seed", "seed", "0", 35),
+    ("has_collision", "collision", "", 55),
+    ("score", "score", "0.0", 50),
+    ("collision_rate", "collision %", "0.0", 65),
+    ("offroad_rate", "off-road %", "0.0", 65),
+    ("progress_m", "progress [m]", "0.0", 70),
+    ("min_clearance_m", "min gap [m]", "0.00", 70),
+    ("mean_speed", "speed [m/s]", "0.0", 65),
+    ("jerk_rms", "jerk rms", "0.0", 55),
+    ("plan_ms_p50", "plan p50 [ms]", "0.0", 75),
+    ("replay", "replay", "", 80),
 )
 
 
@@ -341,7 +342,7 @@ def _script_json(data: object) -> str:
     return json.dumps(data, separators=(",", ":"), allow_nan=True).replace("</", "<\\/")
 
 
-def table_columns(rows: list[dict]) -> list[tuple[str, str, str]]:
+def table_columns(rows: list[dict]) -> list[tuple[str, str, str, int]]:
     """The `TABLE_COLUMNS` some row has."""
     present = {name for row in rows for name in row}
     return [column for column in TABLE_COLUMNS if column[0] in present]
@@ -351,7 +352,7 @@ def table_data(rows: list[dict]) -> dict[str, list]:
     """The table's columns: every `TABLE_COLUMNS` field present (NaN where a row lacks a number,
     "" a text), `key`, `ep` and `note`."""
     data: dict[str, list] = {}
-    for name, _, number_format in table_columns(rows):
+    for name, _, number_format, _ in table_columns(rows):
         blank = math.nan if number_format else ""
         values = [row.get(name, blank) for row in rows]
         if name == "has_collision":
@@ -456,9 +457,10 @@ def _layout(page: ViewerPage):
         TableColumn(
             field=name,
             title=title,
+            width=width,
             formatter=NumberFormatter(format=fmt, nan_format="–") if fmt else StringFormatter(),
         )
-        for name, title, fmt in table_columns(page.rows)
+        for name, title, fmt, width in table_columns(page.rows)
     ]
     table = DataTable(
         source=table_source,
