@@ -57,6 +57,7 @@ def test_thinned_keeps_every_stride_th_point_and_the_last() -> None:
     lines = np.arange(22, dtype=float).reshape(1, 11, 2)
     assert thinned(lines, 2)[0, :, 0].tolist() == [0, 4, 8, 12, 16, 20]
     assert thinned(lines[:, :10], 3)[0, :, 0].tolist() == [0, 6, 12, 18]
+    assert thinned(lines, 3)[0, :, 0].tolist() == [0, 6, 12, 18, 20]
 
 
 def one_stage_plan(prob: list[float], agent_states: np.ndarray) -> Plan:
@@ -178,9 +179,10 @@ def test_settings_json_gives_back_the_config() -> None:
         sim=SimConfig(duration=3.0, start_step=None, brake_seconds=(0.5, 2.0)),
         planner=replace(planner, cost=replace(planner.cost, collision=800.0)),
     )
-    assert config_from_settings(episode_settings(config)) == config
-    with pytest.raises(ValueError, match=r"sim\.gone"):
-        config_from_settings({"sim": {"gone": 1}})
+    assert config_from_settings(episode_settings(config)) == (config, ())
+    settings = episode_settings(config)
+    settings["sim"]["gone"] = 1  # a setting this version lacks
+    assert config_from_settings(settings) == (config, ("sim.gone",))
 
 
 def record(key: str, group: str, collision: bool = False, score: float = 90.0) -> dict:
@@ -215,7 +217,7 @@ def test_record_differences_name_what_a_replay_does_not_reproduce() -> None:
     stored = {"key": "k", "score": 80.0, "plan_ms": [3.0], "plan_ms_p50": 3.0, "breaches": []}
     same = {**stored, "score": 80.0 + 1e-9, "plan_ms": [9.0], "plan_ms_p50": 9.0}
     assert record_differences(stored, same) == ()
-    assert record_differences(stored, {**same, "score": 70.0}) == ("score 80.0 -> 70.0",)
+    assert record_differences(stored, {**same, "score": 70.0}) == ("score 80 -> 70",)
 
 
 @pytest.fixture(scope="module")
@@ -251,7 +253,9 @@ def test_view_eval_notes_a_replay_that_differs_and_pages_data_beside(small_eval,
         "ep1.js",
         "map0.js",
     ]
-    assert "differs from its stored record: progress_m" in page.read_text()
+    html = page.read_text()
+    assert "1 of 2 replays differ from their stored records" in html
+    assert f"progress_m {first['progress_m'] + 1.0:.4g} -> {first['progress_m']:.4g}" in html
 
 
 def test_tpp_view_command(small_eval, tmp_path, capsys) -> None:

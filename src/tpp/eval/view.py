@@ -12,9 +12,11 @@ the lowest score; `named` keys (and their groups) may be asked for instead.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import shlex
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from tpp.data.sources import expand_sources
@@ -40,11 +42,13 @@ REPLAYABLE_SIMULATORS = ("builtin",)
 NOT_COMPARED = ("plan_ms", "plan_ms_p50", "plan_ms_p99", "error", *RECORD_FIELDS)
 RELATIVE_TOLERANCE = 1e-6  # replayed numbers this near the stored ones agree
 
+log = logging.getLogger(__name__)
 
-def config_from_settings(settings: dict) -> EvalConfig:
+
+def config_from_settings(settings: dict) -> tuple[EvalConfig, tuple[str, ...]]:
     """The `EvalConfig` of an evaluation's `settings.json` (`tpp.eval.resume.episode_settings`):
-    its settings by dotted name over the defaults (one it lacks keeps its default). A setting the
-    package no longer has is a ValueError."""
+    its settings by dotted name over the defaults (one it lacks keeps its default), and the
+    names of those this version of the package no longer has (left out: replays may differ)."""
     known = leaf_fields(EvalConfig)
     values, unknown = {}, []
     for name, value in _flatten(settings):
@@ -52,9 +56,7 @@ def config_from_settings(settings: dict) -> EvalConfig:
             unknown.append(name)
             continue
         values[name] = None if value is None else check_value(value, known[name][0], name)
-    if unknown:
-        raise ValueError(f"{SETTINGS_FILE} holds settings this version lacks: {', '.join(unknown)}")
-    return apply(EvalConfig(), values)
+    return apply(EvalConfig(), values), tuple(unknown)
 
 
 def _flatten(settings: dict, prefix: str = ""):
@@ -65,8 +67,9 @@ def _flatten(settings: dict, prefix: str = ""):
             yield f"{prefix}{name}", value
 
 
-def read_eval(directory: str | Path) -> tuple[EvalConfig, list[dict]]:
-    """The settings and the latest record of every episode of an evaluation directory."""
+def read_eval(directory: str | Path) -> tuple[EvalConfig, list[dict], tuple[str, ...]]:
+    """The settings and the latest record of every episode of an evaluation directory, and the
+    settings it names that this version lacks (`config_from_settings`)."""
     directory = Path(directory)
     episodes_path = directory / EPISODES_FILE
     if not episodes_path.exists():
@@ -77,7 +80,8 @@ def read_eval(directory: str | Path) -> tuple[EvalConfig, list[dict]]:
     records = latest_records(read_records(episodes_path))
     if not records:
         raise ValueError(f"{episodes_path}: no episode")
-    return config_from_settings(json.loads(settings_path.read_text())), records
+    config, unknown = config_from_settings(json.loads(settings_path.read_text()))
+    return config, records, unknown
 
 
 def episode_of(record: dict) -> Episode:
@@ -158,8 +162,12 @@ def record_differences(stored: dict, replayed: dict) -> tuple[str, ...]:
         after = replayed.get(name)
         if _agree(before, after):
             continue
-        differences.append(f"{name} {before!r} -> {after!r}")
+        differences.append(f"{name} {_shown(before)} -> {_shown(after)}")
     return tuple(differences)
+
+
+def _shown(value) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else repr(value)
 
 
 def _agree(before, after) -> bool:
@@ -215,9 +223,6 @@ def build_page(
             map_of_group[group] = f"map{len(map_of_group)}"
             maps[map_of_group[group]] = map_item
         mismatch = record_differences(stored.get(record["key"], record), record)
-        if mismatch:
-            notes.append(f"The replay of {record['key']} differs from its stored record: "
-                         + "; ".join(mismatch))  # fmt: skip
         episodes.append(
             ViewerEpisode(
                 id=f"ep{index}",
@@ -230,6 +235,13 @@ def build_page(
                 data=data,
                 mismatch=mismatch,
             )
+        )
+    mismatched = [e for e in episodes if e.mismatch]
+    if mismatched:
+        notes.append(
+            f"{len(mismatched)} of {len(episodes)} replays differ from their stored records "
+            "(has the code changed since the evaluation?); each one's differences show when "
+            "it is picked."
         )
     replayed = {e.key: e.id for e in episodes}
     rows = []
@@ -263,7 +275,9 @@ def view_eval(
     """Write the viewer page of an evaluation directory at `out`, replaying `choose_replays`'s
     episodes; `on_start` gets the number to replay, `on_result` each replayed record. Returns
     `write_viewer`'s sizes and `replayed`, `episodes`, `mismatched` counts."""
-    config, records = read_eval(directory)
+    config, records, unknown = read_eval(directory)
+    if unknown:
+        log.warning("%s names settings this version lacks: %s", SETTINGS_FILE, ", ".join(unknown))
     chosen = choose_replays(records, limit, named)
     if on_start is not None:
         on_start(len(chosen))
@@ -284,6 +298,12 @@ def view_eval(
         hint,
         f"not among the {len(chosen)} replayed (--replay N raises the count)",
     )
+    if unknown:
+        note = (
+            f"{SETTINGS_FILE} names settings this version of tpp lacks ({', '.join(unknown)}): "
+            "the episodes were replayed without them and may differ from their records."
+        )
+        page = replace(page, notes=[note, *page.notes])
     return _write(page, out, inline_bytes)
 
 

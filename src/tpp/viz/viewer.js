@@ -137,9 +137,10 @@ window.tppViewer = (function () {
     }
     const lines = shown.map((s) => {
       const info = sides[s].info;
+      const more = info.mismatch.length > 6 ? `; and ${info.mismatch.length - 6} more` : "";
       const mismatch = info.mismatch.length
         ? ` <span class="tpp-warning">the replay differs from the stored record: ${escape(
-            info.mismatch.join("; "),
+            info.mismatch.slice(0, 6).join("; ") + more,
           )}</span>`
         : "";
       return `<b>${s.toUpperCase()}</b>: ${escape(info.key)}${mismatch}`;
@@ -229,12 +230,13 @@ window.tppViewer = (function () {
     });
     set(`${side}_trail_src`, { x: ego.x.slice(0, step + 1), y: ego.y.slice(0, step + 1) });
     const agents = { x: [], y: [], yaw: [], length: [], width: [] };
+    const at = (track) => (track.length === 1 ? track[0] : track[step]); // one value: standing
     data.agents.x.forEach((xs, i) => {
-      const x = xs[step];
+      const x = at(xs);
       if (Number.isFinite(x)) {
         agents.x.push(x);
-        agents.y.push(data.agents.y[i][step]);
-        agents.yaw.push(data.agents.yaw[i][step]);
+        agents.y.push(at(data.agents.y[i]));
+        agents.yaw.push(at(data.agents.yaw[i]));
         agents.length.push(data.agents.extent[i][0]);
         agents.width.push(data.agents.extent[i][1]);
       }

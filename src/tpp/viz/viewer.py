@@ -6,7 +6,9 @@ slider with play / pause, layer toggles, the per-step metrics at the cursor and 
 the plan in force. Bokeh draws; `viewer.js` (shipped beside this module) moves the data in.
 
 What an episode shows is turned into compact data here (`episode_data`, `map_data`): positions
-rounded to 1 cm, plan lines thinned to every `stride`-th point (the ends kept), scenario branches
+rounded to 1 cm, predicted lines to 1 dm relative to the ego at the replan and thinned to every
+`STRIDE`-th point (the ends kept), each ego-tree node's segment sent as its end state (the page
+draws the cubic from its parent's end), a standing agent's track as one state, scenario branches
 shown only above `MIN_BRANCH_PROB` and each agent's line kept once where several joint modes
 predict the same one (probabilities summed). The data is JavaScript (`tppViewer.receive(id,
 {...})`, `NaN` where an agent is absent), written into the page up to a size limit and into files
@@ -35,7 +37,7 @@ from tpp.viz.plot import MIN_BRANCH_PROB, policy_branches
 
 DIGITS = 2  # positions and lengths rounded to 1 cm
 LINE_DIGITS = 1  # predicted lines rounded to 1 dm
-STRIDE = 2  # predicted lines keep every STRIDE-th point (and their last)
+STRIDE = 3  # predicted lines keep every STRIDE-th point (and their last)
 STILL = 0.3  # [m] a predicted line shorter than this (end to end) is not drawn
 TREE_TOLERANCE = 0.05  # [m] ego-tree segments the end cubic gives this nearly are sent as cubics
 AGENT_REACH = 80.0  # [m] agents never this near the ego are left out
@@ -223,6 +225,25 @@ def near_agents(rollout: Rollout, reach: float = AGENT_REACH) -> np.ndarray:
     )
 
 
+def agent_tracks(agents: np.ndarray, extent: np.ndarray) -> dict[str, list]:
+    """`x`, `y`, `yaw` per agent over the steps of `agents` `(A, T + 1, 4)` (NaN where absent),
+    one value for an agent standing all along (present throughout and not moving by 1 cm or
+    0.001 rad), and `extent` `(A, 2)` [m]."""
+    x, y, yaw = (
+        np.round(agents[..., State.X], DIGITS),
+        np.round(agents[..., State.Y], DIGITS),
+        np.round(agents[..., State.YAW], 3),
+    )
+    standing = np.all(
+        [np.isfinite(v).all(axis=1) & (v == v[:, :1]).all(axis=1) for v in (x, y, yaw)], axis=0
+    )
+
+    def tracks(values: np.ndarray) -> list:
+        return [row[:1] if still else row for row, still in zip(values.tolist(), standing)]
+
+    return {"x": tracks(x), "y": tracks(y), "yaw": tracks(yaw), "extent": rounded(extent)}
+
+
 def step_progress(rollout: Rollout) -> np.ndarray:
     """`(num_steps + 1,)` [m] progress along the route from the start to each step (distance
     driven without a route)."""
@@ -252,12 +273,7 @@ def episode_data(rollout: Rollout) -> dict:
             "a": rounded(accel),
             "extent": rounded(rollout.ego_extent),
         },
-        "agents": {
-            "x": rounded(agents[..., State.X]),
-            "y": rounded(agents[..., State.Y]),
-            "yaw": rounded(agents[..., State.YAW], 3),
-            "extent": rounded(rollout.agent_extent[keep]),
-        },
+        "agents": agent_tracks(agents, rollout.agent_extent[keep]),
         "metrics": {
             "clearance": rounded(clearance(rollout)),
             "collision": collision_steps(rollout).astype(int).tolist(),
