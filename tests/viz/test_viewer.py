@@ -31,6 +31,7 @@ from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 from tpp.types import EgoTree, Plan, ScenarioStage, ScenarioTree
 from tpp.viz.viewer import (
     TREE_TOLERANCE,
+    ego_tree_data,
     end_states,
     episode_data,
     payload_script,
@@ -143,18 +144,18 @@ def test_the_ego_tree_drawn_from_its_end_states_is_the_planned_tree(cut_in_rollo
     )
 
 
-def test_a_node_the_cubic_misses_comes_with_its_points(cut_in_rollout) -> None:
-    step, plan = cut_in_rollout.plans[0]
-    stage = plan.ego_tree.stages[1]
-    states = stage.states.copy()
-    states[3, 1:-1, 1] += 0.5  # node 3 wanders off its cubic
-    bent = replace(plan.ego_tree, stages=(plan.ego_tree.stages[0], replace(stage, states=states)))
-    bent_rollout = replace(cut_in_rollout, plans=((step, replace(plan, ego_tree=bent)),))
-    sent = episode_data(bent_rollout)["plans"][0]["tree"]["stages"][1]
-    assert sent["lines"]["nodes"] == [3]
-    origin = np.array(episode_data(bent_rollout)["plans"][0]["origin"])
-    assert np.allclose(np.array(sent["lines"]["ys"][0]) + origin[1], thinned(states[3:4])[0, :, 1],
-                       atol=0.06)  # fmt: skip
+def test_a_node_the_cubic_misses_comes_with_its_points() -> None:
+    times = np.arange(11) * 0.1  # one stage of 1 s
+    straight = np.zeros((11, 4))
+    straight[:, 0], straight[:, 2] = 10.0 * times, 10.0  # 10 m/s along x: its own cubic
+    bent = straight.copy()
+    bent[1:-1, 1] += 0.5  # off the cubic between the same ends
+    tree = EgoTree(straight[0], (make_stage(np.zeros(2), np.stack([straight, bent])),), 0.1)
+    sent = ego_tree_data(replace(one_stage_plan([1.0], np.zeros((1, 0, 1, 4))), ego_tree=tree),
+                         np.array([1.0, 2.0]))["stages"][0]  # fmt: skip
+    assert sent["lines"]["nodes"] == [1]
+    assert sent["end"] == [[9.0, -2.0, 10.0, 0.0], [9.0, -2.0, 10.0, 0.0]]
+    assert sent["lines"]["ys"][0] == [-2.0, -1.5, -1.5, -1.5, -1.5, -2.0]  # every 0.2 s
 
 
 def test_episode_data_has_every_step_and_replan(cut_in_rollout) -> None:
@@ -272,6 +273,28 @@ def test_tpp_view_command(small_eval, tmp_path, capsys) -> None:
     assert errors[2] == "tpp view: error: no episode 'nope' in this evaluation"
 
 
+def test_tpp_view_runs_fresh_episodes(tmp_path, capsys) -> None:
+    page = tmp_path / "fresh.html"
+    command = ["view", "--scene", SCENE, "--planner", "tpp,ncr", "--predictor", "kinematic"]
+    assert main([*command, "--duration", "1", "--out", str(page)]) == 0
+    assert "2 episodes, 2 replayed" in capsys.readouterr().out
+    assert page.read_text().count('tppViewer.receive("') == 3  # two episodes and their map
+
+
+def test_episodes_of_other_simulators_are_listed_not_replayed(small_eval, tmp_path) -> None:
+    eval_dir = tmp_path / "eval"
+    shutil.copytree(small_eval, eval_dir)
+    sumo = {**record("ncg", "x.xml/0"), "key": "x.xml||ncg|cv|0|sumo", "sim": "sumo"}
+    with open(eval_dir / EPISODES_FILE, "a") as handle:
+        handle.write(json.dumps(sumo) + "\n")
+    report = view_eval(eval_dir, tmp_path / "v.html")
+    assert (report["episodes"], report["replayed"]) == (3, 2)
+    assert (
+        "replay is supported on the builtin simulator only, not sumo"
+        in (tmp_path / "v.html").read_text()
+    )
+
+
 # --- the page in a real browser ------------------------------------------------------------------
 
 
@@ -376,6 +399,17 @@ def test_the_page_in_a_browser(browser, small_eval, tmp_path, inline_mb) -> None
     assert len(source(page, "a_trail_src")["x"]) > 1
     after = map_pixels(page)
     assert np.abs(after - before).sum(axis=-1).astype(bool).mean() > 0.01
+
+    page.evaluate("() => { Bokeh.documents[0].get_model_by_name('cursor').value = 0; }")
+    play = page.get_by_role("button", name="▶ play / ❚❚ pause")
+    play.click()
+    page.wait_for_function(
+        "() => Bokeh.documents[0].get_model_by_name('cursor').value >= 3", timeout=10_000
+    )
+    play.click()  # pause
+    paused_at = model_value(page, "cursor", "value")
+    page.wait_for_timeout(500)
+    assert model_value(page, "cursor", "value") == paused_at
 
     tree_pixels = map_pixels(page)
     page.get_by_text("ego tree", exact=True).click()  # a layer toggle

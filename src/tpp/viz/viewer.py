@@ -38,6 +38,7 @@ from tpp.viz.plot import MIN_BRANCH_PROB, policy_branches
 DIGITS = 2  # positions and lengths rounded to 1 cm
 LINE_DIGITS = 1  # predicted lines rounded to 1 dm
 STRIDE = 3  # predicted lines keep every STRIDE-th point (and their last)
+TREE_STRIDE = 2  # ego-tree segments sent as points keep every TREE_STRIDE-th
 STILL = 0.3  # [m] a predicted line shorter than this (end to end) is not drawn
 TREE_TOLERANCE = 0.05  # [m] ego-tree segments the end cubic gives this nearly are sent as cubics
 AGENT_REACH = 80.0  # [m] agents never this near the ego are left out
@@ -103,8 +104,8 @@ def ego_tree_data(plan: Plan, origin: np.ndarray) -> dict:
     """The plan's ego tree, stage by stage: each node's parent, its `[x, y, vx, vy]` at its end
     relative to `origin` and the stage's duration [s], from which the page draws each node's
     segment as the cubic between its parent's end and its own; a node whose points that cubic
-    misses by more than `TREE_TOLERANCE` also has its thinned points (`lines`: `nodes`, `xs`,
-    `ys`, relative to `origin`)."""
+    misses by more than `TREE_TOLERANCE` also has every `TREE_STRIDE`-th of its points (`lines`:
+    `nodes`, `xs`, `ys`, relative to `origin`)."""
     tree = plan.ego_tree
     shift = np.r_[origin, 0.0, 0.0]
     starts = end_states(tree.root)[None]  # (1, 4)
@@ -123,7 +124,8 @@ def ego_tree_data(plan: Plan, origin: np.ndarray) -> dict:
             "duration": round(duration, 3),
             "end": rounded(ends - shift),
             "lines": {"nodes": nodes.tolist(),
-                      **line_columns(thinned(stage.states[nodes, :, :2]) - origin, LINE_DIGITS)},
+                      **line_columns(thinned(stage.states[nodes, :, :2], TREE_STRIDE) - origin,
+                                    LINE_DIGITS)},
         })  # fmt: skip
         starts = ends
     return {"root": rounded(end_states(tree.root) - shift), "stages": stages}
@@ -493,7 +495,7 @@ def _layout(page: ViewerPage):
     table_source.selected.js_on_change("indices", call("pick(cb_obj.indices)"))
     x_range, y_range = Range1d(-30, 30, name="x_range"), Range1d(-20, 20, name="y_range")
     panels = [_map_panel(side, x_range, y_range, figure, ColumnDataSource) for side in "ab"]
-    slider = Slider(start=0, end=1, value=0, step=1, title="step", name="cursor", width=700)
+    slider = Slider(start=0, end=1, value=0, step=1, title="step", name="cursor", width=600)
     slider.js_on_change("value", call("seek(cb_obj.value)"))
     play = Toggle(label="▶ play / ❚❚ pause", name="play", width=150)
     play.js_on_change("active", call("play(cb_obj.active)"))
