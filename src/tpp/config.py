@@ -142,6 +142,7 @@ class CostWeights:
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
     headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises
+    crosswalk: float = 500.0  # on a crosswalk a pedestrian is near (`crosswalk_penalty`)
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():

@@ -287,3 +287,25 @@ def test_stop_sign_entries_are_checked_like_lights() -> None:
         TrafficLights(np.array([[np.nan, 0.0]]), np.array([0]), np.full((1, 5), 4))
     with pytest.raises(SceneError, match="lane"):
         TrafficLights(np.zeros((2, 2)), np.array([0]), np.full((2, 5), 4))
+
+
+# ---------------------------------------------------------------- crosswalks
+
+
+def test_crosswalks_read_into_the_map_and_its_drivable_area(tmp_path: Path) -> None:
+    """Two lanes 5 m apart; a crosswalk across both (with z) fills the gap between them, its ends
+    on the pavement stay off the road; one without a usable polygon is left out."""
+    outline = np.array([[10, -4, 0], [13, -4, 0], [13, 9, 0], [10, 9, 0]], dtype=np.float32)
+    features = {
+        "1": _lane(0, 40),
+        "2": _lane(40, 0, y=5.0),
+        "c": {"type": "CROSSWALK", "polygon": outline},
+        "bad": {"type": "CROSSWALK", "polygon": [[0, 0], [1, 1]]},
+    }
+    lane_map = load_scenarionet(_write(tmp_path, features)).lane_map
+    assert len(lane_map.crosswalks) == 1
+    np.testing.assert_allclose(np.sort(lane_map.crosswalks[0], axis=0), np.sort(outline[:, :2], 0))
+    gap, pavement, beside = [11.5, 2.5], [11.5, -3.5], [20.0, 2.5]
+    assert lane_map.is_drivable(np.array([gap, pavement, beside])).tolist() == [True, False, False]
+    plain = load_scenarionet(_write(tmp_path, {"1": _lane(0, 40), "2": _lane(40, 0, y=5.0)}))
+    assert plain.lane_map.crosswalks == () and not plain.lane_map.is_drivable(np.array([gap]))[0]

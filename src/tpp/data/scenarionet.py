@@ -282,11 +282,17 @@ def _read_lanes(
     the union of the lane polygons, and of the other lanes' centrelines buffered by half their
     width; where the file has road edges (`ROAD_EDGE_*` polylines), those buffered centrelines
     are cut along the edges and what lies beyond an edge, holding no centreline, is left out.
+    Crosswalks are the `CROSSWALK` features' `polygon`s; the part of each on the road joins the
+    drivable area (`LaneMap.from_centerlines`).
     """
-    lanes, edges = [], []
+    lanes, edges, crosswalks = [], [], []
     skipped = 0
     for feature_id, feature in features.items():
         kind = str(feature.get("type", ""))
+        if kind == "CROSSWALK":
+            outline = _polygon(feature.get("polygon"))
+            if outline is not None:
+                crosswalks.extend(_outlines(outline))
         if kind.startswith("ROAD_EDGE") and "polyline" in feature:
             edge = _distinct(np.asarray(feature["polyline"], dtype=float))
             if edge is not None:
@@ -348,6 +354,7 @@ def _read_lanes(
         speed_limits=np.array(limits),
         drivable=drivable,
         connect_tol=connect_tol,
+        crosswalks=crosswalks,
     )
     return lane_map, np.array(limits), lane_index
 
@@ -573,6 +580,15 @@ def _distinct(points: np.ndarray) -> np.ndarray | None:
     keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
     xy = xy[keep]
     return xy if len(xy) >= 2 else None
+
+
+def _outlines(area: shapely.Geometry) -> list[np.ndarray]:
+    """The exterior outline `(P, 2)` of each polygon of `area`."""
+    return [
+        np.asarray(part.exterior.coords)[:-1, :2]
+        for part in shapely.get_parts(area)
+        if isinstance(part, shapely.Polygon) and not part.is_empty
+    ]
 
 
 def _polygon(points: object) -> shapely.Geometry | None:

@@ -100,3 +100,16 @@ def boundary_distance(area, points: np.ndarray) -> np.ndarray:
         shapely.points(points), return_distance=True, all_matches=False
     )
     return distance
+
+
+def crosswalks_on_road(drivable, crosswalks: tuple[np.ndarray, ...]):
+    """`drivable` (a shapely geometry) with the part of each crosswalk outline `(P, 2)` [m] that
+    lies on the road: the crosswalk within the convex hull of where it overlaps the drivable
+    area, so the stretch between two lanes (a median's gap, an unmapped corner) joins and its
+    ends on the pavement do not. A crosswalk off the drivable area adds nothing."""
+    import shapely
+
+    polygons = shapely.make_valid(np.array([shapely.Polygon(c[:, :2]) for c in crosswalks]))
+    overlap = shapely.intersection(polygons, drivable)
+    on_road = shapely.intersection(polygons, shapely.convex_hull(overlap))
+    return shapely.union_all([drivable, *on_road[~shapely.is_empty(on_road)]])

@@ -1,4 +1,5 @@
-"""A lane map: centrelines, the lane graph, neighbours, speed limits and the drivable area.
+"""A lane map: centrelines, the lane graph, neighbours, speed limits, the drivable area and the
+crosswalks.
 
 Lanes are indexed `0..num_lanes-1`. Each centreline is a polyline in the travel direction,
 densified to at most `MAX_SPACING` between points. Projection onto all lanes at once runs on flat
@@ -18,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from tpp.errors import SceneError
 from tpp.geometry import wrap_angle
-from tpp.maps.drivable import DrivableField
+from tpp.maps.drivable import DrivableField, crosswalks_on_road
 from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
 
 MAX_SPACING = 2.0  # [m] the longest centreline segment kept
@@ -104,6 +105,7 @@ class LaneMap:
     `successors` / `predecessors`: the lane graph, a tuple of lane indices per lane.
     `left` / `right`: `(num_lanes,)` the same-direction neighbour lane, -1 for none.
     `speed_limits`: `(num_lanes,)` [m/s], NaN where unknown. `drivable`: a shapely geometry.
+    `crosswalks`: one `(num_points_i, 2)` polygon outline per crosswalk [m] (none by default).
     Equality is identity (the arrays do not compare).
     """
 
@@ -115,6 +117,7 @@ class LaneMap:
     right: np.ndarray
     speed_limits: np.ndarray
     drivable: shapely.Geometry
+    crosswalks: tuple[np.ndarray, ...] = ()
     # derived, flat over all segments of all lanes (segments of a lane are contiguous, in order)
     seg_start: np.ndarray = field(init=False, repr=False, compare=False)  # (S, 2)
     seg_end: np.ndarray = field(init=False, repr=False, compare=False)  # (S, 2)
@@ -169,6 +172,7 @@ class LaneMap:
         set_(self, "left", np.asarray(self.left, dtype=int))
         set_(self, "right", np.asarray(self.right, dtype=int))
         set_(self, "speed_limits", np.asarray(self.speed_limits, dtype=float))
+        set_(self, "crosswalks", _checked_crosswalks(self.crosswalks))
         set_(self, "successors", tuple(tuple(int(j) for j in s) for s in self.successors))
         set_(self, "predecessors", tuple(tuple(int(j) for j in p) for p in self.predecessors))
 
@@ -215,6 +219,7 @@ class LaneMap:
         drivable: shapely.Geometry | None = None,
         lane_polygons: Sequence[object] | None = None,
         connect_tol: float = 0.5,
+        crosswalks: Sequence[np.ndarray] = (),
     ) -> LaneMap:
         """Build a map from centrelines in the travel direction, inferring what is not given.
 
@@ -225,6 +230,8 @@ class LaneMap:
         that side at the lane's midpoint (within half a width), heading within 20 deg.
         `drivable` default: the union of `lane_polygons` if given, else of every centreline buffered
         by half its width (flat caps, filled at lane joints) and grown by `DRIVABLE_GROWTH`.
+        `crosswalks`: polygon outlines `(P, 2)` [m]; the part of each that lies on the road
+        (`tpp.maps.drivable.crosswalks_on_road`) joins the drivable area.
         """
         num_lanes = len(centerlines)
         if num_lanes == 0:
@@ -278,6 +285,9 @@ class LaneMap:
                 drivable = shapely.union_all(list(lane_polygons))
             else:
                 drivable = _default_drivable(lines, widths_arr, succ, pred)
+        crosswalks = _checked_crosswalks(crosswalks)
+        if crosswalks:
+            drivable = crosswalks_on_road(drivable, crosswalks)
         return cls(
             centerlines=tuple(lines),
             widths=widths_arr,
@@ -287,6 +297,7 @@ class LaneMap:
             right=right_arr,
             speed_limits=limits,
             drivable=drivable,
+            crosswalks=crosswalks,
         )
 
     @property
@@ -444,6 +455,21 @@ class LaneMap:
         boxes = shapely.polygons(np.asarray(corners, dtype=float))
         return shapely.covers(self.drivable_closed, boxes)
 
+    @cached_property
+    def crosswalk_polygons(self) -> np.ndarray:
+        """`(num_crosswalks,)` the crosswalks as shapely polygons, prepared."""
+        polygons = np.array([shapely.Polygon(c) for c in self.crosswalks], dtype=object)
+        polygons = shapely.make_valid(polygons)
+        shapely.prepare(polygons)
+        return polygons
+
+    def crosswalk_distance(self, points: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
+        """`(N, C)` the distance [m] from each point `(N, 2)` to each crosswalk (0 inside it), of
+        all crosswalks or the indices `which` `(C,)`."""
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        polygons = self.crosswalk_polygons if which is None else self.crosswalk_polygons[which]
+        return shapely.distance(shapely.points(points)[:, None], polygons[None, :])
+
     def is_drivable(self, points: np.ndarray) -> np.ndarray:
         """`(N,)` whether each point `(N, 2)` lies inside the drivable area."""
         points = np.asarray(points, dtype=float).reshape(-1, 2)
@@ -587,6 +613,20 @@ def _infer_neighbours(lines: list[np.ndarray], widths: np.ndarray) -> tuple[np.n
             if ok.any():
                 out[i] = int(other[ok][np.argmin(miss[ok])])
     return left, right
+
+
+def _checked_crosswalks(crosswalks: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """The crosswalk outlines as `(P, 2)` float arrays (the first two columns of each); one with
+    fewer than 3 points or a non-finite one is a `SceneError`."""
+    out = []
+    for i, outline in enumerate(crosswalks):
+        outline = np.asarray(outline, dtype=float)
+        if outline.ndim != 2 or outline.shape[1] < 2 or len(outline) < 3:
+            raise SceneError(f"crosswalk {i}: needs shape (>= 3, 2), got {outline.shape}")
+        if not np.isfinite(outline[:, :2]).all():
+            raise SceneError(f"crosswalk {i}: has non-finite points")
+        out.append(outline[:, :2])
+    return tuple(out)
 
 
 def _default_drivable(

@@ -20,7 +20,9 @@ from tpp.types import (
     STOP_SIGN_OVERRUN,
     STOP_SIGN_SPEED,
     STOP_SIGN_ZONE,
+    AgentType,
     EgoStage,
+    EgoState,
     EgoTree,
     LightState,
     ScenarioTree,
@@ -33,6 +35,8 @@ LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
 ROUTE_MARGIN = 20.0  # [m] the route is projected onto within this of the states (progress only
 # takes differences of arc length, so where the stretch starts does not matter)
 STOP_LINE_RAMP = 1.0  # [m] the red-light penalty rises from 0 this far before a line to 1 at it
+CROSSWALK_NEAR = 1.5  # [m] a pedestrian this near a crosswalk is on it or about to step onto it
+CROSSWALK_LOOKAHEAD = 60.0  # [m] crosswalks the ego's path crosses within this are stop lines
 STOP_LINE_DECEL = 3.0  # [m/s^2] a yellow light is a stop line when the ego can stop this gently
 
 TERM_NAMES = (
@@ -50,6 +54,7 @@ TERM_NAMES = (
     "yaw_rate",
     "red_light",
     "stop_sign",
+    "crosswalk",
 )
 
 
@@ -141,6 +146,7 @@ def _equal_stage_terms(
         "yaw_rate": integral("yaw_rate"),
         "red_light": red_light_penalty(scene, ego) * dt,
         "stop_sign": stop_sign_penalty(scene, ego) * dt,
+        "crosswalk": crosswalk_penalty(scene, ego) * dt,
     }
 
 
@@ -162,7 +168,8 @@ def red_light_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
         (state == LightState.RED)
         | ((state == LightState.YELLOW) & (room >= scene.ego.speed**2 / (2.0 * STOP_LINE_DECEL)))
     )
-    return _past_lines(scene, ego, stops, heading, half_width)
+    points = lights.stop_point[stops]
+    return _past_lines(scene, ego, points, heading[stops], half_width[stops])
 
 
 def stop_sign_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
@@ -181,7 +188,82 @@ def stop_sign_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
         & (scene.ego.speed < STOP_SIGN_SPEED)
     )
     stops = lights.is_stop_sign & (room > 0.0) & ~is_standing
-    return _past_lines(scene, ego, stops, heading, half_width)
+    points = lights.stop_point[stops]
+    return _past_lines(scene, ego, points, heading[stops], half_width[stops])
+
+
+def crosswalk_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
+    """`(N,)` as `red_light_penalty`, for the crosswalks (`scene.lane_map.crosswalks`) that a
+    pedestrian is on or within `CROSSWALK_NEAR` of now and that the ego's path ahead crosses: each
+    is a stop line where the path first enters it (`_crosswalk_lines`). A crosswalk the ego's
+    front is on now is left to be cleared. 0 without crosswalks or pedestrians."""
+    lane_map = scene.lane_map
+    if lane_map is None or not lane_map.crosswalks:
+        return np.zeros(len(ego))
+    agents = scene.agents
+    walking = agents.is_present & (agents.kind == AgentType.PEDESTRIAN)
+    if not walking.any():
+        return np.zeros(len(ego))
+    near = lane_map.crosswalk_distance(agents.current[walking, :2]) <= CROSSWALK_NEAR
+    root_front = _front(scene.ego)
+    is_off = lane_map.crosswalk_distance(root_front[None])[0] > 0.0
+    which = np.flatnonzero(near.any(axis=0) & is_off)
+    if not len(which):
+        return np.zeros(len(ego))
+    points, heading, half_width = _crosswalk_lines(scene, which)
+    return _past_lines(scene, ego, points, heading, half_width)
+
+
+def _crosswalk_lines(scene: Scene, which: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(C', 2)` where the ego's path ahead (its route from its front on, `CROSSWALK_LOOKAHEAD`
+    long, else straight along its heading) first enters each crosswalk of `which`, `(C',)` the
+    path's heading there [rad] and half the crosswalk's reach across it [m]; crosswalks the path
+    does not enter are left out."""
+    import shapely
+
+    root_front = _front(scene.ego)
+    path = _path_ahead(scene, root_front)
+    line = shapely.LineString(path)
+    s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    points, heading, half_width = [], [], []
+    for polygon in scene.lane_map.crosswalk_polygons[which]:
+        inside = shapely.intersection(line, polygon)
+        if inside.is_empty:
+            continue
+        coords = shapely.get_coordinates(inside)
+        s = float(shapely.line_locate_point(line, shapely.points(coords)).min())
+        segment = min(int(np.searchsorted(s_path, s, side="right")) - 1, len(path) - 2)
+        delta = path[segment + 1] - path[segment]
+        angle = float(np.arctan2(delta[1], delta[0]))
+        entry = path[segment] + (s - s_path[segment]) / max(np.hypot(*delta), 1e-9) * delta
+        outline = np.asarray(polygon.exterior.coords) if hasattr(polygon, "exterior") else coords
+        normal = np.array([-np.sin(angle), np.cos(angle)])
+        points.append(entry)
+        heading.append(angle)
+        half_width.append(float(np.abs((outline - entry) @ normal).max()))
+    return np.array(points).reshape(-1, 2), np.array(heading), np.array(half_width)
+
+
+def _path_ahead(scene: Scene, start: np.ndarray) -> np.ndarray:
+    """`(P, 2)` the ego's route from its point nearest `start` `(2,)` on, `CROSSWALK_LOOKAHEAD`
+    [m] long (straight along the ego's heading from `start` without a route)."""
+    heading = np.array([np.cos(scene.ego.yaw), np.sin(scene.ego.yaw)])
+    if scene.route is None:
+        return np.stack([start, start + CROSSWALK_LOOKAHEAD * heading])
+    route = scene.route
+    s_route = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    s_start = float(project(start[None], route)[0][0])
+    keep = (s_route > s_start) & (s_route < s_start + CROSSWALK_LOOKAHEAD)
+    first = np.interp(s_start, s_route, route[:, 0]), np.interp(s_start, s_route, route[:, 1])
+    ahead = np.vstack([np.array(first)[None], route[keep]])
+    return ahead if len(ahead) >= 2 else np.stack([start, start + CROSSWALK_LOOKAHEAD * heading])
+
+
+def _front(ego: EgoState) -> np.ndarray:
+    """`(2,)` the middle of the ego's front [m]."""
+    return np.array([ego.x, ego.y]) + 0.5 * ego.length * np.array(
+        [np.cos(ego.yaw), np.sin(ego.yaw)]
+    )
 
 
 def _lines_ahead(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -191,30 +273,29 @@ def _lines_ahead(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     heading, half_width = lights.stop_lines(scene.lane_map)
     heading = np.where(np.isfinite(heading), heading, scene.ego.yaw)  # (L,)
     direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (L, 2)
-    root = scene.ego
-    root_front = np.array([root.x, root.y]) + 0.5 * root.length * np.array(
-        [np.cos(root.yaw), np.sin(root.yaw)]
-    )
-    room = ((lights.stop_point - root_front) * direction).sum(1)  # (L,) to the line, ahead > 0
+    room = ((lights.stop_point - _front(scene.ego)) * direction).sum(
+        1
+    )  # (L,) to the line, ahead > 0
     return heading, half_width, room
 
 
 def _past_lines(
-    scene: Scene, ego: np.ndarray, stops: np.ndarray, heading: np.ndarray, half_width: np.ndarray
+    scene: Scene, ego: np.ndarray, points: np.ndarray, heading: np.ndarray, half_width: np.ndarray
 ) -> np.ndarray:
-    """`(N,)` the steps of `ego` `(N, T, 4)` whose front is at or past one of the stop lines
-    `stops` `(L,)` of `scene.traffic_lights` picks, summed, each rising from 0
-    `STOP_LINE_RAMP` before the line to 1 at it."""
-    if not stops.any():
+    """`(N,)` the steps of `ego` `(N, T, 4)` whose front is at or past one of the stop lines at
+    `points` `(L, 2)` [m] across `heading` `(L,)` [rad], `half_width` `(L,)` [m] either side,
+    summed, each rising from 0 `STOP_LINE_RAMP` before the line to 1 at it; a front counts
+    where it heads within `STOP_LINE_HEADING` of the line's heading."""
+    if not len(points):
         return np.zeros(len(ego))
     direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (L, 2)
     yaw = ego[..., State.YAW]  # (N, T)
     front = ego[..., :2] + 0.5 * scene.ego.length * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
-    rel = front[:, :, None] - scene.traffic_lights.stop_point[stops]  # (N, T, L', 2)
-    along = (rel * direction[stops]).sum(-1)
-    across = rel[..., 1] * direction[stops, 0] - rel[..., 0] * direction[stops, 1]
-    facing = np.abs(wrap_angle(yaw[..., None] - heading[stops])) < STOP_LINE_HEADING
-    at_line = facing & (np.abs(across) <= half_width[stops])
+    rel = front[:, :, None] - points  # (N, T, L, 2)
+    along = (rel * direction).sum(-1)
+    across = rel[..., 1] * direction[:, 0] - rel[..., 0] * direction[:, 1]
+    facing = np.abs(wrap_angle(yaw[..., None] - heading)) < STOP_LINE_HEADING
+    at_line = facing & (np.abs(across) <= half_width)
     ramp = np.clip((along + STOP_LINE_RAMP) / STOP_LINE_RAMP, 0.0, 1.0)
     return np.where(at_line, ramp, 0.0).sum(axis=(1, 2))
 

@@ -29,12 +29,13 @@ def pyplot():
 
 
 def draw_map(ax, lane_map) -> None:
-    """The drivable area (grey) and lane centrelines (dashed), as two collections (fast on big maps)."""
+    """The drivable area (grey), crosswalks (hatched) and lane centrelines (dashed), as a
+    collection each (fast on big maps)."""
     if lane_map is None:
         return
     import shapely
     from matplotlib.collections import LineCollection, PatchCollection
-    from matplotlib.patches import PathPatch
+    from matplotlib.patches import PathPatch, Polygon
     from matplotlib.path import Path
 
     patches = []
@@ -49,6 +50,13 @@ def draw_map(ax, lane_map) -> None:
         ]
         patches.append(PathPatch(Path(np.concatenate(rings), np.concatenate(codes))))
     ax.add_collection(PatchCollection(patches, facecolor="0.92", edgecolor="none", zorder=0))
+    crosswalks = [Polygon(outline, closed=True) for outline in lane_map.crosswalks]
+    if crosswalks:
+        ax.add_collection(
+            PatchCollection(
+                crosswalks, facecolor="none", edgecolor="0.6", hatch="////", lw=0.5, zorder=0.5
+            )
+        )
     ax.add_collection(
         LineCollection(
             list(lane_map.centerlines), colors="0.75", linewidths=0.6, linestyles="--", zorder=1
