@@ -517,7 +517,7 @@ def _layout(page: ViewerPage):
     )
     compare.js_on_change("value", call("compare(cb_obj.value)"))
     strips = [_strip(name, label, figure, Span, ColumnDataSource) for name, label in
-              (("speed", "speed [m/s]"), ("clearance", "gap to the nearest road user [m]"))]  # fmt: skip
+              (("speed", "speed [m/s]"), ("clearance", "gap to nearest [m]"))]  # fmt: skip
     style = [InlineStyleSheet(css=resources.files("tpp.viz").joinpath("viewer.css").read_text())]
     notes = Div(text="", name="notes", width=1260, stylesheets=style)
     status = Div(text="Pick an episode in the table.", name="status", width=1260, stylesheets=style)
