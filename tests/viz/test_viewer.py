@@ -26,6 +26,7 @@ from tpp.eval.view import (
     record_differences,
     view_eval,
 )
+from tpp.maps.lanes import LaneMap
 from tpp.registry import make_planner
 from tpp.sim.closed_loop import SimConfig, Simulation, rollout
 from tpp.types import EgoTree, Plan, ScenarioStage, ScenarioTree
@@ -34,6 +35,7 @@ from tpp.viz.viewer import (
     ego_tree_data,
     end_states,
     episode_data,
+    map_data,
     payload_script,
     scenario_lines,
     thinned,
@@ -166,6 +168,20 @@ def test_episode_data_has_every_step_and_replan(cut_in_rollout) -> None:
     assert [p["step"] for p in data["plans"]] == [s for s, _ in cut_in_rollout.plans]
     assert all(len(xs) == steps for xs in data["agents"]["x"])
     assert data["plans"][0]["cost"].keys() == cut_in_rollout.plans[0][1].cost_terms.keys()
+
+
+def test_map_data_keeps_what_lies_within_the_bounds() -> None:
+    near = np.array([[0.0, 0.0], [50.0, 0.0]])
+    far = np.array([[500.0, 0.0], [550.0, 0.0]])
+    crossing = np.array([[20.0, -4.0], [24.0, -4.0], [24.0, 4.0], [20.0, 4.0]])
+    lane_map = LaneMap.from_centerlines([near, far], 4.0, crosswalks=[crossing])
+    data = map_data(lane_map, (-10.0, -10.0, 60.0, 10.0))
+    (lane,) = data["lanes"]["xs"]  # the far lane left out
+    assert (lane[0], lane[-1]) == (0.0, 50.0)
+    assert data["crosswalks"]["xs"] == [[20.0, 24.0, 24.0, 20.0]]
+    (outline,) = data["drivable"]["xs"][0][0]  # one polygon, no hole
+    assert min(outline) >= -10.0 and max(outline) <= 60.0
+    assert map_data(None, (0.0, 0.0, 1.0, 1.0))["drivable"] == {"xs": [], "ys": []}
 
 
 def test_payload_script_cannot_close_its_script_element() -> None:

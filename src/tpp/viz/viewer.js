@@ -155,7 +155,7 @@ window.tppViewer = (function () {
 
   function clear(side) {
     const empty = { xs: [], ys: [] };
-    for (const layer of ["drivable", "lanes", "route", "tree", "policy", "taken"]) {
+    for (const layer of ["drivable", "crosswalks", "lanes", "route", "tree", "policy", "taken"]) {
       set(`${side}_${layer}_src`, empty);
     }
     set(`${side}_scenarios_src`, { xs: [], ys: [], p: [], alpha: [] });
@@ -172,6 +172,7 @@ window.tppViewer = (function () {
     const { data, map, info } = sides[side];
     set(`${side}_drivable_src`, map.drivable);
     set(`${side}_lanes_src`, map.lanes);
+    set(`${side}_crosswalks_src`, map.crosswalks || { xs: [], ys: [] });
     set(`${side}_route_src`, data.route || { xs: [], ys: [] });
     const time = data.ego.v.map((_, i) => +(i * data.dt).toFixed(2));
     set(`${side}_speed_src`, { t: time, v: data.ego.v });

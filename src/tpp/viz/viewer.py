@@ -54,6 +54,7 @@ LAYERS = (  # the toggles, in order: (renderer name, label)
     ("trail", "ego trail"),
     ("agents", "road users"),
     ("lanes", "lanes"),
+    ("crosswalks", "crosswalks"),
     ("route", "route"),
 )
 TABLE_COLUMNS = (  # (record field, header, number format or "" for text, relative width);
@@ -295,9 +296,10 @@ def drive_bounds(rollout: Rollout, margin: float = MAP_MARGIN) -> tuple[float, .
 
 
 def map_data(lane_map, bounds: tuple[float, ...]) -> dict:
-    """The drivable area (Bokeh multi-polygon columns, holes kept) and the lane centrelines of
-    `lane_map` within `bounds` `(xmin, ymin, xmax, ymax)` [m]; empty without a map."""
-    empty = {"drivable": {"xs": [], "ys": []}, "lanes": {"xs": [], "ys": []}}
+    """The drivable area (Bokeh multi-polygon columns, holes kept), the lane centrelines and the
+    crosswalks of `lane_map` within `bounds` `(xmin, ymin, xmax, ymax)` [m]; empty without a
+    map."""
+    empty = {name: {"xs": [], "ys": []} for name in ("drivable", "lanes", "crosswalks")}
     if lane_map is None:
         return empty
     import shapely
@@ -314,10 +316,16 @@ def map_data(lane_map, bounds: tuple[float, ...]) -> dict:
     lanes = [
         line for line in lane_map.centerlines if ((line >= low) & (line <= high)).all(axis=1).any()
     ]
+    crosswalks = [
+        outline for outline in lane_map.crosswalks
+        if ((outline >= low) & (outline <= high)).all(axis=1).any()
+    ]  # fmt: skip
     return {
         "drivable": {"xs": drivable_xs, "ys": drivable_ys},
         "lanes": {"xs": [rounded(line[:, 0]) for line in lanes],
                   "ys": [rounded(line[:, 1]) for line in lanes]},
+        "crosswalks": {"xs": [rounded(c[:, 0]) for c in crosswalks],
+                       "ys": [rounded(c[:, 1]) for c in crosswalks]},
     }  # fmt: skip
 
 
@@ -568,6 +576,11 @@ def _map_panel(side: str, x_range, y_range, figure, ColumnDataSource):
     panel.multi_polygons(
         source=source("drivable", **lines), fill_color="#ebebeb", line_color=None,
         name=f"{side}_drivable",
+    )  # fmt: skip
+    panel.patches(
+        source=source("crosswalks", **lines), fill_color=None, line_color="#999999",
+        line_width=0.6, hatch_pattern="/", hatch_color="#aaaaaa", hatch_alpha=0.6,
+        hatch_scale=6, name=f"{side}_crosswalks",
     )  # fmt: skip
     panel.multi_line(
         source=source("lanes", **lines), line_color="#bfbfbf", line_dash="dashed",
