@@ -350,7 +350,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _view(args: argparse.Namespace) -> int:
     if bool(args.dir) == bool(args.scene):
-        raise ValueError("give an eval folder (tpp view DIR) or --scene SRC..., not both")
+        raise ValueError("give an eval folder (tpp view DIR) or --scene SRC..., one of the two")
     given = [name for layer in settings_layers(args, EvalConfig) for name in layer]
     if args.dir and given:
         raise ValueError(
@@ -361,11 +361,19 @@ def _view(args: argparse.Namespace) -> int:
         raise ValueError("--planner and --predictor apply to --scene (DIR names its own)")
     if args.scene and args.episode:
         raise ValueError("--episode names episodes of DIR, not of --scene")
-    options = {"workers": args.workers, "inline_bytes": int(args.inline_mb * 1e6)}
+    planners = [p.strip() for p in (args.planner or "tpp").split(",") if p.strip()]
+    unknown = [p for p in planners if p not in PLANNER_NAMES]
+    if unknown:
+        raise ValueError(f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}")
+    predictor = args.predictor or "reactive"
+    if args.scene:
+        check_predictor_names((predictor,))
+        config = settings_from_args(args)
     try:
         import bokeh  # noqa: F401  (checked before any replay)
     except ImportError:
         raise ValueError("tpp view needs Bokeh: pip install 'tpp[view]'") from None
+    options = {"workers": args.workers, "inline_bytes": int(args.inline_mb * 1e6)}
     with tqdm(desc="replays", unit="ep") as bar:
 
         def start(total: int) -> None:
@@ -377,27 +385,17 @@ def _view(args: argparse.Namespace) -> int:
                 bar.write(f"failed: {record['key']}: {record['error'].strip().splitlines()[-1]}")
             bar.update(1)
 
+        options |= {"on_start": start, "on_result": finished}
         if args.dir:
-            report = view_eval(
-                args.dir, args.out, args.replay, tuple(args.episode), **options,
-                on_start=start, on_result=finished,
-            )  # fmt: skip
+            report = view_eval(args.dir, args.out, args.replay, tuple(args.episode), **options)
         else:
-            planners = [p.strip() for p in (args.planner or "tpp").split(",") if p.strip()]
-            unknown = [p for p in planners if p not in PLANNER_NAMES]
-            if unknown:
-                raise ValueError(
-                    f"unknown planner(s) {unknown}; choose from {', '.join(PLANNER_NAMES)}"
-                )
-            predictor = args.predictor or "reactive"
-            check_predictor_names((predictor,))
-            report = view_scenes(
-                args.scene, planners, predictor, args.out, settings_from_args(args), **options,
-                on_start=start, on_result=finished,
-            )  # fmt: skip
+            report = view_scenes(args.scene, planners, predictor, args.out, config, **options)
+    if args.scene and not report["replayed"]:
+        print("tpp view: error: no episode succeeded", file=sys.stderr)
+        return 1
+    files = Path(args.out).with_name(Path(args.out).stem + "_files")
     beside = (
-        f" and {report['files']} files ({report['files_bytes'] / 1e6:.1f} MB) in "
-        + str(Path(args.out).with_name(Path(args.out).stem + "_files"))
+        f" and {report['files']} files ({report['files_bytes'] / 1e6:.1f} MB) in {files}"
         if report["files"]
         else ""
     )

@@ -114,8 +114,8 @@ def badness(record: dict) -> tuple:
     """Sort key: collisions first, then the lowest score (records without one after), the key."""
     score = record.get("score")
     has_score = isinstance(score, int | float) and math.isfinite(score)
-    return (not record.get("has_collision", False), not has_score, score if has_score else 0.0,
-            record["key"])  # fmt: skip
+    collided = bool(record.get("has_collision", False))
+    return (not collided, not has_score, score if has_score else 0.0, record["key"])
 
 
 def choose_replays(
@@ -202,6 +202,12 @@ def scene_name(source: str) -> str:
     return source if ":" in source.split("?")[0] else Path(source.split("?")[0]).name
 
 
+def planner_label(record: dict) -> str:
+    """`planner (predictor)`, or the planner alone for a simulator's own driver."""
+    predictor = record.get("predictor", "")
+    return f"{record['planner']} ({predictor})" if predictor else record["planner"]
+
+
 def build_page(
     title: str,
     records: list[dict],
@@ -227,9 +233,7 @@ def build_page(
             ViewerEpisode(
                 id=f"ep{index}",
                 key=record["key"],
-                planner=f"{record['planner']} ({record['predictor']})"
-                if record["predictor"]
-                else record["planner"],
+                planner=planner_label(record),
                 group=group,
                 map_id=map_of_group[group],
                 data=data,

@@ -553,6 +553,8 @@ def _layout(page: ViewerPage):
 
 def _map_panel(side: str, x_range, y_range, figure, ColumnDataSource):
     """One map panel: every layer a renderer named `SIDE_LAYER` with its source `SIDE_LAYER_src`."""
+    from bokeh.models import HoverTool
+
     panel = figure(
         width=625,
         height=440,
@@ -624,8 +626,6 @@ def _map_panel(side: str, x_range, y_range, figure, ColumnDataSource):
             "ego", x=[], y=[], length=[], width=[], yaw=[], color=[]),
         fill_color="color", line_color="black", name=f"{side}_ego",
     )  # fmt: skip
-    from bokeh.models import HoverTool
-
     panel.add_tools(
         HoverTool(renderers=[scenarios], tooltips=[("branch probability", "@p{0.000}")])
     )
