@@ -13,7 +13,7 @@ from tpp.data.commonroad import LOG_DT, load_commonroad, resample_tracks
 from tpp.data.sources import load_log
 from tpp.eval.runner import EvalConfig, evaluate, read_records
 from tpp.sim.closed_loop import SimConfig
-from tpp.types import AgentType, State
+from tpp.types import AgentType, LightState, State
 
 pytest.importorskip("commonroad")
 
@@ -90,14 +90,17 @@ def _problem(problem_id: int, start=EGO_START, *, goal_at=None, goal_lanelets=No
 
 
 def _write(path: Path, dt: float, obstacles=(), problems=None, lanelets=None) -> Path:
-    """A CommonRoad 2020a file at `path`: a straight road of lanelets 1 -> 2 -> 3 (x 0..300 m)."""
+    """A CommonRoad 2020a file at `path`: a straight road of lanelets 1 -> 2 -> 3 (x 0..300 m),
+    or `lanelets` (a list, or a whole `LaneletNetwork` with its traffic lights)."""
     scenario = Scenario(dt, ScenarioID(country_id="ZAM", map_name="Built", map_id=1))
     lanelets = lanelets or [
         _lanelet(1, 0.0, 100.0, [2]),
         _lanelet(2, 100.0, 200.0, [3]),
         _lanelet(3, 200.0, 300.0),
     ]
-    scenario.add_objects(LaneletNetwork.create_from_lanelet_list(lanelets))
+    if not isinstance(lanelets, LaneletNetwork):
+        lanelets = LaneletNetwork.create_from_lanelet_list(lanelets)
+    scenario.add_objects(lanelets)
     for obstacle in obstacles:
         scenario.add_objects(obstacle)
     problems = [_problem(100, goal_at=(150.0, 0.0))] if problems is None else problems
@@ -353,3 +356,96 @@ def test_a_goal_without_a_position_follows_the_lanes_ahead(tmp_path: Path) -> No
     np.testing.assert_allclose(log.route[0], EGO_START[:2], atol=1e-6)
     assert _route_length(log.route) >= 200.0
     np.testing.assert_allclose(log.goal, log.route[-1])
+
+
+# ---------------------------------------------------------------- traffic lights
+
+STOP_X = 40.0  # [m] the stop line of lanelet 1's light
+
+
+def _signalled(path: Path, dt: float, red_seconds: float = 3.0) -> Path:
+    """The straight road with a light on lanelet 1 (stop line across it at x = 40), red for
+    `red_seconds` from the start and then green (for 100 s), and an inactive light on lanelet 2
+    (no stop line: its end); a car recorded from x = 20 at 10 m/s, the ego standing at x = 250."""
+    from commonroad.common.common_lanelet import LineMarking, StopLine
+    from commonroad.scenario.traffic_light import (
+        TrafficLight,
+        TrafficLightCycle,
+        TrafficLightCycleElement,
+        TrafficLightState,
+    )
+
+    lanelets = [
+        _lanelet(1, 0.0, 100.0, [2]),
+        _lanelet(2, 100.0, 200.0, [3]),
+        _lanelet(3, 200.0, 300.0),
+    ]
+    half = LANE_WIDTH / 2
+    lanelets[0].stop_line = StopLine(
+        np.array([STOP_X, half]), np.array([STOP_X, -half]), LineMarking.SOLID
+    )
+    network = LaneletNetwork.create_from_lanelet_list(lanelets)
+    cycle = TrafficLightCycle(
+        [
+            TrafficLightCycleElement(TrafficLightState.RED, round(red_seconds / dt)),
+            TrafficLightCycleElement(TrafficLightState.GREEN, round(100.0 / dt)),
+        ]
+    )
+    network.add_traffic_light(TrafficLight(7, np.array([STOP_X, -3.0]), cycle), {1})
+    inactive = TrafficLightCycle([TrafficLightCycleElement(TrafficLightState.RED, 10)])
+    network.add_traffic_light(TrafficLight(8, np.array([200.0, -3.0]), inactive, active=False), {2})
+    times = np.arange(round(8.0 / dt) + 1) * dt
+    car = np.stack([20.0 + 10.0 * times, 0 * times, 10.0 + 0 * times, 0 * times], axis=1)
+    return _write(
+        path,
+        dt,
+        obstacles=[_dynamic(5, car)],
+        problems=[_problem(100, start=(250.0, 0.0, 0.0, 0.0), goal_at=(280.0, 0.0))],
+        lanelets=network,
+    )
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.2])
+def test_traffic_lights_are_read_per_log_step(tmp_path: Path, dt: float) -> None:
+    log = load_commonroad(_signalled(tmp_path / "lights.xml", dt))
+    lights = log.traffic_lights
+    assert lights is not None and lights.num_lights == 2
+    np.testing.assert_allclose(lights.stop_point, [[STOP_X, 0.0], [200.0, 0.0]], atol=1e-9)
+    on = log.lane_map.project(np.array([[50.0, 0.0], [150.0, 0.0]])).lane
+    assert lights.lane.tolist() == on.tolist()
+    red, green, unknown = int(LightState.RED), int(LightState.GREEN), int(LightState.UNKNOWN)
+    assert lights.state.shape == (2, log.num_steps) and log.num_steps == 81
+    assert lights.state[0].tolist() == [red] * 30 + [green] * 51  # 3 s red at the log's 0.1 s
+    assert lights.state[1].tolist() == [unknown] * 81
+
+
+def test_a_reactive_agent_waits_at_a_commonroad_red_light_and_the_ego_cost_sees_it(
+    tmp_path: Path,
+) -> None:
+    from dataclasses import replace
+
+    from tpp.data.logs import scene_at
+    from tpp.planner.cost import red_light_penalty
+    from tpp.sim.closed_loop import Simulation
+
+    log = load_commonroad(_signalled(tmp_path / "lights.xml", 0.1))
+    car = log.ids.index("5")
+    simulation = Simulation.create(log, SimConfig(duration=8.0, spawn=0, start_step=0))
+    state = simulation.reset()
+    row = int(np.flatnonzero(simulation.tracks == car)[0])
+    front = [state.agents[row, State.X] + log.extent[car, 0] / 2]
+    for _ in range(simulation.num_steps):
+        state = simulation.step(state, control=np.zeros(2))
+        front.append(state.agents[row, State.X] + log.extent[car, 0] / 2)
+    front = np.array(front)
+    assert front[:30].max() <= STOP_X + 0.05 and front[29] > STOP_X - 3.0  # waits at the line
+    assert front[-1] > STOP_X + 20.0  # and goes on green
+    # the car as the ego at step 0: driving on at 10 m/s for 2 s crosses the red light's line
+    scene = scene_at(log, 0, ego_index=car)
+    t = np.arange(1, 21) * 0.1
+    drive = np.zeros((1, 20, 4))
+    drive[0, :, State.X] = scene.ego.x + 10.0 * t
+    drive[0, :, State.V] = 10.0
+    assert red_light_penalty(scene, drive)[0] > 1.0  # 3.1 steps at or past the line
+    turned = replace(scene, traffic_lights=log.traffic_lights.steps(30, 1))
+    assert red_light_penalty(turned, drive)[0] == 0.0

@@ -4,7 +4,8 @@ Every track is resampled to `LOG_DT` (CommonRoad scenarios come at 0.1 s, 0.04 s
 ...). The chosen planning problem's ego has no recording: it becomes a track valid only at step 0;
 an obstacle standing where the ego starts is taken for the ego and dropped from the agents. Static
 obstacles stand at speed 0 over the whole log. The log's goal and the end of its route come from
-the problem's goal region.
+the problem's goal region. Traffic lights are the lanelet network's, at the lanelets that
+reference them (`read_traffic_lights`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ import shapely
 from tpp.data.logs import lane_route, make_log, smooth_tracks
 from tpp.geometry import wrap_angle
 from tpp.maps.lanes import LaneMap
-from tpp.types import AgentType, SceneLog, State
+from tpp.maps.polyline import arc_length, interpolate, project
+from tpp.types import AgentType, LightState, SceneLog, State, TrafficLights
 
 LOG_DT = 0.1  # [s] the step of every log read here: that of the other sources and the predictors
 EGO_ID = "ego"
@@ -51,6 +53,14 @@ _KINDS = {
     "median_strip": AgentType.STATIC,
 }
 UNREAD_TYPES = ("roadBoundary",)  # obstacles the lane map's drivable area already stands for
+# a CommonRoad light's state (`TrafficLightState` values) as ours; red-yellow still means stop
+LIGHT_STATES = {
+    "red": LightState.RED,
+    "redYellow": LightState.RED,
+    "yellow": LightState.YELLOW,
+    "green": LightState.GREEN,
+    "inactive": LightState.UNKNOWN,
+}
 
 
 def load_commonroad(
@@ -72,7 +82,8 @@ def load_commonroad(
     their successor and same-direction neighbour ids. The goal and the route's end come from the
     goal region (`goal_and_route`). `smooth`: Savitzky–Golay smoothing (`smooth_window` steps of
     `LOG_DT`) of the recorded tracks (`tpp.data.logs.smooth_tracks`), for the noisy NGSIM
-    recordings. `metadata` also names the planning problem and the scenario's own step [s].
+    recordings. Traffic lights: `read_traffic_lights`. `metadata` also names the planning
+    problem and the scenario's own step [s].
     """
     path = Path(path)
     scenario, problems = read_scenario(path)
@@ -134,8 +145,81 @@ def load_commonroad(
         name=name,
         goal=goal,
         route=route,
+        traffic_lights=read_traffic_lights(
+            scenario.lanelet_network, lane_map, lanelet_ids, scenario_dt, states.shape[1]
+        ),
     )
     return replace(log, metadata=metadata)
+
+
+def read_traffic_lights(
+    network: object,
+    lane_map: LaneMap | None,
+    lanelet_ids: tuple[int, ...],
+    scenario_dt: float,
+    num_steps: int,
+) -> TrafficLights | None:
+    """The traffic lights of a lanelet network, one entry per lanelet that references a light
+    (`lanelet.traffic_lights`) and per light it references (None when there is none).
+
+    The stop point is the middle of the lanelet's stop line projected onto its centreline, else
+    the centreline's end; the state at each of the log's `num_steps` steps of `LOG_DT` is the
+    light's cycle (`light_states`) at the scenario's step of `scenario_dt` [s] it falls in."""
+    if lane_map is None:
+        return None
+    lanes = {lanelet_id: lane for lane, lanelet_id in enumerate(lanelet_ids)}
+    lights = {int(light.traffic_light_id): light for light in network.traffic_lights}
+    scenario_steps = np.floor(np.arange(num_steps) * LOG_DT / scenario_dt + 1e-6).astype(int)
+    points, lane_of, rows = [], [], []
+    for lanelet in network.lanelets:
+        lane = lanes.get(int(lanelet.lanelet_id))
+        referenced = [lights[i] for i in sorted(lanelet.traffic_lights or ()) if i in lights]
+        if lane is None or not referenced:
+            continue
+        point = _stop_point(lanelet.stop_line, lane_map.centerlines[lane])
+        for light in referenced:
+            points.append(point)
+            lane_of.append(lane)
+            rows.append(light_states(light, scenario_steps))
+    if not rows:
+        return None
+    return TrafficLights(stop_point=np.array(points), lane=np.array(lane_of), state=np.array(rows))
+
+
+def light_states(light: object, time_steps: np.ndarray) -> np.ndarray:
+    """`(len(time_steps),)` `LightState` ints of a CommonRoad traffic light at the scenario's
+    time steps: its cycle of `(state, duration)` elements repeated from `time_offset` on (as
+    commonroad-io's `get_state_at_time_step` reads it); UNKNOWN where the light or its cycle is
+    inactive or it has no cycle."""
+    cycle = getattr(light, "traffic_light_cycle", None)
+    elements = list(getattr(cycle, "cycle_elements", None) or [])
+    unknown = np.full(len(time_steps), int(LightState.UNKNOWN), dtype=np.int8)
+    if not elements or not getattr(light, "active", True) or not getattr(cycle, "active", True):
+        return unknown
+    durations = np.array([int(element.duration) for element in elements])
+    if durations.sum() <= 0:
+        return unknown
+    states = np.array(
+        [
+            int(LIGHT_STATES.get(_type_name(element.state), LightState.UNKNOWN))
+            for element in elements
+        ]
+    )
+    phase = (np.asarray(time_steps) - int(cycle.time_offset or 0)) % durations.sum()
+    return states[np.searchsorted(np.cumsum(durations), phase, side="right")].astype(np.int8)
+
+
+def _stop_point(stop_line: object, centerline: np.ndarray) -> np.ndarray:
+    """`(2,)` where traffic stops on a lanelet: the middle of its stop line projected onto the
+    centreline `(P, 2)`, else the centreline's end."""
+    ends = [getattr(stop_line, name, None) for name in ("start", "end")]
+    if any(end is None for end in ends):
+        return centerline[-1].copy()
+    middle = 0.5 * (np.asarray(ends[0], dtype=float) + np.asarray(ends[1], dtype=float))
+    if middle.shape != (2,) or not np.isfinite(middle).all():
+        return centerline[-1].copy()
+    s, _, _ = project(middle[None], centerline)
+    return interpolate(centerline, arc_length(centerline), s)[0][0]
 
 
 def planning_problem(problems: object, which: int | str | None, path: Path) -> object | None:
