@@ -251,3 +251,74 @@ def test_eval_refuses_settings_sumo_cannot_honour(
     assert main(argv) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "episodes.jsonl").exists()
+
+
+def _two_problems(shared_data: Path, tmp_path: Path) -> tuple[Path, int, np.ndarray]:
+    """`SCENE` written again with a second planning problem (id 1 above the first's) whose ego
+    starts as a recorded car does, that car left out: the path, that id and the start."""
+    from commonroad.common.file_writer import CommonRoadFileWriter, OverwriteExistingFile
+    from commonroad.planning.planning_problem import PlanningProblem, PlanningProblemSet
+    from commonroad.scenario.scenario import Tag
+
+    from tpp.data.commonroad import read_scenario
+
+    scenario, problems = read_scenario(_scene(shared_data))
+    (first,) = problems.planning_problem_dict.values()
+    other = scenario.dynamic_obstacles[0]
+    start = other.initial_state
+    initial = type(first.initial_state)(
+        time_step=0,
+        position=np.asarray(start.position, dtype=float),
+        orientation=float(start.orientation),
+        velocity=float(start.velocity),
+        yaw_rate=0.0,
+        slip_angle=0.0,
+        acceleration=0.0,
+    )
+    second_id = int(first.planning_problem_id) + 1
+    second = PlanningProblem(second_id, initial, first.goal)
+    scenario.remove_obstacle(other)
+    path = tmp_path / "two_problems.xml"
+    writer = CommonRoadFileWriter(
+        scenario, PlanningProblemSet([first, second]), "tpp", "tpp", "built", {Tag.SIMULATED}
+    )
+    writer.write_to_file(str(path), OverwriteExistingFile.ALWAYS)
+    packed = np.array([*initial.position, initial.velocity, initial.orientation])
+    return path, second_id, packed
+
+
+@pytest.mark.data
+def test_sumo_drives_the_planning_problem_a_query_names(shared_data: Path, tmp_path: Path) -> None:
+    from tpp.data.sources import load_log
+    from tpp.integrations.commonroad_sumo import SumoEpisodeConfig, run_sumo_episode
+    from tpp.registry import make_planner
+
+    path, second_id, start = _two_problems(shared_data, tmp_path)
+    source = f"{path}?problem={second_id}"
+    episode = run_sumo_episode(
+        source, make_planner("ncr", "kinematic"), SumoEpisodeConfig(duration=1.0)
+    )
+    ego = episode.rollout.ego
+    np.testing.assert_allclose(ego[0], start, atol=1e-3)  # the file keeps 4 decimals
+    log = load_log(source)
+    np.testing.assert_allclose(ego[0], log.states[log.ego_index, 0], atol=1e-9)
+    assert episode.rollout.num_steps == 10
+    # SUMO drove that problem's ego on from its start (the first problem's starts elsewhere)
+    first = load_log(f"{path}?problem={second_id - 1}")
+    first_start = first.states[first.ego_index, 0]
+    assert np.linalg.norm(first_start[:2] - start[:2]) > 10.0
+    assert np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=1).max() < 3.0
+
+
+def test_sumo_names_a_problem_the_file_lacks_before_it_starts(
+    shared_data: Path, tmp_path: Path
+) -> None:
+    from tpp.integrations.commonroad_sumo import run_sumo_episode
+
+    path = _scene(shared_data)
+    with pytest.raises(ValueError, match="no planning problem '999'; the ids present are"):
+        run_sumo_episode(f"{path}?problem=999", planner=None)
+    with pytest.raises(ValueError, match="unknown key 'ego'"):
+        run_sumo_episode(f"{path}?ego=1", planner=None)
+    with pytest.raises(ValueError, match="no such log file"):
+        run_sumo_episode(str(tmp_path / "missing.xml?problem=1"), planner=None)

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from tpp.config import PlannerConfig
-from tpp.data.commonroad import read_scenario
-from tpp.data.sources import load_episode_log, load_log
+from tpp.data.commonroad import planning_problem, read_scenario
+from tpp.data.sources import load_episode_log, load_log, split_file_source
 from tpp.dynamics import controls_from_states
 from tpp.dynamics import step as unicycle_step
 from tpp.geometry import wrap_angle
@@ -109,17 +109,23 @@ def run_sumo_episode(
     path: str | Path, planner: Planner, config: SumoEpisodeConfig | None = None
 ) -> SumoEpisode:
     """Drive the planning problem's ego of the CommonRoad scenario at `path` with `planner`
-    (`plan(Scene) -> Plan`) among SUMO vehicles for `config.duration`.
+    (`plan(Scene) -> Plan`) among SUMO vehicles for `config.duration`. `path` is a scene source
+    as the built-in simulator takes it: the file, or `FILE.xml?problem=ID` for one of its
+    planning problems (`tpp.data.sources.split_file_source`; default the lowest id). SUMO gets
+    that problem alone, so its ego is the one the built-in simulator drives.
 
-    Raises ValueError when the scenario cannot be read or has no planning problem (or the replan
-    interval is not a whole number of its steps), `SumoDiedError` when SUMO exits early.
+    Raises ValueError when the scenario cannot be read, has no planning problem or not the one
+    named (or the replan interval is not a whole number of its steps), `SumoDiedError` when
+    SUMO exits early.
     """
     config = config or SumoEpisodeConfig()
-    path = Path(path)
-    scene_log = load_log(path)  # ValueError for an unreadable scenario, before SUMO starts
+    source = str(path)
+    path, query = split_file_source(source)
+    scene_log = load_log(source)  # ValueError for an unreadable scenario, before SUMO starts
     scenario, problems = read_scenario(path)
     if not getattr(problems, "planning_problem_dict", None):
         raise ValueError(f"{path}: no planning problem, so no ego to drive in SUMO")
+    chosen = planning_problem(problems, query.get("problem"), path)
     if abs(scenario.dt - scene_log.dt) > 1e-9:  # the log is resampled, SUMO runs the file's step
         raise ValueError(
             f"{path}: SUMO runs scenarios at {scene_log.dt} s steps, not {scenario.dt} s"
@@ -132,6 +138,7 @@ def run_sumo_episode(
         )
     num_steps = round(config.duration / scenario.dt)
     modules = _sumo_modules()
+    problems = modules["PlanningProblemSet"]([chosen])
     adapter = _make_adapter(modules, planner, scene_log, config.num_hist, replan_steps)
     sumo_api = _QuietTraci(modules["traci"], f"tpp-{os.getpid()}-{next(_LABELS)}")
     backend = sumo_api.backend(modules, scenario.dt, config.seed)
@@ -465,6 +472,7 @@ def _sumo_modules() -> dict:
     try:
         import traci
         from commonroad.planning.planner_interface import TrajectoryPlannerInterface
+        from commonroad.planning.planning_problem import PlanningProblemSet
         from commonroad.scenario.state import CustomState
         from commonroad.scenario.trajectory import Trajectory
         from commonroad_sumo import InteractiveSumoSimulationWithMotionPlanner
@@ -480,6 +488,7 @@ def _sumo_modules() -> dict:
     return {
         "traci": traci,
         "TrajectoryPlannerInterface": TrajectoryPlannerInterface,
+        "PlanningProblemSet": PlanningProblemSet,
         "CustomState": CustomState,
         "Trajectory": Trajectory,
         "InteractiveSumoSimulationWithMotionPlanner": InteractiveSumoSimulationWithMotionPlanner,
@@ -528,7 +537,8 @@ def episode_config(sim_config: SimConfig) -> SumoEpisodeConfig:
 @dataclass(frozen=True)
 class SumoSimulator:
     """The `tpp.sim.protocol.Simulator` of commonroad-sumo: each episode's source is a CommonRoad
-    scenario whose planning problem's ego is driven (no other ego); its record has the built-in
+    scenario (`FILE.xml?problem=ID` names one of its planning problems) whose planning problem's
+    ego is driven (no other ego); its record has the built-in
     simulator's metrics, the drivability checker's judgement and how many recorded vehicles SUMO
     took in."""
 
@@ -543,7 +553,7 @@ class SumoSimulator:
         return {
             **episode_metrics(result.rollout),
             **episode_score(result.rollout, load_episode_log(episode.source), 0),
-            **drivability_judgement(result.rollout, episode.source),
+            **drivability_judgement(result.rollout, split_file_source(episode.source)[0]),
             "recorded_agents": result.recorded_agents,
             "simulated_agents": result.simulated_agents,
             "has_traffic_lights": result.has_traffic_lights,
