@@ -24,6 +24,7 @@ from tpp.config import PlannerConfig, PredictorConfig
 from tpp.data.sources import expand_sources, load_episode_log, load_scene
 from tpp.eval.experiment import add_experiment_command
 from tpp.eval.highway import evaluate_highway, summarize_highway
+from tpp.eval.resume import WHERE_IT_RUNS
 from tpp.eval.runner import (
     EPISODES_FILE,
     OWN_DRIVERS,
@@ -351,11 +352,14 @@ def _eval(args: argparse.Namespace) -> int:
 def _view(args: argparse.Namespace) -> int:
     if bool(args.dir) == bool(args.scene):
         raise ValueError("give an eval folder (tpp view DIR) or --scene SRC..., one of the two")
-    given = [name for layer in settings_layers(args, EvalConfig) for name in layer]
-    if args.dir and given:
+    given = {
+        name: value for layer in settings_layers(args, EvalConfig) for name, value in layer.items()
+    }
+    outside = [name for name in given if name not in WHERE_IT_RUNS]
+    if args.dir and outside:
         raise ValueError(
-            f"DIR is replayed with {args.dir}/settings.json; settings ({', '.join(given)}) "
-            "apply to --scene"
+            f"DIR is replayed with {args.dir}/settings.json; settings ({', '.join(outside)}) "
+            f"apply to --scene (with DIR: {', '.join(WHERE_IT_RUNS)} only)"
         )
     if args.dir and (args.planner or args.predictor):
         raise ValueError("--planner and --predictor apply to --scene (DIR names its own)")
@@ -387,7 +391,10 @@ def _view(args: argparse.Namespace) -> int:
 
         options |= {"on_start": start, "on_result": finished}
         if args.dir:
-            report = view_eval(args.dir, args.out, args.replay, tuple(args.episode), **options)
+            check_device(given.get("planner.predictor.device", "cpu"))
+            report = view_eval(
+                args.dir, args.out, args.replay, tuple(args.episode), given, **options
+            )
         else:
             report = view_scenes(args.scene, planners, predictor, args.out, config, **options)
     if args.scene and not report["replayed"]:

@@ -277,8 +277,8 @@ def test_view_eval_notes_a_replay_that_differs_and_pages_data_beside(small_eval,
 
 def test_tpp_view_command(small_eval, tmp_path, capsys) -> None:
     page = tmp_path / "v.html"
-    assert main(["view", str(small_eval), "--out", str(page)]) == 0
-    assert "2 episodes, 2 replayed" in capsys.readouterr().out
+    assert main(["view", str(small_eval), "--out", str(page), "--device", "cpu"]) == 0
+    assert "2 episodes, 2 replayed" in capsys.readouterr().out  # where it runs may change
     assert main(["view", str(small_eval), "--scene", SCENE, "--out", str(page)]) == 2
     assert main(["view", str(small_eval), "--out", str(page), "--duration", "3"]) == 2
     assert main(["view", str(small_eval), "--out", str(page), "--episode", "nope"]) == 2

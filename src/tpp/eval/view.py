@@ -21,7 +21,13 @@ from pathlib import Path
 
 from tpp.data.sources import expand_sources
 from tpp.eval.pool import process_map
-from tpp.eval.resume import EPISODES_FILE, SETTINGS_FILE, latest_records, read_records
+from tpp.eval.resume import (
+    EPISODES_FILE,
+    SETTINGS_FILE,
+    WHERE_IT_RUNS,
+    latest_records,
+    read_records,
+)
 from tpp.eval.runner import plan_episodes
 from tpp.eval.simulators import EvalConfig, make_episode_planner, open_simulator
 from tpp.settings import apply, check_value, leaf_fields
@@ -271,15 +277,22 @@ def view_eval(
     out: str | Path,
     limit: int = DEFAULT_REPLAYS,
     named: tuple[str, ...] = (),
+    where: dict | None = None,
     workers: int = 1,
     inline_bytes: int = INLINE_BYTES,
     on_start: Callable[[int], None] | None = None,
     on_result: Callable[[dict], None] | None = None,
 ) -> dict:
     """Write the viewer page of an evaluation directory at `out`, replaying `choose_replays`'s
-    episodes; `on_start` gets the number to replay, `on_result` each replayed record. Returns
-    `write_viewer`'s sizes and `replayed`, `episodes`, `mismatched` counts."""
+    episodes with its settings and `where` (dotted names of `WHERE_IT_RUNS` only, such as
+    another device); `on_start` gets the number to replay, `on_result` each replayed record.
+    Returns `write_viewer`'s sizes and `replayed`, `episodes`, `mismatched` counts."""
+    where = where or {}
+    outside = [name for name in where if name not in WHERE_IT_RUNS]
+    if outside:
+        raise ValueError(f"a replay takes the evaluation's settings, not {', '.join(outside)}")
     config, records, unknown = read_eval(directory)
+    config = apply(config, where)
     if unknown:
         log.warning("%s names settings this version lacks: %s", SETTINGS_FILE, ", ".join(unknown))
     chosen = choose_replays(records, limit, named)
