@@ -14,7 +14,7 @@ import numpy as np
 from tpp.config import CostWeights
 from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
 from tpp.maps.lanes import LaneProjection
-from tpp.maps.polyline import project, stretch_near
+from tpp.maps.polyline import arc_length, project, stretch_near
 from tpp.types import (
     STOP_LINE_HEADING,
     STOP_SIGN_OVERRUN,
@@ -224,7 +224,7 @@ def _crosswalk_lines(scene: Scene, which: np.ndarray) -> tuple[np.ndarray, np.nd
     root_front = _front(scene.ego)
     path = _path_ahead(scene, root_front)
     line = shapely.LineString(path)
-    s_path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    s_path = arc_length(path)
     points, heading, half_width = [], [], []
     for polygon in scene.lane_map.crosswalk_polygons[which]:
         inside = shapely.intersection(line, polygon)
@@ -236,7 +236,7 @@ def _crosswalk_lines(scene: Scene, which: np.ndarray) -> tuple[np.ndarray, np.nd
         delta = path[segment + 1] - path[segment]
         angle = float(np.arctan2(delta[1], delta[0]))
         entry = path[segment] + (s - s_path[segment]) / max(np.hypot(*delta), 1e-9) * delta
-        outline = np.asarray(polygon.exterior.coords) if hasattr(polygon, "exterior") else coords
+        outline = shapely.get_coordinates(polygon)
         normal = np.array([-np.sin(angle), np.cos(angle)])
         points.append(entry)
         heading.append(angle)
@@ -251,7 +251,7 @@ def _path_ahead(scene: Scene, start: np.ndarray) -> np.ndarray:
     if scene.route is None:
         return np.stack([start, start + CROSSWALK_LOOKAHEAD * heading])
     route = scene.route
-    s_route = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    s_route = arc_length(route)
     s_start = float(project(start[None], route)[0][0])
     keep = (s_route > s_start) & (s_route < s_start + CROSSWALK_LOOKAHEAD)
     first = np.interp(s_start, s_route, route[:, 0]), np.interp(s_start, s_route, route[:, 1])
@@ -273,9 +273,8 @@ def _lines_ahead(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     heading, half_width = lights.stop_lines(scene.lane_map)
     heading = np.where(np.isfinite(heading), heading, scene.ego.yaw)  # (L,)
     direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (L, 2)
-    room = ((lights.stop_point - _front(scene.ego)) * direction).sum(
-        1
-    )  # (L,) to the line, ahead > 0
+    # (L,) how far each line lies ahead of the ego's front now
+    room = ((lights.stop_point - _front(scene.ego)) * direction).sum(1)
     return heading, half_width, room
 
 
