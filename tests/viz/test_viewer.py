@@ -434,6 +434,14 @@ def test_the_page_in_a_browser(browser, small_eval, tmp_path, inline_mb) -> None
     assert np.abs(map_pixels(page) - tree_pixels).sum() > 0
     page.get_by_text("ego tree", exact=True).click()
 
+    first_cell = page.locator(".slick-row").first.locator(".slick-cell").first
+    assert first_cell.inner_text() == "ncr"  # equal scores: by key
+    header = page.locator(".slick-header-column", has_text="planner")
+    header.click()
+    header.click()  # descending
+    assert first_cell.inner_text() == "tpp"
+    header.click()
+
     first_key = page.evaluate("() => tppViewer.sides.a.info.key")
     page.locator(".slick-row").nth(1).locator(".slick-cell").first.click()  # pick the other episode
     page.wait_for_function(f"() => tppViewer.sides.a.info.key !== {json.dumps(first_key)}")
