@@ -272,6 +272,8 @@ def test_view_eval_notes_a_replay_that_differs_and_pages_data_beside(small_eval,
     ]
     html = page.read_text()
     assert "1 of 2 replays differ from their stored records" in html
+    view_eval(tampered, page)  # all in the page now: the files beside it go
+    assert list((tmp_path / "view_files").iterdir()) == []
     assert f"progress_m {first['progress_m'] + 1.0:.4g} -> {first['progress_m']:.4g}" in html
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -45,6 +46,7 @@ AGENT_REACH = 80.0  # [m] agents never this near the ego are left out
 MAP_MARGIN = 60.0  # [m] the map is clipped to the ego's drive and this much around it
 MAP_TOLERANCE = 0.05  # [m] drivable-area outlines simplified to this
 INLINE_BYTES = 3_000_000  # replay data up to this goes into the page, the rest beside it
+PAYLOAD_NAME = re.compile(r"(ep|map)\d+\.js")  # the files beside a page
 LAYERS = (  # the toggles, in order: (renderer name, label)
     ("tree", "ego tree"),
     ("scenarios", "scenario branches"),
@@ -347,8 +349,9 @@ class ViewerEpisode:
 @dataclass(frozen=True)
 class ViewerPage:
     """What `write_viewer` writes: a title, the table rows (dicts of `TABLE_COLUMNS` fields plus
-    `key` and `ep`, the id of its replay or ""), the replayed episodes, their maps by id, notes
-    shown above the table and how to replay a row that was not (`replay_hint`, with `{key}`)."""
+    `key`, `ep`, the id of its replay or "", and `note`, why it was not replayed), the replayed
+    episodes, their maps by id, notes shown above the table and how to replay a row that was
+    not (`replay_hint`, with `{key}`)."""
 
     title: str
     rows: list[dict]
@@ -438,6 +441,11 @@ def write_viewer(page: ViewerPage, path: str | Path, inline_bytes: int = INLINE_
         template=template,
         template_variables={"viewer_head": head},
     )
+    written = {f"{item_id}.js" for item_id, _ in beside}
+    if files_dir.is_dir():  # a previous page's data, not this one's
+        for stale in files_dir.glob("*.js"):
+            if stale.name not in written and PAYLOAD_NAME.fullmatch(stale.name):
+                stale.unlink()
     for item_id, script in beside:
         files_dir.mkdir(exist_ok=True)
         _write_text(files_dir / f"{item_id}.js", script)
