@@ -60,6 +60,9 @@ class SamplerConfig:
     yaw_rates: tuple[float, ...] = (-0.4, -0.15, 0.0, 0.15, 0.4)  # [rad/s]
     lane_offsets: tuple[float, ...] = (-0.8, 0.0, 0.8)  # [m] left positive
     lane_speed_deltas: tuple[float, ...] = (-3.0, 0.0, 2.0)  # [m/s] relative to the current speed
+    # [m/s^2] the accelerations the route children drive the route's centreline at
+    # (`tpp.sampler.tree.route_children`, within the limits; () for none)
+    route_accels: tuple[float, ...] = (-4.0, -2.0, 0.0, 1.5)
     use_neighbour_lanes: bool = True
     max_children: tuple[int, ...] = (10,)
     # "random" (the paper's pick) or "spread" (greedy farthest terminals: the HIGHWAY_PLANNER preset)
@@ -95,6 +98,10 @@ class SamplerConfig:
             len(self.accels) > 0 and len(self.yaw_rates) > 0,
             "SamplerConfig.accels and yaw_rates must not be empty",
         )
+        for k, accel in enumerate(self.route_accels):
+            _require(
+                math.isfinite(accel), f"SamplerConfig.route_accels[{k}] must be finite, got {accel}"
+            )
 
     @property
     def num_stages(self) -> int:
@@ -126,7 +133,7 @@ class CostWeights:
     """Weights of the running cost terms; each term is integrated over a stage (sum x dt)."""
 
     collision: float = 500.0
-    headway: float = 0.0  # following closer than `headway_time` (HIGHWAY_PLANNER: 100)
+    headway: float = 100.0  # following closer than `headway_time` (`headway_penalty`)
     offroad: float = 200.0
     lane_distance: float = 1.0
     lane_heading: float = 4.0
@@ -139,10 +146,10 @@ class CostWeights:
     yaw_rate: float = 0.5
     red_light: float = 500.0  # being past the stop line of a red light (`red_light_penalty`)
     stop_sign: float = 500.0  # past a stop sign's line before stopping (`stop_sign_penalty`)
+    crosswalk: float = 500.0  # on a crosswalk a pedestrian is near (`crosswalk_penalty`)
     collision_margin: float = 1.0  # [m] clearance under which the collision penalty rises
     offroad_margin: float = 0.3  # [m] distance inside the drivable edge where the penalty starts
     headway_time: float = 1.0  # [s] the time gap to an agent ahead under which `headway` rises
-    crosswalk: float = 500.0  # on a crosswalk a pedestrian is near (`crosswalk_penalty`)
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -233,9 +240,7 @@ HIGHWAY_PLANNER = PlannerConfig(
         yaw_rates=(-0.8, -0.4, -0.15, 0.0, 0.15, 0.4, 0.8),  # [rad/s] turns of 13 m radius at 8 m/s
         selection="spread",
     ),
-    cost=CostWeights(headway=100.0),
 )
 """The planner settings for highway-env: intersections and roundabouts need sharper turns than the
-default grid holds, the turning lane terminals must survive the pick of children (a random pick
-often dropped every turn), and at 25-30 m/s the ego must keep a following distance the collision
-margin alone does not give."""
+default grid holds, and the turning lane terminals must survive the pick of children (a random
+pick often dropped every turn)."""

@@ -45,10 +45,10 @@ class AgentType(IntEnum):
 
 @dataclass(frozen=True)
 class EgoState:
-    """The ego's current state and footprint, and the acceleration and yaw rate it is driving at
-    (the simulator's last applied ones; 0 where unknown), at which a new plan's first splines
-    start (`tpp.sampler.tree.start_acceleration`) and from which the planner charges the jerk of
-    its first step (`tpp.planner.cost.start_jerk`)."""
+    """The ego's current state and footprint, and the acceleration it is driving at (the
+    simulator's last applied one; 0 where unknown), at which the ego tree's route children start
+    (`tpp.sampler.tree.route_children`) and from which the planner charges the jerk of a new
+    plan's first step (`tpp.planner.cost.start_jerk`)."""
 
     x: float  # [m]
     y: float  # [m]
@@ -57,10 +57,9 @@ class EgoState:
     length: float = 4.5  # [m]
     width: float = 2.0  # [m]
     accel: float = 0.0  # [m/s^2] along the heading
-    yaw_rate: float = 0.0  # [rad/s]
 
     def __post_init__(self) -> None:
-        for name in ("x", "y", "speed", "yaw", "length", "width", "accel", "yaw_rate"):
+        for name in ("x", "y", "speed", "yaw", "length", "width", "accel"):
             value = getattr(self, name)
             if not np.isfinite(value):
                 raise SceneError(f"EgoState.{name} must be finite, got {value!r}")

@@ -270,7 +270,7 @@ def test_headway_penalty_counts_only_agents_close_ahead_in_the_ego_path(yaw):
     np.testing.assert_allclose(penalty, [(1 - gap / 20.0) ** 2, 0.0, 0.0, 0.0, 1.0])
 
 
-def test_headway_term_is_off_by_default_and_slows_a_close_follower():
+def test_headway_term_slows_a_close_follower_and_weight_0_turns_it_off():
     scene = make_scene("highway", seed=0)
     ego = scene.ego
     states = np.zeros((1, 10, 4))
@@ -280,10 +280,9 @@ def test_headway_term_is_off_by_default_and_slows_a_close_follower():
         states=states, valid=np.ones((1, 10), bool), extent=np.array([[4.5, 2.0]]), kind=np.zeros(1)
     )
     close = Scene(ego=ego, agents=leader, lane_map=scene.lane_map, speed_limit=ego.speed + 5.0)
-    plain = make_planner("tpp", "cv").plan(close)
+    plain = make_planner("tpp", "cv", PlannerConfig(cost=CostWeights(headway=0.0))).plan(close)
     assert plain.cost_terms["headway"] == 0.0
-    config = PlannerConfig(cost=CostWeights(headway=100.0))
-    careful = make_planner("tpp", "cv", config).plan(close)
+    careful = make_planner("tpp", "cv").plan(close)
     assert careful.cost_terms["headway"] > 0.0
     assert careful.trajectory[-1, State.V] < plain.trajectory[-1, State.V]
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from simulations import short_sim
-from tpp.config import CostWeights, PlannerConfig
+from tpp.config import CostWeights, PlannerConfig, SamplerConfig
 from tpp.data.sources import log_from_scene
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import IDMParams, idm_accel
@@ -55,9 +55,14 @@ def test_the_start_acceleration_is_the_logs():
 def test_a_replan_charged_for_its_jerk_keeps_the_acceleration_continuous(jerk_weight, is_smooth):
     """Closing in on a slower car (the merge scene), an ego that is not charged for the step from
     the acceleration it drives at to a new plan's alternates between braking hard and not at
-    all; charged for it (`tpp.planner.cost.start_jerk`), it brakes steadily."""
+    all; charged for it (`tpp.planner.cost.start_jerk`), it brakes steadily. (The tree's route
+    children, which start at the ego's acceleration by construction, are left out: this is the
+    charge on the other children, with no headway term pulling toward harder braking.)"""
     simulation = short_sim("merge")
-    config = PlannerConfig(cost=replace(CostWeights(), jerk=jerk_weight))
+    config = PlannerConfig(
+        sampler=SamplerConfig(route_accels=()),
+        cost=replace(CostWeights(), jerk=jerk_weight, headway=0.0),
+    )
     result = rollout(simulation, make_planner("tpp", "kinematic", config))
     largest_step = np.abs(np.diff(result.ego_accel)).max()  # [m/s^2] within one 0.1 s step
     assert (largest_step <= 0.5) == is_smooth
@@ -165,12 +170,22 @@ def test_an_agent_ahead_does_not_brake_for_the_ego_behind_it():
     assert np.diff(result.agents[0, :, State.V]).min() > -0.05  # and the agent ahead does not brake
 
 
+def contingent_merge():
+    """The first merge scene (by seed) on which the policy's second stage differs between the
+    two branches of the first: its simulation, first state and first plan."""
+    for seed in range(40):
+        simulation = short_sim("merge", seed=seed, replan_interval=2.0)
+        state = simulation.reset()
+        plan = make_planner("tpp", "kinematic").plan(simulation.observe(state))
+        keep, brake = plan.policy.choice[0][plan.stage_nodes[0], :2]
+        if keep != brake:
+            return simulation, state, plan
+    raise AssertionError("no merge scene of seeds 0-39 has a contingent policy")
+
+
 @pytest.mark.parametrize("mode", [0, 1])
 def test_at_the_stage_boundary_the_policy_follows_the_observed_branch(mode):
-    # on this scene the policy takes a different second stage in the two branches
-    simulation = short_sim("merge", seed=5, replan_interval=2.0)
-    state = simulation.reset()
-    plan = make_planner("tpp", "kinematic").plan(simulation.observe(state))
+    simulation, state, plan = contingent_merge()
     state = simulation.with_plan(state, plan)
     for _ in range(plan.ego_tree.stages[0].num_steps):  # to the end of stage 1
         state = simulation.step(state)

@@ -482,7 +482,13 @@ def scene_from_env(
     )
     return Scene(
         ego=EgoState(
-            x=x, y=y, speed=speed, yaw=yaw, length=float(ego.LENGTH), width=float(ego.WIDTH)
+            x=x,
+            y=y,
+            speed=speed,
+            yaw=yaw,
+            length=float(ego.LENGTH),
+            width=float(ego.WIDTH),
+            accel=driven_accel(ego),
         ),
         agents=agents,
         lane_map=roads.lane_map,
@@ -491,6 +497,12 @@ def scene_from_env(
         name=type(env.unwrapped).__name__,
         speed_limit=speed_limit,
     )
+
+
+def driven_accel(vehicle) -> float:
+    """[m/s^2] the acceleration a highway-env vehicle drives at: its action's (0 without one)."""
+    action = getattr(vehicle, "action", None) or {}
+    return float(action.get("acceleration", 0.0))
 
 
 def travel_heading(vehicle) -> float:

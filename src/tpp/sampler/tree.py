@@ -26,7 +26,16 @@ import numpy as np
 from tpp.config import SamplerConfig
 from tpp.dynamics import HEADING_SPEED
 from tpp.errors import SceneError
-from tpp.maps.polyline import arc_length, segment_projection, stretch_near
+from tpp.geometry import wrap_angle
+from tpp.maps.polyline import (
+    arc_length,
+    dedupe,
+    interpolate,
+    project,
+    resample,
+    segment_projection,
+    stretch_near,
+)
 from tpp.sampler.spline import hermite_basis
 from tpp.types import EgoStage, EgoTree, State
 
@@ -39,6 +48,10 @@ DUPLICATE_DISTANCE = 0.05  # [m, m/s] a terminal this close to a straight child'
 SPREAD_SPEED_WEIGHT = 1.0  # [s] weight of speed against position in 'spread' selection
 NUM_STRAIGHT = 2  # candidates 0 (constant velocity) and 1 (maximum braking) of every node
 _LANE_OWN, _LANE_LEFT, _LANE_RIGHT = 0, 1, 2
+ROUTE_JERK = 5.0  # [m/s^3] route children change acceleration at most this fast
+ROUTE_SPACING = 1.0  # [m] the route is resampled at this spacing for its children
+ROUTE_TANGENT_SPAN = 4.0  # [m] a route child's heading is the route's over this much of it
+ROUTE_RETURN_TIME = 3.0  # [s] a route child returns from its parent's offset to the route in this
 ROUTE_FORK_LENGTH = 20.0  # [m] of each successor lane compared with the route at a fork
 
 
@@ -51,10 +64,13 @@ def sample_tree(
     given, its lane map and route) or a packed root state `(4,)` `[x, y, v, yaw]`. `lane_map`: a
     `tpp.maps.LaneMap` or None (grid terminals only). `route`: `(P, 2)` the ego's intended path,
     which lane terminals keep to at forks, or None. The same inputs and `config.seed` give the
-    same tree.
+    same tree. The route children of the first stage start at a scene's `ego.accel` (0 for a
+    packed root).
     """
+    accel = 0.0
     if hasattr(scene_or_root, "ego"):
         root = np.asarray(scene_or_root.ego.array, dtype=float)
+        accel = scene_or_root.ego.accel
         if lane_map is None:
             lane_map = getattr(scene_or_root, "lane_map", None)
         if route is None:
@@ -64,16 +80,27 @@ def sample_tree(
     _check_root(root)
     rng = np.random.default_rng(config.seed)
     parents = root[None]
+    parent_accel = np.clip([accel], -config.limits.max_decel, config.limits.max_accel)
+    route_path = RoutePath.near(route, root, config)
     stages = []
     start_step = 0  # stage k starts after the earlier stages' steps
     for num_steps, max_children in zip(config.stage_steps, config.stage_max_children):
         tables = _tables(config, num_steps)
         start_time = start_step * config.dt
         stage = _sample_stage(
-            parents, start_time, max_children, config, tables, lane_map, route, rng
+            parents,
+            start_time,
+            max_children,
+            config,
+            tables,
+            lane_map,
+            route,
+            rng,
+            parent_accel,
+            route_path,
         )
         stages.append(stage)
-        parents = stage.states[:, -1]
+        parents, parent_accel = stage.states[:, -1], stage.accel[:, -1]
         start_step += num_steps
     return EgoTree(root=root, stages=tuple(stages), dt=config.dt)
 
@@ -102,6 +129,7 @@ class _Tables:
     duration: float  # [s]
     t: np.ndarray  # (K,) times within a stage
     basis: np.ndarray  # (3K, 3): response of position|velocity|accel to [p1 - p0, v0, v1]
+    return_basis: np.ndarray  # (2, 2, K): offset|rate of a route child's offset to [d0, d0']
     grid_accel: np.ndarray  # (G,) grid acceleration of each grid terminal
     grid_yaw_rate: np.ndarray  # (G,)
     step_speed_gain: np.ndarray  # (A, n): accel * i * dt, i = 0..n-1 (start speed of each step)
@@ -149,6 +177,7 @@ def _cached_tables(config: SamplerConfig, num_steps: int) -> _Tables:
         duration=duration,
         t=t,
         basis=basis,
+        return_basis=hermite_basis(ROUTE_RETURN_TIME, t)[:2, :2].copy(),
         grid_accel=grid_accel,
         grid_yaw_rate=grid_yaw_rate,
         step_speed_gain=accels[:, None] * steps,
@@ -170,9 +199,13 @@ def _sample_stage(
     lane_map,
     route: np.ndarray | None,
     rng: np.random.Generator,
+    parent_accel: np.ndarray | None = None,
+    route_path: RoutePath | None = None,
 ) -> EgoStage:
     """Children of all `parents` `(P, 4)` at once, at most `max_children` each, over the stage of
-    `tables` that starts `start_time` [s] after the planning time.
+    `tables` that starts `start_time` [s] after the planning time. `parent_accel` `(P,)`
+    [m/s^2]: each parent's, at which its route children start (None: 0); `route_path`: the
+    route they follow (None: no route children).
 
     Candidates are handled in each parent's frame (origin at its position, x along its heading):
     `along`, `side` positions, heading relative to the parent's.
@@ -219,28 +252,40 @@ def _sample_stage(
         tables,
     )
 
-    num_candidates = NUM_STRAIGHT + terminals.shape[1]
+    accel0 = np.zeros(num_parents) if parent_accel is None else parent_accel
+    followers = route_children(parents, accel0, route_path, config, tables)
+    num_route = len(config.route_accels)
+    num_spline = terminals.shape[1]
+    num_candidates = NUM_STRAIGHT + num_spline + num_route
     is_feasible = np.zeros((num_parents, num_candidates), bool)
     is_feasible[:, :NUM_STRAIGHT] = is_straight_kept
     is_feasible[owner, NUM_STRAIGHT + which] = spline.is_feasible
+    is_feasible[:, NUM_STRAIGHT + num_spline :] = followers.is_feasible.reshape(num_parents, -1)
+    is_first = np.zeros(num_candidates, bool)  # kept before any other
+    is_first[:NUM_STRAIGHT] = is_first[NUM_STRAIGHT + num_spline :] = True
     if config.selection == "spread":
         end = np.zeros((num_parents, num_candidates, 3))
         end[:, :NUM_STRAIGHT] = straight_end
         end[owner, NUM_STRAIGHT + which] = spline.end
-        keep = _select_spread(end, is_feasible, max_children)
+        end[:, NUM_STRAIGHT + num_spline :] = followers.end.reshape(num_parents, num_route, 3)
+        keep = _select_spread(end, is_feasible, max_children, is_first)
     else:
-        keep = _select_random(is_feasible, max_children, rng)
+        keep = _select_random(is_feasible, max_children, rng, is_first)
 
-    # column of the stacked [straight (P * 2), spline (N)] arrays of each (parent, candidate)
+    # column of the stacked [straight (P * 2), spline (N), route (P * F)] arrays of each
+    # (parent, candidate)
     column = np.empty((num_parents, num_candidates), dtype=np.intp)
     column[:, :NUM_STRAIGHT] = np.arange(num_parents * NUM_STRAIGHT).reshape(-1, NUM_STRAIGHT)
     column[owner, NUM_STRAIGHT + which] = num_parents * NUM_STRAIGHT + np.arange(len(owner))
+    column[:, NUM_STRAIGHT + num_spline :] = (
+        num_parents * NUM_STRAIGHT + len(owner) + np.arange(num_parents * num_route)
+    ).reshape(num_parents, num_route)
     parent, candidate = np.nonzero(keep)
     columns = column[parent, candidate]
 
     def pick(name: str) -> np.ndarray:  # (K, M) time-major -> (num_nodes, K)
-        both = np.concatenate([getattr(straight, name), getattr(spline, name)], axis=1)
-        return np.ascontiguousarray(both[:, columns].T)
+        stacked = [getattr(part, name) for part in (straight, spline, followers)]
+        return np.ascontiguousarray(np.concatenate(stacked, axis=1)[:, columns].T)
 
     local_x, local_y = pick("along"), pick("side")
     cos_p, sin_p = cos0[parent, None], sin0[parent, None]
@@ -414,8 +459,8 @@ def _splines(
 ) -> _Children:
     """Cubic X(t), Y(t) in each parent's frame, from the origin at speed `v0` `(N,)` along x to
     `end` `(2, N)` at speed `v1` and heading `delta_yaw` `(N,)` relative to the start; `yaw0`
-    `(N,)` is the parent's heading. Returns states and derived quantities `(K, N)` and
-    feasibility `(N,)`."""
+    `(N,)` is the parent's heading. Returns states and
+    derived quantities `(K, N)` and feasibility `(N,)`."""
     limits = config.limits
     num, num_t = len(v0), len(tables.t)
     boundary = np.zeros((3, 2, num))  # ([p1 - p0, v0, v1], [x, y], N)
@@ -507,6 +552,124 @@ def _straight(parents: np.ndarray, tables: _Tables, max_decel: float) -> _Childr
     )
 
 
+@dataclass(frozen=True)
+class RoutePath:
+    """The stretch of the route a tree's route children follow: `points` `(N, 2)` [m] every
+    `ROUTE_SPACING`, their arc lengths `s` `(N,)` [m] and `direction` `(N, 2)` the unit
+    tangent there, smoothed over `ROUTE_TANGENT_SPAN` (the chord that far around each point)."""
+
+    points: np.ndarray
+    s: np.ndarray
+    direction: np.ndarray
+
+    @staticmethod
+    def near(route: np.ndarray | None, root: np.ndarray, config: SamplerConfig):
+        """The stretch of `route` `(R, 2)` the tree from `root` `(4,)` can reach within its
+        horizon at the top speed; None without a route (or a route of a single point)."""
+        if route is None or not len(config.route_accels):
+            return None
+        route = dedupe(np.asarray(route, dtype=float))
+        if len(route) < 2:
+            return None
+        reach = config.limits.max_speed * config.horizon + ROUTE_TANGENT_SPAN
+        points = dedupe(stretch_near(route, root[None, :2], reach))
+        points = resample(points if len(points) >= 2 else route, ROUTE_SPACING)
+        s = arc_length(points)
+        ahead, _ = interpolate(points, s, s + ROUTE_TANGENT_SPAN / 2)
+        behind, _ = interpolate(points, s, s - ROUTE_TANGENT_SPAN / 2)
+        chord = ahead - behind
+        return RoutePath(points, s, chord / np.linalg.norm(chord, axis=-1, keepdims=True))
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position `(..., 2)` on the path and smoothed tangent heading `(...)` [rad] at arc
+        lengths `s` `(...)` [m] (extrapolated straight past either end)."""
+        seg = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
+        fraction = ((s - self.s[seg]) / (self.s[seg + 1] - self.s[seg]))[..., None]
+        xy = self.points[seg] + fraction * (self.points[seg + 1] - self.points[seg])
+        direction = self.direction[seg] + np.clip(fraction, 0.0, 1.0) * (
+            self.direction[seg + 1] - self.direction[seg]
+        )
+        return xy, np.arctan2(direction[..., 1], direction[..., 0])
+
+
+def route_children(
+    parents: np.ndarray,
+    parent_accel: np.ndarray,
+    path: RoutePath | None,
+    config: SamplerConfig,
+    tables: _Tables,
+) -> _Children:
+    """Candidates that drive along the route (`path`), in closed form: from each parent, the
+    acceleration moves from the parent's (`parent_accel` `(P,)` [m/s^2]) to each of
+    `config.route_accels` at `ROUTE_JERK`; the drive follows the route's centreline at the
+    distance that speed covers (forward Euler, as `tpp.dynamics.rollout`), beside it by an
+    offset that returns from the parent's to 0 over `ROUTE_RETURN_TIME` along a cubic that starts
+    at the parent's heading; the heading is the route's tangent (over `ROUTE_TANGENT_SPAN`) plus
+    the offset's turn. Arrays `(K, P * F)`, parent-major; feasible where the parent is within
+    `MAX_LANE_DISTANCE` of the route heading along it and the drive keeps the limits. None of
+    them without a route."""
+    targets = np.asarray(config.route_accels, dtype=float)
+    num_parents, num_route = len(parents), len(targets)
+    num = num_parents * num_route
+    if path is None or num_route == 0:
+        zeros = np.zeros((len(tables.t), num))
+        return _Children(*(zeros,) * 8, is_feasible=np.zeros(num, bool))
+    limits, dt, t = config.limits, tables.dt, tables.t
+    s0, offset0, _ = project(parents[:, :2], path.points)
+    error0 = wrap_angle(parents[:, State.YAW] - path.pose(s0)[1])
+    is_near = (np.abs(offset0) <= MAX_LANE_DISTANCE) & (np.abs(error0) < np.pi / 2)
+    v0 = np.repeat(parents[:, State.V], num_route)
+    gap = np.repeat(parent_accel, num_route) - np.tile(targets, num_parents)  # (M,)
+    # the acceleration over each step, moving to its target at ROUTE_JERK from the start's
+    change = np.maximum(np.abs(gap) - ROUTE_JERK * dt * np.arange(1, len(t))[:, None], 0.0)
+    accel = np.clip(
+        np.tile(targets, num_parents) + np.sign(gap) * change, -limits.max_decel, limits.max_accel
+    )  # (K - 1, M)
+    speed = np.empty((len(t), num))
+    speed[0] = v0
+    speed[1:] = np.maximum(v0 + np.cumsum(accel * dt, axis=0), 0.0)
+    travelled = np.zeros((len(t), num))
+    travelled[1:] = np.cumsum(speed[:-1] * dt, axis=0)
+    # the offset's cubic: from (offset0, its rate at the parent's heading) to (0, 0)
+    rate0 = np.repeat(parents[:, State.V] * np.tan(np.clip(error0, -1.4, 1.4)), num_route)
+    basis = tables.return_basis
+    start_offset = np.repeat(offset0, num_route)
+    offset = start_offset * basis[0, 0][:, None] + rate0 * basis[0, 1][:, None]
+    offset_rate = start_offset * basis[1, 0][:, None] + rate0 * basis[1, 1][:, None]
+    along = np.repeat(s0, num_route) + travelled
+    centre, tangent = path.pose(along)
+    xy = centre + offset[..., None] * np.stack([-np.sin(tangent), np.cos(tangent)], axis=-1)
+    yaw0 = np.repeat(parents[:, State.YAW], num_route)
+    turn = np.arctan2(offset_rate, np.maximum(speed, HEADING_SPEED))
+    heading = yaw0 + wrap_angle(tangent + turn - yaw0)
+    heading[0] = yaw0
+    x0, y0 = np.repeat(parents[:, State.X], num_route), np.repeat(parents[:, State.Y], num_route)
+    dx, dy = xy[..., 0] - x0, xy[..., 1] - y0
+    accel_at = _time_derivative(speed, dt)
+    yaw_rate = _time_derivative(heading, dt)
+    lat_accel = speed * yaw_rate
+    curvature = np.where(speed >= CURVATURE_SPEED, yaw_rate / np.maximum(speed, 1e-9), 0.0)
+    fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, np.abs(curvature), 0.0)
+    is_feasible = (
+        np.repeat(is_near, num_route)
+        & (_max0(speed) <= limits.max_speed)
+        & (_max0(np.abs(lat_accel)) <= limits.max_lat_accel)
+        & (_max0(np.abs(yaw_rate)) <= limits.max_yaw_rate)
+        & (_max0(fast_curvature) <= limits.max_curvature)
+    )
+    return _Children(
+        along=np.cos(yaw0) * dx + np.sin(yaw0) * dy,
+        side=np.cos(yaw0) * dy - np.sin(yaw0) * dx,
+        speed=speed,
+        heading=heading,
+        accel=accel_at,
+        yaw_rate=yaw_rate,
+        curvature=curvature,
+        lat_accel=lat_accel,
+        is_feasible=is_feasible,
+    )
+
+
 def _max0(values: np.ndarray) -> np.ndarray:
     """Maximum over the first (time) axis (the ufunc directly: less call overhead)."""
     return np.maximum.reduce(values, axis=0)
@@ -523,11 +686,12 @@ def _time_derivative(values: np.ndarray, dt: float) -> np.ndarray:
 
 
 def _select_random(
-    is_feasible: np.ndarray, max_children: int, rng: np.random.Generator
+    is_feasible: np.ndarray, max_children: int, rng: np.random.Generator, is_first: np.ndarray
 ) -> np.ndarray:
-    """`(P, C)` mask: the feasible straight candidates plus feasible others drawn at random."""
+    """`(P, C)` mask: the feasible candidates `is_first` `(C,)` marks (the straight ones and the
+    route children) plus feasible others drawn at random."""
     keys = rng.random(is_feasible.shape)
-    keys[:, :NUM_STRAIGHT] = -1.0
+    keys[:, is_first] = -1.0
     keys[~is_feasible] = 2.0
     count = min(max_children, keys.shape[1])
     order = np.argpartition(keys, count - 1, axis=1)[:, :count]
@@ -537,9 +701,12 @@ def _select_random(
     return keep
 
 
-def _select_spread(end: np.ndarray, is_feasible: np.ndarray, max_children: int) -> np.ndarray:
-    """`(P, C)` mask: the feasible straight candidates plus a greedy farthest-point choice of
-    feasible others on terminal `(x, y, v)`; `end`: `(P, C, 3)` terminal `[x, y, v]`."""
+def _select_spread(
+    end: np.ndarray, is_feasible: np.ndarray, max_children: int, is_first: np.ndarray
+) -> np.ndarray:
+    """`(P, C)` mask: the feasible candidates `is_first` `(C,)` marks plus a greedy
+    farthest-point choice of feasible others on terminal `(x, y, v)`; `end`: `(P, C, 3)`
+    terminal `[x, y, v]`."""
     fx, fy = end[..., 0], end[..., 1]
     fv = SPREAD_SPEED_WEIGHT * end[..., 2]
     rows = np.arange(len(end))
@@ -549,15 +716,15 @@ def _select_spread(end: np.ndarray, is_feasible: np.ndarray, max_children: int) 
         return (fx - px) ** 2 + (fy - py) ** 2 + (fv - pv) ** 2
 
     keep = np.zeros(is_feasible.shape, bool)
-    keep[:, :NUM_STRAIGHT] = is_feasible[:, :NUM_STRAIGHT]
+    keep[:, is_first] = is_feasible[:, is_first]
     dist = np.full(is_feasible.shape, np.inf)
-    for j in range(NUM_STRAIGHT):
+    for j in np.flatnonzero(is_first):
         d = squared_distance(np.full(len(end), j))
         dist = np.where(keep[:, j, None], np.minimum(dist, d), dist)
-    for _ in range(max_children - NUM_STRAIGHT):
+    for _ in range(max_children):
         score = np.where(is_feasible & ~keep, dist, -1.0)
         pick = np.argmax(score, axis=1)
-        has_pick = score[rows, pick] >= 0.0
+        has_pick = (score[rows, pick] >= 0.0) & (keep.sum(axis=1) < max_children)
         if not has_pick.any():
             break
         keep[rows[has_pick], pick[has_pick]] = True

@@ -118,8 +118,7 @@ class SimState:
     `(num_hist, 4)`. `reference`: `(R, 4)` the states the ego is following, `reference_step` the
     index into it; `plan` the plan that made it, `plan_step` steps since that plan. `accel`: the
     ego's acceleration over the last step [m/s^2] (at the start, the log's over the step before
-    it, 0 where the log does not hold it); `yaw_rate`: its yaw rate over the last step [rad/s]
-    (0 at the start). `sign_wait`: `(A, L)` [s] how long each reactive agent
+    it, 0 where the log does not hold it). `sign_wait`: `(A, L)` [s] how long each reactive agent
     has stood at each stop sign of the log's lights (None: no lights on reactive paths);
     `ego_stopped`: `(L,)` whether the ego has stood at each stop sign (None: no stop signs).
     """
@@ -137,7 +136,6 @@ class SimState:
     reference_step: int = 0
     stage_nodes: tuple[int, ...] = ()
     accel: float = 0.0
-    yaw_rate: float = 0.0
     sign_wait: np.ndarray | None = None
     ego_stopped: np.ndarray | None = None
 
@@ -257,7 +255,6 @@ class Simulation:
             length=float(length),
             width=float(width),
             accel=float(state.accel),
-            yaw_rate=float(state.yaw_rate),
         )
         keep = state.agent_valid
         agents = Agents(
@@ -325,7 +322,6 @@ class Simulation:
             plan_step=state.plan_step + 1,
             reference_step=state.reference_step + 1,
             accel=float(ego[State.V] - state.ego[State.V]) / self.log.dt,
-            yaw_rate=float(control[1]),
             sign_wait=sign_wait,
             ego_stopped=(
                 None
