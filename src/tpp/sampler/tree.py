@@ -2,14 +2,17 @@
 
 Per node of a stage, the candidate children are a constant-velocity child and a maximum-braking
 child (straight lines in closed form from the unicycle, always kept) and cubic splines to terminal
-states from the acceleration x yaw-rate grid and, when a lane map is given, from lane terminals.
-Speed, heading, accelerations, curvature and yaw rate are derived from the splines; candidates that
-break a limit are dropped, and at most `max_children` children (of that stage) survive per node.
-Stages may differ in length (`SamplerConfig.stage_durations`); each length has its own tables.
+states from the acceleration x yaw-rate grid and, when a lane map is given, from lane terminals;
+and, when the scene has a route, route children (`route_children`: the route's centreline at each
+of `SamplerConfig.route_accels`, reached from the node's acceleration at `ROUTE_JERK`, kept like
+the straight ones). Speed, heading, accelerations, curvature and yaw rate are derived from the
+splines; candidates that break a limit are dropped, and at most `max_children` children (of that
+stage) survive per node. Stages may differ in length (`SamplerConfig.stage_durations`); each
+length has its own tables.
 
 Children of a node come out contiguous and in candidate order: constant velocity first, then
 maximum braking (absent when the node stands still, where it would repeat the first), then the
-grid terminals, then the lane terminals.
+grid terminals, then the lane terminals, then the route children.
 
 Lane terminals past a lane's end continue on one successor: at a fork, the one that stays with the
 ego's route when the scene has one (the successor whose first `ROUTE_FORK_LENGTH` metres lie
