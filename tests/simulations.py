@@ -1,10 +1,39 @@
-"""A short built-in simulation of a synthetic scene, shared by the simulator tests."""
+"""Simulations shared by the simulator tests: a short run of a synthetic scene, and a log of
+cars driving one lane at constant speeds."""
+
+import numpy as np
 
 from tpp.data.sources import log_from_scene
 from tpp.data.synthetic import make_scene
 from tpp.sim.closed_loop import SimConfig, Simulation
+from tpp.types import AgentType, SceneLog, State
+
+CAR_LENGTH = 4.5  # [m] every car's of `lane_log`
 
 
 def short_sim(name="highway", seed=0, **config):
     scene = make_scene(name, seed=seed)
     return Simulation.create(log_from_scene(scene), SimConfig(duration=2.0, **config))
+
+
+def lane_log(ego: np.ndarray, cars, lane_map, num_steps: int, dt: float, **fields) -> SceneLog:
+    """A log of `num_steps` steps of `dt` [s]: the ego's states `ego` `(num_steps, 4)` and one car
+    per `(x, speed)` of `cars` driving along +x at y = 0 at its speed, on `lane_map`; `fields`
+    go to `SceneLog` (traffic lights, a name)."""
+    t = np.arange(num_steps) * dt
+    states = np.zeros((1 + len(cars), num_steps, 4))
+    states[0] = ego
+    for i, (x, speed) in enumerate(cars, start=1):
+        states[i, :, State.X] = x + speed * t
+        states[i, :, State.V] = speed
+    return SceneLog(
+        states=states,
+        valid=np.ones(states.shape[:2], bool),
+        extent=np.tile([CAR_LENGTH, 2.0], (len(states), 1)),
+        kind=np.full(len(states), int(AgentType.VEHICLE)),
+        ids=tuple(f"car{i}" for i in range(len(states))),
+        ego_index=0,
+        lane_map=lane_map,
+        dt=dt,
+        **fields,
+    )

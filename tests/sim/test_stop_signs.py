@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from simulations import CAR_LENGTH, lane_log
 from tpp.config import CostWeights, PlannerConfig
 from tpp.eval.report import summarize
 from tpp.maps.lanes import LaneMap
@@ -16,7 +17,6 @@ from tpp.registry import make_planner
 from tpp.sim.closed_loop import STOP_SIGN_WAIT, SimConfig, Simulation, rollout
 from tpp.types import (
     STOP_SIGN_SPEED,
-    AgentType,
     LightState,
     Rollout,
     SceneLog,
@@ -27,7 +27,6 @@ from tpp.types import (
 DT = 0.1
 NUM_STEPS = 150
 STOP_X = 40.0  # [m] the sign's stop point, on the lane along +x
-LENGTH = 4.5  # [m] every car's
 
 
 def _lane_map() -> LaneMap:
@@ -43,26 +42,12 @@ def _sign(lane: int = 0, y: float = 0.0) -> TrafficLights:
 def _log(lights: TrafficLights | None, cars: list[tuple[float, float]], ego_y=60.0) -> SceneLog:
     """The ego standing `ego_y` off the lane (or driving it at 10 m/s from x = 0 when 0), one car
     per `(x, speed)` along the lane."""
-    t = np.arange(NUM_STEPS) * DT
-    states = np.zeros((1 + len(cars), NUM_STEPS, 4))
-    states[0, :, State.Y] = ego_y
+    ego = np.zeros((NUM_STEPS, 4))
+    ego[:, State.Y] = ego_y
     if ego_y == 0.0:
-        states[0, :, State.X] = 10.0 * t
-        states[0, :, State.V] = 10.0
-    for i, (x, speed) in enumerate(cars, start=1):
-        states[i, :, State.X] = x + speed * t
-        states[i, :, State.V] = speed
-    return SceneLog(
-        states=states,
-        valid=np.ones(states.shape[:2], bool),
-        extent=np.tile([LENGTH, 2.0], (len(states), 1)),
-        kind=np.full(len(states), int(AgentType.VEHICLE)),
-        ids=tuple(f"car{i}" for i in range(len(states))),
-        ego_index=0,
-        lane_map=_lane_map(),
-        dt=DT,
-        traffic_lights=lights,
-    )
+        ego[:, State.X] = 10.0 * np.arange(NUM_STEPS) * DT
+        ego[:, State.V] = 10.0
+    return lane_log(ego, cars, _lane_map(), NUM_STEPS, DT, traffic_lights=lights)
 
 
 def _agent_run(log: SceneLog) -> tuple[np.ndarray, np.ndarray]:
@@ -71,10 +56,10 @@ def _agent_run(log: SceneLog) -> tuple[np.ndarray, np.ndarray]:
         log, SimConfig(duration=(NUM_STEPS - 1) * DT, spawn=0, start_step=0)
     )
     state = simulation.reset()
-    fronts, speeds = [state.agents[:, State.X] + LENGTH / 2], [state.agents[:, State.V]]
+    fronts, speeds = [state.agents[:, State.X] + CAR_LENGTH / 2], [state.agents[:, State.V]]
     for _ in range(simulation.num_steps):
         state = simulation.step(state, control=np.zeros(2))
-        fronts.append(state.agents[:, State.X] + LENGTH / 2)
+        fronts.append(state.agents[:, State.X] + CAR_LENGTH / 2)
         speeds.append(state.agents[:, State.V])
     return np.array(fronts).T, np.array(speeds).T
 

@@ -8,17 +8,17 @@ from dataclasses import replace
 
 import numpy as np
 
+from simulations import CAR_LENGTH, lane_log
 from tpp.config import CostWeights, PlannerConfig
 from tpp.maps.lanes import LaneMap
 from tpp.metrics.rollout import episode_metrics, red_light_violations
 from tpp.registry import make_planner
 from tpp.sim.closed_loop import SimConfig, Simulation, rollout
-from tpp.types import AgentType, LightState, Rollout, SceneLog, State, TrafficLights
+from tpp.types import LightState, Rollout, SceneLog, State, TrafficLights
 
 DT = 0.1
 NUM_STEPS = 150
 STOP_X = 40.0  # [m] the stop point, on the lane along +x
-LENGTH = 4.5  # [m] every car's
 
 
 def _log(lights: TrafficLights, starts: list[tuple[float, float]]) -> SceneLog:
@@ -33,23 +33,9 @@ def _log(lights: TrafficLights, starts: list[tuple[float, float]]) -> SceneLog:
         ],
         3.5,
     )
-    t = np.arange(NUM_STEPS) * DT
-    states = np.zeros((1 + len(starts), NUM_STEPS, 4))
-    states[0, :, State.Y] = 60.0
-    for i, (x, speed) in enumerate(starts, start=1):
-        states[i, :, State.X] = x + speed * t
-        states[i, :, State.V] = speed
-    return SceneLog(
-        states=states,
-        valid=np.ones(states.shape[:2], bool),
-        extent=np.tile([LENGTH, 2.0], (len(states), 1)),
-        kind=np.full(len(states), int(AgentType.VEHICLE)),
-        ids=tuple(f"car{i}" for i in range(len(states))),
-        ego_index=0,
-        lane_map=lane_map,
-        dt=DT,
-        traffic_lights=lights,
-    )
+    ego = np.zeros((NUM_STEPS, 4))
+    ego[:, State.Y] = 60.0
+    return lane_log(ego, starts, lane_map, NUM_STEPS, DT, traffic_lights=lights)
 
 
 def _lights(states: list[LightState], lane: int = 0) -> TrafficLights:
@@ -63,10 +49,10 @@ def _front_x(log: SceneLog) -> np.ndarray:
         log, SimConfig(duration=(NUM_STEPS - 1) * DT, spawn=0, start_step=0)
     )
     state = simulation.reset()
-    fronts = [state.agents[:, State.X] + LENGTH / 2]
+    fronts = [state.agents[:, State.X] + CAR_LENGTH / 2]
     for _ in range(simulation.num_steps):
         state = simulation.step(state, control=np.zeros(2))
-        fronts.append(state.agents[:, State.X] + LENGTH / 2)
+        fronts.append(state.agents[:, State.X] + CAR_LENGTH / 2)
     return np.array(fronts).T
 
 
