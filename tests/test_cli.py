@@ -229,7 +229,7 @@ def test_cli_demo(tmp_path, capsys):
     with Image.open(tmp_path / "demo.gif") as gif:
         assert gif.size == (1500, 700) and gif.n_frames == 6  # steps 0, 2, ..., 10
     text = (tmp_path / "demo.md").read_text()
-    assert text.startswith("# tpp demo: contingency:cut-in?seed=6, predictor learned, 1 s")
+    assert text.startswith("# tpp demo: contingency:lead-brake?seed=0, predictor learned, 1 s")
     assert "![TPP, NCR and NCG side by side](demo.gif)" in text
     assert all(f"| {name} |" in text for name in ("tpp", "ncr", "ncg"))
     assert "one panel per planner: TPP" in text and "NCR" in text and "NCG" in text

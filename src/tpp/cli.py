@@ -418,7 +418,7 @@ def _view(args: argparse.Namespace) -> int:
     return 0
 
 
-DEMO_SCENE = "contingency:cut-in?seed=6"  # TPP keeps its speed where NCR and NCG brake hard
+DEMO_SCENE = "contingency:lead-brake?seed=0"  # TPP keeps its speed where NCR brakes hard
 DEMO_COLUMNS = """Columns: score is the nuPlan-style closed-loop score, 0-100 (at-fault collisions,
 the drivable area, direction and progress multiply; time to collision, speed-limit compliance,
 progress against a reference driver and comfort are weighted; docs/score.md); collision % and
