@@ -84,10 +84,11 @@ def stage_costs(
             scenario_stage.states,
             scenario_tree.agent_extent,
         )
-        collision = collision_penalty(*boxes, weights.collision_margin)
+        offset = pair_offsets(ego_stage.states[:, 1:], scenario_stage.states)
+        collision = collision_penalty(*boxes, weights.collision_margin, offset)
         stage_terms["collision"] = collision.sum(-1) * ego_tree.dt
         if weights.headway > 0:
-            headway = headway_penalty(*boxes, weights.headway_time)
+            headway = headway_penalty(*boxes, weights.headway_time, offset)
             stage_terms["headway"] = headway.sum(-1) * ego_tree.dt
         else:
             stage_terms["headway"] = np.zeros(shape)
@@ -324,29 +325,39 @@ def _headway_halves(ego_extent, agent_extent: np.ndarray) -> tuple[np.ndarray, n
     return half_length, half_width
 
 
+def pair_offsets(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
+    """`(n, M, A, T)` complex: each agent's position minus the ego's (`x + iy` [m]) at each
+    step, for ego states `(n, T, 4)` and agent states `(n or 1, M, A, T, 4)`: what the pair
+    terms share."""
+    # positions as complex numbers x + iy: one strided read per array instead of two
+    agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
+    ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
+    return agent_xy - ego_xy
+
+
 def collision_penalty(
     ego: np.ndarray,
     ego_extent: np.ndarray,
     agents: np.ndarray,
     agent_extent: np.ndarray,
     margin: float,
+    offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """Smooth penalty on the clearance between the ego's and each agent's box, per step.
 
     ego: `(n, T, 4)`; agents: `(n or 1, M, A, T, 4)`; agent_extent: `(A, 2)`. Both boxes are covered
     by circles; the closest circle pair adds `(1 - gap / margin)^2` when closer than `margin`, so the
     penalty starts at `margin` clearance and keeps growing as the boxes overlap more deeply.
-    Summed over agents; returns `(n, M, T)`.
+    Summed over agents; returns `(n, M, T)`. `offset`: `pair_offsets(ego, agents)` where already
+    made.
     """
     num_nodes, num_steps = ego.shape[0], ego.shape[1]
     num_modes, num_agents = agents.shape[1], agents.shape[2]
     out = np.zeros((num_nodes, num_modes, num_steps))
     if num_agents == 0:
         return out
-    # positions as complex numbers x + iy: one strided read per array instead of two
-    agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
-    ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
-    center_distance = np.abs(agent_xy - ego_xy)  # (n, M, A, T)
+    offset = pair_offsets(ego, agents) if offset is None else offset
+    center_distance = np.abs(offset)  # (n, M, A, T)
     reach = collision_reach(ego_extent, agent_extent, margin)  # (A,)
     node, mode, agent, step = np.nonzero(center_distance < reach[:, None])
     if node.size == 0:
@@ -378,6 +389,7 @@ def headway_penalty(
     agents: np.ndarray,
     agent_extent: np.ndarray,
     time_gap: float,
+    offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """Penalty on following too closely, per step: `(n, M, T)` like `collision_penalty`.
 
@@ -386,6 +398,7 @@ def headway_penalty(
     [m] to it (centre distance along the ego's heading less half the two lengths) is compared with
     the desired gap `g* = max(HEADWAY_MIN_GAP, v * time_gap)` at the ego's speed `v`; each agent
     ahead closer than that adds `(1 - g / g*)^2` (at most 1: overlap is the collision term's).
+    `offset`: `pair_offsets(ego, agents)` where already made.
     """
     num_nodes, num_steps = ego.shape[0], ego.shape[1]
     num_modes, num_agents = agents.shape[1], agents.shape[2]
@@ -394,9 +407,7 @@ def headway_penalty(
         return out
     desired = np.maximum(HEADWAY_MIN_GAP, ego[..., State.V] * time_gap)  # (n, T)
     half_length, half_width = _headway_halves(ego_extent, agent_extent)  # (A,) each
-    agent_xy = np.ascontiguousarray(agents).view(np.complex128)[..., 0]  # (n or 1, M, A, T)
-    ego_xy = np.ascontiguousarray(ego).view(np.complex128)[:, None, None, :, 0]  # (n, 1, 1, T)
-    offset = agent_xy - ego_xy  # (n, M, A, T)
+    offset = pair_offsets(ego, agents) if offset is None else offset  # (n, M, A, T)
     reach = desired[:, None, None, :] + half_length[:, None] + half_width[:, None]
     node, mode, agent, step = np.nonzero(np.abs(offset) < reach)
     if node.size == 0:
