@@ -378,7 +378,7 @@ def _view(args: argparse.Namespace) -> int:
     except ImportError:
         raise ValueError("tpp view needs Bokeh: pip install 'tpp[view]'") from None
     options = {"workers": args.workers, "inline_bytes": int(args.inline_mb * 1e6)}
-    with tqdm(desc="replays", unit="ep") as bar:
+    with tqdm(desc="replays", unit="ep", delay=1.0) as bar:  # not shown for an early error
 
         def start(total: int) -> None:
             bar.total = total
