@@ -47,6 +47,16 @@ def test_random_scenes_plan_feasibly_or_are_refused_reactive(seed):
     plan_or_refuse(TreePlanner("tpp", ReactivePredictor(), CONFIG), seed)
 
 
+@pytest.mark.parametrize("index", [4942, 9616])
+def test_route_children_of_slow_nodes_keep_the_heading_step(index):
+    """Scenes of the 10 000-scene run (seed 0) whose route children, from a node braking to a
+    stop or from a standing ego, once turned faster in one step than the yaw-rate limit allows."""
+    scene = random_scene(np.random.default_rng([0, index]))
+    for predictor in (KinematicPredictor(), ReactivePredictor()):
+        plan = TreePlanner("tpp", predictor, CONFIG).plan(scene)
+        assert plan_violations(plan, scene, LIMITS) == []
+
+
 def test_the_generator_is_seeded_and_mostly_gives_scenes():
     def draw(seed):
         try:

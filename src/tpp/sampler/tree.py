@@ -658,6 +658,7 @@ def route_children(
         & (_max0(speed) <= limits.max_speed)
         & (_max0(np.abs(lat_accel)) <= limits.max_lat_accel)
         & (_max0(np.abs(yaw_rate)) <= limits.max_yaw_rate)
+        & (_max0(np.abs(np.diff(heading, axis=0))) <= limits.max_yaw_rate * dt + HEADING_TOLERANCE)
         & (_max0(fast_curvature) <= limits.max_curvature)
     )
     return _Children(
