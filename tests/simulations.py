@@ -6,7 +6,7 @@ import numpy as np
 from tpp.data.sources import log_from_scene
 from tpp.data.synthetic import make_scene
 from tpp.sim.closed_loop import SimConfig, Simulation
-from tpp.types import AgentType, SceneLog, State
+from tpp.types import AgentType, Rollout, SceneLog, State
 
 CAR_LENGTH = 4.5  # [m] every car's of `lane_log`
 
@@ -36,4 +36,25 @@ def lane_log(ego: np.ndarray, cars, lane_map, num_steps: int, dt: float, **field
         lane_map=lane_map,
         dt=dt,
         **fields,
+    )
+
+
+def lone_ego_rollout(ego: np.ndarray, lane_map, dt: float, traffic_lights=None) -> Rollout:
+    """A rollout of the ego's states `ego` `(num_steps, 4)` alone on `lane_map` (no other road
+    user, no plans), its acceleration the speed's difference, for the metrics' tests."""
+    steps = len(ego)
+    return Rollout(
+        ego=ego,
+        ego_extent=np.array([4.0, 2.0]),
+        ego_accel=np.diff(ego[:, State.V]) / dt,
+        ego_yaw_rate=np.zeros(steps - 1),
+        agents=np.zeros((0, steps, 4)),
+        agent_valid=np.zeros((0, steps), bool),
+        agent_extent=np.zeros((0, 2)),
+        agent_kind=np.zeros(0, int),
+        dt=dt,
+        lane_map=lane_map,
+        route=None,
+        plan_ms=np.zeros(0),
+        traffic_lights=traffic_lights,
     )

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from simulations import CAR_LENGTH, lane_log
+from simulations import CAR_LENGTH, lane_log, lone_ego_rollout
 from tpp.config import CostWeights, PlannerConfig
 from tpp.eval.report import summarize
 from tpp.maps.lanes import LaneMap
@@ -99,21 +99,8 @@ def _rollout(lights: TrafficLights | None, speed: np.ndarray, y: float = 0.0) ->
     ego[:, State.X] = 28.0 + np.concatenate([[0.0], np.cumsum(speed[:-1] * DT)])
     ego[:, State.Y] = y
     ego[:, State.V] = speed
-    return Rollout(
-        ego=ego,
-        ego_extent=np.array([4.0, 2.0]),
-        ego_accel=np.diff(speed) / DT,
-        ego_yaw_rate=np.zeros(steps - 1),
-        agents=np.zeros((0, steps, 4)),
-        agent_valid=np.zeros((0, steps), bool),
-        agent_extent=np.zeros((0, 2)),
-        agent_kind=np.zeros(0, int),
-        dt=DT,
-        lane_map=_lane_map(),
-        route=None,
-        plan_ms=np.zeros(0),
-        traffic_lights=None if lights is None else lights.steps(0, steps),
-    )
+    lights = None if lights is None else lights.steps(0, steps)
+    return lone_ego_rollout(ego, _lane_map(), DT, lights)
 
 
 def test_stop_sign_violations_count_the_signs_run_without_stopping() -> None:

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from simulations import CAR_LENGTH, lane_log
+from simulations import CAR_LENGTH, lane_log, lone_ego_rollout
 from tpp.config import CostWeights, PlannerConfig
 from tpp.maps.lanes import LaneMap
 from tpp.metrics.rollout import episode_metrics, red_light_violations
@@ -98,21 +98,9 @@ def _rollout(lights: TrafficLights, y: float = 0.0, yaw: float = 0.0) -> Rollout
     ego[:, State.Y] = y
     ego[:, State.V] = 10.0
     ego[:, State.YAW] = yaw
-    return Rollout(
-        ego=ego,
-        ego_extent=np.array([4.0, 2.0]),
-        ego_accel=np.zeros(steps - 1),
-        ego_yaw_rate=np.zeros(steps - 1),
-        agents=np.zeros((0, steps, 4)),
-        agent_valid=np.zeros((0, steps), bool),
-        agent_extent=np.zeros((0, 2)),
-        agent_kind=np.zeros(0, int),
-        dt=DT,
-        lane_map=_log(_lights([LightState.RED] * NUM_STEPS), []).lane_map,
-        route=None,
-        plan_ms=np.zeros(0),
-        traffic_lights=TrafficLights(lights.stop_point, lights.lane, lights.state[:, :steps]),
-    )
+    lane_map = _log(_lights([LightState.RED] * NUM_STEPS), []).lane_map
+    seen = TrafficLights(lights.stop_point, lights.lane, lights.state[:, :steps])
+    return lone_ego_rollout(ego, lane_map, DT, seen)
 
 
 def test_red_light_violations_count_the_reds_driven_through() -> None:
