@@ -10,6 +10,15 @@ def wrap_angle(angle: np.ndarray) -> np.ndarray:
     return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
 
 
+def front_point(xy: np.ndarray, yaw: np.ndarray, length) -> np.ndarray:
+    """`(..., 2)` [m] the middle of the front of boxes `length` [m] long centred at `xy`
+    `(..., 2)` and headed `yaw` `(...)` [rad]."""
+    yaw = np.asarray(yaw, dtype=float)
+    return np.asarray(xy, dtype=float) + 0.5 * np.asarray(length) * np.stack(
+        [np.cos(yaw), np.sin(yaw)], axis=-1
+    )
+
+
 def box_corners(center: np.ndarray, yaw: np.ndarray, extent: np.ndarray) -> np.ndarray:
     """Corners of oriented boxes, counter-clockwise from front-left.
 

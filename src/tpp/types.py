@@ -421,6 +421,13 @@ STOP_SIGN_OVERRUN = 0.5  # [m]
 STOP_LINE_HEADING = np.radians(60.0)  # [rad] a heading this near a line's lane faces the line
 
 
+def stands_at_stop_sign(past: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """Whether a front `past` [m] past a stop sign's line (negative before it) at `speed` [m/s]
+    stands at it: slower than `STOP_SIGN_SPEED`, from `STOP_SIGN_ZONE` before the line to
+    `STOP_SIGN_OVERRUN` past it (broadcast)."""
+    return (past >= -STOP_SIGN_ZONE) & (past <= STOP_SIGN_OVERRUN) & (speed < STOP_SIGN_SPEED)
+
+
 @dataclass(frozen=True)
 class TrafficLights:
     """The traffic lights and stop signs of a log: where each one's stop line is and its state at

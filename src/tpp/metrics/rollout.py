@@ -4,16 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tpp.geometry import box_corners, box_gap, boxes_overlap, circumradius
+from tpp.geometry import box_corners, box_gap, boxes_overlap, circumradius, front_point
 from tpp.maps.polyline import project
-from tpp.types import (
-    STOP_SIGN_OVERRUN,
-    STOP_SIGN_SPEED,
-    STOP_SIGN_ZONE,
-    LightState,
-    Rollout,
-    State,
-)
+from tpp.types import LightState, Rollout, State, stands_at_stop_sign
 
 APPEARED_S = 1.0  # [s] in the scene for less than this at first contact: "appeared"
 CLOSE_GAP = 0.5  # [m] a step with another road user's box nearer than this is a close call
@@ -166,20 +159,14 @@ def red_light_violations(rollout: Rollout) -> int:
 
 def stop_sign_violations(rollout: Rollout) -> int:
     """How many stop signs' lines the ego's front crossed (as `red_light_violations` tells a
-    crossing) without having stood at them first: slower than `STOP_SIGN_SPEED` with its front
-    from `STOP_SIGN_ZONE` before the line to `STOP_SIGN_OVERRUN` past it, at some step up to the
-    crossing (0 without stop signs)."""
+    crossing) without having stood at them first (`tpp.types.stands_at_stop_sign`) at some step up
+    to the crossing (0 without stop signs)."""
     lights = rollout.traffic_lights
     if lights is None or not lights.is_stop_sign.any():
         return 0
     along, is_at = _front_lines(rollout)
     speed = rollout.ego[:, State.V]
-    stood = (
-        is_at
-        & (along >= -STOP_SIGN_ZONE)
-        & (along <= STOP_SIGN_OVERRUN)
-        & (speed < STOP_SIGN_SPEED)[None]
-    )
+    stood = is_at & stands_at_stop_sign(along, speed[None])
     has_stood = np.logical_or.accumulate(stood, axis=1)  # (L, T + 1)
     ran = _crossed_lines(along, is_at) & ~has_stood[:, 1:] & lights.is_stop_sign[:, None]
     return int(ran.any(axis=1).sum())
@@ -189,9 +176,7 @@ def _front_lines(rollout: Rollout) -> tuple[np.ndarray, np.ndarray]:
     """`(L, T + 1)` the ego's front past each stop line [m] and whether it is at it
     (`TrafficLights.line_offsets`)."""
     yaw = rollout.ego[:, State.YAW]
-    front = rollout.ego[:, :2] + 0.5 * rollout.ego_extent[0] * np.stack(
-        [np.cos(yaw), np.sin(yaw)], axis=1
-    )
+    front = front_point(rollout.ego[:, :2], yaw, rollout.ego_extent[0])
     return rollout.traffic_lights.line_offsets(front, yaw, rollout.lane_map, STOP_LINE_HALF_WIDTH)
 
 

@@ -12,14 +12,11 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import box_corners, circle_gaps, circle_reach, wrap_angle
+from tpp.geometry import box_corners, circle_gaps, circle_reach, front_point, wrap_angle
 from tpp.maps.lanes import LaneProjection
 from tpp.maps.polyline import arc_length, project, stretch_near
 from tpp.types import (
     STOP_LINE_HEADING,
-    STOP_SIGN_OVERRUN,
-    STOP_SIGN_SPEED,
-    STOP_SIGN_ZONE,
     AgentType,
     EgoStage,
     EgoState,
@@ -29,6 +26,7 @@ from tpp.types import (
     Scene,
     StageCosts,
     State,
+    stands_at_stop_sign,
 )
 
 LANE_STRIDE = 2  # lane-keeping terms are sampled every this many steps
@@ -175,20 +173,14 @@ def red_light_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
 
 def stop_sign_penalty(scene: Scene, ego: np.ndarray) -> np.ndarray:
     """`(N,)` as `red_light_penalty`, for the stop signs (`LightState.STOP`) whose line lies
-    ahead of the ego's front now, unless the ego stands at it now (slower than `STOP_SIGN_SPEED`,
-    its front within `STOP_SIGN_ZONE` before the line or `STOP_SIGN_OVERRUN` past it): a sign is
+    ahead of the ego's front now, unless the ego stands at it now (`stands_at_stop_sign`): a sign is
     a stop line until the ego has stopped at it (the simulator shows a sign the ego has stopped
     at as GREEN, so it stays passed). 0 without signs."""
     lights = scene.traffic_lights
     if lights is None or not lights.is_stop_sign.any():
         return np.zeros(len(ego))
     heading, half_width, room = _lines_ahead(scene)
-    is_standing = (
-        (room <= STOP_SIGN_ZONE)
-        & (room >= -STOP_SIGN_OVERRUN)
-        & (scene.ego.speed < STOP_SIGN_SPEED)
-    )
-    stops = lights.is_stop_sign & (room > 0.0) & ~is_standing
+    stops = lights.is_stop_sign & (room > 0.0) & ~stands_at_stop_sign(-room, scene.ego.speed)
     points = lights.stop_point[stops]
     return _past_lines(scene, ego, points, heading[stops], half_width[stops])
 
@@ -262,9 +254,7 @@ def _path_ahead(scene: Scene, start: np.ndarray) -> np.ndarray:
 
 def _front(ego: EgoState) -> np.ndarray:
     """`(2,)` the middle of the ego's front [m]."""
-    return np.array([ego.x, ego.y]) + 0.5 * ego.length * np.array(
-        [np.cos(ego.yaw), np.sin(ego.yaw)]
-    )
+    return front_point(np.array([ego.x, ego.y]), ego.yaw, ego.length)
 
 
 def _lines_ahead(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -290,7 +280,7 @@ def _past_lines(
         return np.zeros(len(ego))
     direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (L, 2)
     yaw = ego[..., State.YAW]  # (N, T)
-    front = ego[..., :2] + 0.5 * scene.ego.length * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    front = front_point(ego[..., :2], yaw, scene.ego.length)
     rel = front[:, :, None] - points  # (N, T, L, 2)
     along = (rel * direction).sum(-1)
     across = rel[..., 1] * direction[:, 0] - rel[..., 0] * direction[:, 1]

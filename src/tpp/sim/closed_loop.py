@@ -27,15 +27,12 @@ import numpy as np
 from tpp.data.logs import ego_route
 from tpp.dynamics import IDMParams, controls_from_states, idm_accel
 from tpp.dynamics import step as unicycle_step
-from tpp.geometry import wrap_angle
+from tpp.geometry import front_point, wrap_angle
 from tpp.maps.paths import AgentPaths
 from tpp.maps.polyline import project
 from tpp.sim.agents import leaders, paths_from_log
 from tpp.sim.spawn import spawn_agents
 from tpp.types import (
-    STOP_SIGN_OVERRUN,
-    STOP_SIGN_SPEED,
-    STOP_SIGN_ZONE,
     Agents,
     AgentType,
     EgoState,
@@ -48,6 +45,7 @@ from tpp.types import (
     TrafficLights,
     TrafficScript,
     scene_context,
+    stands_at_stop_sign,
 )
 
 AGENT_MODELS = ("log", "reactive")
@@ -331,20 +329,13 @@ class Simulation:
         )
 
     def _ego_at_stop_signs(self, ego: np.ndarray) -> np.ndarray:
-        """`(L,)` whether the ego `(4,)` stands at each stop sign of the log's lights now: slower
-        than `STOP_SIGN_SPEED`, its front from `STOP_SIGN_ZONE` before the line to
-        `STOP_SIGN_OVERRUN` past it (`TrafficLights.line_offsets`)."""
+        """`(L,)` whether the ego `(4,)` stands at each stop sign of the log's lights now
+        (`tpp.types.stands_at_stop_sign`, its front against the lines by
+        `TrafficLights.line_offsets`)."""
         lights = self.log.traffic_lights
-        heading = np.array([np.cos(ego[State.YAW]), np.sin(ego[State.YAW])])
-        front = ego[:2] + 0.5 * self.log.extent[self.log.ego_index, 0] * heading
+        front = front_point(ego[:2], ego[State.YAW], self.log.extent[self.log.ego_index, 0])
         along, is_at = lights.line_offsets(front[None], ego[None, State.YAW], self.log.lane_map)
-        return (
-            lights.is_stop_sign
-            & is_at[:, 0]
-            & (along[:, 0] >= -STOP_SIGN_ZONE)
-            & (along[:, 0] <= STOP_SIGN_OVERRUN)
-            & (ego[State.V] < STOP_SIGN_SPEED)
-        )
+        return lights.is_stop_sign & is_at[:, 0] & stands_at_stop_sign(along[:, 0], ego[State.V])
 
     def _extend_reference(self, state: SimState) -> SimState:
         """At the end of the followed segment, append the next stage's node: the policy's choice
@@ -481,16 +472,13 @@ class Simulation:
         self, state: SimState, agent_s: np.ndarray, speed: np.ndarray, half_length: np.ndarray
     ) -> np.ndarray | None:
         """`state.sign_wait` `(A, L)` [s] with this step added where an agent now stands at a
-        stop sign on its path: slower than `STOP_SIGN_SPEED`, its front from `STOP_SIGN_ZONE`
-        before the line to `STOP_SIGN_OVERRUN` past it."""
+        stop sign on its path (`tpp.types.stands_at_stop_sign`)."""
         if state.sign_wait is None:
             return None
         room = self.light_s - (agent_s + half_length)[:, None]  # (A, L) front to the line
         standing = (
             self.log.traffic_lights.is_stop_sign[None]
-            & (room <= STOP_SIGN_ZONE)
-            & (room >= -STOP_SIGN_OVERRUN)
-            & (speed < STOP_SIGN_SPEED)[:, None]
+            & stands_at_stop_sign(-room, speed[:, None])
             & state.agent_valid[:, None]
         )
         return state.sign_wait + np.where(standing, self.log.dt, 0.0)
