@@ -202,13 +202,13 @@ def _sample_stage(
     lane_map,
     route: np.ndarray | None,
     rng: np.random.Generator,
-    parent_accel: np.ndarray | None = None,
-    route_path: RoutePath | None = None,
+    parent_accel: np.ndarray,
+    route_path: RoutePath | None,
 ) -> EgoStage:
     """Children of all `parents` `(P, 4)` at once, at most `max_children` each, over the stage of
     `tables` that starts `start_time` [s] after the planning time. `parent_accel` `(P,)`
-    [m/s^2]: each parent's, at which its route children start (None: 0); `route_path`: the
-    route they follow (None: no route children).
+    [m/s^2]: each parent's, at which its route children start; `route_path`: the route they
+    follow (None: no route children).
 
     Candidates are handled in each parent's frame (origin at its position, x along its heading):
     `along`, `side` positions, heading relative to the parent's.
@@ -255,8 +255,7 @@ def _sample_stage(
         tables,
     )
 
-    accel0 = np.zeros(num_parents) if parent_accel is None else parent_accel
-    followers = route_children(parents, accel0, route_path, config, tables)
+    followers = route_children(parents, parent_accel, route_path, config, tables)
     num_route = len(config.route_accels)
     num_spline = terminals.shape[1]
     num_candidates = NUM_STRAIGHT + num_spline + num_route
