@@ -296,15 +296,8 @@ def view_eval(
     if unknown:
         log.warning("%s names settings this version lacks: %s", SETTINGS_FILE, ", ".join(unknown))
     chosen = choose_replays(records, limit, named)
-    if on_start is not None:
-        on_start(len(chosen))
-    replays = []
-    for result in process_map(
-        replay_episode, [(episode_of(r), config) for r in chosen], workers, is_ordered=True
-    ):
-        replays.append(result)
-        if on_result is not None:
-            on_result(result[0])
+    episodes = [episode_of(r) for r in chosen]
+    replays = _replay_all(episodes, config, workers, on_start, on_result)
     hint = (
         f"tpp view {shlex.quote(str(directory))} --out {shlex.quote(str(out))} --episode '{{key}}'"
     )
@@ -341,6 +334,21 @@ def view_scenes(
     if config.simulator not in REPLAYABLE_SIMULATORS:
         raise ValueError(f"tpp view runs the builtin simulator only, not {config.simulator}")
     episodes = plan_episodes(expand_sources(sources), planners, predictor, False, config.seeds)
+    replays = _replay_all(episodes, config, workers, on_start, on_result)
+    records = [record for record, _, _ in replays]
+    page = build_page(f"tpp view: {', '.join(sources)}", records, replays, "", "")
+    return _write(page, out, inline_bytes)
+
+
+def _replay_all(
+    episodes: list,
+    config: EvalConfig,
+    workers: int,
+    on_start: Callable[[int], None] | None,
+    on_result: Callable[[dict], None] | None,
+) -> list:
+    """`replay_episode` of each of `episodes` with `config`, in order, on `workers` processes;
+    `on_start` gets their number, `on_result` each replayed record as it comes."""
     if on_start is not None:
         on_start(len(episodes))
     replays = []
@@ -350,9 +358,7 @@ def view_scenes(
         replays.append(result)
         if on_result is not None:
             on_result(result[0])
-    records = [record for record, _, _ in replays]
-    page = build_page(f"tpp view: {', '.join(sources)}", records, replays, "", "")
-    return _write(page, out, inline_bytes)
+    return replays
 
 
 def _write(page: ViewerPage, out: str | Path, inline_bytes: int) -> dict:
