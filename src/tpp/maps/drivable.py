@@ -102,6 +102,15 @@ def boundary_distance(area, points: np.ndarray) -> np.ndarray:
     return distance
 
 
+def crosswalk_shapes(crosswalks) -> np.ndarray:
+    """`(C,)` valid shapely polygons of the crosswalk outlines `(P, 2)` [m]."""
+    import shapely
+
+    return shapely.make_valid(
+        np.array([shapely.Polygon(np.asarray(c)[:, :2]) for c in crosswalks], dtype=object)
+    )
+
+
 def crosswalks_on_road(drivable, crosswalks: tuple[np.ndarray, ...]):
     """`drivable` (a shapely geometry) with the part of each crosswalk outline `(P, 2)` [m] that
     lies on the road: the crosswalk within the convex hull of where it overlaps the drivable
@@ -109,7 +118,7 @@ def crosswalks_on_road(drivable, crosswalks: tuple[np.ndarray, ...]):
     ends on the pavement do not. A crosswalk off the drivable area adds nothing."""
     import shapely
 
-    polygons = shapely.make_valid(np.array([shapely.Polygon(c[:, :2]) for c in crosswalks]))
+    polygons = crosswalk_shapes(crosswalks)
     overlap = shapely.intersection(polygons, drivable)
     on_road = shapely.intersection(polygons, shapely.convex_hull(overlap))
     return shapely.union_all([drivable, *on_road[~shapely.is_empty(on_road)]])

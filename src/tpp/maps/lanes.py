@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from tpp.errors import SceneError
 from tpp.geometry import wrap_angle
-from tpp.maps.drivable import DrivableField, crosswalks_on_road
+from tpp.maps.drivable import DrivableField, crosswalk_shapes, crosswalks_on_road
 from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
 
 MAX_SPACING = 2.0  # [m] the longest centreline segment kept
@@ -458,8 +458,7 @@ class LaneMap:
     @cached_property
     def crosswalk_polygons(self) -> np.ndarray:
         """`(num_crosswalks,)` the crosswalks as shapely polygons, prepared."""
-        polygons = np.array([shapely.Polygon(c) for c in self.crosswalks], dtype=object)
-        polygons = shapely.make_valid(polygons)
+        polygons = crosswalk_shapes(self.crosswalks)
         shapely.prepare(polygons)
         return polygons
 
