@@ -27,7 +27,7 @@ import shapely
 from tpp.data.logs import lane_route, make_log, smooth_tracks
 from tpp.geometry import wrap_angle
 from tpp.maps.lanes import LaneMap
-from tpp.maps.polyline import arc_length, interpolate, project
+from tpp.maps.polyline import closest_point
 from tpp.types import AgentType, LightState, SceneLog, State, TrafficLights
 
 LOG_DT = 0.1  # [s] the step of every log read here: that of the other sources and the predictors
@@ -218,8 +218,7 @@ def _stop_point(stop_line: object, centerline: np.ndarray) -> np.ndarray:
     middle = 0.5 * (np.asarray(ends[0], dtype=float) + np.asarray(ends[1], dtype=float))
     if middle.shape != (2,) or not np.isfinite(middle).all():
         return centerline[-1].copy()
-    s, _, _ = project(middle[None], centerline)
-    return interpolate(centerline, arc_length(centerline), s)[0][0]
+    return closest_point(middle, centerline)
 
 
 def planning_problem(problems: object, which: int | str | None, path: Path) -> object | None:

@@ -24,7 +24,7 @@ import shapely
 
 from tpp.data.logs import make_log
 from tpp.maps.lanes import LaneMap
-from tpp.maps.polyline import arc_length, interpolate, project
+from tpp.maps.polyline import closest_point
 from tpp.types import AgentType, LightState, SceneLog, TrafficLights
 
 logger = logging.getLogger(__name__)
@@ -517,8 +517,7 @@ def _read_stop_signs(
             if position is None:
                 points.append(line[-1])
             else:
-                s, _, _ = project(position[None], line)
-                points.append(interpolate(line, arc_length(line), s)[0][0])
+                points.append(closest_point(position, line))
             lanes.append(lane)
     if dropped:
         logger.debug("left out %d stop signs that name no known lane", dropped)

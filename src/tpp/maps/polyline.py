@@ -129,3 +129,9 @@ def project(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarra
     delta = end[best] - start[best]
     heading = np.arctan2(delta[:, 1], delta[:, 0])
     return s, lateral[rows, best], heading
+
+
+def closest_point(point: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """`(2,)` [m] the point of `poly` nearest `point` `(2,)`."""
+    s, _, _ = project(np.asarray(point, dtype=float)[None], poly)
+    return interpolate(poly, arc_length(poly), s)[0][0]
