@@ -100,48 +100,55 @@ class LearnedPredictor:
             torch.set_num_threads(self.num_threads)
         try:
             with torch.inference_mode():
-                tree = self._predict_nearest(scene, ego_tree, relevant)
+                return self._predict_nearest(scene, ego_tree, relevant)
         finally:
             if torch.get_num_threads() != previous:
                 torch.set_num_threads(previous)
-        return tree if relevant is None else select_agents(tree, relevant)
 
     def _predict_nearest(
         self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None
     ) -> ScenarioTree:
-        """The model for the `MAX_AGENTS` agents nearest to the ego (as it was trained), ego
-        conditioned; the agents beyond them in `far_tiles`, each around its own centre. Only the
-        tiles that adopt a `relevant` agent (None: all) are run; the others' rows are left unset,
-        for `predict` to drop."""
+        """The tree of the `relevant` agents (None: all present ones): the model for the
+        `MAX_AGENTS` agents nearest to the ego (as it was trained), ego conditioned; the agents
+        beyond them in `far_tiles`, each around its own centre. Only the tiles that adopt a
+        relevant agent are run, and only the relevant agents' states are gathered."""
         agents = present_agents(scene)
+        keep = np.arange(agents.num_agents) if relevant is None else np.flatnonzero(relevant)
         if agents.num_agents <= MAX_AGENTS:
-            return self._predict(scene, ego_tree)
+            tree = self._predict(scene, ego_tree)
+            return tree if relevant is None else select_agents(tree, keep)
         distance = np.linalg.norm(agents.current[:, :2] - scene.ego.array[:2], axis=1)
         is_near = np.zeros(agents.num_agents, dtype=bool)
         is_near[np.argsort(distance, kind="stable")[:MAX_AGENTS]] = True
         near = self._predict(dataclasses.replace(scene, agents=agents.select(is_near)), ego_tree)
+        # column of every present agent in the output (-1: not kept) and in the near tree
+        column = np.full(agents.num_agents, -1)
+        column[keep] = np.arange(len(keep))
+        near_rows = np.flatnonzero(is_near)
+        near_kept = column[near_rows] >= 0
         stages = [
-            np.empty((*stage.states.shape[:2], agents.num_agents, *stage.states.shape[3:]))
+            np.empty((*stage.states.shape[:2], len(keep), *stage.states.shape[3:]))
             for stage in near.stages
         ]
         for stage, near_stage in zip(stages, near.stages):
-            stage[:, :, is_near] = near_stage.states
+            stage[:, :, column[near_rows[near_kept]]] = near_stage.states[:, :, near_kept]
         for tile_scene, members, adopt in far_tiles(scene, agents, ~is_near, distance):
-            rows = np.flatnonzero(members)
-            if relevant is not None and not relevant[rows[adopt]].any():
+            adopted = np.flatnonzero(adopt)  # in the tile's agents
+            taken = column[np.flatnonzero(members)[adopted]]  # their output columns, -1: dropped
+            if not (taken >= 0).any():
                 continue
             tile = self._predict(tile_scene, ego_tree, is_conditioned=False)
             for stage, tile_stage in zip(stages, tile.stages):
-                stage[:, :, rows[adopt]] = tile_stage.states[:, :, adopt]
+                stage[:, :, taken[taken >= 0]] = tile_stage.states[:, :, adopted[taken >= 0]]
         return dataclasses.replace(
             near,
             stages=tuple(
                 dataclasses.replace(near_stage, states=states)
                 for near_stage, states in zip(near.stages, stages)
             ),
-            agent_extent=agents.extent.copy(),
-            agent_kind=agents.kind.copy(),
-            agent_ids=agents.ids,
+            agent_extent=agents.extent[keep],
+            agent_kind=agents.kind[keep],
+            agent_ids=tuple(agents.ids[i] for i in keep),
         )
 
     def _predict(
