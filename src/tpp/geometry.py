@@ -25,13 +25,24 @@ def box_corners(center: np.ndarray, yaw: np.ndarray, extent: np.ndarray) -> np.n
     center: `(..., 2)`; yaw: `(...)`; extent: `(..., 2)` `[length, width]` (broadcastable).
     Returns `(..., 4, 2)`.
     """
-    half_length = np.asarray(extent)[..., 0] / 2
-    half_width = np.asarray(extent)[..., 1] / 2
+    return np.stack(box_corners_xy(center, yaw, extent), axis=-1)
+
+
+def box_corners_xy(
+    center: np.ndarray, yaw: np.ndarray, extent: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`box_corners` as its x and y coordinates, `(..., 4)` each."""
+    center, extent = np.asarray(center), np.asarray(extent)
+    half_length, half_width = extent[..., 0] / 2, extent[..., 1] / 2
     cos, sin = np.cos(yaw), np.sin(yaw)
-    forward = np.stack([cos, sin], axis=-1) * half_length[..., None]
-    left = np.stack([-sin, cos], axis=-1) * half_width[..., None]
-    corners = np.stack([forward + left, -forward + left, -forward - left, forward - left], axis=-2)
-    return np.asarray(center)[..., None, :] + corners
+    forward_x, forward_y = cos * half_length, sin * half_length
+    left_x, left_y = -sin * half_width, cos * half_width
+
+    def corners(middle: np.ndarray, forward: np.ndarray, left: np.ndarray) -> np.ndarray:
+        combos = [forward + left, -forward + left, -forward - left, forward - left]
+        return middle[..., None] + np.stack(combos, axis=-1)
+
+    return corners(center[..., 0], forward_x, left_x), corners(center[..., 1], forward_y, left_y)
 
 
 def boxes_overlap(

@@ -68,19 +68,25 @@ class DrivableField:
         """`(N, 2)` points -> `(N,)` signed distance to the drivable edge [m], interpolated
         bilinearly between cell centres; `OUTSIDE` beyond the grid."""
         points = np.asarray(points, dtype=float).reshape(-1, 2)
+        return self.signed_distance_xy(points[:, 0], points[:, 1])
+
+    def signed_distance_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """`signed_distance` of the points with coordinates `x`, `y` `(...)` [m] -> `(...)`."""
         nx, ny = self.signed.shape
-        cell = (points - self.origin) / self.resolution - 0.5  # in units of cell centres
-        low = np.floor(cell)
-        frac = cell - low
-        low = low.astype(np.intp)
-        is_on_grid = (
-            (low[:, 0] >= 0) & (low[:, 0] < nx - 1) & (low[:, 1] >= 0) & (low[:, 1] < ny - 1)
-        )
-        corner = np.where(is_on_grid, low[:, 0] * ny + low[:, 1], 0)  # flat index of (i, j)
+        # in units of cell centres, one coordinate at a time (long inner loops)
+        cell_x = (np.asarray(x, dtype=float) - self.origin[0]) / self.resolution - 0.5
+        cell_y = (np.asarray(y, dtype=float) - self.origin[1]) / self.resolution - 0.5
+        low_x, low_y = np.floor(cell_x), np.floor(cell_y)
+        fx, fy = cell_x - low_x, cell_y - low_y
+        low_x, low_y = low_x.astype(np.intp), low_y.astype(np.intp)
+        # negative indices wrap to huge unsigned ones: one comparison per axis
+        is_on_grid = (low_x.view(np.uintp) < nx - 1) & (low_y.view(np.uintp) < ny - 1)
+        corner = np.where(is_on_grid, low_x * ny + low_y, 0)  # flat index of (i, j)
         flat = self.signed.ravel()
-        fx, fy = frac[:, 0], frac[:, 1]
-        bottom = flat[corner] * (1 - fx) + flat[corner + ny] * fx
-        top = flat[corner + 1] * (1 - fx) + flat[corner + ny + 1] * fx
+        gx = 1 - fx
+        bottom = flat.take(corner) * gx + flat.take(corner + ny) * fx
+        corner += 1
+        top = flat.take(corner) * gx + flat.take(corner + ny) * fx
         return np.where(is_on_grid, bottom * (1 - fy) + top * fy, OUTSIDE)
 
 

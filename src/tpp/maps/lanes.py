@@ -67,12 +67,16 @@ class _CandidateGrid:
     def lookup(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Candidates `(N, k)` and radius `(N,)` of each point's cell; points off the grid get
         radius 0 (so the caller falls back to a tree query)."""
-        index = np.floor((points - self.origin) / GRID_CELL).astype(np.intp)
-        shape = np.array(self.radius.shape)
-        inside = ((index >= 0) & (index < shape)).all(axis=1)
-        index = np.clip(index, 0, shape - 1)
-        radius = np.where(inside, self.radius[index[:, 0], index[:, 1]], 0.0)
-        return self.candidates[index[:, 0], index[:, 1]], radius
+        num_x, num_y = self.radius.shape
+        # one coordinate at a time; negative indices wrap to huge unsigned ones
+        index_x = np.floor((points[:, 0] - self.origin[0]) / GRID_CELL).astype(np.intp)
+        index_y = np.floor((points[:, 1] - self.origin[1]) / GRID_CELL).astype(np.intp)
+        inside = (index_x.view(np.uintp) < num_x) & (index_y.view(np.uintp) < num_y)
+        cell = np.minimum(np.maximum(index_x, 0), num_x - 1) * num_y + np.minimum(
+            np.maximum(index_y, 0), num_y - 1
+        )
+        radius = np.where(inside, self.radius.reshape(-1)[cell], 0.0)
+        return self.candidates.reshape(num_x * num_y, -1)[cell], radius
 
 
 @dataclass(frozen=True)
@@ -375,7 +379,7 @@ class LaneMap:
         rel_x = points[:, 0, None] - self._seg_x[cand]  # (N, k)
         rel_y = points[:, 1, None] - self._seg_y[cand]
         dir_x, dir_y = self._dir_x[cand], self._dir_y[cand]
-        along = np.clip(rel_x * dir_x + rel_y * dir_y, 0.0, self.seg_length[cand])
+        along = np.minimum(np.maximum(rel_x * dir_x + rel_y * dir_y, 0.0), self.seg_length[cand])
         cost = np.hypot(rel_x - along * dir_x, rel_y - along * dir_y)
         if headings is not None:
             err = np.abs((headings[:, None] - self.seg_heading[cand] + np.pi) % (2 * np.pi) - np.pi)
@@ -410,19 +414,24 @@ class LaneMap:
         straight along its first / last segment."""
         lane = np.asarray(lane, dtype=int).reshape(-1)
         s = np.asarray(s, dtype=float).reshape(-1)
-        lane, s = np.broadcast_arrays(lane, s)
-        offset = np.broadcast_to(np.asarray(offset, dtype=float), lane.shape)
+        if lane.shape != s.shape:
+            lane, s = np.broadcast_arrays(lane, s)
+        offset = np.asarray(offset, dtype=float)
+        if offset.shape != lane.shape:
+            offset = np.broadcast_to(offset, lane.shape)
         if lane.size and (lane.min() < 0 or lane.max() >= self.num_lanes):
             raise IndexError(f"lane index out of range [0, {self.num_lanes})")
         first = self.lane_first_seg[lane]
         last = first + self.lane_num_segs[lane] - 1
-        key = self._lane_key[lane] + np.clip(s, 0.0, self._lengths[lane])
-        seg = np.clip(np.searchsorted(self._seg_key, key, side="right") - 1, first, last)
+        key = self._lane_key[lane] + np.minimum(np.maximum(s, 0.0), self._lengths[lane])
+        seg = np.minimum(np.maximum(self._seg_key.searchsorted(key, side="right") - 1, first), last)
         t = (s - self.seg_s[seg]) / np.maximum(self.seg_length[seg], 1e-9)
         heading = self.seg_heading[seg]
-        xy = self.seg_start[seg] + t[:, None] * (self.seg_end[seg] - self.seg_start[seg])
-        normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-        return xy + offset[:, None] * normal, heading
+        start, end = self.seg_start[seg], self.seg_end[seg]
+        # one coordinate at a time: long inner loops instead of pairs
+        x = start[:, 0] + t * (end[:, 0] - start[:, 0]) + offset * -np.sin(heading)
+        y = start[:, 1] + t * (end[:, 1] - start[:, 1]) + offset * np.cos(heading)
+        return np.stack([x, y], axis=1), heading
 
     @cached_property
     def drivable_field(self):

@@ -14,20 +14,29 @@ def _as_polyline(poly: np.ndarray) -> np.ndarray:
     return poly
 
 
+def _steps(poly: np.ndarray) -> np.ndarray:
+    """`(num_points - 1,)` the length of each segment [m], one coordinate at a time."""
+    step_x, step_y = poly[1:, 0] - poly[:-1, 0], poly[1:, 1] - poly[:-1, 1]
+    return np.sqrt(step_x * step_x + step_y * step_y)
+
+
 def dedupe(poly: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     """The polyline without consecutive points closer than `tol` [m] (the first point is kept)."""
     poly = np.asarray(poly, dtype=float)
     if len(poly) < 2:
         return poly
-    step = np.linalg.norm(np.diff(poly, axis=0), axis=1)
-    return poly[np.concatenate([[True], step > tol])]
+    keep = np.empty(len(poly), bool)
+    keep[0] = True
+    np.greater(_steps(poly), tol, out=keep[1:])
+    return poly[keep]
 
 
 def arc_length(poly: np.ndarray) -> np.ndarray:
     """`(num_points,)` cumulative arc length [m], starting at 0."""
     poly = np.asarray(poly, dtype=float)
-    step = np.linalg.norm(np.diff(poly, axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(step)])
+    out = np.zeros(max(len(poly), 1))
+    _steps(poly).cumsum(out=out[1:])
+    return out
 
 
 def resample(poly: np.ndarray, spacing: float) -> np.ndarray:
@@ -73,9 +82,9 @@ def interpolate(
     start, end = poly[seg], poly[seg + 1]
     seg_len = np.maximum(s_cum[seg + 1] - s_cum[seg], _EPS)
     t = (s - s_cum[seg]) / seg_len
-    xy = start + t[..., None] * (end - start)
-    heading = np.arctan2(end[..., 1] - start[..., 1], end[..., 0] - start[..., 0])
-    return xy, heading
+    delta_x, delta_y = end[..., 0] - start[..., 0], end[..., 1] - start[..., 1]
+    xy = np.stack([start[..., 0] + t * delta_x, start[..., 1] + t * delta_y], axis=-1)
+    return xy, np.arctan2(delta_y, delta_x)
 
 
 def segment_projection(
@@ -86,14 +95,15 @@ def segment_projection(
     Returns `t` (the clamped fraction along the segment, in [0, 1]), `distance` (to the closest
     point of the segment) and `lateral` (signed distance to the segment's line, left positive).
     """
-    delta = end - start
-    seg_len = np.maximum(np.linalg.norm(delta, axis=-1), _EPS)
-    rel = points - start
-    along = (rel[..., 0] * delta[..., 0] + rel[..., 1] * delta[..., 1]) / seg_len
-    lateral = (delta[..., 0] * rel[..., 1] - delta[..., 1] * rel[..., 0]) / seg_len
-    t = np.clip(along / seg_len, 0.0, 1.0)
-    gap = rel - t[..., None] * delta
-    distance = np.hypot(gap[..., 0], gap[..., 1])
+    points, start, end = np.asarray(points, float), np.asarray(start, float), np.asarray(end, float)
+    # one coordinate at a time: long inner loops instead of pairs
+    delta_x, delta_y = end[..., 0] - start[..., 0], end[..., 1] - start[..., 1]
+    seg_len = np.maximum(np.sqrt(delta_x * delta_x + delta_y * delta_y), _EPS)
+    rel_x, rel_y = points[..., 0] - start[..., 0], points[..., 1] - start[..., 1]
+    along = (rel_x * delta_x + rel_y * delta_y) / seg_len
+    lateral = (delta_x * rel_y - delta_y * rel_x) / seg_len
+    t = np.minimum(np.maximum(along / seg_len, 0.0), 1.0)
+    distance = np.hypot(rel_x - t * delta_x, rel_y - t * delta_y)
     return t, distance, lateral
 
 
@@ -102,7 +112,8 @@ def stretch_near(poly: np.ndarray, points: np.ndarray, margin: float) -> np.ndar
     `(N, 2)`, one point beyond at either end (the whole polyline when none does, or when that
     leaves fewer than two points): keeps projection onto a long route cheap."""
     low, high = points.min(0) - margin, points.max(0) + margin
-    near = np.flatnonzero(((poly >= low) & (poly <= high)).all(1))
+    x, y = poly[:, 0], poly[:, 1]
+    near = np.flatnonzero((x >= low[0]) & (x <= high[0]) & (y >= low[1]) & (y <= high[1]))
     if len(near) == 0:
         return poly
     first, last = max(near[0] - 1, 0), min(near[-1] + 2, len(poly))
