@@ -9,10 +9,12 @@ broadcast over modes.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import box_corners, circle_gaps, circle_reach, front_point, wrap_angle
+from tpp.geometry import box_corners_xy, circle_gaps, circle_reach, front_point, wrap_angle
 from tpp.maps.lanes import LaneProjection
 from tpp.maps.polyline import arc_length, project, stretch_near
 from tpp.types import (
@@ -76,20 +78,15 @@ def stage_costs(
         stage_terms = {
             name: np.broadcast_to(value[k][:, None], shape) for name, value in per_node.items()
         }
-        boxes = (  # the ego's and the agents' states and extents, as the pair terms take them
+        collision, headway = pair_penalties(
             ego_stage.states[:, 1:],
             scene.ego.extent,
             scenario_stage.states,
             scenario_tree.agent_extent,
+            weights,
         )
-        offset = pair_offsets(ego_stage.states[:, 1:], scenario_stage.states)
-        collision = collision_penalty(*boxes, weights.collision_margin, offset)
         stage_terms["collision"] = collision.sum(-1) * ego_tree.dt
-        if weights.headway > 0:
-            headway = headway_penalty(*boxes, weights.headway_time, offset)
-            stage_terms["headway"] = headway.sum(-1) * ego_tree.dt
-        else:
-            stage_terms["headway"] = np.zeros(shape)
+        stage_terms["headway"] = headway.sum(-1) * ego_tree.dt
         totals.append(sum(getattr(weights, name) * stage_terms[name] for name in TERM_NAMES))
         for name in TERM_NAMES:
             terms[name].append(stage_terms[name])
@@ -325,36 +322,55 @@ def pair_offsets(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
     return agent_xy - ego_xy
 
 
+def pair_penalties(
+    ego: np.ndarray,
+    ego_extent: np.ndarray,
+    agents: np.ndarray,
+    agent_extent: np.ndarray,
+    weights: CostWeights,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`collision_penalty` and `headway_penalty` (0 where `weights.headway` is 0), each
+    `(n, M, T)`, from one pass over the pairs' offsets and centre distances. Shapes as in
+    `collision_penalty`."""
+    offset = pair_offsets(ego, agents)
+    distance = np.abs(offset)  # (n, M, A, T)
+    collision = _collision(
+        ego, ego_extent, agents, agent_extent, weights.collision_margin, offset, distance
+    )
+    if weights.headway > 0:
+        headway = _headway(ego, ego_extent, agent_extent, weights.headway_time, offset, distance)
+    else:
+        headway = np.zeros(collision.shape)
+    return collision, headway
+
+
 def collision_penalty(
     ego: np.ndarray,
     ego_extent: np.ndarray,
     agents: np.ndarray,
     agent_extent: np.ndarray,
     margin: float,
-    offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """Smooth penalty on the clearance between the ego's and each agent's box, per step.
 
     ego: `(n, T, 4)`; agents: `(n or 1, M, A, T, 4)`; agent_extent: `(A, 2)`. Both boxes are covered
     by circles; the closest circle pair adds `(1 - gap / margin)^2` when closer than `margin`, so the
     penalty starts at `margin` clearance and keeps growing as the boxes overlap more deeply.
-    Summed over agents; returns `(n, M, T)`. `offset`: `pair_offsets(ego, agents)` where already
-    made.
+    Summed over agents; returns `(n, M, T)`.
     """
-    num_nodes, num_steps = ego.shape[0], ego.shape[1]
-    num_modes, num_agents = agents.shape[1], agents.shape[2]
-    out = np.zeros((num_nodes, num_modes, num_steps))
-    if num_agents == 0:
-        return out
-    offset = pair_offsets(ego, agents) if offset is None else offset
-    center_distance = np.abs(offset)  # (n, M, A, T)
+    offset = pair_offsets(ego, agents)
+    return _collision(ego, ego_extent, agents, agent_extent, margin, offset, np.abs(offset))
+
+
+def _collision(ego, ego_extent, agents, agent_extent, margin, offset, distance) -> np.ndarray:
+    """`collision_penalty` given the pairs' `offset` (`pair_offsets`) and its size `distance`."""
     reach = collision_reach(ego_extent, agent_extent, margin)  # (A,)
-    node, mode, agent, step = np.nonzero(center_distance < reach[:, None])
-    if node.size == 0:
-        return out
-    agent_node = node if agents.shape[0] > 1 else np.zeros_like(node)
+    flat = np.flatnonzero(distance < reach[:, None])  # the pairs whose circles can come near
+    if flat.size == 0:
+        return np.zeros(_per_step_shape(offset))
+    node, mode, agent, step = np.unravel_index(flat, offset.shape)
     ego_state = ego[node, step]
-    agent_state = agents[agent_node, mode, agent, step]
+    agent_state = agents[node if agents.shape[0] > 1 else 0, mode, agent, step]
     gaps = circle_gaps(
         ego_state[:, :2],
         ego_state[:, State.YAW],
@@ -365,8 +381,22 @@ def collision_penalty(
     )
     margin = max(margin, 1e-6)
     penalty = np.square(np.maximum(0.0, 1.0 - gaps.min((-1, -2)) / margin))
-    np.add.at(out, (node, mode, step), penalty)
-    return out
+    return _sum_over_agents(offset.shape, flat, penalty)
+
+
+def _per_step_shape(offset: np.ndarray) -> tuple[int, int, int]:
+    """`(n, M, T)` of pair offsets `(n, M, A, T)`."""
+    num_nodes, num_modes, _, num_steps = offset.shape
+    return num_nodes, num_modes, num_steps
+
+
+def _sum_over_agents(shape: tuple, flat: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """`(n, M, T)` the sums over agents of `values` `(N,)` given at the flat indices `flat`
+    `(N,)` of an `(n, M, A, T)` array `shape`."""
+    num_nodes, num_modes, num_agents, num_steps = shape
+    index = flat // (num_agents * num_steps) * num_steps + flat % num_steps  # into (n, M, T)
+    size = num_nodes * num_modes * num_steps
+    return np.bincount(index, values, size).reshape(num_nodes, num_modes, num_steps)
 
 
 HEADWAY_MIN_GAP = 2.0  # [m] the desired gap at standstill
@@ -379,7 +409,6 @@ def headway_penalty(
     agents: np.ndarray,
     agent_extent: np.ndarray,
     time_gap: float,
-    offset: np.ndarray | None = None,
 ) -> np.ndarray:
     """Penalty on following too closely, per step: `(n, M, T)` like `collision_penalty`.
 
@@ -388,27 +417,30 @@ def headway_penalty(
     [m] to it (centre distance along the ego's heading less half the two lengths) is compared with
     the desired gap `g* = max(HEADWAY_MIN_GAP, v * time_gap)` at the ego's speed `v`; each agent
     ahead closer than that adds `(1 - g / g*)^2` (at most 1: overlap is the collision term's).
-    `offset`: `pair_offsets(ego, agents)` where already made.
     """
-    num_nodes, num_steps = ego.shape[0], ego.shape[1]
-    num_modes, num_agents = agents.shape[1], agents.shape[2]
-    out = np.zeros((num_nodes, num_modes, num_steps))
-    if num_agents == 0:
-        return out
+    offset = pair_offsets(ego, agents)
+    return _headway(ego, ego_extent, agent_extent, time_gap, offset, np.abs(offset))
+
+
+def _headway(ego, ego_extent, agent_extent, time_gap, offset, distance) -> np.ndarray:
+    """`headway_penalty` given the pairs' `offset` (`pair_offsets`) and its size `distance`."""
     desired = np.maximum(HEADWAY_MIN_GAP, ego[..., State.V] * time_gap)  # (n, T)
     half_length, half_width = _headway_halves(ego_extent, agent_extent)  # (A,) each
-    offset = pair_offsets(ego, agents) if offset is None else offset  # (n, M, A, T)
-    reach = desired[:, None, None, :] + half_length[:, None] + half_width[:, None]
-    node, mode, agent, step = np.nonzero(np.abs(offset) < reach)
-    if node.size == 0:
-        return out
+    reach = desired[:, None, None, :] + half_length[:, None] + half_width[:, None]  # (n, 1, A, T)
+    flat = np.flatnonzero(distance < reach)
+    if flat.size == 0:
+        return np.zeros(_per_step_shape(offset))
+    num_agents, num_steps = offset.shape[2:]
+    node_step = flat // (offset.shape[1] * num_agents * num_steps) * num_steps + flat % num_steps
+    agent = flat // num_steps % num_agents
     # the offset in the ego's frame: rotate by -yaw
-    local = offset[node, mode, agent, step] * np.exp(-1j * ego[node, step, State.YAW])
-    gap = local.real - half_length[agent]
-    is_ahead = (local.real > 0) & (np.abs(local.imag) < half_width[agent])
-    penalty = np.where(is_ahead, np.square(np.clip(1.0 - gap / desired[node, step], 0.0, 1.0)), 0.0)
-    np.add.at(out, (node, mode, step), penalty)
-    return out
+    rotation = np.exp(-1j * ego[..., State.YAW]).reshape(-1)  # (n * T,)
+    local = offset.reshape(-1)[flat] * rotation[node_step]
+    ahead = np.flatnonzero((local.real > 0) & (np.abs(local.imag) < half_width[agent]))
+    gap = local.real[ahead] - half_length[agent[ahead]]
+    ratio = gap / desired.reshape(-1)[node_step[ahead]]
+    penalty = np.square(np.clip(1.0 - ratio, 0.0, 1.0))
+    return _sum_over_agents(offset.shape, flat[ahead], penalty)
 
 
 def _map_terms(
@@ -422,9 +454,8 @@ def _map_terms(
         zeros = np.zeros(num_nodes)
         return {"offroad": zeros, "lane_distance": zeros, "lane_heading": zeros, "wrong_way": zeros}
     flat = ego.reshape(-1, 4)
-    outline = _footprint_outline(flat, scene.ego.extent, 2 * offroad_margin)  # (N, P, 2)
-    signed = lane_map.drivable_field.signed_distance(outline.reshape(-1, 2))
-    signed = signed.reshape(outline.shape[:2])
+    outline = _footprint_outline(flat, scene.ego.extent, 2 * offroad_margin)  # (N, P) x, y
+    signed = lane_map.drivable_field.signed_distance_xy(*outline)
     depth = np.maximum(offroad_margin - signed, 0.0)  # [m] past the margin, per outline point
     offroad = (depth + depth**2).sum(-1)  # linear so that small violations already count
     sampled, lane_dt = _lane_samples(ego, dt)
@@ -471,20 +502,33 @@ def _lane_samples(ego: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
     return sampled, dt * num_steps / (len(sampled) // num_nodes)
 
 
-def _footprint_outline(states: np.ndarray, extent: np.ndarray, spacing: float) -> np.ndarray:
-    """Points along the footprint's edges `(N, P, 2)` for states `(N, 4)`, at most `spacing`
-    apart and starting at each corner: a box whose corners are on the road can still cut across
-    a kerb or a gap between them, and any edge that crosses the drivable boundary then has a
-    point within `spacing / 2` of it."""
-    corners = box_corners(states[:, :2], states[:, State.YAW], extent)  # (N, 4, 2) FL RL RR FR
+def _footprint_outline(
+    states: np.ndarray, extent: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points along the footprint's edges, their x and y `(N, P)` for states `(N, 4)`, at most
+    `spacing` apart and starting at each corner: a box whose corners are on the road can still cut
+    across a kerb or a gap between them, and any edge that crosses the drivable boundary then has
+    a point within `spacing / 2` of it."""
+    corners = box_corners_xy(states[:, :2], states[:, State.YAW], extent)  # FL RL RR FR, (N, 4)
     length, width = np.asarray(extent, dtype=float)[:2]
-    pieces = []
-    for edge, size in enumerate((length, width, length, width)):
-        start, end = corners[:, edge], corners[:, (edge + 1) % 4]
+    edge, fraction = _outline_places(float(length), float(width), float(spacing))
+    outline = []
+    for corner in corners:  # x, then y
+        start, end = corner[:, edge], corner[:, (edge + 1) % 4]  # (N, P)
+        outline.append(start + fraction * (end - start))
+    return outline[0], outline[1]
+
+
+@lru_cache(maxsize=16)
+def _outline_places(length: float, width: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """`(P,)` each outline point's edge (from corner `edge` to the next) and `(P,)` its place
+    along that edge, in [0, 1), for a box `length` x `width` [m] and points `spacing` [m] apart."""
+    edge, fraction = [], []
+    for side, size in enumerate((length, width, length, width)):
         count = max(1, int(np.ceil(size / max(spacing, 1e-3))))
-        t = np.arange(count) / count
-        pieces.append(start[:, None] + t[None, :, None] * (end - start)[:, None])
-    return np.concatenate(pieces, axis=1)
+        edge.append(np.full(count, side))
+        fraction.append(np.arange(count) / count)
+    return np.concatenate(edge), np.concatenate(fraction)
 
 
 def _progress(scene: Scene, ego_tree: EgoTree) -> np.ndarray:
