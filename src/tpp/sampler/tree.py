@@ -21,7 +21,8 @@ nearest to it), else the straightest.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from enum import IntEnum
 from functools import lru_cache
 
 import numpy as np
@@ -34,7 +35,6 @@ from tpp.maps.polyline import (
     arc_length,
     dedupe,
     interpolate,
-    project,
     resample,
     segment_projection,
     stretch_near,
@@ -132,7 +132,9 @@ class _Tables:
     duration: float  # [s]
     t: np.ndarray  # (K,) times within a stage
     basis: np.ndarray  # (3K, 3): response of position|velocity|accel to [p1 - p0, v0, v1]
-    return_basis: np.ndarray  # (2, 2, K): offset|rate of a route child's offset to [d0, d0']
+    return_basis: np.ndarray  # (2, 2, K, 1): offset|rate of a route child's offset to [d0, d0']
+    route_accel: np.ndarray  # (F,) `SamplerConfig.route_accels`
+    route_accel_change: np.ndarray  # (K - 1, 1) [m/s^2] how far ROUTE_JERK moves them by each step
     grid_accel: np.ndarray  # (G,) grid acceleration of each grid terminal
     grid_yaw_rate: np.ndarray  # (G,)
     step_speed_gain: np.ndarray  # (A, n): accel * i * dt, i = 0..n-1 (start speed of each step)
@@ -180,7 +182,9 @@ def _cached_tables(config: SamplerConfig, num_steps: int) -> _Tables:
         duration=duration,
         t=t,
         basis=basis,
-        return_basis=hermite_basis(ROUTE_RETURN_TIME, t)[:2, :2].copy(),
+        return_basis=hermite_basis(ROUTE_RETURN_TIME, t)[:2, :2, :, None].copy(),
+        route_accel=np.asarray(config.route_accels, dtype=float),
+        route_accel_change=ROUTE_JERK * dt * np.arange(1, num_steps + 1)[:, None],
         grid_accel=grid_accel,
         grid_yaw_rate=grid_yaw_rate,
         step_speed_gain=accels[:, None] * steps,
@@ -284,27 +288,25 @@ def _sample_stage(
     ).reshape(num_parents, num_route)
     parent, candidate = np.nonzero(keep)
     columns = column[parent, candidate]
+    stacked = np.concatenate([straight.values, spline.values, followers.values], axis=2)
+    picked = stacked[:, :, columns].transpose(0, 2, 1).copy()  # (len(_Q), num_nodes, K)
 
-    def pick(name: str) -> np.ndarray:  # (K, M) time-major -> (num_nodes, K)
-        stacked = [getattr(part, name) for part in (straight, spline, followers)]
-        return np.ascontiguousarray(np.concatenate(stacked, axis=1)[:, columns].T)
-
-    local_x, local_y = pick("along"), pick("side")
+    local_x, local_y = picked[_Q.ALONG], picked[_Q.SIDE]
     cos_p, sin_p = cos0[parent, None], sin0[parent, None]
     states = np.empty((len(parent), len(tables.t), 4))
     states[..., State.X] = x0[parent, None] + cos_p * local_x - sin_p * local_y
     states[..., State.Y] = y0[parent, None] + sin_p * local_x + cos_p * local_y
-    states[..., State.V] = pick("speed")
-    states[..., State.YAW] = pick("heading")
+    states[..., State.V] = picked[_Q.SPEED]
+    states[..., State.YAW] = picked[_Q.HEADING]
     states[:, 0] = parents[parent]
-    accel = pick("accel")
+    accel = picked[_Q.ACCEL]
     return EgoStage(
         parent=parent,
         states=states,
         accel=accel,
-        yaw_rate=pick("yaw_rate"),
-        curvature=pick("curvature"),
-        lat_accel=pick("lat_accel"),
+        yaw_rate=picked[_Q.YAW_RATE],
+        curvature=picked[_Q.CURVATURE],
+        lat_accel=picked[_Q.LAT_ACCEL],
         jerk=np.ascontiguousarray(_time_derivative(accel.T, tables.dt).T),
         times=start_time + tables.t,
     )
@@ -425,29 +427,31 @@ def route_successor(lane_map, lane: int, route: np.ndarray) -> int:
     return best
 
 
+class _Q(IntEnum):
+    """The quantities of candidate children: the first axis of `_Children.values`."""
+
+    ALONG = 0  # [m] position in the parent's frame
+    SIDE = 1  # [m]
+    SPEED = 2  # [m/s]
+    HEADING = 3  # [rad] absolute
+    ACCEL = 4  # [m/s^2]
+    YAW_RATE = 5  # [rad/s]
+    CURVATURE = 6  # [1/m]
+    LAT_ACCEL = 7  # [m/s^2]
+
+
 @dataclass(frozen=True)
 class _Children:
-    """Candidate children, time-major: arrays `(K, M)` for M candidates, `is_feasible` `(M,)`.
+    """Candidate children, time-major: `values` `(len(_Q), K, M)` for M candidates (the
+    quantities by `_Q`), `is_feasible` `(M,)`."""
 
-    `along`, `side`: position in the parent's frame [m]; `heading`: absolute [rad].
-    """
-
-    along: np.ndarray
-    side: np.ndarray
-    speed: np.ndarray
-    heading: np.ndarray
-    accel: np.ndarray
-    yaw_rate: np.ndarray
-    curvature: np.ndarray
-    lat_accel: np.ndarray
+    values: np.ndarray
     is_feasible: np.ndarray
 
     @property
     def end(self) -> np.ndarray:
         """`(M, 3)` the last `[along, side, speed]`."""
-        out = np.empty((self.along.shape[1], 3))
-        out[:, 0], out[:, 1], out[:, 2] = self.along[-1], self.side[-1], self.speed[-1]
-        return out
+        return self.values[_Q.ALONG : _Q.SPEED + 1, -1].T
 
 
 def _splines(
@@ -473,7 +477,9 @@ def _splines(
     vx, vy = out[num_t : 2 * num_t, :num], out[num_t : 2 * num_t, num:]
     ax, ay = out[2 * num_t :, :num], out[2 * num_t :, num:]
 
-    speed = np.sqrt(vx * vx + vy * vy)
+    values = np.empty((len(_Q), num_t, num))
+    values[_Q.ALONG], values[_Q.SIDE] = out[:num_t, :num], out[:num_t, num:]
+    speed = np.sqrt(vx * vx + vy * vy, out=values[_Q.SPEED])
     is_slow = speed < HEADING_SPEED
     inv_speed = 1.0 / np.maximum(speed, HEADING_SPEED)
     # unit heading: the direction of motion where moving, else held from the last moving sample
@@ -488,15 +494,15 @@ def _splines(
             np.copyto(sub_x[k], sub_x[k - 1], where=sub_slow[k])
             np.copyto(sub_y[k], sub_y[k - 1], where=sub_slow[k])
         ux[:, cols], uy[:, cols] = sub_x, sub_y
-    heading = np.arctan2(uy, ux)
+    heading = np.arctan2(uy, ux, out=values[_Q.HEADING])
     heading += yaw0
 
-    accel = ux * ax + uy * ay
-    lat_accel = (vx * ay - vy * ax) * inv_speed
+    accel = np.add(ux * ax, uy * ay, out=values[_Q.ACCEL])
+    lat_accel = np.multiply(vx * ay - vy * ax, inv_speed, out=values[_Q.LAT_ACCEL])
     if any_slow:
         lat_accel[is_slow] = 0.0
-    yaw_rate = lat_accel * inv_speed
-    curvature = yaw_rate * inv_speed
+    yaw_rate = np.multiply(lat_accel, inv_speed, out=values[_Q.YAW_RATE])
+    curvature = np.multiply(yaw_rate, inv_speed, out=values[_Q.CURVATURE])
     curvature[speed < CURVATURE_SPEED] = 0.0
     is_feasible = (
         (_max0(speed) <= limits.max_speed)
@@ -515,18 +521,7 @@ def _splines(
     if any_slow:
         along_heading = vx[:, cols] * ux[:, cols] + vy[:, cols] * uy[:, cols]
         is_feasible[cols] &= np.minimum.reduce(along_heading, axis=0) >= -REVERSE_TOLERANCE
-
-    return _Children(
-        along=out[:num_t, :num],
-        side=out[:num_t, num:],
-        speed=speed,
-        heading=heading,
-        accel=accel,
-        yaw_rate=yaw_rate,
-        curvature=curvature,
-        lat_accel=lat_accel,
-        is_feasible=is_feasible,
-    )
+    return _Children(values, is_feasible)
 
 
 def _straight(parents: np.ndarray, tables: _Tables, max_decel: float) -> _Children:
@@ -538,31 +533,42 @@ def _straight(parents: np.ndarray, tables: _Tables, max_decel: float) -> _Childr
     stop_time[:, 1] = v0[:, 0] / max_decel
     t = tables.t[:, None, None]
     tt = np.minimum(t, stop_time)  # (K, P, 2)
-    shape = (len(tables.t), 2 * len(parents))
-    accel = np.where(t < stop_time, -decel, 0.0).reshape(shape)
-    zeros = np.zeros(shape)
-    return _Children(
-        along=((v0 - 0.5 * decel * tt) * tt).reshape(shape),
-        side=zeros,
-        speed=np.maximum(v0 - decel * tt, 0.0).reshape(shape),
-        heading=(np.zeros(tt.shape) + yaw0).reshape(shape),
-        accel=accel,
-        yaw_rate=zeros,
-        curvature=zeros,
-        lat_accel=zeros,
-        is_feasible=np.ones(shape[1], bool),
-    )
+    values = np.zeros((len(_Q), *tt.shape))  # the side and the turning quantities stay 0
+    values[_Q.ALONG] = (v0 - 0.5 * decel * tt) * tt
+    values[_Q.SPEED] = np.maximum(v0 - decel * tt, 0.0)
+    values[_Q.HEADING] = yaw0
+    values[_Q.ACCEL] = np.where(t < stop_time, -decel, 0.0)
+    return _Children(values.reshape(len(_Q), len(tables.t), -1), np.ones(2 * len(parents), bool))
 
 
 @dataclass(frozen=True)
 class RoutePath:
     """The stretch of the route a tree's route children follow: `points` `(N, 2)` [m] every
     `ROUTE_SPACING`, their arc lengths `s` `(N,)` [m] and `direction` `(N, 2)` the unit
-    tangent there, smoothed over `ROUTE_TANGENT_SPAN` (the chord that far around each point)."""
+    tangent there, smoothed over `ROUTE_TANGENT_SPAN` (the chord that far around each point).
+    `segments` `(N - 1, len(_SEGMENT))`: what a pose reads of each segment, made once."""
 
     points: np.ndarray
     s: np.ndarray
     direction: np.ndarray
+    segments: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        start, end = self.points[:-1], self.points[1:]
+        turn = self.direction[1:] - self.direction[:-1]
+        columns = (
+            self.s[:-1],
+            self.s[1:] - self.s[:-1],
+            start[:, 0],
+            end[:, 0] - start[:, 0],
+            start[:, 1],
+            end[:, 1] - start[:, 1],
+            self.direction[:-1, 0],
+            turn[:, 0],
+            self.direction[:-1, 1],
+            turn[:, 1],
+        )
+        object.__setattr__(self, "segments", np.stack(columns, axis=1))
 
     @staticmethod
     def near(route: np.ndarray | None, root: np.ndarray, config: SamplerConfig):
@@ -577,21 +583,54 @@ class RoutePath:
         points = dedupe(stretch_near(route, root[None, :2], reach))
         points = resample(points if len(points) >= 2 else route, ROUTE_SPACING)
         s = arc_length(points)
-        ahead, _ = interpolate(points, s, s + ROUTE_TANGENT_SPAN / 2)
-        behind, _ = interpolate(points, s, s - ROUTE_TANGENT_SPAN / 2)
-        chord = ahead - behind
-        return RoutePath(points, s, chord / np.linalg.norm(chord, axis=-1, keepdims=True))
+        half = ROUTE_TANGENT_SPAN / 2
+        ends, _ = interpolate(points, s, np.concatenate([s + half, s - half]))
+        chord_x = ends[: len(s), 0] - ends[len(s) :, 0]
+        chord_y = ends[: len(s), 1] - ends[len(s) :, 1]
+        size = np.sqrt(chord_x * chord_x + chord_y * chord_y)
+        return RoutePath(points, s, np.stack([chord_x / size, chord_y / size], axis=1))
 
-    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Position `(..., 2)` on the path and smoothed tangent heading `(...)` [rad] at arc
-        lengths `s` `(...)` [m] (extrapolated straight past either end)."""
-        seg = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2)
-        fraction = ((s - self.s[seg]) / (self.s[seg + 1] - self.s[seg]))[..., None]
-        xy = self.points[seg] + fraction * (self.points[seg + 1] - self.points[seg])
-        direction = self.direction[seg] + np.clip(fraction, 0.0, 1.0) * (
-            self.direction[seg + 1] - self.direction[seg]
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position `x`, `y` `(...)` on the path and smoothed tangent heading `(...)` [rad] at
+        arc lengths `s` `(...)` [m] (extrapolated straight past either end)."""
+        seg = np.minimum(np.maximum(self.s.searchsorted(s, side="right") - 1, 0), len(self.s) - 2)
+        at = self.segments[seg]  # (..., len(_SEGMENT))
+        fraction = (s - at[..., _SEGMENT.S]) / at[..., _SEGMENT.LENGTH]
+        x = at[..., _SEGMENT.X] + fraction * at[..., _SEGMENT.DX]
+        y = at[..., _SEGMENT.Y] + fraction * at[..., _SEGMENT.DY]
+        inside = np.minimum(np.maximum(fraction, 0.0), 1.0)
+        direction_x = at[..., _SEGMENT.UX] + inside * at[..., _SEGMENT.DUX]
+        direction_y = at[..., _SEGMENT.UY] + inside * at[..., _SEGMENT.DUY]
+        return x, y, np.arctan2(direction_y, direction_x)
+
+    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length `(P,)` [m] of the closest point of the path to each point `xy` `(P, 2)`
+        and the signed distance `(P,)` [m] to that segment's line, left positive (as
+        `tpp.maps.polyline.project`)."""
+        t, distance, lateral = segment_projection(
+            xy[:, None, :], self.points[None, :-1], self.points[None, 1:]
         )
-        return xy, np.arctan2(direction[..., 1], direction[..., 0])
+        best = distance.argmin(axis=1)
+        rows = np.arange(len(xy))
+        at = self.segments[best]
+        return at[:, _SEGMENT.S] + t[rows, best] * at[:, _SEGMENT.LENGTH], lateral[rows, best]
+
+
+class _SEGMENT(IntEnum):
+    """The columns of `RoutePath.segments`: a segment's start `s` and `LENGTH` [m], its start
+    point `X`, `Y` and the step `DX`, `DY` to its end [m], the unit tangent `UX`, `UY` at its
+    start and the change `DUX`, `DUY` to its end."""
+
+    S = 0
+    LENGTH = 1
+    X = 2
+    DX = 3
+    Y = 4
+    DY = 5
+    UX = 6
+    DUX = 7
+    UY = 8
+    DUY = 9
 
 
 def route_children(
@@ -610,67 +649,66 @@ def route_children(
     the offset's turn. Arrays `(K, P * F)`, parent-major; feasible where the parent is within
     `MAX_LANE_DISTANCE` of the route heading along it and the drive keeps the limits. None of
     them without a route."""
-    targets = np.asarray(config.route_accels, dtype=float)
+    targets = tables.route_accel  # (F,)
     num_parents, num_route = len(parents), len(targets)
-    num = num_parents * num_route
+    num, num_t = num_parents * num_route, len(tables.t)
     if path is None or num_route == 0:
-        zeros = np.zeros((len(tables.t), num))
-        return _Children(*(zeros,) * 8, is_feasible=np.zeros(num, bool))
-    limits, dt, t = config.limits, tables.dt, tables.t
-    s0, offset0, _ = project(parents[:, :2], path.points)
-    error0 = wrap_angle(parents[:, State.YAW] - path.pose(s0)[1])
+        return _Children(np.zeros((len(_Q), num_t, num)), np.zeros(num, bool))
+    limits, dt = config.limits, tables.dt
+    x0, y0, v0, yaw0 = parents.T
+    s0, offset0 = path.project(parents[:, :2])
+    error0 = wrap_angle(yaw0 - path.pose(s0)[2])
     is_near = (np.abs(offset0) <= MAX_LANE_DISTANCE) & (np.abs(error0) < np.pi / 2)
-    v0 = np.repeat(parents[:, State.V], num_route)
-    gap = np.repeat(parent_accel, num_route) - np.tile(targets, num_parents)  # (M,)
+    # per candidate (M = P * F, parent-major): (P, F) tables raveled, or a parent's value repeated
+    gap = (parent_accel[:, None] - targets).ravel()
+    target = np.empty((num_parents, num_route))
+    target[:] = targets
     # the acceleration over each step, moving to its target at ROUTE_JERK from the start's
-    change = np.maximum(np.abs(gap) - ROUTE_JERK * dt * np.arange(1, len(t))[:, None], 0.0)
-    accel = np.clip(
-        np.tile(targets, num_parents) + np.sign(gap) * change, -limits.max_decel, limits.max_accel
+    change = np.maximum(np.abs(gap) - tables.route_accel_change, 0.0)
+    accel = np.minimum(
+        np.maximum(target.ravel() + np.sign(gap) * change, -limits.max_decel), limits.max_accel
     )  # (K - 1, M)
-    speed = np.empty((len(t), num))
-    speed[0] = v0
-    speed[1:] = np.maximum(v0 + np.cumsum(accel * dt, axis=0), 0.0)
-    travelled = np.zeros((len(t), num))
-    travelled[1:] = np.cumsum(speed[:-1] * dt, axis=0)
+    values = np.empty((len(_Q), num_t, num))
+    speed = values[_Q.SPEED]
+    speed[0] = v0.repeat(num_route)
+    speed[1:] = np.maximum(speed[0] + (accel * dt).cumsum(axis=0), 0.0)
+    travelled = np.zeros((num_t, num))
+    travelled[1:] = (speed[:-1] * dt).cumsum(axis=0)
     # the offset's cubic: from (offset0, its rate at the parent's heading) to (0, 0)
-    rate0 = np.repeat(parents[:, State.V] * np.tan(np.clip(error0, -1.4, 1.4)), num_route)
-    basis = tables.return_basis
-    start_offset = np.repeat(offset0, num_route)
-    offset = start_offset * basis[0, 0][:, None] + rate0 * basis[0, 1][:, None]
-    offset_rate = start_offset * basis[1, 0][:, None] + rate0 * basis[1, 1][:, None]
-    along = np.repeat(s0, num_route) + travelled
-    centre, tangent = path.pose(along)
-    xy = centre + offset[..., None] * np.stack([-np.sin(tangent), np.cos(tangent)], axis=-1)
-    yaw0 = np.repeat(parents[:, State.YAW], num_route)
+    rate0 = (v0 * np.tan(np.minimum(np.maximum(error0, -1.4), 1.4))).repeat(num_route)
+    start_offset = offset0.repeat(num_route)
+    basis = tables.return_basis  # (2, 2, K, 1)
+    offset = start_offset * basis[0, 0] + rate0 * basis[0, 1]
+    offset_rate = start_offset * basis[1, 0] + rate0 * basis[1, 1]
+    centre_x, centre_y, tangent = path.pose(s0.repeat(num_route) + travelled)
+    start_yaw = yaw0.repeat(num_route)
     turn = np.arctan2(offset_rate, np.maximum(speed, HEADING_SPEED))
-    heading = yaw0 + wrap_angle(tangent + turn - yaw0)
-    heading[0] = yaw0
-    x0, y0 = np.repeat(parents[:, State.X], num_route), np.repeat(parents[:, State.Y], num_route)
-    dx, dy = xy[..., 0] - x0, xy[..., 1] - y0
-    accel_at = _time_derivative(speed, dt)
-    yaw_rate = _time_derivative(heading, dt)
-    lat_accel = speed * yaw_rate
-    curvature = np.where(speed >= CURVATURE_SPEED, yaw_rate / np.maximum(speed, 1e-9), 0.0)
+    heading = values[_Q.HEADING]
+    heading[:] = start_yaw + wrap_angle(tangent + turn - start_yaw)
+    heading[0] = start_yaw
+    dx = centre_x + offset * -np.sin(tangent) - x0.repeat(num_route)
+    dy = centre_y + offset * np.cos(tangent) - y0.repeat(num_route)
+    cos0, sin0 = np.cos(start_yaw), np.sin(start_yaw)
+    values[_Q.ALONG] = cos0 * dx + sin0 * dy
+    values[_Q.SIDE] = cos0 * dy - sin0 * dx
+    # acceleration and yaw rate: the time derivatives of speed and heading, at once
+    derivative = _time_derivative(values[_Q.SPEED : _Q.HEADING + 1].transpose(1, 0, 2), dt)
+    values[_Q.ACCEL : _Q.YAW_RATE + 1] = derivative.transpose(1, 0, 2)
+    yaw_rate = values[_Q.YAW_RATE]
+    lat_accel = np.multiply(speed, yaw_rate, out=values[_Q.LAT_ACCEL])
+    curvature = values[_Q.CURVATURE]
+    curvature[:] = np.where(speed >= CURVATURE_SPEED, yaw_rate / np.maximum(speed, 1e-9), 0.0)
     fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, np.abs(curvature), 0.0)
     is_feasible = (
-        np.repeat(is_near, num_route)
+        is_near.repeat(num_route)
         & (_max0(speed) <= limits.max_speed)
         & (_max0(np.abs(lat_accel)) <= limits.max_lat_accel)
         & (_max0(np.abs(yaw_rate)) <= limits.max_yaw_rate)
-        & (_max0(np.abs(np.diff(heading, axis=0))) <= limits.max_yaw_rate * dt + HEADING_TOLERANCE)
+        & (_max0(np.abs(heading[1:] - heading[:-1]))
+           <= limits.max_yaw_rate * dt + HEADING_TOLERANCE)
         & (_max0(fast_curvature) <= limits.max_curvature)
-    )
-    return _Children(
-        along=np.cos(yaw0) * dx + np.sin(yaw0) * dy,
-        side=np.cos(yaw0) * dy - np.sin(yaw0) * dx,
-        speed=speed,
-        heading=heading,
-        accel=accel_at,
-        yaw_rate=yaw_rate,
-        curvature=curvature,
-        lat_accel=lat_accel,
-        is_feasible=is_feasible,
-    )
+    )  # fmt: skip
+    return _Children(values, is_feasible)
 
 
 def _max0(values: np.ndarray) -> np.ndarray:
