@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import IntEnum
 from functools import cached_property
 
 import numpy as np
@@ -98,6 +99,22 @@ class LaneProjection:
     heading_error: np.ndarray
 
 
+class _SEG(IntEnum):
+    """The columns of `LaneMap._segments`, one row per centreline segment: its start `X`, `Y`
+    and end `END_X`, `END_Y` [m], unit direction `DIR_X`, `DIR_Y`, `LENGTH` [m], `HEADING`
+    [rad] and the arc length `S` [m] of its start on its lane."""
+
+    X = 0
+    Y = 1
+    END_X = 2
+    END_Y = 3
+    DIR_X = 4
+    DIR_Y = 5
+    LENGTH = 6
+    HEADING = 7
+    S = 8
+
+
 MAX_KEPT_PATHS = 4096  # lane paths a map keeps (`LaneMap.path_through`)
 
 
@@ -140,6 +157,9 @@ class LaneMap:
     _seg_y: np.ndarray = field(init=False, repr=False, compare=False)
     _dir_x: np.ndarray = field(init=False, repr=False, compare=False)
     _dir_y: np.ndarray = field(init=False, repr=False, compare=False)
+    _segments: np.ndarray = field(init=False, repr=False, compare=False)  # (S, len(_SEG))
+    _lane_span: np.ndarray = field(init=False, repr=False, compare=False)  # (L, 2) first, last seg
+    _lane_reach: np.ndarray = field(init=False, repr=False, compare=False)  # (L, 2) key, length
 
     def __post_init__(self) -> None:
         num_lanes = len(self.centerlines)
@@ -208,6 +228,21 @@ class LaneMap:
         set_(self, "_seg_key", seg_s + lane_key[seg_lane])
         set_(self, "_lane_key", lane_key)
         set_(self, "_half_seg_max", 0.5 * float(self.seg_length.max()))
+        columns = {
+            _SEG.X: seg_start[:, 0],
+            _SEG.Y: seg_start[:, 1],
+            _SEG.END_X: seg_end[:, 0],
+            _SEG.END_Y: seg_end[:, 1],
+            _SEG.DIR_X: unit[:, 0],
+            _SEG.DIR_Y: unit[:, 1],
+            _SEG.LENGTH: self.seg_length,
+            _SEG.HEADING: self.seg_heading,
+            _SEG.S: seg_s,
+        }
+        set_(self, "_segments", np.stack([columns[c] for c in _SEG], axis=1))
+        first_seg = self.lane_first_seg
+        set_(self, "_lane_span", np.stack([first_seg, first_seg + num_segs - 1], axis=1))
+        set_(self, "_lane_reach", np.stack([lane_key, lengths], axis=1))
         shapely.prepare(self.drivable)
 
     @classmethod
@@ -329,24 +364,25 @@ class LaneMap:
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         num_points = len(points)
         if headings is not None:
-            headings = np.broadcast_to(np.asarray(headings, dtype=float), (num_points,))
+            headings = np.asarray(headings, dtype=float)
+            if headings.shape != (num_points,):
+                headings = np.broadcast_to(headings, (num_points,))
         if num_points == 0:
             empty = np.zeros(0)
             return LaneProjection(np.zeros(0, int), empty, empty, empty, empty, empty)
         num_segs = len(self.seg_lane)
-        best_seg = np.zeros(num_points, dtype=int)
-        best_cost = np.zeros(num_points)
         rows = np.arange(num_points)
         k = num_candidates
         grid = self._candidate_grid if num_candidates == NUM_CANDIDATES else None
         if grid is not None:  # first round from the precomputed grid: no tree query
             cand, radius = grid.lookup(points)
-            sub_head = None if headings is None else headings
-            seg, cost = self._best_segments(points, sub_head, cand)
-            best_seg[:], best_cost[:] = seg, cost
+            best_seg, best_cost = self._best_segments(points, headings, cand)
             # exact when no segment outside the cell's candidates can beat `cost`
-            rows = rows[cost + self._half_seg_max + grid.half_diagonal >= radius]
+            rows = rows[best_cost + self._half_seg_max + grid.half_diagonal >= radius]
             k *= 4
+        else:
+            best_seg = np.zeros(num_points, dtype=int)
+            best_cost = np.zeros(num_points)
         while len(rows):
             k = min(k, num_segs)
             sub_head = None if headings is None else headings[rows]
@@ -376,13 +412,14 @@ class LaneMap:
         self, points: np.ndarray, headings: np.ndarray | None, cand: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """The best of candidate segments `cand (N, k)` per point, and its cost."""
-        rel_x = points[:, 0, None] - self._seg_x[cand]  # (N, k)
-        rel_y = points[:, 1, None] - self._seg_y[cand]
-        dir_x, dir_y = self._dir_x[cand], self._dir_y[cand]
-        along = np.minimum(np.maximum(rel_x * dir_x + rel_y * dir_y, 0.0), self.seg_length[cand])
+        at = self._segments[cand]  # (N, k, len(_SEG))
+        rel_x = points[:, 0, None] - at[..., _SEG.X]  # (N, k)
+        rel_y = points[:, 1, None] - at[..., _SEG.Y]
+        dir_x, dir_y = at[..., _SEG.DIR_X], at[..., _SEG.DIR_Y]
+        along = np.minimum(np.maximum(rel_x * dir_x + rel_y * dir_y, 0.0), at[..., _SEG.LENGTH])
         cost = np.hypot(rel_x - along * dir_x, rel_y - along * dir_y)
         if headings is not None:
-            err = np.abs((headings[:, None] - self.seg_heading[cand] + np.pi) % (2 * np.pi) - np.pi)
+            err = np.abs((headings[:, None] - at[..., _SEG.HEADING] + np.pi) % (2 * np.pi) - np.pi)
             cost += HEADING_WEIGHT * err
         pick = np.argmin(cost, axis=1)
         rows = np.arange(len(points))
@@ -391,15 +428,18 @@ class LaneMap:
     def _projection_on(
         self, points: np.ndarray, headings: np.ndarray | None, seg: np.ndarray
     ) -> LaneProjection:
-        t, distance, lateral = segment_projection(points, self.seg_start[seg], self.seg_end[seg])
-        lane_heading = self.seg_heading[seg]
+        at = self._segments[seg]  # (N, len(_SEG))
+        t, distance, lateral = segment_projection(
+            points, at[:, _SEG.X : _SEG.Y + 1], at[:, _SEG.END_X : _SEG.END_Y + 1]
+        )
+        lane_heading = at[:, _SEG.HEADING]
         if headings is None:
             heading_error = np.zeros(len(points))
         else:
             heading_error = wrap_angle(headings - lane_heading)
         return LaneProjection(
-            lane=self.seg_lane[seg].copy(),
-            s=self.seg_s[seg] + t * self.seg_length[seg],
+            lane=self.seg_lane[seg],
+            s=at[:, _SEG.S] + t * at[:, _SEG.LENGTH],
             offset=lateral,
             distance=distance,
             lane_heading=lane_heading,
@@ -421,16 +461,17 @@ class LaneMap:
             offset = np.broadcast_to(offset, lane.shape)
         if lane.size and (lane.min() < 0 or lane.max() >= self.num_lanes):
             raise IndexError(f"lane index out of range [0, {self.num_lanes})")
-        first = self.lane_first_seg[lane]
-        last = first + self.lane_num_segs[lane] - 1
-        key = self._lane_key[lane] + np.minimum(np.maximum(s, 0.0), self._lengths[lane])
-        seg = np.minimum(np.maximum(self._seg_key.searchsorted(key, side="right") - 1, first), last)
-        t = (s - self.seg_s[seg]) / np.maximum(self.seg_length[seg], 1e-9)
-        heading = self.seg_heading[seg]
-        start, end = self.seg_start[seg], self.seg_end[seg]
+        span, reach = self._lane_span[lane], self._lane_reach[lane]  # (N, 2) each
+        key = reach[:, 0] + np.minimum(np.maximum(s, 0.0), reach[:, 1])
+        seg = self._seg_key.searchsorted(key, side="right") - 1
+        seg = np.minimum(np.maximum(seg, span[:, 0]), span[:, 1])
+        at = self._segments[seg]  # (N, len(_SEG))
+        t = (s - at[:, _SEG.S]) / np.maximum(at[:, _SEG.LENGTH], 1e-9)
+        heading = at[:, _SEG.HEADING]
         # one coordinate at a time: long inner loops instead of pairs
-        x = start[:, 0] + t * (end[:, 0] - start[:, 0]) + offset * -np.sin(heading)
-        y = start[:, 1] + t * (end[:, 1] - start[:, 1]) + offset * np.cos(heading)
+        x0, y0 = at[:, _SEG.X], at[:, _SEG.Y]
+        x = x0 + t * (at[:, _SEG.END_X] - x0) + offset * -np.sin(heading)
+        y = y0 + t * (at[:, _SEG.END_Y] - y0) + offset * np.cos(heading)
         return np.stack([x, y], axis=1), heading
 
     @cached_property

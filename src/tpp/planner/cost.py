@@ -100,19 +100,25 @@ def _node_terms(
     length are evaluated at once (all of them in the usual layout of equal stages), each term
     summed over its stage's own steps."""
     stages = ego_tree.stages
-    progress = np.split(-_progress(scene, ego_tree), np.cumsum([s.num_nodes for s in stages])[:-1])
-    out: dict[str, list[np.ndarray]] = {"progress": progress}
+    progress = -_progress(scene, ego_tree)
+    out: dict[str, list[np.ndarray]] = {"progress": [progress[cut] for cut in _cuts(stages)]}
     lengths = [stage.num_steps for stage in stages]
     for num_steps in dict.fromkeys(lengths):
         group = [k for k, length in enumerate(lengths) if length == num_steps]
         flat = _equal_stage_terms(scene, [stages[k] for k in group], ego_tree.dt, weights)
-        bounds = np.cumsum([stages[k].num_nodes for k in group])[:-1]
+        cuts = _cuts([stages[k] for k in group])
         for name, value in flat.items():
             out.setdefault(name, [np.empty(0)] * len(stages))
-            for k, part in zip(group, np.split(value, bounds)):
-                out[name][k] = part
+            for k, cut in zip(group, cuts):
+                out[name][k] = value[cut]
     out["jerk"][0] = out["jerk"][0] + start_jerk(scene, ego_tree) ** 2 * ego_tree.dt
     return out
+
+
+def _cuts(stages: list[EgoStage]) -> list[slice]:
+    """Where each stage's nodes lie in an array over the nodes of `stages`, one after the other."""
+    ends = np.cumsum([stage.num_nodes for stage in stages]).tolist()
+    return [slice(start, end) for start, end in zip([0, *ends[:-1]], ends)]
 
 
 def start_jerk(scene: Scene, ego_tree: EgoTree) -> np.ndarray:
@@ -365,7 +371,9 @@ def collision_penalty(
 def _collision(ego, ego_extent, agents, agent_extent, margin, offset, distance) -> np.ndarray:
     """`collision_penalty` given the pairs' `offset` (`pair_offsets`) and its size `distance`."""
     reach = collision_reach(ego_extent, agent_extent, margin)  # (A,)
-    flat = np.flatnonzero(distance < reach[:, None])  # the pairs whose circles can come near
+    num_nodes, num_modes, num_agents, num_steps = offset.shape
+    rows = distance.reshape(num_nodes * num_modes, num_agents * num_steps)  # long inner loops
+    flat = np.flatnonzero(rows < reach.repeat(num_steps))  # the pairs whose circles can come near
     if flat.size == 0:
         return np.zeros(_per_step_shape(offset))
     node, mode, agent, step = np.unravel_index(flat, offset.shape)

@@ -239,13 +239,12 @@ def _sample_stage(
     v1 = terminals[..., State.V]
     # a spline ends exactly at its terminal: screen the terminals before fitting
     straight_end = straight.end.reshape(num_parents, NUM_STRAIGHT, 3)  # local [along, side, v]
-    is_candidate = is_candidate & (v1 <= limits.max_speed)
-    for j in range(NUM_STRAIGHT):
-        is_candidate = is_candidate & (
-            (np.abs(along - straight_end[:, j, None, 0]) >= DUPLICATE_DISTANCE)
-            | (np.abs(side) >= DUPLICATE_DISTANCE)
-            | (np.abs(v1 - straight_end[:, j, None, 2]) >= DUPLICATE_DISTANCE)
-        )
+    is_apart = (  # (P, NUM_STRAIGHT, C) from each straight child's end
+        (np.abs(along[:, None] - straight_end[..., 0, None]) >= DUPLICATE_DISTANCE)
+        | (np.abs(side) >= DUPLICATE_DISTANCE)[:, None]
+        | (np.abs(v1[:, None] - straight_end[..., 2, None]) >= DUPLICATE_DISTANCE)
+    )
+    is_candidate &= (v1 <= limits.max_speed) & is_apart.all(axis=1)
     owner, which = np.nonzero(is_candidate)
     end = np.empty((2, len(owner)))
     end[0], end[1] = along[owner, which], side[owner, which]
@@ -330,7 +329,8 @@ def grid_terminals(parents: np.ndarray, tables: _Tables) -> tuple[np.ndarray, np
     # along the heading when 3 (p1 - p0) - T v1 does: shift the terminal sideways (a few cm) so,
     # and the ego drives off along its heading instead of sideways.
     is_slow = (v0 < HEADING_SPEED)[:, None]
-    side = np.where(is_slow, tables.duration * v1 * np.sin(delta_yaw) / 3.0, side)
+    if is_slow.any():
+        side = np.where(is_slow, tables.duration * v1 * np.sin(delta_yaw) / 3.0, side)
     terminals = np.empty((num_parents, len(tables.grid_accel), 4))
     terminals[..., State.X] = x0[:, None] + cos0 * along - sin0 * side
     terminals[..., State.Y] = y0[:, None] + sin0 * along + cos0 * side
@@ -353,35 +353,31 @@ def _lane_terminals(
     the start and target speeds covers over the stage.
     """
     proj = lane_map.project(parents[:, :2], parents[:, State.YAW])
-    lane = np.asarray(proj.lane, dtype=np.intp)
+    lane = proj.lane
     is_near = (
         (lane >= 0)
-        & (np.asarray(proj.distance) <= MAX_LANE_DISTANCE)
-        & (np.abs(np.asarray(proj.heading_error)) < np.pi / 2)
+        & (proj.distance <= MAX_LANE_DISTANCE)
+        & (np.abs(proj.heading_error) < np.pi / 2)
     )
     lane = np.where(is_near, lane, 0)
-    left, right = np.asarray(lane_map.left), np.asarray(lane_map.right)
     choices = np.empty((len(lane), 3), np.intp)
-    choices[:, _LANE_OWN], choices[:, _LANE_LEFT], choices[:, _LANE_RIGHT] = (
-        lane,
-        left[lane],
-        right[lane],
-    )
+    choices[:, _LANE_OWN] = lane
+    choices[:, _LANE_LEFT], choices[:, _LANE_RIGHT] = lane_map.left[lane], lane_map.right[lane]
     lanes = choices[:, tables.lane_kind]  # (P, L)
     is_valid = is_near[:, None] & (lanes >= 0)
     lanes = np.where(is_valid, lanes, lane[:, None])
     speed0 = parents[:, State.V, None]
     target = np.minimum(np.maximum(speed0 + tables.lane_delta, 0.0), config.limits.max_speed)
-    arc = np.asarray(proj.s)[:, None] + 0.5 * (speed0 + target) * tables.duration
+    arc = proj.s[:, None] + 0.5 * (speed0 + target) * tables.duration
     lanes, arc = _follow_successors(lane_map, lanes, arc, route)
     offsets = np.zeros(lanes.shape) + tables.lane_offset
     xy, heading = lane_map.pose_at(lanes.ravel(), arc.ravel(), offsets.ravel())
     terminals = np.empty((*lanes.shape, 4))
-    terminals[..., :2] = np.asarray(xy).reshape(*lanes.shape, 2)
+    terminals[..., :2] = xy.reshape(*lanes.shape, 2)
     terminals[..., State.V] = target
     # the terminal heading within pi of the parent's, so that the yaw stays continuous
     yaw0 = parents[:, State.YAW, None]
-    heading = np.asarray(heading).reshape(lanes.shape)
+    heading = heading.reshape(lanes.shape)
     terminals[..., State.YAW] = yaw0 + (heading - yaw0 + np.pi) % (2 * np.pi) - np.pi
     return terminals, is_valid & np.isfinite(terminals).all(axis=-1)
 
@@ -504,12 +500,14 @@ def _splines(
     yaw_rate = np.multiply(lat_accel, inv_speed, out=values[_Q.YAW_RATE])
     curvature = np.multiply(yaw_rate, inv_speed, out=values[_Q.CURVATURE])
     curvature[speed < CURVATURE_SPEED] = 0.0
+    # (3, N) the peak |yaw rate|, |curvature|, |lateral acceleration| over time, at once
+    peak = np.maximum.reduce(np.abs(values[_Q.YAW_RATE : _Q.LAT_ACCEL + 1]), axis=1)
     is_feasible = (
         (_max0(speed) <= limits.max_speed)
         & (_max0(accel) <= limits.max_accel)
         & (np.minimum.reduce(accel, axis=0) >= -limits.max_decel)
-        & (_max0(np.abs(lat_accel)) <= limits.max_lat_accel)
-        & (_max0(np.abs(yaw_rate)) <= limits.max_yaw_rate)
+        & (peak[2] <= limits.max_lat_accel)
+        & (peak[0] <= limits.max_yaw_rate)
         & (_max0(np.abs(heading[1:] - heading[:-1]))
            <= limits.max_yaw_rate * tables.dt + HEADING_TOLERANCE)
     )  # fmt: skip
@@ -517,7 +515,7 @@ def _splines(
         fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, np.abs(curvature), 0.0)
         is_feasible &= _max0(fast_curvature) <= limits.max_curvature
     else:
-        is_feasible &= _max0(np.abs(curvature)) <= limits.max_curvature
+        is_feasible &= peak[1] <= limits.max_curvature
     if any_slow:
         along_heading = vx[:, cols] * ux[:, cols] + vy[:, cols] * uy[:, cols]
         is_feasible[cols] &= np.minimum.reduce(along_heading, axis=0) >= -REVERSE_TOLERANCE
