@@ -305,8 +305,13 @@ def max_outside(rollout: Rollout) -> np.ndarray:
     if lane_map is None:
         return np.zeros(rollout.num_steps + 1)
     corners = box_corners(rollout.ego[:, :2], rollout.ego[:, State.YAW], rollout.ego_extent)
-    points = shapely.points(corners.reshape(-1, 2))
-    return shapely.distance(lane_map.drivable_closed, points).reshape(-1, 4).max(axis=1)
+    corners = corners.reshape(-1, 2)
+    area = lane_map.drivable_closed
+    # a corner inside lies at 0: the distance, slow on a big map, only for those that are not
+    distance = np.zeros(len(corners))
+    outside = np.flatnonzero(~shapely.contains_xy(area, corners[:, 0], corners[:, 1]))
+    distance[outside] = shapely.distance(area, shapely.points(corners[outside]))
+    return distance.reshape(-1, 4).max(axis=1)
 
 
 def wrong_way_distance(rollout: Rollout) -> float:
