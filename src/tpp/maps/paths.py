@@ -69,19 +69,19 @@ class AgentPaths:
     def padded(lines: list[np.ndarray], spacing: float, extra_points: int) -> AgentPaths:
         """From polylines `(n_i >= 2, 2)` spaced `spacing` [m], padded to a common length plus
         `extra_points` by repeating each one's last vertex (and its last segment's heading)."""
-        num_points = max((len(line) for line in lines), default=2) + extra_points
-        points = np.zeros((len(lines), num_points, 2))
-        heading = np.zeros((len(lines), num_points))
-        length = np.zeros(len(lines))
-        for i, line in enumerate(lines):
-            n = len(line)
-            points[i, :n] = line
-            points[i, n:] = line[-1]
-            delta = np.diff(line, axis=0)
-            line_heading = np.arctan2(delta[:, 1], delta[:, 0])
-            heading[i, : n - 1] = line_heading
-            heading[i, n - 1 :] = line_heading[-1]
-            length[i] = (n - 1) * spacing
+        lengths = np.array([len(line) for line in lines], dtype=int)
+        num_points = int(lengths.max(initial=2)) + extra_points
+        if not lines:
+            points, heading = np.zeros((0, num_points, 2)), np.zeros((0, num_points))
+        else:
+            flat = np.concatenate(lines)  # every line's vertices, one after the other
+            delta = np.diff(flat, axis=0)  # (the differences across two lines are not read)
+            flat_heading = np.arctan2(delta[:, 1], delta[:, 0])
+            first = np.cumsum(lengths) - lengths
+            column = np.arange(num_points)
+            points = flat[first[:, None] + np.minimum(column, lengths[:, None] - 1)]
+            heading = flat_heading[first[:, None] + np.minimum(column, lengths[:, None] - 2)]
+        length = (lengths - 1) * spacing
         return AgentPaths(
             x=points[..., 0].copy(),
             y=points[..., 1].copy(),

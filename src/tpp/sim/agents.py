@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from tpp.maps.paths import AgentPaths
-from tpp.maps.polyline import dedupe, resample
+from tpp.maps.polyline import resample
 from tpp.types import SceneLog, State
 
 PATH_SPACING = 1.0  # [m] agent paths are resampled to this
@@ -101,15 +101,82 @@ def _within(value: np.ndarray, points: np.ndarray, reach: np.ndarray) -> np.ndar
 def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> AgentPaths:
     """Each track's logged path from its step `start[i]` on, extended straight past its end (or its
     lane continued when the log has no future and a map is given)."""
-    lines = []
-    for track, first in zip(tracks, start):
-        valid = log.valid[track, first:]
-        xy = dedupe(log.states[track, first:][valid, :2], tol=0.05)
-        yaw = log.states[track, first:][valid, State.YAW]
-        if len(xy) < 2 or np.linalg.norm(xy[-1] - xy[0]) < 1.0:
-            xy = _lane_or_straight(log, xy[0], yaw[0])
-        lines.append(resample(_extended(xy), PATH_SPACING))
+    num_tracks = len(tracks)
+    if num_tracks == 0:
+        return AgentPaths.padded([], PATH_SPACING, LOOK_AHEAD)
+    # every track's valid points, by track and step, without those within 0.05 m of the one
+    # before (`dedupe`); no track is valid between the earliest start and its own
+    column = int(start.min())
+    row, step = np.nonzero(log.valid[tracks, column:])
+    xy = log.states[tracks[row], column + step, :2]
+    is_first = np.concatenate([[True], row[1:] != row[:-1]])
+    kept = np.flatnonzero(
+        is_first | np.concatenate([[False], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 0.05])
+    )
+    counts = np.bincount(row[kept], minlength=num_tracks)
+    first, last = np.flatnonzero(is_first), kept[np.cumsum(counts) - 1]
+    is_parked = (counts < 2) | (
+        np.linalg.norm(xy[last] - xy[first], axis=1) < 1.0
+    )  # no path of its own
+    lines: list[np.ndarray | None] = [None] * num_tracks
+    for i, points in enumerate(np.split(xy[kept], np.cumsum(counts)[:-1])):
+        if not is_parked[i]:
+            lines[i] = resample(_extended(points), PATH_SPACING)
+    parked = np.flatnonzero(is_parked)
+    yaw = log.states[tracks[parked], column + step[first[parked]], State.YAW]
+    is_straight = np.ones(len(parked), dtype=bool)
+    lane_map = log.lane_map
+    if lane_map is not None and len(parked):
+        projection = lane_map.project(xy[first[parked]], yaw)
+        near = (projection.distance < 2.0) & (np.abs(projection.heading_error) < 0.6)
+        for k in np.flatnonzero(near):
+            path = lane_map.path_from(int(projection.lane[k]), float(projection.s[k]), 300.0)
+            if len(path) >= 2:
+                here = xy[first[parked[k]]]
+                if np.linalg.norm(path[0] - here) > 0.05:
+                    path = np.vstack([here, path[1:]])
+                lines[parked[k]] = resample(_extended(path), PATH_SPACING)
+                is_straight[k] = False
+    straight = parked[is_straight]
+    for i, line in zip(straight, _straight_lines(xy[first[straight]], yaw[is_straight])):
+        lines[i] = line
     return AgentPaths.padded(lines, PATH_SPACING, LOOK_AHEAD)
+
+
+def _straight_lines(xy: np.ndarray, yaw: np.ndarray) -> list[np.ndarray]:
+    """For each start `(K, 2)` [m] and heading `(K,)` [rad], the path of an agent with no lane to
+    follow: straight ahead for `PATH_EXTENSION`, `_extended`, resampled every `PATH_SPACING`;
+    the numbers of `resample(_extended(...))` to the bit (`np.linspace` and `np.interp` written
+    out), without a loop."""
+    if len(xy) == 0:
+        return []
+    ahead = xy + np.stack([np.cos(yaw), np.sin(yaw)], axis=1) * PATH_EXTENSION
+    direction = ahead - xy
+    direction = direction / np.maximum(np.linalg.norm(direction, axis=1), 1e-9)[:, None]
+    end = ahead + direction * PATH_EXTENSION
+    first_length = np.linalg.norm(ahead - xy, axis=1)  # `arc_length`
+    second_length = np.linalg.norm(end - ahead, axis=1)
+    total = first_length + second_length
+    num = np.maximum(1, np.ceil(total / PATH_SPACING - 1e-9).astype(int))  # `resample`
+    index = np.arange(num.max() + 1)
+    s = index * (total / num)[:, None]  # `np.linspace(0, total, num + 1)`
+    s[np.arange(len(num)), num] = total
+    is_second = s >= first_length[:, None]  # the segment `np.interp` finds
+    coords = []
+    for axis in (0, 1):
+        start, middle, stop = xy[:, axis, None], ahead[:, axis, None], end[:, axis, None]
+        first_slope = (middle - start) / first_length[:, None]
+        second_slope = (stop - middle) / (total - first_length)[:, None]
+        value = np.where(
+            is_second,
+            second_slope * (s - first_length[:, None]) + middle,
+            first_slope * s + start,
+        )
+        value = np.where(s == 0.0, start, value)  # at a vertex, the vertex itself
+        value = np.where(s == first_length[:, None], middle, value)
+        coords.append(np.where(s >= total[:, None], stop, value))
+    points = np.stack(coords, axis=-1)  # (K, max(num) + 1, 2)
+    return [points[k, : n + 1] for k, n in enumerate(num)]
 
 
 def _extended(xy: np.ndarray) -> np.ndarray:
@@ -118,15 +185,3 @@ def _extended(xy: np.ndarray) -> np.ndarray:
     direction = xy[-1] - xy[-2]
     direction = direction / max(np.linalg.norm(direction), 1e-9)
     return np.vstack([xy, xy[-1] + direction * PATH_EXTENSION])
-
-
-def _lane_or_straight(log: SceneLog, xy: np.ndarray, yaw: float) -> np.ndarray:
-    lane_map = log.lane_map
-    if lane_map is not None:
-        projection = lane_map.project(xy[None], np.array([yaw]))
-        if projection.distance[0] < 2.0 and abs(projection.heading_error[0]) < 0.6:
-            path = lane_map.path_from(int(projection.lane[0]), float(projection.s[0]), 300.0)
-            if len(path) >= 2:
-                return np.vstack([xy, path[1:]]) if np.linalg.norm(path[0] - xy) > 0.05 else path
-    direction = np.array([np.cos(yaw), np.sin(yaw)])
-    return np.stack([xy, xy + direction * PATH_EXTENSION])
