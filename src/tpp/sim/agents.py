@@ -7,7 +7,10 @@ Driver Model toward the nearest leader on that path, the ego included: they brak
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from tpp.maps.paths import AgentPaths
 from tpp.maps.polyline import resample
@@ -16,6 +19,29 @@ from tpp.types import SceneLog, State
 PATH_SPACING = 1.0  # [m] agent paths are resampled to this
 LOOK_AHEAD = 60  # path points (metres) searched ahead for a leader
 PATH_EXTENSION = 250.0  # [m] straight extension past the end of a logged path
+CHUNK = 10  # path points per box of `PathBoxes` (`LOOK_AHEAD` is a whole number of them)
+BOX_MARGIN = 1e-6  # [m] a box's test keeps bodies this much beyond reach (for rounding)
+
+
+@dataclass(frozen=True)
+class PathBoxes:
+    """The bounding box of `CHUNK` consecutive vertices of every path from each vertex on (the
+    last vertex repeated past a path's end), computed once per episode: where along the path
+    ahead a body can be near it.
+
+    `bounds`: `(4, num_agents, num_points)` the box's low x, low y and negated high x, high y
+    [m]: a point packed as `(x, y, -x, -y)` lies in the box grown by `r` where it is at least
+    `bounds - r` in all four (`_inside`).
+    """
+
+    bounds: np.ndarray
+
+    @staticmethod
+    def of(paths: AgentPaths) -> PathBoxes:
+        span = {"size": CHUNK, "axis": 1, "mode": "nearest", "origin": -(CHUNK // 2)}
+        low_x, low_y = minimum_filter1d(paths.x, **span), minimum_filter1d(paths.y, **span)
+        high_x, high_y = maximum_filter1d(paths.x, **span), maximum_filter1d(paths.y, **span)
+        return PathBoxes(np.stack([low_x, low_y, -high_x, -high_y]))
 
 
 def leaders(
@@ -26,6 +52,8 @@ def leaders(
     half_width: np.ndarray,
     is_self: np.ndarray,
     is_searching: np.ndarray,
+    boxes: PathBoxes | None = None,
+    pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """For each agent, the nearest other body on its path ahead within `LOOK_AHEAD` metres.
 
@@ -36,43 +64,65 @@ def leaders(
     s: `(A,)`; others_pose: `(O, 3)` x, y [m], heading [rad]; others_half_extent: `(O, 2)`
     half length, half width [m]; half_width: `(A,)`; is_self: `(A, O)` masks an agent out of
     its own search; is_searching: `(A,)` which agents need a leader at all (a parked car does
-    not). Returns `(gap (A,), leader (A,))`: the distance along the path from the agent's
-    position to the near edge of the leader's box [m] (inf for none), and its index.
+    not); boxes: `PathBoxes.of(paths)`, and pose: `paths.segment_pose(s)`, made here when not
+    given. Returns `(gap (A,), leader (A,))`: the distance along the path from the agent's
+    position to the near edge of the leader's box [m] (inf for none), and its index (0 where
+    there is none).
     """
-    num_agents = len(s)
+    num_agents, num_others = len(s), len(others_pose)
     gap = np.full(num_agents, np.inf)
     leader = np.zeros(num_agents, dtype=int)
-    here, heading = paths.segment_pose(s)
-    others_xy = others_pose[:, :2]
     searching = np.flatnonzero(is_searching)
-    others_z = others_xy @ np.array([1.0, 1j])  # (O,) x + iy
-    offset = others_z[None] - (here[searching] @ np.array([1.0, 1j]))[:, None]  # (searching, O)
-    along = (offset * np.exp(-1j * heading[searching])[:, None]).real
-    # a body is on the path only within `reach` of one of its points ahead: outside the box
-    # around them, grown by that, it cannot be
-    start = (s[searching] / PATH_SPACING).astype(int)
-    window = np.minimum(start[:, None] + np.arange(LOOK_AHEAD), paths.points.shape[1] - 1)
-    ahead_points = paths.complex_points[searching[:, None], window]  # (searching, W) x + iy
-    reach = half_width[searching, None] + np.hypot(*others_half_extent.T)[None] + 0.3
-    near_x = _within(others_z.real, ahead_points.real, reach)
-    near_y = _within(others_z.imag, ahead_points.imag, reach)
-    is_candidate = (
-        (np.abs(offset) < LOOK_AHEAD * PATH_SPACING + 5)
-        & (along > -5.0)
-        & ~is_self[searching]
-        & near_x
-        & near_y
-    )
-    row, other = np.nonzero(is_candidate)  # candidate pairs only: cheap on big logs
-    agent = searching[row]
-    if agent.size == 0:
+    if searching.size == 0:
         return gap, leader
-    start, window, path = start[row], window[row], ahead_points[row]  # per pair
-    distance = np.abs(path - others_z[other][:, None])  # (pairs, W)
-    nearest = distance.argmin(-1)
-    lateral = distance[np.arange(agent.size), nearest]
-    path_heading = paths.heading[agent, window[np.arange(agent.size), nearest]]
-    relative = others_pose[other, 2] - path_heading
+    boxes = PathBoxes.of(paths) if boxes is None else boxes
+    here, heading = paths.segment_pose(s) if pose is None else pose
+    num_points = paths.x.shape[1]
+    others_z = others_pose[:, :2] @ np.array([1.0, 1j])  # (O,) x + iy
+    packed = np.concatenate([others_pose[:, :2].T, -others_pose[:, :2].T])  # (4, O)
+    radius = np.hypot(*others_half_extent.T)  # (O,)
+    # the boxes of the path ahead, `CHUNK` points each: (4, searching, LOOK_AHEAD // CHUNK)
+    start = (s[searching] / PATH_SPACING).astype(int)
+    box_start = np.minimum(start[:, None] + np.arange(0, LOOK_AHEAD, CHUNK), num_points - 1)
+    ahead_boxes = boxes.bounds.reshape(4, -1)[:, searching[:, None] * num_points + box_start]
+    span = ahead_boxes.min(axis=2)  # (4, searching) the box of all the points ahead
+    # a body is on the path only within `reach` of one of its points ahead: outside the box
+    # around them, grown by that, it cannot be; first the box of all of them with the largest
+    # reach of any pair, then each box with the pair's own
+    widest = half_width[searching].max() + radius.max() + 0.3 + BOX_MARGIN
+    row, other = np.nonzero(_inside(packed[:, None], (span - widest)[..., None]))  # (pairs,)
+    agent = searching[row]
+    reach = half_width[agent] + radius[other] + 0.3 + BOX_MARGIN
+    grown = ahead_boxes[:, row] - reach[:, None]
+    pair, box = np.nonzero(_inside(packed[:, other, None], grown))  # (pair_boxes,)
+    offset = others_z[other] - (here[searching] @ np.array([1.0, 1j]))[row]
+    along = (offset * np.exp(-1j * heading[searching])[row]).real
+    is_candidate = (
+        (np.bincount(pair, minlength=row.size) > 0)
+        & (np.abs(offset) < LOOK_AHEAD * PATH_SPACING + 5)
+        & (along > -5.0)
+        & ~is_self.reshape(-1)[agent * num_others + other]
+    )
+    keep = np.flatnonzero(is_candidate)
+    if keep.size == 0:
+        return gap, leader
+    row, other, agent = row[keep], other[keep], agent[keep]
+    is_kept = is_candidate[pair]
+    pair, box = (np.cumsum(is_candidate) - 1)[pair[is_kept]], box[is_kept]
+    # the distance to every point of the boxes a body is near, inf elsewhere: (pairs, LOOK_AHEAD)
+    point = (start[row[pair]] + CHUNK * box)[:, None] + np.arange(CHUNK)  # (pair_boxes, CHUNK)
+    np.minimum(point, num_points - 1, out=point)
+    distance = np.full((keep.size, LOOK_AHEAD // CHUNK, CHUNK), np.inf)
+    distance[pair, box] = np.abs(
+        paths.complex_points.reshape(-1)[agent[pair, None] * num_points + point]
+        - others_z[other[pair], None]
+    )
+    distance = distance.reshape(keep.size, LOOK_AHEAD)
+    nearest = distance.argmin(axis=1)  # points past the agent's (the first of equals)
+    lateral = distance.min(axis=1)
+    start = start[row]
+    vertex = np.minimum(start + nearest, num_points - 1)
+    relative = others_pose[other, 2] - paths.heading.reshape(-1)[agent * num_points + vertex]
     sin, cos = np.abs(np.sin(relative)), np.abs(np.cos(relative))
     other_length, other_width = others_half_extent[other].T
     across = other_length * sin + other_width * cos  # the box's half extent across the path
@@ -81,21 +131,18 @@ def leaders(
     is_on_path = (
         (lateral < half_width[agent] + across + 0.3) & (ahead > 0) & (nearest < LOOK_AHEAD - 1)
     )
-    distance = np.where(is_on_path, ahead - lengthwise, np.inf)
-    order = np.lexsort((distance, agent))  # per agent, nearest first
-    first = np.ones(order.size, dtype=bool)
-    first[1:] = agent[order][1:] != agent[order][:-1]
-    chosen = order[first]
-    gap[agent[chosen]] = distance[chosen]
-    leader[agent[chosen]] = other[chosen]
+    # per agent the nearest (the first of equals): (searching, O)
+    distance = np.full((searching.size, num_others), np.inf)
+    distance[row, other] = np.where(is_on_path, ahead - lengthwise, np.inf)
+    gap[searching] = distance.min(axis=1)
+    leader[searching] = distance.argmin(axis=1)
     return gap, leader
 
 
-def _within(value: np.ndarray, points: np.ndarray, reach: np.ndarray) -> np.ndarray:
-    """`(A, O)` whether each of `value` `(O,)` lies within `reach` `(A, O)` of the span of each
-    row of `points` `(A, W)`."""
-    low, high = points.min(axis=1), points.max(axis=1)
-    return (value[None] >= low[:, None] - reach) & (value[None] <= high[:, None] + reach)
+def _inside(point: np.ndarray, low: np.ndarray) -> np.ndarray:
+    """Whether points packed as `(x, y, -x, -y)` `(4, ...)` are at least `low` `(4, ...)` in all
+    four (in a box of `PathBoxes.bounds`), broadcast."""
+    return (point[0] >= low[0]) & (point[1] >= low[1]) & (point[2] >= low[2]) & (point[3] >= low[3])
 
 
 def paths_from_log(log: SceneLog, tracks: np.ndarray, start: np.ndarray) -> AgentPaths:

@@ -25,12 +25,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tpp.data.logs import ego_route
-from tpp.dynamics import IDMParams, controls_from_states, idm_accel
-from tpp.dynamics import step as unicycle_step
+from tpp.dynamics import IDMParams, idm_accel
 from tpp.geometry import front_point, wrap_angle
 from tpp.maps.paths import AgentPaths
 from tpp.maps.polyline import project
-from tpp.sim.agents import leaders, paths_from_log
+from tpp.sim.agents import PathBoxes, leaders, paths_from_log
 from tpp.sim.spawn import spawn_agents
 from tpp.types import (
     Agents,
@@ -58,6 +57,7 @@ LIGHT_ON_PATH = 1.5  # [m] a stop point this near an agent's path lies on it
 LIGHT_LANE_CHECK = 8.0  # [m] the path this far past a stop point runs along the light's lane
 LIGHT_KINDS = (AgentType.VEHICLE, AgentType.CYCLIST)  # who obeys traffic lights and stop signs
 STOP_SIGN_WAIT = 1.0  # [s] a reactive agent stands this long at a stop sign before going on
+_POSE_COLUMNS = np.array([True, True, False, True])  # x, y and yaw of a packed `State`
 
 
 @dataclass(frozen=True)
@@ -119,6 +119,8 @@ class SimState:
     it, 0 where the log does not hold it). `sign_wait`: `(A, L)` [s] how long each reactive agent
     has stood at each stop sign of the log's lights (None: no lights on reactive paths);
     `ego_stopped`: `(L,)` whether the ego has stood at each stop sign (None: no stop signs).
+    `path_pose`: each reactive agent's point `(A, 2)` and segment heading `(A,)` at `agent_s` on
+    its path (`AgentPaths.segment_pose`; None: not yet known).
     """
 
     step: int
@@ -136,6 +138,7 @@ class SimState:
     accel: float = 0.0
     sign_wait: np.ndarray | None = None
     ego_stopped: np.ndarray | None = None
+    path_pose: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
@@ -155,6 +158,10 @@ class Simulation:
     inattentive: np.ndarray | None = None  # (A,) agents that do not yield to the ego (None: none)
     script: TrafficScript | None = None  # the log's script, rows for `tracks` (None: none)
     light_s: np.ndarray | None = None  # (A, L) each light's stop point along each path (inf: off)
+    boxes: PathBoxes | None = None  # of `paths`, for the leader search (None: made per step)
+    # (A + 2, 2) half length and width [m] of the bodies an agent may follow: the agents, then
+    # the ego twice (where it is and where it is going; None: made per step)
+    half_extent: np.ndarray | None = None
 
     @staticmethod
     def create(log: SceneLog, config: SimConfig) -> Simulation:
@@ -217,6 +224,8 @@ class Simulation:
             inattentive,
             script,
             light_s,
+            PathBoxes.of(paths),
+            np.concatenate([log.extent[tracks], log.extent[[log.ego_index] * 2]]) / 2,
         )
 
     def reset(self) -> SimState:
@@ -302,10 +311,14 @@ class Simulation:
             if state.reference is None:
                 raise ValueError("Simulation.step needs a plan (call with_plan) or a control")
             state = self._extend_reference(state)
-            reference = state.reference[state.reference_step : state.reference_step + 2]
-            control = controls_from_states(reference, self.log.dt)[0]
-        ego = unicycle_step(state.ego, np.asarray(control, dtype=float), self.log.dt)
-        agents, valid, agent_s, sign_wait = self._step_agents(state)
+            now = state.reference[state.reference_step]
+            then = state.reference[state.reference_step + 1]
+            control = (  # `tpp.dynamics.controls_from_states` of the two
+                (then[State.V] - now[State.V]) / self.log.dt,
+                wrap_angle(then[State.YAW] - now[State.YAW]) / self.log.dt,
+            )
+        ego = _unicycle_step(state.ego, *np.asarray(control, dtype=float), self.log.dt)
+        agents, valid, agent_s, sign_wait, path_pose = self._step_agents(state)
         history = np.concatenate([state.history[:, 1:], agents[:, None]], axis=1)
         history_valid = np.concatenate([state.history_valid[:, 1:], valid[:, None]], axis=1)
         return replace(
@@ -326,6 +339,7 @@ class Simulation:
                 if state.ego_stopped is None
                 else state.ego_stopped | self._ego_at_stop_signs(ego)
             ),
+            path_pose=path_pose,
         )
 
     def _ego_at_stop_signs(self, ego: np.ndarray) -> np.ndarray:
@@ -392,9 +406,9 @@ class Simulation:
 
     def _step_agents(
         self, state: SimState
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """The agents' states `(A, 4)`, valid `(A,)`, arc lengths `(A,)` and stop-sign waits
-        `(A, L)` (or None) at the next step."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, tuple | None]:
+        """The agents' states `(A, 4)`, valid `(A,)`, arc lengths `(A,)`, stop-sign waits
+        `(A, L)` (or None) and path pose (`SimState.path_pose`, or None) at the next step."""
         log, next_step = self.log, state.step + 1
         if self.config.agents == "log" or len(self.tracks) == 0:
             in_log = next_step < log.num_steps
@@ -402,71 +416,77 @@ class Simulation:
             valid = (
                 log.valid[self.tracks, next_step] if in_log else np.zeros(len(self.tracks), bool)
             )
-            return agents.copy(), valid.copy(), state.agent_s, state.sign_wait
-        dt = log.dt
-        speed = state.agents[:, State.V]
-        extent = log.extent[self.tracks]
-        ego_extent = log.extent[log.ego_index]
+            return agents.copy(), valid.copy(), state.agent_s, state.sign_wait, None
+        dt, num_agents = log.dt, len(self.tracks)
+        agents, is_valid = state.agents, state.agent_valid
+        speed = agents[:, State.V]
+        half_extent = self.half_extent
+        if half_extent is None:
+            half_extent = np.concatenate([log.extent[self.tracks], log.extent[[log.ego_index] * 2]])
+            half_extent = half_extent / 2
+        half_length = half_extent[:num_agents, 0]
         # the ego counts twice: where it is, and where it will be in EGO_LOOKAHEAD seconds at its
         # current velocity (an ego about to cut into an agent's path makes the agent brake;
         # its speed along that path is taken as 0, which is right for crossing traffic)
-        ego_heading = np.array([np.cos(state.ego[State.YAW]), np.sin(state.ego[State.YAW])])
-        ego_ahead = state.ego[:2] + EGO_LOOKAHEAD * state.ego[State.V] * ego_heading
-        ego_pose = np.array([*state.ego[:2], state.ego[State.YAW]])
-        ego_ahead_pose = np.array([*ego_ahead, state.ego[State.YAW]])
-        others_pose = np.vstack(
-            [state.agents[:, [State.X, State.Y, State.YAW]], ego_pose, ego_ahead_pose]
-        )
-        others_half_extent = np.vstack([extent, ego_extent[None], ego_extent[None]]) / 2
-        others_speed = np.concatenate([speed, [state.ego[State.V], 0.0]])
-        num_agents = len(self.tracks)
-        is_self = np.zeros((num_agents, num_agents + 2), bool)
-        is_self[np.arange(num_agents), np.arange(num_agents)] = True
-        is_self[:, :num_agents] |= ~state.agent_valid[None]
+        ego_x, ego_y, ego_speed, ego_yaw = state.ego.tolist()
+        ahead = EGO_LOOKAHEAD * ego_speed
+        others_pose = np.empty((num_agents + 2, 3))  # x, y, yaw
+        others_pose[:num_agents, :2] = agents[:, :2]
+        others_pose[:num_agents, 2] = agents[:, State.YAW]
+        others_pose[num_agents:] = [
+            [ego_x, ego_y, ego_yaw],
+            [ego_x + ahead * np.cos(ego_yaw), ego_y + ahead * np.sin(ego_yaw), ego_yaw],
+        ]
+        others_speed = np.append(speed, [ego_speed, 0.0])
+        is_self = np.empty((num_agents, num_agents + 2), bool)
+        is_self[:, :num_agents] = ~is_valid
+        is_self.reshape(-1)[:: num_agents + 3] = True  # the diagonal
+        is_self[:, num_agents] = False
         # where the ego will be only matters to crossing or merging agents: one driving the
         # ego's way sees the ego itself (else an ego behind it would make it brake)
-        same_way = np.abs(wrap_angle(state.agents[:, State.YAW] - state.ego[State.YAW])) < SAME_WAY
+        is_self[:, num_agents + 1] = np.abs(wrap_angle(agents[:, State.YAW] - ego_yaw)) < SAME_WAY
         # and an inattentive agent sees only the ego itself: it does not yield to it cutting in
-        is_self[:, num_agents + 1] = same_way
         if self.inattentive is not None:
             is_self[:, num_agents + 1] |= self.inattentive
-        is_searching = state.agent_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
+        is_searching = is_valid & ((self.desired_speed > 0.5) | (speed > 0.1))
         gap, leader = leaders(
             self.paths,
             state.agent_s,
             others_pose,
-            others_half_extent,
-            extent[:, 1] / 2,
+            half_extent,
+            half_extent[:num_agents, 1],
             is_self,
             is_searching,
+            self.boxes,
+            state.path_pose,
         )
-        gap = gap - extent[:, 0] / 2
+        gap = gap - half_length
         closing = speed - others_speed[leader]
         accel = idm_accel(speed, self.desired_speed, gap, closing, self.config.idm)
         if self.braking is not None and state.step - self.start < self.braking.shape[1]:
             is_braking = self.braking[:, state.step - self.start]
             accel = np.where(is_braking, np.minimum(accel, -self.config.brake_decel), accel)
         if self.script is not None:
-            accel = self._scripted_accel(state, accel, speed, extent[:, 0] / 2)
+            accel = self._scripted_accel(state, accel, speed, half_length)
         if self.light_s is not None:
-            stop_s = self._light_stop(state, speed, extent[:, 0] / 2)
-            accel = self._stop_line_accel(state, accel, speed, extent[:, 0] / 2, stop_s)
+            stop_s = self._light_stop(state, speed, half_length)
+            accel = self._stop_line_accel(state, accel, speed, half_length, stop_s)
         new_speed = np.maximum(speed + accel * dt, 0.0)
-        agent_s = np.where(state.agent_valid, state.agent_s + (speed + new_speed) / 2 * dt, 0.0)
-        xy, heading = self.paths.segment_pose(agent_s)
-        agents = np.concatenate([xy, new_speed[:, None], heading[:, None]], axis=1)
+        agent_s = np.where(is_valid, state.agent_s + (speed + new_speed) / 2 * dt, 0.0)
+        path_pose = self.paths.segment_pose(agent_s)
+        xy, heading = path_pose
         # one that has not moved along its path keeps its pose: a path's first segment may run at
         # an angle from where a car stands to its lane, and a parked car does not turn on the spot
-        unmoved = agent_s <= 0.0
-        agents[unmoved, :2] = state.agents[unmoved, :2]
-        agents[unmoved, State.YAW] = state.agents[unmoved, State.YAW]
-        appearing = ~state.agent_valid & (self.first_step == next_step)
-        if next_step < log.num_steps:
-            agents[appearing] = log.states[self.tracks[appearing], next_step]
-        waiting = ~state.agent_valid & ~appearing  # not on the road yet: nothing moves
-        agents[waiting] = state.agents[waiting]
-        valid = state.agent_valid | appearing
-        return agents, valid, agent_s, self._sign_wait(state, agent_s, new_speed, extent[:, 0] / 2)
+        unmoved = (agent_s <= 0.0)[:, None]
+        moved = np.concatenate([xy, new_speed[:, None], heading[:, None]], axis=1)
+        new = np.where(unmoved & _POSE_COLUMNS, agents, moved)
+        # one not on the road yet stays as it is, until it appears as the log has it
+        appearing = ~is_valid & (self.first_step == next_step)
+        new = np.where((~is_valid & ~appearing)[:, None], agents, new)
+        if next_step < log.num_steps and appearing.any():
+            new[appearing] = log.states[self.tracks[appearing], next_step]
+        sign_wait = self._sign_wait(state, agent_s, new_speed, half_length)
+        return new, is_valid | appearing, agent_s, sign_wait, path_pose
 
     def _sign_wait(
         self, state: SimState, agent_s: np.ndarray, speed: np.ndarray, half_length: np.ndarray
@@ -536,6 +556,21 @@ class Simulation:
         )
         must_stop &= state.agent_valid[:, None]
         return np.where(must_stop, self.light_s, np.inf).min(axis=1, initial=np.inf)
+
+
+def _unicycle_step(ego: np.ndarray, accel: float, yaw_rate: float, dt: float) -> np.ndarray:
+    """`tpp.dynamics.step` of one state `(4,)` by `accel` [m/s^2] and `yaw_rate` [rad/s] (the same
+    operations, on floats)."""
+    x, y, speed, yaw = ego.tolist()
+    travel = speed * dt
+    return np.array(
+        [
+            x + travel * np.cos(yaw),
+            y + travel * np.sin(yaw),
+            max(speed + accel * dt, 0.0),
+            yaw + yaw_rate * dt,
+        ]
+    )
 
 
 def _script_rows(script: TrafficScript | None, tracks: np.ndarray) -> TrafficScript | None:
