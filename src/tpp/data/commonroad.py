@@ -26,6 +26,7 @@ import shapely
 
 from tpp.data.logs import lane_route, make_log, smooth_tracks
 from tpp.geometry import wrap_angle
+from tpp.maps.drivable import open_map_ends
 from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import closest_point
 from tpp.types import AgentType, LightState, SceneLog, State, TrafficLights
@@ -88,6 +89,8 @@ def load_commonroad(
     path = Path(path)
     scenario, problems = read_scenario(path)
     lane_map, lanelet_ids = _lane_map(scenario.lanelet_network)
+    if lane_map is not None:
+        lane_map = open_map_ends(lane_map)
     planning = planning_problem(problems, problem, path)
     obstacles = [
         obstacle

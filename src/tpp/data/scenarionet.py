@@ -23,6 +23,7 @@ import numpy as np
 import shapely
 
 from tpp.data.logs import make_log
+from tpp.maps.drivable import open_map_ends
 from tpp.maps.lanes import LaneMap
 from tpp.maps.polyline import closest_point
 from tpp.types import AgentType, LightState, SceneLog, TrafficLights
@@ -175,6 +176,8 @@ def load_scenarionet(path: str | Path, *, connect_tol: float = CONNECT_TOL) -> S
     lane_map, limits, lane_index = _read_lanes(
         data["map_features"], connect_tol, use_limits=dataset not in _PLACEHOLDER_LIMIT_DATASETS
     )
+    if lane_map is not None:
+        lane_map = open_map_ends(lane_map)
     lights = _joined(
         _read_lights(data.get("dynamic_map_states") or {}, lane_index, lane_map, states.shape[1]),
         _read_stop_signs(data["map_features"], lane_index, lane_map, states.shape[1]),

@@ -128,3 +128,79 @@ def crosswalks_on_road(drivable, crosswalks: tuple[np.ndarray, ...]):
     overlap = shapely.intersection(polygons, drivable)
     on_road = shapely.intersection(polygons, shapely.convex_hull(overlap))
     return shapely.union_all([drivable, *on_road[~shapely.is_empty(on_road)]])
+
+
+OPEN_END_REACH = 200.0  # [m] how far a lane that runs off the map is continued
+OPEN_END_PROBE = (1.0, 12.0)  # [m] the stretch past a lane's end where the road would go on
+OPEN_END_PROBE_WIDTHS = 3.0  # lane widths across that stretch
+OPEN_END_SEEN = 0.5  # [m^2] drivable area in the probe that means the road goes on there
+OPEN_END_EDGE = 10.0  # [m] a lane end this near the map's outline (its convex hull) is at its edge
+
+
+def open_map_ends(lane_map):
+    """`lane_map` (a `tpp.maps.lanes.LaneMap`) with `open_ends` added to its drivable area."""
+    import dataclasses
+
+    drivable = open_ends(
+        lane_map.drivable, lane_map.centerlines, lane_map.widths, lane_map.successors
+    )
+    return (
+        lane_map
+        if drivable is lane_map.drivable
+        else dataclasses.replace(lane_map, drivable=drivable)
+    )
+
+
+def open_ends(drivable, centerlines, widths: np.ndarray, successors):
+    """`drivable` (a shapely geometry) with every lane that runs off the map continued along
+    its last heading at its width, `OPEN_END_REACH` [m] or until it meets the drivable area
+    again. A lane runs off the map where it ends without a successor within `OPEN_END_EDGE` of
+    the map's outline (the drivable area's convex hull) and no drivable area lies in the
+    stretch `OPEN_END_PROBE` past its end, `OPEN_END_PROBE_WIDTHS` lane widths across: a
+    recorded map's crop ends there, not the road, and a vehicle driving on is not off the road.
+    A lane that ends inside the map (a dead end, a merge into a neighbour, a junction the map
+    leaves out) is left as it is.
+
+    `centerlines`: `(P_i, 2)` [m] per lane in the travel direction; `widths`: `(L,)` [m];
+    `successors`: per lane, the indices of the lanes that follow it."""
+    import shapely
+
+    outline = shapely.boundary(shapely.convex_hull(drivable))
+    extensions = []
+    for line, width, after in zip(centerlines, widths, successors):
+        end = np.asarray(line[-1], dtype=float)
+        if len(after) or shapely.distance(outline, shapely.Point(end)) > OPEN_END_EDGE:
+            continue
+        delta = end - np.asarray(line[-2], dtype=float)
+        direction = delta / max(float(np.hypot(*delta)), 1e-9)
+        normal = np.array([-direction[1], direction[0]])
+        near, far = OPEN_END_PROBE
+        half = 0.5 * OPEN_END_PROBE_WIDTHS * float(width)
+        probe = shapely.Polygon(
+            [
+                end + near * direction + half * normal,
+                end + far * direction + half * normal,
+                end + far * direction - half * normal,
+                end + near * direction - half * normal,
+            ]
+        )
+        if shapely.intersection(probe, drivable).area > OPEN_END_SEEN:
+            continue
+        half = 0.5 * float(width)
+        strip = shapely.Polygon(
+            [
+                end + half * normal,
+                end + OPEN_END_REACH * direction + half * normal,
+                end + OPEN_END_REACH * direction - half * normal,
+                end - half * normal,
+            ]
+        ).buffer(0.05)
+        beyond = shapely.get_parts(shapely.difference(strip, drivable))
+        if not len(beyond):
+            continue
+        # the piece that starts at the lane's end, up to where the strip meets the road again
+        touching = beyond[shapely.distance(beyond, shapely.Point(end)) < 0.5 * width]
+        extensions += list(touching[:1])
+    if not extensions:
+        return drivable
+    return shapely.union_all([drivable, *extensions])
