@@ -71,20 +71,26 @@ class AgentPaths:
         `extra_points` by repeating each one's last vertex (and its last segment's heading)."""
         lengths = np.array([len(line) for line in lines], dtype=int)
         num_points = int(lengths.max(initial=2)) + extra_points
-        if not lines:
-            points, heading = np.zeros((0, num_points, 2)), np.zeros((0, num_points))
-        else:
+        x, y, heading = (np.zeros((len(lines), num_points)) for _ in range(3))
+        if lines:
             flat = np.concatenate(lines)  # every line's vertices, one after the other
-            delta = np.diff(flat, axis=0)  # (the differences across two lines are not read)
-            flat_heading = np.arctan2(delta[:, 1], delta[:, 0])
-            first = np.cumsum(lengths) - lengths
+            delta = np.diff(flat, axis=0)
+            last = np.cumsum(lengths) - 1  # each line's last vertex
+            flat_heading = np.delete(np.arctan2(delta[:, 1], delta[:, 0]), last[:-1])
             column = np.arange(num_points)
-            points = flat[first[:, None] + np.minimum(column, lengths[:, None] - 1)]
-            heading = flat_heading[first[:, None] + np.minimum(column, lengths[:, None] - 2)]
+            is_line = column < lengths[:, None]  # the rest repeats the last vertex
+            x[is_line], y[is_line] = flat[:, 0], flat[:, 1]
+            x[~is_line] = np.repeat(flat[last, 0], num_points - lengths)
+            y[~is_line] = np.repeat(flat[last, 1], num_points - lengths)
+            is_segment = column < lengths[:, None] - 1  # and the last segment's heading
+            heading[is_segment] = flat_heading
+            heading[~is_segment] = np.repeat(
+                flat_heading[np.cumsum(lengths - 1) - 1], num_points - lengths + 1
+            )
         length = (lengths - 1) * spacing
         return AgentPaths(
-            x=points[..., 0].copy(),
-            y=points[..., 1].copy(),
+            x=x,
+            y=y,
             heading=heading,
             tx=np.cos(heading),
             ty=np.sin(heading),

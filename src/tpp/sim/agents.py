@@ -78,8 +78,9 @@ def leaders(
     boxes = PathBoxes.of(paths) if boxes is None else boxes
     here, heading = paths.segment_pose(s) if pose is None else pose
     num_points = paths.x.shape[1]
-    others_z = others_pose[:, :2] @ np.array([1.0, 1j])  # (O,) x + iy
-    packed = np.concatenate([others_pose[:, :2].T, -others_pose[:, :2].T])  # (4, O)
+    others_x, others_y = others_pose[:, 0], others_pose[:, 1]
+    others_z = others_x + 1j * others_y
+    packed = np.stack([others_x, others_y, -others_x, -others_y])  # (4, O)
     radius = np.hypot(*others_half_extent.T)  # (O,)
     # the boxes of the path ahead, `CHUNK` points each: (4, searching, LOOK_AHEAD // CHUNK)
     start = (s[searching] / PATH_SPACING).astype(int)
@@ -93,9 +94,9 @@ def leaders(
     row, other = np.nonzero(_inside(packed[:, None], (span - widest)[..., None]))  # (pairs,)
     agent = searching[row]
     reach = half_width[agent] + radius[other] + 0.3 + BOX_MARGIN
-    grown = ahead_boxes[:, row] - reach[:, None]
-    pair, box = np.nonzero(_inside(packed[:, other, None], grown))  # (pair_boxes,)
-    offset = others_z[other] - (here[searching] @ np.array([1.0, 1j]))[row]
+    grown = packed[:, other] + reach  # the body grown instead of the boxes (within the margin)
+    pair, box = np.nonzero(_inside(grown[..., None], ahead_boxes[:, row]))  # (pair_boxes,)
+    offset = others_z[other] - (here[searching, 0] + 1j * here[searching, 1])[row]
     along = (offset * np.exp(-1j * heading[searching])[row]).real
     is_candidate = (
         (np.bincount(pair, minlength=row.size) > 0)
