@@ -89,12 +89,12 @@ def leaders(
     span = ahead_boxes.min(axis=2)  # (4, searching) the box of all the points ahead
     # a body is on the path only within `reach` of one of its points ahead: outside the box
     # around them, grown by that, it cannot be; first the box of all of them with the largest
-    # reach of any pair, then each box with the pair's own
-    widest = half_width[searching].max() + radius.max() + 0.3 + BOX_MARGIN
-    row, other = np.nonzero(_inside(packed[:, None], (span - widest)[..., None]))  # (pairs,)
+    # reach of any agent, then each box with the pair's own (the bodies grown instead of the
+    # boxes: the same test but for rounding, which the margin covers)
+    grown = packed + (radius + half_width.max() + 0.3 + BOX_MARGIN)
+    row, other = np.nonzero(_inside(grown[:, None], span[..., None]))  # (pairs,)
     agent = searching[row]
-    reach = half_width[agent] + radius[other] + 0.3 + BOX_MARGIN
-    grown = packed[:, other] + reach  # the body grown instead of the boxes (within the margin)
+    grown = packed[:, other] + (half_width[agent] + radius[other] + 0.3 + BOX_MARGIN)
     pair, box = np.nonzero(_inside(grown[..., None], ahead_boxes[:, row]))  # (pair_boxes,)
     offset = others_z[other] - (here[searching, 0] + 1j * here[searching, 1])[row]
     along = (offset * np.exp(-1j * heading[searching])[row]).real

@@ -117,7 +117,8 @@ class SimState:
     index into it; `plan` the plan that made it, `plan_step` steps since that plan. `accel`: the
     ego's acceleration over the last step [m/s^2] (at the start, the log's over the step before
     it, 0 where the log does not hold it). `sign_wait`: `(A, L)` [s] how long each reactive agent
-    has stood at each stop sign of the log's lights (None: no lights on reactive paths);
+    has stood at each stop sign of the log's lights (None: no lights on reactive paths, or no
+    stop signs among them);
     `ego_stopped`: `(L,)` whether the ego has stood at each stop sign (None: no stop signs).
     `path_pose`: each reactive agent's point `(A, 2)` and segment heading `(A,)` at `agent_s` on
     its path (`AgentPaths.segment_pose`; None: not yet known).
@@ -157,7 +158,8 @@ class Simulation:
     braking: np.ndarray | None = None  # (A, num_steps) agents in a braking event (None: none)
     inattentive: np.ndarray | None = None  # (A,) agents that do not yield to the ego (None: none)
     script: TrafficScript | None = None  # the log's script, rows for `tracks` (None: none)
-    light_s: np.ndarray | None = None  # (A, L) each light's stop point along each path (inf: off)
+    light_s: np.ndarray | None = None  # (A, L) each light's stop point along each path (inf: off;
+    # None: no light on any path)
     boxes: PathBoxes | None = None  # of `paths`, for the leader search (None: made per step)
     # (A + 2, 2) half length and width [m] of the bodies an agent may follow: the agents, then
     # the ego twice (where it is and where it is going; None: made per step)
@@ -210,6 +212,8 @@ class Simulation:
         if config.agents == "reactive" and log.traffic_lights is not None and len(tracks):
             obeys = np.isin(log.kind[tracks], LIGHT_KINDS)
             light_s = lights_on_paths(paths, log.traffic_lights, log.lane_map, obeys)
+            if not np.isfinite(light_s).any():  # no light on any path: none to heed
+                light_s = None
         return Simulation(
             log,
             config,
@@ -241,7 +245,11 @@ class Simulation:
         lights = log.traffic_lights
         has_signs = lights is not None and lights.is_stop_sign.any()
         return SimState(
-            sign_wait=None if self.light_s is None else np.zeros(self.light_s.shape),
+            sign_wait=(
+                np.zeros(self.light_s.shape)
+                if self.light_s is not None and (lights.state == LightState.STOP).any()
+                else None
+            ),
             ego_stopped=self._ego_at_stop_signs(ego) if has_signs else None,
             accel=logged_accel(log, start),
             step=start,
@@ -548,12 +556,14 @@ class Simulation:
         light = self.log.traffic_lights.at(state.step)  # (L,)
         room = self.light_s - (state.agent_s + half_length)[:, None]  # (A, L) front to the line
         can_stop = room + LIGHT_OVERRUN >= (speed**2 / (2.0 * LIGHT_STOP_DECEL))[:, None]
-        is_waiting = (light == LightState.STOP)[None] & (state.sign_wait < STOP_SIGN_WAIT - 1e-9)
-        must_stop = (room >= -LIGHT_OVERRUN) & (
-            (light == LightState.RED)[None]
-            | ((light == LightState.YELLOW)[None] & can_stop)
-            | is_waiting
+        must_stop = (light == LightState.RED)[None] | (
+            (light == LightState.YELLOW)[None] & can_stop
         )
+        if state.sign_wait is not None:  # (None: no stop signs)
+            must_stop |= (light == LightState.STOP)[None] & (
+                state.sign_wait < STOP_SIGN_WAIT - 1e-9
+            )
+        must_stop &= room >= -LIGHT_OVERRUN
         must_stop &= state.agent_valid[:, None]
         return np.where(must_stop, self.light_s, np.inf).min(axis=1, initial=np.inf)
 

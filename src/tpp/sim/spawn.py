@@ -19,6 +19,7 @@ MIN_SPACING = 9.0  # [m] centre to centre, from the ego and every agent present
 COMFORT_DECEL = 4.0  # [m/s^2] a spawned agent can stop short of the ego braking at this
 EXTENT = (4.6, 1.9)  # [m] length, width
 EGO_WAY_HALF_WIDTH = 2.5  # [m] a car this close to the ego's heading line is in its way
+SPAWN_BATCH = 32  # candidate points tested together
 
 
 def spawn_agents(log: SceneLog, step: int, count: int, seed: int = 0) -> SceneLog:
@@ -32,26 +33,37 @@ def spawn_agents(log: SceneLog, step: int, count: int, seed: int = 0) -> SceneLo
     lanes = np.repeat(np.arange(lane_map.num_lanes), [len(c) for c in lane_map.centerlines])
     distance = np.linalg.norm(points - ego[:2], axis=1)
     candidates = np.flatnonzero((distance > SPAWN_RADIUS[0]) & (distance < SPAWN_RADIUS[1]))
-    occupied = [ego[:2], *log.states[log.valid[:, step], step, :2]]
+    present = np.concatenate([ego[None, :2], log.states[log.valid[:, step], step, :2]])
+    occupied = list(present)
     chosen: list[np.ndarray] = []
-    for index in rng.permutation(candidates):
+    order = rng.permutation(candidates)
+    # in the order drawn, a batch at a time: the spacing from those present and the lane
+    # projection for all of a batch at once, the rest (against those chosen) one by one
+    for batch in np.array_split(order, np.arange(SPAWN_BATCH, len(order), SPAWN_BATCH)):
         if len(chosen) == count:
             break
-        point = points[index]
-        if min(np.linalg.norm(np.asarray(occupied) - point, axis=1)) < MIN_SPACING:
-            continue
-        projection = lane_map.project(point[None])
-        heading = float(projection.lane_heading[0])
-        gap = min(float(distance[index]), _gap_ahead(point, heading, np.asarray(occupied)))
-        gap = max(gap - MIN_SPACING / 2, 0.0)
-        limit = float(np.nan_to_num(lane_map.speed_limits[lanes[index]], nan=log.speed_limit))
-        fastest = min(limit, np.sqrt(2 * COMFORT_DECEL * gap))
-        slowest = _slowest_ahead_of_ego(ego, point, heading)
-        if slowest > fastest:
-            continue
-        speed = float(np.clip(rng.uniform(0.5, 1.0) * limit, slowest, fastest))
-        chosen.append(np.array([point[0], point[1], speed, heading]))
-        occupied.append(point)
+        spacing = np.linalg.norm(present[None] - points[batch, None], axis=-1).min(axis=1)
+        batch = batch[spacing >= MIN_SPACING]
+        headings = lane_map.project(points[batch]).lane_heading
+        for index, heading in zip(batch.tolist(), headings.tolist()):
+            if len(chosen) == count:
+                break
+            point = points[index]
+            if len(occupied) > len(present) and (
+                np.linalg.norm(np.asarray(occupied[len(present) :]) - point, axis=1).min()
+                < MIN_SPACING
+            ):
+                continue
+            gap = min(float(distance[index]), _gap_ahead(point, heading, np.asarray(occupied)))
+            gap = max(gap - MIN_SPACING / 2, 0.0)
+            limit = float(np.nan_to_num(lane_map.speed_limits[lanes[index]], nan=log.speed_limit))
+            fastest = min(limit, np.sqrt(2 * COMFORT_DECEL * gap))
+            slowest = _slowest_ahead_of_ego(ego, point, heading)
+            if slowest > fastest:
+                continue
+            speed = float(np.clip(rng.uniform(0.5, 1.0) * limit, slowest, fastest))
+            chosen.append(np.array([point[0], point[1], speed, heading]))
+            occupied.append(point)
     if not chosen:
         return log
     extra = len(chosen)
