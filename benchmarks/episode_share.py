@@ -1,7 +1,7 @@
-"""Where one closed-loop episode's time goes: the planner, the simulator (its set-up and steps) and
-the metrics with the score, as shares of the episode's wall time, per recorded scene. Wall clocks
-wrap the three parts (no profiler, whose overhead would inflate the simulator's many small calls);
-each episode runs once to load and warm caches, then once timed.
+"""Where one closed-loop episode's time goes: the planner, the simulator (its set-up and steps; the
+set-up alone beside it) and the metrics with the score, as shares of the episode's wall time, per
+recorded scene. Wall clocks wrap the parts (no profiler, whose overhead would inflate the
+simulator's many small calls); each episode runs once to load and warm caches, then once timed.
 
     taskset -c 0 python benchmarks/episode_share.py ../shared/data/nuscenes_mini/scene-0103.pkl \
         ../shared/data/commonroad_ngsim/USA_US101-22_1_T-1.xml.gz [--predictor kinematic] \
@@ -21,11 +21,11 @@ from tpp.registry import make_planner
 from tpp.sim.closed_loop import Simulation
 from tpp.sim.protocol import Episode
 
-PARTS = ("plan", "simulator", "metrics")
+PARTS = ("plan", "simulator", "set-up", "metrics")
 
 
-def timed(spent: dict[str, float], part: str, function):
-    """`function` adding its wall time [s] to `spent[part]`."""
+def timed(spent: dict[str, float], parts: tuple[str, ...], function):
+    """`function` adding its wall time [s] to `spent[part]` for each of `parts`."""
 
     @functools.wraps(function)
     def wrapper(*args, **kwargs):
@@ -33,28 +33,31 @@ def timed(spent: dict[str, float], part: str, function):
         try:
             return function(*args, **kwargs)
         finally:
-            spent[part] = spent.get(part, 0.0) + time.perf_counter() - start
+            for part in parts:
+                spent[part] = spent.get(part, 0.0) + time.perf_counter() - start
 
     return wrapper
 
 
 def episode_shares(source: str, planner_name: str, predictor: str, seed: int) -> dict:
-    """`{"wall_s", "plan", "simulator", "metrics"}`: the timed episode's wall time [s] and each
-    part's share of it [%]."""
+    """`{"wall_s", "plan", "simulator", "set-up", "metrics"}`: the timed episode's wall time [s]
+    and each part's share of it [%] (the set-up is part of the simulator's)."""
     spent: dict[str, float] = {}
     planner = make_planner(planner_name, predictor, PlannerConfig())
-    planner.plan = timed(spent, "plan", planner.plan)
+    planner.plan = timed(spent, ("plan",), planner.plan)
     episode = Episode(source=source, ego="", planner=planner_name, predictor=predictor, seed=seed)
     patches = [
-        mock.patch.object(Simulation, "step", timed(spent, "simulator", Simulation.step)),
+        mock.patch.object(Simulation, "step", timed(spent, ("simulator",), Simulation.step)),
         mock.patch.object(
-            Simulation, "create", staticmethod(timed(spent, "simulator", Simulation.create))
+            Simulation,
+            "create",
+            staticmethod(timed(spent, ("simulator", "set-up"), Simulation.create)),
         ),
         mock.patch.object(
-            simulators, "episode_metrics", timed(spent, "metrics", simulators.episode_metrics)
+            simulators, "episode_metrics", timed(spent, ("metrics",), simulators.episode_metrics)
         ),
         mock.patch.object(
-            simulators, "episode_score", timed(spent, "metrics", simulators.episode_score)
+            simulators, "episode_score", timed(spent, ("metrics",), simulators.episode_score)
         ),
     ]
     for patch in patches:
@@ -78,7 +81,9 @@ def main() -> None:
     parser.add_argument("--predictor", default="kinematic")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    print("| scene | episode [s] | plan | simulator | metrics |\n|---|---|---|---|---|")
+    print(
+        "| scene | episode [s] | plan | simulator | set-up | metrics |\n|---|---|---|---|---|---|"
+    )
     for source in args.sources:
         row = episode_shares(source, args.planner, args.predictor, args.seed)
         shares = " | ".join(f"{row[part]:.0f} %" for part in PARTS)
