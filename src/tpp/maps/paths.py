@@ -146,13 +146,14 @@ class AgentPaths:
     def segment_pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions `(A, 2)` [m] at arc lengths `s` `(A,)` [m] held within each path's length,
         and the heading of the segment each lies on `(A,)` [rad]."""
-        s = np.clip(s, 0.0, self.length)
-        index = np.minimum((s / self.spacing).astype(int), self.x.shape[1] - 2)
+        s = np.minimum(np.maximum(s, 0.0), self.length)
+        num_points = self.x.shape[1]
+        index = np.minimum((s / self.spacing).astype(int), num_points - 2)
         fraction = (s / self.spacing - index)[:, None]
-        rows = np.arange(len(s))
-        points = self.points
-        xy = points[rows, index] * (1 - fraction) + points[rows, index + 1] * fraction
-        return xy, self.heading[rows, index]
+        flat = np.arange(0, len(s) * num_points, num_points) + index  # (A,) into (A, P)
+        points = self.points.reshape(-1, 2)
+        xy = points[flat] * (1 - fraction) + points[flat + 1] * fraction
+        return xy, self.heading.reshape(-1)[flat]
 
     def frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`x`, `y` [m] and the (nearly unit) tangent `tx`, `ty` at `s` `(..., A)` [m]."""
