@@ -88,37 +88,37 @@ def leaders(
     ahead_boxes = boxes.bounds.reshape(4, -1)[:, searching[:, None] * num_points + box_start]
     span = ahead_boxes.min(axis=2)  # (4, searching) the box of all the points ahead
     # a body is on the path only within `reach` of one of its points ahead: outside the box
-    # around them, grown by that, it cannot be; first the box of all of them with the largest
-    # reach of any agent, then each box with the pair's own (the bodies grown instead of the
-    # boxes: the same test but for rounding, which the margin covers)
-    grown = packed + (radius + half_width.max() + 0.3 + BOX_MARGIN)
-    row, other = np.nonzero(_inside(grown[:, None], span[..., None]))  # (pairs,)
-    agent = searching[row]
-    grown = packed[:, other] + (half_width[agent] + radius[other] + 0.3 + BOX_MARGIN)
-    pair, box = np.nonzero(_inside(grown[..., None], ahead_boxes[:, row]))  # (pair_boxes,)
+    # around them, grown by that, it cannot be; first the box of all of them, then each box
+    # (the agent's half width taken off the boxes and the rest added to the bodies: the same
+    # test but for rounding, which the margin covers)
+    grown = packed + (radius + 0.3 + BOX_MARGIN)
+    row, other = np.nonzero(_inside(grown[:, None], (span - half_width[searching])[..., None]))
+    agent = searching[row]  # (pairs,)
     offset = others_z[other] - (here[searching, 0] + 1j * here[searching, 1])[row]
     along = (offset * np.exp(-1j * heading[searching])[row]).real
-    is_candidate = (
-        (np.bincount(pair, minlength=row.size) > 0)
-        & (np.abs(offset) < LOOK_AHEAD * PATH_SPACING + 5)
+    keep = np.flatnonzero(
+        (np.abs(offset) < LOOK_AHEAD * PATH_SPACING + 5)
         & (along > -5.0)
         & ~is_self.reshape(-1)[agent * num_others + other]
     )
-    keep = np.flatnonzero(is_candidate)
-    if keep.size == 0:
-        return gap, leader
     row, other, agent = row[keep], other[keep], agent[keep]
-    is_kept = is_candidate[pair]
-    pair, box = (np.cumsum(is_candidate) - 1)[pair[is_kept]], box[is_kept]
+    grown = packed[:, other] + (half_width[agent] + radius[other] + 0.3 + BOX_MARGIN)
+    pair, box = np.nonzero(_inside(grown[..., None], ahead_boxes[:, row]))  # (pair_boxes,)
+    if pair.size == 0:
+        return gap, leader
+    is_near = np.bincount(pair, minlength=row.size) > 0  # the pairs near a box, alone
+    near = np.flatnonzero(is_near)
+    row, other, agent = row[near], other[near], agent[near]
+    pair = (np.cumsum(is_near) - 1)[pair]
     # the distance to every point of the boxes a body is near, inf elsewhere: (pairs, LOOK_AHEAD)
     point = (start[row[pair]] + CHUNK * box)[:, None] + np.arange(CHUNK)  # (pair_boxes, CHUNK)
     np.minimum(point, num_points - 1, out=point)
-    distance = np.full((keep.size, LOOK_AHEAD // CHUNK, CHUNK), np.inf)
+    distance = np.full((row.size, LOOK_AHEAD // CHUNK, CHUNK), np.inf)
     distance[pair, box] = np.abs(
         paths.complex_points.reshape(-1)[agent[pair, None] * num_points + point]
         - others_z[other[pair], None]
     )
-    distance = distance.reshape(keep.size, LOOK_AHEAD)
+    distance = distance.reshape(row.size, LOOK_AHEAD)
     nearest = distance.argmin(axis=1)  # points past the agent's (the first of equals)
     lateral = distance.min(axis=1)
     start = start[row]
