@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-_EPS = 1e-9
+MIN_SEGMENT_LENGTH = 1e-9  # [m] the shortest segment length divided by
 
 
 def _as_polyline(poly: np.ndarray) -> np.ndarray:
@@ -48,8 +48,25 @@ def resample(poly: np.ndarray, spacing: float) -> np.ndarray:
     s_cum = arc_length(poly)
     total = s_cum[-1]
     num = max(1, int(np.ceil(total / spacing - 1e-9)))
-    s = np.linspace(0.0, total, num + 1)
-    return np.stack([np.interp(s, s_cum, poly[:, 0]), np.interp(s, s_cum, poly[:, 1])], axis=1)
+    s = _even(total, num)
+    out = np.empty((num + 1, 2))
+    out[:, 0] = np.interp(s, s_cum, poly[:, 0])
+    out[:, 1] = np.interp(s, s_cum, poly[:, 1])
+    return out
+
+
+def _even(total: float, num: int) -> np.ndarray:
+    """`np.linspace(0.0, total, num + 1)` for `total` >= 0 and `num` >= 1 (the same numbers, without
+    its general set-up)."""
+    s = np.arange(num + 1, dtype=float)
+    step = total / num
+    if step == 0:  # (as linspace: denormal steps)
+        s /= num
+        s *= total
+    else:
+        s *= step
+    s[-1] = total
+    return s
 
 
 def densify(poly: np.ndarray, max_spacing: float) -> np.ndarray:
@@ -80,7 +97,7 @@ def interpolate(
     s = np.asarray(s, dtype=float)
     seg = np.clip(np.searchsorted(s_cum, s, side="right") - 1, 0, len(poly) - 2)
     start, end = poly[seg], poly[seg + 1]
-    seg_len = np.maximum(s_cum[seg + 1] - s_cum[seg], _EPS)
+    seg_len = np.maximum(s_cum[seg + 1] - s_cum[seg], MIN_SEGMENT_LENGTH)
     t = (s - s_cum[seg]) / seg_len
     delta_x, delta_y = end[..., 0] - start[..., 0], end[..., 1] - start[..., 1]
     xy = np.stack([start[..., 0] + t * delta_x, start[..., 1] + t * delta_y], axis=-1)
@@ -98,7 +115,7 @@ def segment_projection(
     points, start, end = np.asarray(points, float), np.asarray(start, float), np.asarray(end, float)
     # one coordinate at a time: long inner loops instead of pairs
     delta_x, delta_y = end[..., 0] - start[..., 0], end[..., 1] - start[..., 1]
-    seg_len = np.maximum(np.sqrt(delta_x * delta_x + delta_y * delta_y), _EPS)
+    seg_len = np.maximum(np.sqrt(delta_x * delta_x + delta_y * delta_y), MIN_SEGMENT_LENGTH)
     rel_x, rel_y = points[..., 0] - start[..., 0], points[..., 1] - start[..., 1]
     along = (rel_x * delta_x + rel_y * delta_y) / seg_len
     lateral = (delta_x * rel_y - delta_y * rel_x) / seg_len
@@ -111,7 +128,10 @@ def stretch_near(poly: np.ndarray, points: np.ndarray, margin: float) -> np.ndar
     """The stretch of `poly` whose points lie within `margin` [m] of the bounding box of `points`
     `(N, 2)`, one point beyond at either end (the whole polyline when none does, or when that
     leaves fewer than two points): keeps projection onto a long route cheap."""
-    low, high = points.min(0) - margin, points.max(0) + margin
+    if len(points) == 1:
+        low, high = points[0] - margin, points[0] + margin
+    else:
+        low, high = points.min(0) - margin, points.max(0) + margin
     x, y = poly[:, 0], poly[:, 1]
     near = np.flatnonzero((x >= low[0]) & (x <= high[0]) & (y >= low[1]) & (y <= high[1]))
     if len(near) == 0:
