@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from enum import IntEnum
 from functools import cached_property
 
 import numpy as np
@@ -21,7 +20,13 @@ from scipy.spatial import cKDTree
 from tpp.errors import SceneError
 from tpp.geometry import wrap_angle
 from tpp.maps.drivable import DrivableField, crosswalk_shapes, crosswalks_on_road
-from tpp.maps.polyline import arc_length, dedupe, densify, segment_projection
+from tpp.maps.polyline import (
+    MIN_SEGMENT_LENGTH,
+    arc_length,
+    dedupe,
+    densify,
+    segment_projection,
+)
 
 MAX_SPACING = 2.0  # [m] the longest centreline segment kept
 DRIVABLE_GROWTH = 0.05  # [m] the default drivable area is grown by this so adjacent lanes merge
@@ -38,11 +43,14 @@ _NEIGHBOUR_HEADING = math.radians(20.0)
 
 @dataclass(frozen=True)
 class _CandidateGrid:
-    """Candidate segments per grid cell: `candidates` `(nx, ny, k)`, and `radius` `(nx, ny)` the
-    distance from the cell centre to its k-th nearest segment midpoint [m] (every segment whose
-    midpoint is closer is a candidate)."""
+    """Candidate segments per grid cell, the cells of `shape` `(nx, ny)` flat (cell = ix * ny +
+    iy) from the corner `origin_x`, `origin_y` [m]: `candidates` `(nx * ny, k)`, and `radius`
+    `(nx * ny,)` the distance from the cell centre to its k-th nearest segment midpoint [m]
+    (every segment whose midpoint is closer is a candidate)."""
 
-    origin: np.ndarray
+    origin_x: float
+    origin_y: float
+    shape: tuple[int, int]
     candidates: np.ndarray
     radius: np.ndarray
     half_diagonal: float
@@ -59,25 +67,28 @@ class _CandidateGrid:
         distance, candidates = tree.query(centres, k=k)
         distance = distance.reshape(len(centres), k)
         return _CandidateGrid(
-            origin=low,
-            candidates=candidates.reshape(*shape, k).astype(np.int32),
-            radius=distance[:, -1].reshape(shape),
+            origin_x=float(low[0]),
+            origin_y=float(low[1]),
+            shape=(int(shape[0]), int(shape[1])),
+            candidates=candidates.reshape(len(centres), k).astype(np.int32),
+            radius=distance[:, -1].copy(),
             half_diagonal=GRID_CELL * math.sqrt(0.5),
         )
 
     def lookup(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Candidates `(N, k)` and radius `(N,)` of each point's cell; points off the grid get
-        radius 0 (so the caller falls back to a tree query)."""
-        num_x, num_y = self.radius.shape
+        radius 0 (so the caller falls back to a tree query) and the first cell's candidates."""
+        num_x, num_y = self.shape
         # one coordinate at a time; negative indices wrap to huge unsigned ones
-        index_x = np.floor((points[:, 0] - self.origin[0]) / GRID_CELL).astype(np.intp)
-        index_y = np.floor((points[:, 1] - self.origin[1]) / GRID_CELL).astype(np.intp)
+        index_x = np.floor((points[:, 0] - self.origin_x) / GRID_CELL).astype(np.intp)
+        index_y = np.floor((points[:, 1] - self.origin_y) / GRID_CELL).astype(np.intp)
         inside = (index_x.view(np.uintp) < num_x) & (index_y.view(np.uintp) < num_y)
-        cell = np.minimum(np.maximum(index_x, 0), num_x - 1) * num_y + np.minimum(
-            np.maximum(index_y, 0), num_y - 1
-        )
-        radius = np.where(inside, self.radius.reshape(-1)[cell], 0.0)
-        return self.candidates.reshape(num_x * num_y, -1)[cell], radius
+        index_x *= num_y
+        cell = np.add(index_x, index_y, out=index_x)
+        if not inside.all():
+            cell[~inside] = 0
+            return self.candidates.take(cell, axis=0), np.where(inside, self.radius.take(cell), 0.0)
+        return self.candidates.take(cell, axis=0), self.radius.take(cell)
 
 
 @dataclass(frozen=True)
@@ -99,20 +110,33 @@ class LaneProjection:
     heading_error: np.ndarray
 
 
-class _SEG(IntEnum):
-    """The columns of `LaneMap._segments`, one row per centreline segment: its start `X`, `Y`
-    and end `END_X`, `END_Y` [m], unit direction `DIR_X`, `DIR_Y`, `LENGTH` [m], `HEADING`
-    [rad] and the arc length `S` [m] of its start on its lane."""
+class _SEG:
+    """The rows of `LaneMap._segments`, one column per centreline segment: its start `X`, `Y`
+    [m], unit direction `DIR_X`, `DIR_Y`, `LENGTH` [m], `HEADING` [rad], the step `DX`, `DY` to
+    its end [m], `SPAN` its length at least `MIN_SEGMENT_LENGTH` (as
+    `segment_projection` takes it), the arc length `S` [m] of its start on its lane,
+    `SAFE_LENGTH` its length at least 1e-9 m, and `NORMAL_X`, `NORMAL_Y` its unit left normal.
+    The rows a candidate search reads come first. Plain ints, not an `IntEnum`: they index arrays
+    in every lookup, where an enum member costs a lookup and a conversion each time."""
 
     X = 0
     Y = 1
-    END_X = 2
-    END_Y = 3
-    DIR_X = 4
-    DIR_Y = 5
-    LENGTH = 6
-    HEADING = 7
-    S = 8
+    DIR_X = 2
+    DIR_Y = 3
+    LENGTH = 4
+    HEADING = 5
+    DX = 6
+    DY = 7
+    SPAN = 8
+    S = 9
+    SAFE_LENGTH = 10
+    NORMAL_X = 11
+    NORMAL_Y = 12
+    COUNT = 13
+
+
+_NUM_SEARCH_ROWS = _SEG.HEADING + 1  # the rows of `_SEG` a candidate search reads
+_NUM_PROJECTION_ROWS = _SEG.S + 1  # ... and a projection
 
 
 MAX_KEPT_PATHS = 4096  # lane paths a map keeps (`LaneMap.path_through`)
@@ -153,11 +177,7 @@ class LaneMap:
     _seg_key: np.ndarray = field(init=False, repr=False, compare=False)
     _lane_key: np.ndarray = field(init=False, repr=False, compare=False)
     _half_seg_max: float = field(init=False, repr=False, compare=False)
-    _seg_x: np.ndarray = field(init=False, repr=False, compare=False)
-    _seg_y: np.ndarray = field(init=False, repr=False, compare=False)
-    _dir_x: np.ndarray = field(init=False, repr=False, compare=False)
-    _dir_y: np.ndarray = field(init=False, repr=False, compare=False)
-    _segments: np.ndarray = field(init=False, repr=False, compare=False)  # (S, len(_SEG))
+    _segments: np.ndarray = field(init=False, repr=False, compare=False)  # (_SEG.COUNT, S)
     _lane_span: np.ndarray = field(init=False, repr=False, compare=False)  # (L, 2) first, last seg
     _lane_reach: np.ndarray = field(init=False, repr=False, compare=False)  # (L, 2) key, length
 
@@ -220,26 +240,27 @@ class LaneMap:
         set_(self, "lane_num_segs", num_segs)
         set_(self, "seg_tree", cKDTree(0.5 * (seg_start + seg_end)))
         unit = delta / np.maximum(self.seg_length, 1e-9)[:, None]
-        set_(self, "_seg_x", seg_start[:, 0].copy())
-        set_(self, "_seg_y", seg_start[:, 1].copy())
-        set_(self, "_dir_x", unit[:, 0].copy())
-        set_(self, "_dir_y", unit[:, 1].copy())
         set_(self, "_lengths", lengths)
         set_(self, "_seg_key", seg_s + lane_key[seg_lane])
         set_(self, "_lane_key", lane_key)
         set_(self, "_half_seg_max", 0.5 * float(self.seg_length.max()))
-        columns = {
+        step_x, step_y = seg_end[:, 0] - seg_start[:, 0], seg_end[:, 1] - seg_start[:, 1]
+        rows = {
             _SEG.X: seg_start[:, 0],
             _SEG.Y: seg_start[:, 1],
-            _SEG.END_X: seg_end[:, 0],
-            _SEG.END_Y: seg_end[:, 1],
             _SEG.DIR_X: unit[:, 0],
             _SEG.DIR_Y: unit[:, 1],
             _SEG.LENGTH: self.seg_length,
             _SEG.HEADING: self.seg_heading,
+            _SEG.DX: step_x,
+            _SEG.DY: step_y,
+            _SEG.SPAN: np.maximum(np.sqrt(step_x * step_x + step_y * step_y), MIN_SEGMENT_LENGTH),
             _SEG.S: seg_s,
+            _SEG.SAFE_LENGTH: np.maximum(self.seg_length, 1e-9),
+            _SEG.NORMAL_X: -np.sin(self.seg_heading),
+            _SEG.NORMAL_Y: np.cos(self.seg_heading),
         }
-        set_(self, "_segments", np.stack([columns[c] for c in _SEG], axis=1))
+        set_(self, "_segments", np.stack([rows[row] for row in range(_SEG.COUNT)]))
         first_seg = self.lane_first_seg
         set_(self, "_lane_span", np.stack([first_seg, first_seg + num_segs - 1], axis=1))
         set_(self, "_lane_reach", np.stack([lane_key, lengths], axis=1))
@@ -371,16 +392,18 @@ class LaneMap:
             empty = np.zeros(0)
             return LaneProjection(np.zeros(0, int), empty, empty, empty, empty, empty)
         num_segs = len(self.seg_lane)
-        rows = np.arange(num_points)
         k = num_candidates
         grid = self._candidate_grid if num_candidates == NUM_CANDIDATES else None
         if grid is not None:  # first round from the precomputed grid: no tree query
             cand, radius = grid.lookup(points)
             best_seg, best_cost = self._best_segments(points, headings, cand)
             # exact when no segment outside the cell's candidates can beat `cost`
-            rows = rows[best_cost + self._half_seg_max + grid.half_diagonal >= radius]
+            rows = np.flatnonzero(best_cost + self._half_seg_max + grid.half_diagonal >= radius)
+            if not len(rows):
+                return self._projection_on(points, headings, best_seg)
             k *= 4
         else:
+            rows = np.arange(num_points)
             best_seg = np.zeros(num_points, dtype=int)
             best_cost = np.zeros(num_points)
         while len(rows):
@@ -412,34 +435,43 @@ class LaneMap:
         self, points: np.ndarray, headings: np.ndarray | None, cand: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """The best of candidate segments `cand (N, k)` per point, and its cost."""
-        at = self._segments[cand]  # (N, k, len(_SEG))
-        rel_x = points[:, 0, None] - at[..., _SEG.X]  # (N, k)
-        rel_y = points[:, 1, None] - at[..., _SEG.Y]
-        dir_x, dir_y = at[..., _SEG.DIR_X], at[..., _SEG.DIR_Y]
-        along = np.minimum(np.maximum(rel_x * dir_x + rel_y * dir_y, 0.0), at[..., _SEG.LENGTH])
-        cost = np.hypot(rel_x - along * dir_x, rel_y - along * dir_y)
+        at = self._segments[:_NUM_SEARCH_ROWS].take(cand, axis=1)  # (rows, N, k)
+        rel = points.T[:, :, None] - at[_SEG.X : _SEG.Y + 1]  # (2, N, k) [x, y] from the start
+        direction = at[_SEG.DIR_X : _SEG.DIR_Y + 1]
+        product = rel * direction
+        along = np.add(product[0], product[1], out=product[0])
+        along = np.minimum(np.maximum(along, 0.0), at[_SEG.LENGTH])
+        rel -= np.multiply(along, direction, out=product)  # from the closest point
+        cost = np.hypot(rel[0], rel[1])
         if headings is not None:
-            err = np.abs((headings[:, None] - at[..., _SEG.HEADING] + np.pi) % (2 * np.pi) - np.pi)
+            err = np.abs((headings[:, None] - at[_SEG.HEADING] + np.pi) % (2 * np.pi) - np.pi)
             cost += HEADING_WEIGHT * err
-        pick = np.argmin(cost, axis=1)
-        rows = np.arange(len(points))
-        return cand[rows, pick], cost[rows, pick]
+        best = cost.argmin(axis=1)
+        best += np.arange(0, cost.size, cost.shape[1])  # flat indices
+        return cand.take(best), cost.take(best)
 
     def _projection_on(
         self, points: np.ndarray, headings: np.ndarray | None, seg: np.ndarray
     ) -> LaneProjection:
-        at = self._segments[seg]  # (N, len(_SEG))
-        t, distance, lateral = segment_projection(
-            points, at[:, _SEG.X : _SEG.Y + 1], at[:, _SEG.END_X : _SEG.END_Y + 1]
-        )
-        lane_heading = at[:, _SEG.HEADING]
+        at = self._segments[:_NUM_PROJECTION_ROWS].take(seg, axis=1)  # (rows, N)
+        # `segment_projection` onto each point's segment, from the segment's rows
+        step, span = at[_SEG.DX : _SEG.DY + 1], at[_SEG.SPAN]
+        rel = points.T - at[_SEG.X : _SEG.Y + 1]  # (2, N) [x, y] from the start
+        product = rel * step  # [x dx, y dy]
+        along = (product[0] + product[1]) / span
+        np.multiply(step, rel[::-1], out=product)  # [dx y, dy x]
+        lateral = (product[0] - product[1]) / span
+        t = np.minimum(np.maximum(along / span, 0.0), 1.0)
+        rel -= t * step  # from the closest point
+        distance = np.hypot(rel[0], rel[1])
+        lane_heading = at[_SEG.HEADING]
         if headings is None:
             heading_error = np.zeros(len(points))
         else:
             heading_error = wrap_angle(headings - lane_heading)
         return LaneProjection(
-            lane=self.seg_lane[seg],
-            s=at[:, _SEG.S] + t * at[:, _SEG.LENGTH],
+            lane=self.seg_lane.take(seg),
+            s=at[_SEG.S] + t * at[_SEG.LENGTH],
             offset=lateral,
             distance=distance,
             lane_heading=lane_heading,
@@ -461,18 +493,31 @@ class LaneMap:
             offset = np.broadcast_to(offset, lane.shape)
         if lane.size and (lane.min() < 0 or lane.max() >= self.num_lanes):
             raise IndexError(f"lane index out of range [0, {self.num_lanes})")
-        span, reach = self._lane_span[lane], self._lane_reach[lane]  # (N, 2) each
-        key = reach[:, 0] + np.minimum(np.maximum(s, 0.0), reach[:, 1])
-        seg = self._seg_key.searchsorted(key, side="right") - 1
-        seg = np.minimum(np.maximum(seg, span[:, 0]), span[:, 1])
-        at = self._segments[seg]  # (N, len(_SEG))
-        t = (s - at[:, _SEG.S]) / np.maximum(at[:, _SEG.LENGTH], 1e-9)
-        heading = at[:, _SEG.HEADING]
-        # one coordinate at a time: long inner loops instead of pairs
-        x0, y0 = at[:, _SEG.X], at[:, _SEG.Y]
-        x = x0 + t * (at[:, _SEG.END_X] - x0) + offset * -np.sin(heading)
-        y = y0 + t * (at[:, _SEG.END_Y] - y0) + offset * np.cos(heading)
+        x, y, heading = self.pose_xy(lane, s, offset)
         return np.stack([x, y], axis=1), heading
+
+    def pose_xy(
+        self, lane: np.ndarray, s: np.ndarray, offset: np.ndarray | float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`pose_at` for valid lane indices `lane` and arc lengths `s` [m] and offsets [m] of
+        broadcastable shapes, unchecked: `x`, `y` [m] and the lane heading [rad], each of the
+        broadcast shape."""
+        span, reach = self._lane_span.take(lane, axis=0), self._lane_reach.take(lane, axis=0)
+        key = reach[..., 0] + np.minimum(np.maximum(s, 0.0), reach[..., 1])
+        seg = self._seg_key.searchsorted(key, side="right") - 1
+        seg = np.minimum(np.maximum(seg, span[..., 0]), span[..., 1])
+        at = self._segments.take(seg, axis=1)  # (_SEG.COUNT, ...)
+        t = (s - at[_SEG.S]) / at[_SEG.SAFE_LENGTH]
+        x = at[_SEG.X] + t * at[_SEG.DX] + offset * at[_SEG.NORMAL_X]
+        y = at[_SEG.Y] + t * at[_SEG.DY] + offset * at[_SEG.NORMAL_Y]
+        return x, y, at[_SEG.HEADING]
+
+    @cached_property
+    def neighbours(self) -> np.ndarray:
+        """`(num_lanes, 3)` each lane, its left and its right neighbour (-1: none)."""
+        table = np.stack([np.arange(self.num_lanes), self.left, self.right], axis=1)
+        table.setflags(write=False)
+        return table
 
     @cached_property
     def drivable_field(self):
