@@ -140,6 +140,7 @@ class CostWeights:
     wrong_way: float = 50.0  # per metre driven against the lane one is in (`against_lane_speed`)
     progress: float = 1.0
     speed: float = 0.5
+    overspeed: float = 5.0  # on the speed above the limit, beside `speed` (which is symmetric)
     accel: float = 0.05
     jerk: float = 0.01
     lat_accel: float = 0.1

@@ -125,6 +125,21 @@ def test_each_stage_is_summed_over_its_own_length():
         assert costs.terms["progress"][k][0, 0] == pytest.approx(-12.0 * num_steps * DT)
 
 
+@pytest.mark.parametrize("speed, over", [(12.0, 0.0), (15.0, 0.0), (17.0, 2.0)])
+def test_the_overspeed_term_charges_only_the_speed_above_the_limit(speed, over):
+    """Constant speed: the overspeed term is steps x dt x the squared excess over the limit, 0 at
+    or under it, while the speed term is symmetric."""
+    scene = Scene(ego=EgoState(0.0, 0.0, speed, 0.0), agents=Agents.empty(), speed_limit=15.0)
+    paths = path_segments(np.zeros((1, 2)), scene.ego.array, 20)
+    tree = tree_of(paths, np.array([0.0]), (10, 10))
+    costs = stage_costs(
+        scene, tree, ConstantVelocityPredictor().predict(scene, tree), CostWeights()
+    )
+    for k in range(2):
+        assert costs.terms["overspeed"][k][0, 0] == pytest.approx(10 * DT * over**2)
+        assert costs.terms["speed"][k][0, 0] == pytest.approx(10 * DT * (speed - 15.0) ** 2)
+
+
 @pytest.mark.parametrize("ego_accel", [0.0, 1.5, -3.0])
 def test_the_jerk_term_charges_the_step_from_the_egos_acceleration(ego_accel):
     """A first-stage node that starts at another acceleration than the ego drives at pays the

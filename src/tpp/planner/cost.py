@@ -48,6 +48,7 @@ TERM_NAMES = (
     "wrong_way",
     "progress",
     "speed",
+    "overspeed",
     "accel",
     "jerk",
     "lat_accel",
@@ -142,6 +143,7 @@ def _equal_stage_terms(
     return {
         **_map_terms(scene, ego, dt, weights.offroad_margin),
         "speed": ((ego[..., State.V] - scene.speed_limit) ** 2).sum(-1) * dt,
+        "overspeed": (np.maximum(ego[..., State.V] - scene.speed_limit, 0.0) ** 2).sum(-1) * dt,
         "accel": integral("accel"),
         "jerk": integral("jerk"),
         "lat_accel": integral("lat_accel"),
