@@ -21,8 +21,7 @@ nearest to it), else the straightest.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from enum import IntEnum
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -30,11 +29,10 @@ import numpy as np
 from tpp.config import SamplerConfig
 from tpp.dynamics import HEADING_SPEED
 from tpp.errors import SceneError
-from tpp.geometry import wrap_angle
 from tpp.maps.polyline import (
+    MIN_SEGMENT_LENGTH,
     arc_length,
     dedupe,
-    interpolate,
     resample,
     segment_projection,
     stretch_near,
@@ -56,6 +54,7 @@ ROUTE_SPACING = 1.0  # [m] the route is resampled at this spacing for its childr
 ROUTE_TANGENT_SPAN = 4.0  # [m] a route child's heading is the route's over this much of it
 ROUTE_RETURN_TIME = 3.0  # [s] a route child returns from its parent's offset to the route in this
 ROUTE_FORK_LENGTH = 20.0  # [m] of each successor lane compared with the route at a fork
+_X, _Y, _V, _YAW = (int(column) for column in State)  # `State`, as plain ints (see `_Q`)
 
 
 def sample_tree(
@@ -81,30 +80,29 @@ def sample_tree(
     else:
         root = np.array(scene_or_root, dtype=float)
     _check_root(root)
-    rng = np.random.default_rng(config.seed)
+    limits = config.limits
+    draws = _Draws(config.seed)
     parents = root[None]
-    parent_accel = np.clip([accel], -config.limits.max_decel, config.limits.max_accel)
+    parent_accel = np.array([min(max(accel, -limits.max_decel), limits.max_accel)], dtype=float)
     route_path = RoutePath.near(route, root, config)
     stages = []
     start_step = 0  # stage k starts after the earlier stages' steps
-    for num_steps, max_children in zip(config.stage_steps, config.stage_max_children):
-        tables = _tables(config, num_steps)
-        start_time = start_step * config.dt
+    for tables, max_children in _stage_tables(config):
         stage = _sample_stage(
             parents,
-            start_time,
+            start_step * config.dt,
             max_children,
             config,
             tables,
             lane_map,
             route,
-            rng,
+            draws,
             parent_accel,
             route_path,
         )
         stages.append(stage)
         parents, parent_accel = stage.states[:, -1], stage.accel[:, -1]
-        start_step += num_steps
+        start_step += tables.num_steps
     return EgoTree(root=root, stages=tuple(stages), dt=config.dt)
 
 
@@ -116,11 +114,40 @@ def sample_scene_tree(scene, config: SamplerConfig) -> EgoTree:
 def _check_root(root: np.ndarray) -> None:
     if root.shape != (len(State),):
         raise SceneError(f"root state must have shape (4,) [x, y, v, yaw], got {root.shape}")
+    if np.isfinite(root).all() and root[State.V] >= 0:
+        return
     for column in State:
         if not np.isfinite(root[column]):
             raise SceneError(f"root state {column.name.lower()} must be finite, got {root[column]}")
-    if root[State.V] < 0:
-        raise SceneError(f"root state v (speed) must be >= 0 (no reversing), got {root[State.V]}")
+    raise SceneError(f"root state v (speed) must be >= 0 (no reversing), got {root[State.V]}")
+
+
+_STREAM_LENGTH = 1 << 14  # uniform draws made once per seed (`_Draws`)
+
+
+class _Draws:
+    """The uniform draws of `np.random.default_rng(seed).random`, handed out in order: the same
+    numbers as successive `random(shape)` calls of one generator (each double takes one draw of
+    its stream), read from the first `_STREAM_LENGTH` of the seed's stream, made once."""
+
+    def __init__(self, seed) -> None:
+        self.seed = seed
+        self.used = 0
+
+    def next(self, shape: tuple[int, int]) -> np.ndarray:
+        """The next `shape[0] * shape[1]` draws as `shape` (read-only)."""
+        start, count = self.used, shape[0] * shape[1]
+        self.used += count
+        if isinstance(self.seed, int) and start + count <= _STREAM_LENGTH:
+            return _stream(self.seed)[start : start + count].reshape(shape)
+        return np.random.default_rng(self.seed).random(start + count)[start:].reshape(shape)
+
+
+@lru_cache(maxsize=8)
+def _stream(seed: int) -> np.ndarray:
+    stream = np.random.default_rng(seed).random(_STREAM_LENGTH)
+    stream.setflags(write=False)
+    return stream
 
 
 @dataclass(frozen=True)
@@ -128,18 +155,23 @@ class _Tables:
     """Arrays that depend on the configuration and the stage's length only. K = the stage's
     steps + 1."""
 
+    num_steps: int
     dt: float  # [s]
     duration: float  # [s]
     t: np.ndarray  # (K,) times within a stage
     basis: np.ndarray  # (3K, 3): response of position|velocity|accel to [p1 - p0, v0, v1]
     return_basis: np.ndarray  # (2, 2, K, 1): offset|rate of a route child's offset to [d0, d0']
     route_accel: np.ndarray  # (F,) `SamplerConfig.route_accels`
-    route_accel_change: np.ndarray  # (K - 1, 1) [m/s^2] how far ROUTE_JERK moves them by each step
+    route_accel_change: np.ndarray  # (K - 1, 1, 1) [m/s^2] ROUTE_JERK's change by each step
+    straight_decel: np.ndarray  # (2,) [m/s^2] the straight children's: 0 and `max_decel`
+    straight_half_decel: np.ndarray  # (2,) half of it
     grid_accel: np.ndarray  # (G,) grid acceleration of each grid terminal
     grid_yaw_rate: np.ndarray  # (G,)
+    grid_speed_change: np.ndarray  # (G,) [m/s] grid_accel * duration
+    grid_yaw_change: np.ndarray  # (G,) [rad] grid_yaw_rate * duration
+    grid_sin_yaw_change: np.ndarray  # (G,)
     step_speed_gain: np.ndarray  # (A, n): accel * i * dt, i = 0..n-1 (start speed of each step)
-    step_cos: np.ndarray  # (n, W): cos(yaw_rate * i * dt) * dt
-    step_sin: np.ndarray  # (n, W)
+    step_cos_sin: np.ndarray  # (n, 2W): [cos | sin](yaw_rate * i * dt) * dt
     is_grid_candidate: np.ndarray  # (G,) false for accel 0 and yaw rate 0 (constant velocity)
     lane_kind: np.ndarray  # (L,) own / left / right lane of each lane terminal
     lane_delta: np.ndarray  # (L,) speed change [m/s]
@@ -154,6 +186,22 @@ def _tables(config: SamplerConfig, num_steps: int) -> _Tables:
         return _cached_tables.__wrapped__(config, num_steps)
 
 
+def _stage_tables(config: SamplerConfig) -> tuple[tuple[_Tables, int], ...]:
+    """Each stage's tables and children kept per node."""
+    try:
+        return _cached_stage_tables(config)
+    except TypeError:
+        return _cached_stage_tables.__wrapped__(config)
+
+
+@lru_cache(maxsize=16)
+def _cached_stage_tables(config: SamplerConfig) -> tuple[tuple[_Tables, int], ...]:
+    return tuple(
+        (_tables(config, num_steps), max_children)
+        for num_steps, max_children in zip(config.stage_steps, config.stage_max_children)
+    )
+
+
 @lru_cache(maxsize=16)
 def _cached_tables(config: SamplerConfig, num_steps: int) -> _Tables:
     dt = config.dt
@@ -166,6 +214,7 @@ def _cached_tables(config: SamplerConfig, num_steps: int) -> _Tables:
     yaw_rates = np.asarray(config.yaw_rates, dtype=float)
     steps = np.arange(num_steps) * dt
     grid_accel, grid_yaw_rate = (a.ravel() for a in np.meshgrid(accels, yaw_rates, indexing="ij"))
+    decel = np.array([0.0, config.limits.max_decel])
 
     deltas = np.asarray(config.lane_speed_deltas, dtype=float)
     offsets = np.asarray(config.lane_offsets, dtype=float)
@@ -178,23 +227,62 @@ def _cached_tables(config: SamplerConfig, num_steps: int) -> _Tables:
             delta.append(deltas)
             offset.append(np.zeros(deltas.size))
     return _Tables(
+        num_steps=num_steps,
         dt=dt,
         duration=duration,
         t=t,
         basis=basis,
         return_basis=hermite_basis(ROUTE_RETURN_TIME, t)[:2, :2, :, None].copy(),
         route_accel=np.asarray(config.route_accels, dtype=float),
-        route_accel_change=ROUTE_JERK * dt * np.arange(1, num_steps + 1)[:, None],
+        route_accel_change=ROUTE_JERK * dt * np.arange(1, num_steps + 1)[:, None, None],
+        straight_decel=decel,
+        straight_half_decel=0.5 * decel,
         grid_accel=grid_accel,
         grid_yaw_rate=grid_yaw_rate,
+        grid_speed_change=grid_accel * duration,
+        grid_yaw_change=grid_yaw_rate * duration,
+        grid_sin_yaw_change=np.sin(grid_yaw_rate * duration),
         step_speed_gain=accels[:, None] * steps,
-        step_cos=np.cos(steps[:, None] * yaw_rates) * dt,
-        step_sin=np.sin(steps[:, None] * yaw_rates) * dt,
+        step_cos_sin=np.concatenate(
+            [np.cos(steps[:, None] * yaw_rates) * dt, np.sin(steps[:, None] * yaw_rates) * dt],
+            axis=1,
+        ),
         is_grid_candidate=~((grid_accel == 0.0) & (grid_yaw_rate == 0.0)),
         lane_kind=np.concatenate(kind),
         lane_delta=np.concatenate(delta),
         lane_offset=np.concatenate(offset),
     )
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where a stage's candidates sit: `columns` `(P, C)` the column of each parent's candidate
+    in the stage's `(_Q.COUNT, K, 2P + P * S + P * F)` array of candidate quantities (the
+    straight children, then the splines, then the route children, parent-major in each), and
+    `is_first` `(C,)` the candidates kept before any other (the straight and the route ones)."""
+
+    columns: np.ndarray
+    is_first: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _layout(num_parents: int, num_spline: int, num_route: int) -> _Layout:
+    num_first = NUM_STRAIGHT * num_parents
+    columns = np.concatenate(
+        [
+            np.arange(num_first).reshape(num_parents, NUM_STRAIGHT),
+            num_first + np.arange(num_parents * num_spline).reshape(num_parents, num_spline),
+            num_first
+            + num_parents * num_spline
+            + np.arange(num_parents * num_route).reshape(num_parents, num_route),
+        ],
+        axis=1,
+    )
+    is_first = np.zeros(NUM_STRAIGHT + num_spline + num_route, bool)
+    is_first[:NUM_STRAIGHT] = is_first[NUM_STRAIGHT + num_spline :] = True
+    columns.setflags(write=False)
+    is_first.setflags(write=False)
+    return _Layout(columns, is_first)
 
 
 def _sample_stage(
@@ -205,7 +293,7 @@ def _sample_stage(
     tables: _Tables,
     lane_map,
     route: np.ndarray | None,
-    rng: np.random.Generator,
+    draws: _Draws,
     parent_accel: np.ndarray,
     route_path: RoutePath | None,
 ) -> EgoStage:
@@ -215,89 +303,110 @@ def _sample_stage(
     follow (None: no route children).
 
     Candidates are handled in each parent's frame (origin at its position, x along its heading):
-    `along`, `side` positions, heading relative to the parent's.
+    `along`, `side` positions, heading relative to the parent's. Each family fills its own array
+    of quantities `(_Q.COUNT, K, candidates)`; joined, the splines' and the route children's
+    limits are checked in one pass and the children are gathered from it in one take.
     """
     limits = config.limits
-    num_parents = len(parents)
-    x0, y0, v0, yaw0 = parents.T
-    cos0, sin0 = np.cos(yaw0), np.sin(yaw0)
-    straight = _straight(parents, tables, limits.max_decel)
-    is_straight_kept = np.empty((num_parents, NUM_STRAIGHT), bool)
-    is_straight_kept[:, 0] = v0 <= limits.max_speed
-    is_straight_kept[:, 1] = v0 > 0.0
+    num_parents, num_t = len(parents), len(tables.t)
+    frame = np.empty((6, num_parents))  # x, y, v, yaw, cos(yaw), sin(yaw) of each parent
+    frame[:4] = parents.T
+    _, _, v0, yaw0, cos0, sin0 = frame
+    np.cos(yaw0, out=cos0)
+    np.sin(yaw0, out=sin0)
+    num_grid = len(tables.grid_accel)
+    num_spline = num_grid + (len(tables.lane_kind) if lane_map is not None else 0)
+    num_route = len(tables.route_accel)
+    # columns of `values`: straight (P * 2), splines (P * S), route children (P * F)
+    first_spline = NUM_STRAIGHT * num_parents
+    first_route = first_spline + num_parents * num_spline
+    # each family into its own contiguous array (strided writes cost more than one copy)
+    straight = np.empty((_Q.COUNT, num_t, first_spline))
+    _straight(parents, tables, straight)
 
-    terminals, is_candidate = grid_terminals(parents, tables)
+    # the spline terminals (x, y, v, yaw), screened before fitting (a spline ends exactly there)
+    terminals = np.empty((4, num_parents, num_spline))
+    is_candidate = np.empty((num_parents, num_spline), bool)
+    _grid_terminals(parents, cos0, sin0, tables, terminals[:, :, :num_grid])
+    is_candidate[:, :num_grid] = tables.is_grid_candidate
     if lane_map is not None:
-        lane_terminals, is_lane_candidate = _lane_terminals(
-            parents, config, tables, lane_map, route
+        is_valid = _lane_terminals(
+            parents, config, tables, lane_map, route, terminals[:, :, num_grid:]
         )
-        terminals = np.concatenate([terminals, lane_terminals], axis=1)
-        is_candidate = np.concatenate([is_candidate, is_lane_candidate], axis=1)
-    dx, dy = terminals[..., State.X] - x0[:, None], terminals[..., State.Y] - y0[:, None]
-    along = cos0[:, None] * dx + sin0[:, None] * dy  # (P, C)
-    side = cos0[:, None] * dy - sin0[:, None] * dx
-    v1 = terminals[..., State.V]
-    # a spline ends exactly at its terminal: screen the terminals before fitting
-    straight_end = straight.end.reshape(num_parents, NUM_STRAIGHT, 3)  # local [along, side, v]
-    is_apart = (  # (P, NUM_STRAIGHT, C) from each straight child's end
-        (np.abs(along[:, None] - straight_end[..., 0, None]) >= DUPLICATE_DISTANCE)
+        is_candidate[:, num_grid:] = is_valid
+        if np.count_nonzero(is_valid) < is_valid.size:  # (fitted, then dropped: keep it finite)
+            np.copyto(
+                terminals[:, :, num_grid:], 0.0, where=~np.isfinite(terminals[:, :, num_grid:])
+            )
+    # boundary values of the splines in the parent's frame: [p1 - p0, v0, v1] x [along, side]
+    boundary = np.empty((3, 2, num_parents, num_spline))
+    delta = terminals[_X : _Y + 1] - frame[:2, :, None]  # (2, P, S) [dx, dy]
+    rotation = frame[4:6, :, None]  # (2, P, 1) [cos, sin]
+    product = rotation * delta  # [cos dx, sin dy]
+    along = np.add(product[0], product[1], out=boundary[0, 0])  # (P, S)
+    product = np.multiply(rotation, delta[::-1], out=product)  # [cos dy, sin dx]
+    side = np.subtract(product[0], product[1], out=boundary[0, 1])
+    boundary[1, 0] = v0[:, None]
+    boundary[1, 1] = 0.0
+    v1 = terminals[_V]
+    delta_yaw = terminals[_YAW] - yaw0[:, None]
+    np.multiply(v1, np.cos(delta_yaw), out=boundary[2, 0])
+    np.multiply(v1, np.sin(delta_yaw), out=boundary[2, 1])
+    straight_end = straight[_Q.ALONG : _Q.SPEED + 1 : 2, -1].reshape(2, -1, 2, 1)
+    is_apart = (  # (P, NUM_STRAIGHT, S) from each straight child's end [along, speed]
+        (np.abs(along[:, None] - straight_end[0]) >= DUPLICATE_DISTANCE)
         | (np.abs(side) >= DUPLICATE_DISTANCE)[:, None]
-        | (np.abs(v1[:, None] - straight_end[..., 2, None]) >= DUPLICATE_DISTANCE)
+        | (np.abs(v1[:, None] - straight_end[1]) >= DUPLICATE_DISTANCE)
     )
-    is_candidate &= (v1 <= limits.max_speed) & is_apart.all(axis=1)
-    owner, which = np.nonzero(is_candidate)
-    end = np.empty((2, len(owner)))
-    end[0], end[1] = along[owner, which], side[owner, which]
-    spline = _splines(
-        v0[owner],
-        yaw0[owner],
-        end,
-        v1[owner, which],
-        terminals[owner, which, State.YAW] - yaw0[owner],
-        config,
-        tables,
-    )
+    is_candidate &= v1 <= limits.max_speed
+    is_candidate &= is_apart[:, 0]
+    is_candidate &= is_apart[:, 1]
+    splines = np.empty((_Q.COUNT, num_t, first_route - first_spline))
+    spline_ok = _splines(boundary, yaw0, config, tables, splines)
 
-    followers = route_children(parents, parent_accel, route_path, config, tables)
-    num_route = len(config.route_accels)
-    num_spline = terminals.shape[1]
-    num_candidates = NUM_STRAIGHT + num_spline + num_route
-    is_feasible = np.zeros((num_parents, num_candidates), bool)
-    is_feasible[:, :NUM_STRAIGHT] = is_straight_kept
-    is_feasible[owner, NUM_STRAIGHT + which] = spline.is_feasible
-    is_feasible[:, NUM_STRAIGHT + num_spline :] = followers.is_feasible.reshape(num_parents, -1)
-    is_first = np.zeros(num_candidates, bool)  # kept before any other
-    is_first[:NUM_STRAIGHT] = is_first[NUM_STRAIGHT + num_spline :] = True
-    if config.selection == "spread":
-        end = np.zeros((num_parents, num_candidates, 3))
-        end[:, :NUM_STRAIGHT] = straight_end
-        end[owner, NUM_STRAIGHT + which] = spline.end
-        end[:, NUM_STRAIGHT + num_spline :] = followers.end.reshape(num_parents, num_route, 3)
-        keep = _select_spread(end, is_feasible, max_children, is_first)
+    route_block = np.empty((_Q.COUNT, num_t, num_parents * num_route))
+    if route_path is not None and num_route:
+        is_near = route_children(frame, parent_accel, route_path, config, tables, route_block)
     else:
-        keep = _select_random(is_feasible, max_children, rng, is_first)
+        route_block[:] = 0.0
+        is_near = np.zeros(num_parents, bool)
 
-    # column of the stacked [straight (P * 2), spline (N), route (P * F)] arrays of each
-    # (parent, candidate)
-    column = np.empty((num_parents, num_candidates), dtype=np.intp)
-    column[:, :NUM_STRAIGHT] = np.arange(num_parents * NUM_STRAIGHT).reshape(-1, NUM_STRAIGHT)
-    column[owner, NUM_STRAIGHT + which] = num_parents * NUM_STRAIGHT + np.arange(len(owner))
-    column[:, NUM_STRAIGHT + num_spline :] = (
-        num_parents * NUM_STRAIGHT + len(owner) + np.arange(num_parents * num_route)
-    ).reshape(num_parents, num_route)
+    num_candidates = NUM_STRAIGHT + num_spline + num_route
+    values = np.concatenate([straight, splines, route_block], axis=2)  # (_Q.COUNT, K, columns)
+    ok = _keeps_limits(values[:, :, first_spline:], config, tables.dt)
+    is_feasible = np.empty((num_parents, num_candidates), bool)
+    is_feasible[:, 0] = v0 <= limits.max_speed
+    is_feasible[:, 1] = v0 > 0.0
+    spline_feasible = is_feasible[:, NUM_STRAIGHT : NUM_STRAIGHT + num_spline]
+    np.logical_and(
+        ok[: num_parents * num_spline].reshape(num_parents, -1), is_candidate, out=spline_feasible
+    )
+    spline_feasible &= spline_ok.reshape(num_parents, -1)
+    np.logical_and(
+        ok[num_parents * num_spline :].reshape(num_parents, -1),
+        is_near[:, None],
+        out=is_feasible[:, NUM_STRAIGHT + num_spline :],
+    )
+    layout = _layout(num_parents, num_spline, num_route)
+    if config.selection == "spread":
+        end = values[_Q.ALONG : _Q.SPEED + 1, -1].take(layout.columns, axis=1)  # (3, P, C)
+        keep = _select_spread(end, is_feasible, max_children, layout.is_first)
+    else:
+        keys = draws.next(is_feasible.shape)
+        keep = _select_random(is_feasible, max_children, keys, layout.is_first)
+
     parent, candidate = np.nonzero(keep)
-    columns = column[parent, candidate]
-    stacked = np.concatenate([straight.values, spline.values, followers.values], axis=2)
-    picked = stacked[:, :, columns].transpose(0, 2, 1).copy()  # (len(_Q), num_nodes, K)
-
+    columns = layout.columns[parent, candidate]
+    picked = values.transpose(0, 2, 1)[:, columns]  # (_Q.COUNT, num_nodes, K)
     local_x, local_y = picked[_Q.ALONG], picked[_Q.SIDE]
-    cos_p, sin_p = cos0[parent, None], sin0[parent, None]
-    states = np.empty((len(parent), len(tables.t), 4))
-    states[..., State.X] = x0[parent, None] + cos_p * local_x - sin_p * local_y
-    states[..., State.Y] = y0[parent, None] + sin_p * local_x + cos_p * local_y
-    states[..., State.V] = picked[_Q.SPEED]
-    states[..., State.YAW] = picked[_Q.HEADING]
-    states[:, 0] = parents[parent]
+    at = frame.take(parent, axis=1)[:, :, None]  # (6, num_nodes, 1)
+    states = np.empty((len(parent), num_t, 4))
+    head = at[0:2] + at[4:6] * local_x  # [x0 + cos x, y0 + sin x]
+    turn = at[5:3:-1] * local_y  # [sin y, cos y]
+    np.subtract(head[0], turn[0], out=states[..., _X])
+    np.add(head[1], turn[1], out=states[..., _Y])
+    states[..., _V : _YAW + 1] = picked[_Q.SPEED : _Q.HEADING + 1].transpose(1, 2, 0)
+    states[:, 0] = parents.take(parent, axis=0)
     accel = picked[_Q.ACCEL]
     return EgoStage(
         parent=parent,
@@ -306,7 +415,7 @@ def _sample_stage(
         yaw_rate=picked[_Q.YAW_RATE],
         curvature=picked[_Q.CURVATURE],
         lat_accel=picked[_Q.LAT_ACCEL],
-        jerk=np.ascontiguousarray(_time_derivative(accel.T, tables.dt).T),
+        jerk=_time_derivative(accel, tables.dt, np.empty_like(accel)),
         times=start_time + tables.t,
     )
 
@@ -317,26 +426,35 @@ def grid_terminals(parents: np.ndarray, tables: _Tables) -> tuple[np.ndarray, np
     The end of `tpp.dynamics.rollout` under each constant (accel, yaw rate) of the grid, in closed
     form (the same forward Euler sums, batched as one matrix product).
     """
+    yaw0 = parents[:, _YAW]
+    terminals = np.empty((4, len(parents), len(tables.grid_accel)))
+    _grid_terminals(parents, np.cos(yaw0), np.sin(yaw0), tables, terminals)
+    is_candidate = np.broadcast_to(tables.is_grid_candidate, terminals.shape[1:])
+    return np.moveaxis(terminals, 0, -1), is_candidate
+
+
+def _grid_terminals(
+    parents: np.ndarray, cos0: np.ndarray, sin0: np.ndarray, tables: _Tables, out: np.ndarray
+) -> None:
+    """The grid terminals into `out` `(4, P, G)` (x, y, v, yaw); `cos0`, `sin0` `(P,)` of the
+    parents' headings."""
     x0, y0, v0, yaw0 = parents.T
     num_parents = len(parents)
     speed = np.maximum(v0[:, None, None] + tables.step_speed_gain, 0.0)  # (P, A, n)
-    along = (speed @ tables.step_cos).reshape(num_parents, -1)  # (P, G) in the parent's frame
-    side = (speed @ tables.step_sin).reshape(num_parents, -1)
-    cos0, sin0 = np.cos(yaw0)[:, None], np.sin(yaw0)[:, None]
-    v1 = np.maximum(v0[:, None] + tables.grid_accel * tables.duration, 0.0)
-    delta_yaw = tables.grid_yaw_rate * tables.duration
+    along_side = (speed @ tables.step_cos_sin).reshape(num_parents, len(speed[0]), 2, -1)
+    along = along_side[:, :, 0].reshape(num_parents, -1)  # (P, G) in the parent's frame
+    side = along_side[:, :, 1].reshape(num_parents, -1)
+    cos0, sin0 = cos0[:, None], sin0[:, None]
+    v1 = np.maximum(v0[:, None] + tables.grid_speed_change, 0.0, out=out[_V])
     # From (near) standstill the cubic starts moving along its second-order term, which points
     # along the heading when 3 (p1 - p0) - T v1 does: shift the terminal sideways (a few cm) so,
     # and the ego drives off along its heading instead of sideways.
     is_slow = (v0 < HEADING_SPEED)[:, None]
-    if is_slow.any():
-        side = np.where(is_slow, tables.duration * v1 * np.sin(delta_yaw) / 3.0, side)
-    terminals = np.empty((num_parents, len(tables.grid_accel), 4))
-    terminals[..., State.X] = x0[:, None] + cos0 * along - sin0 * side
-    terminals[..., State.Y] = y0[:, None] + sin0 * along + cos0 * side
-    terminals[..., State.V] = v1
-    terminals[..., State.YAW] = yaw0[:, None] + delta_yaw
-    return terminals, np.zeros(terminals.shape[:2], bool) | tables.is_grid_candidate
+    if np.count_nonzero(is_slow):
+        side = np.where(is_slow, tables.duration * v1 * tables.grid_sin_yaw_change / 3.0, side)
+    out[_X] = x0[:, None] + cos0 * along - sin0 * side
+    out[_Y] = y0[:, None] + sin0 * along + cos0 * side
+    np.add(yaw0[:, None], tables.grid_yaw_change, out=out[_YAW])
 
 
 def _lane_terminals(
@@ -345,41 +463,41 @@ def _lane_terminals(
     tables: _Tables,
     lane_map,
     route: np.ndarray | None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """`(P, L, 4)` terminals on and beside lane centrelines and `(P, L)` whether each is valid.
+    out: np.ndarray,
+) -> np.ndarray:
+    """Terminals on and beside lane centrelines into `out` `(4, P, L)` (x, y, v, yaw); returns
+    `(P, L)` whether each is valid.
 
     Per parent: its lane at every offset and, with `use_neighbour_lanes`, the left and right
     neighbours at offset 0, each at every target speed, placed at the arc length that the mean of
     the start and target speeds covers over the stage.
     """
-    proj = lane_map.project(parents[:, :2], parents[:, State.YAW])
-    lane = proj.lane
-    is_near = (
-        (lane >= 0)
-        & (proj.distance <= MAX_LANE_DISTANCE)
-        & (np.abs(proj.heading_error) < np.pi / 2)
+    yaw0 = parents[:, _YAW]
+    proj = lane_map.project(parents[:, :2], yaw0)
+    is_near = (proj.distance <= MAX_LANE_DISTANCE) & (np.abs(proj.heading_error) < np.pi / 2)
+    lane = proj.lane * is_near  # 0 where no lane is near
+    lanes = lane_map.neighbours.take(lane, axis=0).take(tables.lane_kind, axis=1)  # (P, L)
+    is_valid = (lanes >= 0) & is_near[:, None]
+    np.copyto(lanes, lane[:, None], where=~is_valid)
+    speed0 = parents[:, _V, None]
+    target = np.minimum(
+        np.maximum(speed0 + tables.lane_delta, 0.0), config.limits.max_speed, out=out[_V]
     )
-    lane = np.where(is_near, lane, 0)
-    choices = np.empty((len(lane), 3), np.intp)
-    choices[:, _LANE_OWN] = lane
-    choices[:, _LANE_LEFT], choices[:, _LANE_RIGHT] = lane_map.left[lane], lane_map.right[lane]
-    lanes = choices[:, tables.lane_kind]  # (P, L)
-    is_valid = is_near[:, None] & (lanes >= 0)
-    lanes = np.where(is_valid, lanes, lane[:, None])
-    speed0 = parents[:, State.V, None]
-    target = np.minimum(np.maximum(speed0 + tables.lane_delta, 0.0), config.limits.max_speed)
     arc = proj.s[:, None] + 0.5 * (speed0 + target) * tables.duration
     lanes, arc = _follow_successors(lane_map, lanes, arc, route)
-    offsets = np.zeros(lanes.shape) + tables.lane_offset
-    xy, heading = lane_map.pose_at(lanes.ravel(), arc.ravel(), offsets.ravel())
-    terminals = np.empty((*lanes.shape, 4))
-    terminals[..., :2] = xy.reshape(*lanes.shape, 2)
-    terminals[..., State.V] = target
+    out[_X], out[_Y], heading = lane_map.pose_xy(lanes, arc, tables.lane_offset)
     # the terminal heading within pi of the parent's, so that the yaw stays continuous
-    yaw0 = parents[:, State.YAW, None]
-    heading = heading.reshape(lanes.shape)
-    terminals[..., State.YAW] = yaw0 + (heading - yaw0 + np.pi) % (2 * np.pi) - np.pi
-    return terminals, is_valid & np.isfinite(terminals).all(axis=-1)
+    yaw0 = yaw0[:, None]
+    np.subtract(yaw0 + _mod_2pi(heading - yaw0 + np.pi), np.pi, out=out[_YAW])
+    return is_valid & np.isfinite(out).all(axis=0)
+
+
+def _mod_2pi(angle: np.ndarray) -> np.ndarray:
+    """`angle % (2 * np.pi)` (the same numbers but the sign of a zero), by the faster `np.fmod`;
+    `_mod_2pi(a + np.pi) - np.pi` is `tpp.geometry.wrap_angle(a)`."""
+    turns = np.fmod(angle, 2 * np.pi)
+    np.add(turns, 2 * np.pi, out=turns, where=turns < 0.0)
+    return turns
 
 
 def _follow_successors(
@@ -388,8 +506,8 @@ def _follow_successors(
     """Arc lengths past a lane's end moved onto its successor, lane after lane: at a fork the
     one along `route` (`route_successor`), without a route the straightest."""
     lengths = np.asarray(lane_map.lengths)
-    is_past = s > lengths[lane]
-    if not is_past.any():
+    is_past = s > lengths.take(lane)
+    if not np.count_nonzero(is_past):
         return lane, s
     successor = lane_map.straightest_successor.copy()  # forks along the route are set below
     lane, s = lane.copy(), s.copy()
@@ -423,8 +541,10 @@ def route_successor(lane_map, lane: int, route: np.ndarray) -> int:
     return best
 
 
-class _Q(IntEnum):
-    """The quantities of candidate children: the first axis of `_Children.values`."""
+class _Q:
+    """The quantities of candidate children: the first axis of a stage's candidate array
+    `(_Q.COUNT, K, num_candidates)`, time-major. Plain ints, not an `IntEnum`: they index arrays
+    at every step, where an enum member costs a lookup and a conversion each time."""
 
     ALONG = 0  # [m] position in the parent's frame
     SIDE = 1  # [m]
@@ -434,139 +554,139 @@ class _Q(IntEnum):
     YAW_RATE = 5  # [rad/s]
     CURVATURE = 6  # [1/m]
     LAT_ACCEL = 7  # [m/s^2]
+    COUNT = 8
 
 
-@dataclass(frozen=True)
-class _Children:
-    """Candidate children, time-major: `values` `(len(_Q), K, M)` for M candidates (the
-    quantities by `_Q`), `is_feasible` `(M,)`."""
-
-    values: np.ndarray
-    is_feasible: np.ndarray
-
-    @property
-    def end(self) -> np.ndarray:
-        """`(M, 3)` the last `[along, side, speed]`."""
-        return self.values[_Q.ALONG : _Q.SPEED + 1, -1].T
+_UNIT_X = np.array([[1.0], [0.0]])  # (2, 1) the start heading in the parent's frame
 
 
 def _splines(
-    v0: np.ndarray,
+    boundary: np.ndarray,
     yaw0: np.ndarray,
-    end: np.ndarray,
-    v1: np.ndarray,
-    delta_yaw: np.ndarray,
     config: SamplerConfig,
     tables: _Tables,
-) -> _Children:
-    """Cubic X(t), Y(t) in each parent's frame, from the origin at speed `v0` `(N,)` along x to
-    `end` `(2, N)` at speed `v1` and heading `delta_yaw` `(N,)` relative to the start; `yaw0`
-    `(N,)` is the parent's heading. Returns states and
-    derived quantities `(K, N)` and feasibility `(N,)`."""
+    out: np.ndarray,
+) -> np.ndarray:
+    """Cubic X(t), Y(t) in each parent's frame, from the origin along x to each terminal:
+    `boundary` `(3, 2, P, S)` the values `[p1 - p0, v0, v1] x [along, side]`; `yaw0` `(P,)` the
+    parents' headings. Writes the quantities into `out` `(_Q.COUNT, K, P * S)` and returns
+    `(P * S,)` whether each keeps the limits only splines can break (acceleration, braking, no
+    reversing); `_keeps_limits` checks the others."""
     limits = config.limits
-    num, num_t = len(v0), len(tables.t)
-    boundary = np.zeros((3, 2, num))  # ([p1 - p0, v0, v1], [x, y], N)
-    boundary[0] = end
-    boundary[1, 0] = v0
-    boundary[2, 0], boundary[2, 1] = v1 * np.cos(delta_yaw), v1 * np.sin(delta_yaw)
-    out = tables.basis @ boundary.reshape(3, 2 * num)  # (3K, 2N)
-    vx, vy = out[num_t : 2 * num_t, :num], out[num_t : 2 * num_t, num:]
-    ax, ay = out[2 * num_t :, :num], out[2 * num_t :, num:]
+    num_t = len(tables.t)
+    num = boundary[0, 0].size
+    raw = tables.basis @ boundary.reshape(3, 2 * num)  # (3K, 2N): [position|velocity|accel]
+    out[_Q.ALONG : _Q.SIDE + 1] = raw[:num_t].reshape(num_t, 2, num).transpose(1, 0, 2)
+    velocity = raw[num_t : 2 * num_t].reshape(num_t, 2, num)  # (K, [x, y], N)
+    acceleration = raw[2 * num_t :].reshape(num_t, 2, num)
+    vx, vy = velocity[:, 0], velocity[:, 1]
+    ax, ay = acceleration[:, 0], acceleration[:, 1]
 
-    values = np.empty((len(_Q), num_t, num))
-    values[_Q.ALONG], values[_Q.SIDE] = out[:num_t, :num], out[:num_t, num:]
-    speed = np.sqrt(vx * vx + vy * vy, out=values[_Q.SPEED])
+    square = velocity * velocity
+    speed = np.sqrt(np.add(square[:, 0], square[:, 1], out=out[_Q.SPEED]), out=out[_Q.SPEED])
     is_slow = speed < HEADING_SPEED
     inv_speed = 1.0 / np.maximum(speed, HEADING_SPEED)
     # unit heading: the direction of motion where moving, else held from the last moving sample
     # (or the start heading)
-    ux, uy = vx * inv_speed, vy * inv_speed
-    ux[0], uy[0] = 1.0, 0.0
-    any_slow = bool(is_slow.any())
+    unit = velocity * inv_speed[:, None]  # (K, 2, N)
+    unit[0] = _UNIT_X
+    any_slow = np.count_nonzero(is_slow) > 0
     if any_slow:
-        cols = np.flatnonzero(is_slow[1:].any(axis=0))
-        sub_x, sub_y, sub_slow = ux[:, cols], uy[:, cols], is_slow[:, cols]
-        for k in range(1, num_t):
-            np.copyto(sub_x[k], sub_x[k - 1], where=sub_slow[k])
-            np.copyto(sub_y[k], sub_y[k - 1], where=sub_slow[k])
-        ux[:, cols], uy[:, cols] = sub_x, sub_y
-    heading = np.arctan2(uy, ux, out=values[_Q.HEADING])
-    heading += yaw0
+        last_moving = np.where(is_slow, 0, _step_index(num_t))  # (K, N)
+        np.maximum.accumulate(last_moving, axis=0, out=last_moving)
+        last_moving *= 2 * num
+        unit = unit.take(last_moving[:, None] + _column_index(num))  # flat (K, 2, N) indices
+    heading = np.arctan2(unit[:, 1], unit[:, 0], out=out[_Q.HEADING])
+    heading.reshape(num_t, len(yaw0), -1)[:] += yaw0[:, None]
 
-    accel = np.add(ux * ax, uy * ay, out=values[_Q.ACCEL])
-    lat_accel = np.multiply(vx * ay - vy * ax, inv_speed, out=values[_Q.LAT_ACCEL])
+    product = unit * acceleration
+    accel = np.add(product[:, 0], product[:, 1], out=out[_Q.ACCEL])
+    lat_accel = np.multiply(vx * ay - vy * ax, inv_speed, out=out[_Q.LAT_ACCEL])
     if any_slow:
         lat_accel[is_slow] = 0.0
-    yaw_rate = np.multiply(lat_accel, inv_speed, out=values[_Q.YAW_RATE])
-    curvature = np.multiply(yaw_rate, inv_speed, out=values[_Q.CURVATURE])
+    yaw_rate = np.multiply(lat_accel, inv_speed, out=out[_Q.YAW_RATE])
+    curvature = np.multiply(yaw_rate, inv_speed, out=out[_Q.CURVATURE])
     curvature[speed < CURVATURE_SPEED] = 0.0
-    # (3, N) the peak |yaw rate|, |curvature|, |lateral acceleration| over time, at once
-    peak = np.maximum.reduce(np.abs(values[_Q.YAW_RATE : _Q.LAT_ACCEL + 1]), axis=1)
+    is_feasible = (_max0(accel) <= limits.max_accel) & (
+        np.minimum.reduce(accel, axis=0) >= -limits.max_decel
+    )
+    if any_slow:  # (a moving spline's velocity lies along its heading)
+        product = velocity * unit
+        along_heading = np.add(product[:, 0], product[:, 1], out=product[:, 0])
+        is_feasible &= np.minimum.reduce(along_heading, axis=0) >= -REVERSE_TOLERANCE
+    return is_feasible
+
+
+@lru_cache(maxsize=64)
+def _column_index(num: int) -> np.ndarray:
+    """`(2, N)` 0..2N-1: the flat offsets of a `(K, 2, N)` array's columns within a row."""
+    index = np.arange(2 * num).reshape(2, num)
+    index.setflags(write=False)
+    return index
+
+
+@lru_cache(maxsize=16)
+def _step_index(num_t: int) -> np.ndarray:
+    """`(K, 1)` 0..K-1."""
+    index = np.arange(num_t)[:, None]
+    index.setflags(write=False)
+    return index
+
+
+def _straight(parents: np.ndarray, tables: _Tables, out: np.ndarray) -> None:
+    """Candidates 0 (constant velocity) and 1 (brake at `max_decel` to a stop, then stand),
+    straight along each parent's heading, in closed form, into `out` `(_Q.COUNT, K, P * 2)`,
+    parent-major."""
+    v0, yaw0 = parents[:, _V, None], parents[:, _YAW, None]  # (P, 1)
+    decel = tables.straight_decel
+    stop_time = np.empty((len(parents), 2))
+    stop_time[:, 0] = np.inf
+    np.divide(v0[:, 0], decel[1], out=stop_time[:, 1])
+    t = tables.t[:, None, None]
+    tt = np.minimum(t, stop_time)  # (K, P, 2)
+    values = out.reshape(_Q.COUNT, *tt.shape)
+    np.multiply(v0 - tables.straight_half_decel * tt, tt, out=values[_Q.ALONG])
+    np.maximum(v0 - decel * tt, 0.0, out=values[_Q.SPEED])
+    values[_Q.HEADING] = yaw0
+    values[_Q.ACCEL] = np.where(t < stop_time, -decel, 0.0)
+    values[_Q.SIDE] = 0.0  # the side and the turning quantities stay 0
+    values[_Q.YAW_RATE :] = 0.0
+
+
+def _keeps_limits(values: np.ndarray, config: SamplerConfig, dt: float) -> np.ndarray:
+    """`(N,)` whether each candidate of `values` `(_Q.COUNT, K, N)` keeps the speed, lateral
+    acceleration, yaw rate, heading change and (above `CURVATURE_CHECK_SPEED`) curvature
+    limits: the check splines and route children share."""
+    limits = config.limits
+    speed, heading = values[_Q.SPEED], values[_Q.HEADING]
+    # (3, K, N) |yaw rate|, |curvature|, |lateral acceleration| and their peaks over time
+    magnitude = np.abs(values[_Q.YAW_RATE : _Q.LAT_ACCEL + 1])
+    peak = np.maximum.reduce(magnitude, axis=1)
     is_feasible = (
         (_max0(speed) <= limits.max_speed)
-        & (_max0(accel) <= limits.max_accel)
-        & (np.minimum.reduce(accel, axis=0) >= -limits.max_decel)
         & (peak[2] <= limits.max_lat_accel)
         & (peak[0] <= limits.max_yaw_rate)
         & (_max0(np.abs(heading[1:] - heading[:-1]))
-           <= limits.max_yaw_rate * tables.dt + HEADING_TOLERANCE)
+           <= limits.max_yaw_rate * dt + HEADING_TOLERANCE)
     )  # fmt: skip
-    if (speed <= CURVATURE_CHECK_SPEED).any():
-        fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, np.abs(curvature), 0.0)
+    if np.count_nonzero(speed <= CURVATURE_CHECK_SPEED):
+        fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, magnitude[1], 0.0)
         is_feasible &= _max0(fast_curvature) <= limits.max_curvature
     else:
         is_feasible &= peak[1] <= limits.max_curvature
-    if any_slow:
-        along_heading = vx[:, cols] * ux[:, cols] + vy[:, cols] * uy[:, cols]
-        is_feasible[cols] &= np.minimum.reduce(along_heading, axis=0) >= -REVERSE_TOLERANCE
-    return _Children(values, is_feasible)
-
-
-def _straight(parents: np.ndarray, tables: _Tables, max_decel: float) -> _Children:
-    """Candidates 0 (constant velocity) and 1 (brake at `max_decel` to a stop, then stand),
-    straight along each parent's heading, in closed form: arrays `(K, P * 2)`, parent-major."""
-    v0, yaw0 = parents[:, State.V, None], parents[:, State.YAW, None]  # (P, 1)
-    decel = np.array([0.0, max_decel])
-    stop_time = np.full((len(parents), 2), np.inf)
-    stop_time[:, 1] = v0[:, 0] / max_decel
-    t = tables.t[:, None, None]
-    tt = np.minimum(t, stop_time)  # (K, P, 2)
-    values = np.zeros((len(_Q), *tt.shape))  # the side and the turning quantities stay 0
-    values[_Q.ALONG] = (v0 - 0.5 * decel * tt) * tt
-    values[_Q.SPEED] = np.maximum(v0 - decel * tt, 0.0)
-    values[_Q.HEADING] = yaw0
-    values[_Q.ACCEL] = np.where(t < stop_time, -decel, 0.0)
-    return _Children(values.reshape(len(_Q), len(tables.t), -1), np.ones(2 * len(parents), bool))
+    return is_feasible
 
 
 @dataclass(frozen=True)
 class RoutePath:
-    """The stretch of the route a tree's route children follow: `points` `(N, 2)` [m] every
-    `ROUTE_SPACING`, their arc lengths `s` `(N,)` [m] and `direction` `(N, 2)` the unit
-    tangent there, smoothed over `ROUTE_TANGENT_SPAN` (the chord that far around each point).
-    `segments` `(N - 1, len(_SEGMENT))`: what a pose reads of each segment, made once."""
+    """The stretch of the route a tree's route children follow, resampled every
+    `ROUTE_SPACING`, with its unit tangent at each point smoothed over `ROUTE_TANGENT_SPAN` (the
+    chord that far around the point): `segments` `(_SEGMENT.COUNT, N - 1)` what a pose or a
+    projection reads of each of its segments, `knots` `(N - 2,)` [m] the arc lengths of its inner
+    points."""
 
-    points: np.ndarray
-    s: np.ndarray
-    direction: np.ndarray
-    segments: np.ndarray = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        start, end = self.points[:-1], self.points[1:]
-        turn = self.direction[1:] - self.direction[:-1]
-        columns = (
-            self.s[:-1],
-            self.s[1:] - self.s[:-1],
-            start[:, 0],
-            end[:, 0] - start[:, 0],
-            start[:, 1],
-            end[:, 1] - start[:, 1],
-            self.direction[:-1, 0],
-            turn[:, 0],
-            self.direction[:-1, 1],
-            turn[:, 1],
-        )
-        object.__setattr__(self, "segments", np.stack(columns, axis=1))
+    segments: np.ndarray
+    knots: np.ndarray
 
     @staticmethod
     def near(route: np.ndarray | None, root: np.ndarray, config: SamplerConfig):
@@ -578,135 +698,160 @@ class RoutePath:
         if len(route) < 2:
             return None
         reach = config.limits.max_speed * config.horizon + ROUTE_TANGENT_SPAN
-        points = dedupe(stretch_near(route, root[None, :2], reach))
-        points = resample(points if len(points) >= 2 else route, ROUTE_SPACING)
-        s = arc_length(points)
+        # (a stretch of a deduplicated polyline is deduplicated, and has two points or more)
+        points = resample(stretch_near(route, root[None, :2], reach), ROUTE_SPACING)
+        num = len(points)
+        segments = np.empty((_SEGMENT.COUNT, num - 1))
+        x, y = points[:, 0], points[:, 1]
+        step_x = np.subtract(x[1:], x[:-1], out=segments[_SEGMENT.DX])
+        step_y = np.subtract(y[1:], y[:-1], out=segments[_SEGMENT.DY])
+        step = np.sqrt(step_x * step_x + step_y * step_y)
+        s = np.empty(num)  # arc length, as `tpp.maps.polyline.arc_length`
+        s[0] = 0.0
+        np.add.accumulate(step, out=s[1:])
+        np.maximum(step, MIN_SEGMENT_LENGTH, out=segments[_SEGMENT.SPAN])
+        segments[_SEGMENT.X], segments[_SEGMENT.Y], segments[_SEGMENT.S] = x[:-1], y[:-1], s[:-1]
+        length = np.subtract(s[1:], s[:-1], out=segments[_SEGMENT.LENGTH])
+        knots = s[1:-1]
+        # the chord over ROUTE_TANGENT_SPAN around each point, its ends placed as
+        # `tpp.maps.polyline.interpolate` places them
         half = ROUTE_TANGENT_SPAN / 2
-        ends, _ = interpolate(points, s, np.concatenate([s + half, s - half]))
-        chord_x = ends[: len(s), 0] - ends[len(s) :, 0]
-        chord_y = ends[: len(s), 1] - ends[len(s) :, 1]
+        around = np.concatenate([s + half, s - half])  # (2N,)
+        seg = knots.searchsorted(around, side="right")
+        at = segments[: _SEGMENT.S + 1].take(seg, axis=1)
+        fraction = (around - at[_SEGMENT.S]) / np.maximum(length, MIN_SEGMENT_LENGTH).take(seg)
+        end_x = at[_SEGMENT.X] + fraction * at[_SEGMENT.DX]
+        end_y = at[_SEGMENT.Y] + fraction * at[_SEGMENT.DY]
+        chord_x, chord_y = end_x[:num] - end_x[num:], end_y[:num] - end_y[num:]
         size = np.sqrt(chord_x * chord_x + chord_y * chord_y)
-        return RoutePath(points, s, np.stack([chord_x / size, chord_y / size], axis=1))
+        unit_x, unit_y = chord_x / size, chord_y / size
+        segments[_SEGMENT.UX], segments[_SEGMENT.UY] = unit_x[:-1], unit_y[:-1]
+        np.subtract(unit_x[1:], unit_x[:-1], out=segments[_SEGMENT.DUX])
+        np.subtract(unit_y[1:], unit_y[:-1], out=segments[_SEGMENT.DUY])
+        return RoutePath(segments, knots)
 
-    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position `x`, `y` `(...)` on the path and smoothed tangent heading `(...)` [rad] at
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position `(2, ...)` [m] on the path and smoothed tangent heading `(...)` [rad] at
         arc lengths `s` `(...)` [m] (extrapolated straight past either end)."""
-        seg = np.minimum(np.maximum(self.s.searchsorted(s, side="right") - 1, 0), len(self.s) - 2)
-        at = self.segments[seg]  # (..., len(_SEGMENT))
-        fraction = (s - at[..., _SEGMENT.S]) / at[..., _SEGMENT.LENGTH]
-        x = at[..., _SEGMENT.X] + fraction * at[..., _SEGMENT.DX]
-        y = at[..., _SEGMENT.Y] + fraction * at[..., _SEGMENT.DY]
+        at = self.segments.take(self.knots.searchsorted(s, side="right"), axis=1)
+        fraction = (s - at[_SEGMENT.S]) / at[_SEGMENT.LENGTH]
+        xy = at[_SEGMENT.X : _SEGMENT.Y + 1] + fraction * at[_SEGMENT.DX : _SEGMENT.DY + 1]
         inside = np.minimum(np.maximum(fraction, 0.0), 1.0)
-        direction_x = at[..., _SEGMENT.UX] + inside * at[..., _SEGMENT.DUX]
-        direction_y = at[..., _SEGMENT.UY] + inside * at[..., _SEGMENT.DUY]
-        return x, y, np.arctan2(direction_y, direction_x)
+        direction = at[_SEGMENT.UX : _SEGMENT.UY + 1] + inside * at[_SEGMENT.DUX : _SEGMENT.DUY + 1]
+        return xy, np.arctan2(direction[1], direction[0])
 
     def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length `(P,)` [m] of the closest point of the path to each point `xy` `(P, 2)`
         and the signed distance `(P,)` [m] to that segment's line, left positive (as
         `tpp.maps.polyline.project`)."""
-        t, distance, lateral = segment_projection(
-            xy[:, None, :], self.points[None, :-1], self.points[None, 1:]
-        )
+        segments = self.segments
+        step_x, step_y, span = segments[_SEGMENT.DX], segments[_SEGMENT.DY], segments[_SEGMENT.SPAN]
+        rel_x = xy[:, 0, None] - segments[_SEGMENT.X]  # (P, N - 1)
+        rel_y = xy[:, 1, None] - segments[_SEGMENT.Y]
+        along = (rel_x * step_x + rel_y * step_y) / span
+        t = np.minimum(np.maximum(along / span, 0.0), 1.0)
+        distance = np.hypot(rel_x - t * step_x, rel_y - t * step_y)
         best = distance.argmin(axis=1)
-        rows = np.arange(len(xy))
-        at = self.segments[best]
-        return at[:, _SEGMENT.S] + t[rows, best] * at[:, _SEGMENT.LENGTH], lateral[rows, best]
+        flat = best + np.arange(0, t.size, t.shape[1])
+        at = segments.take(best, axis=1)  # (_SEGMENT.COUNT, P)
+        rel_x, rel_y = rel_x.take(flat), rel_y.take(flat)
+        lateral = (at[_SEGMENT.DX] * rel_y - at[_SEGMENT.DY] * rel_x) / at[_SEGMENT.SPAN]
+        return at[_SEGMENT.S] + t.take(flat) * at[_SEGMENT.LENGTH], lateral
 
 
-class _SEGMENT(IntEnum):
-    """The columns of `RoutePath.segments`: a segment's start `s` and `LENGTH` [m], its start
-    point `X`, `Y` and the step `DX`, `DY` to its end [m], the unit tangent `UX`, `UY` at its
-    start and the change `DUX`, `DUY` to its end."""
+class _SEGMENT:
+    """The rows of `RoutePath.segments`: a segment's start point `X`, `Y` and the step `DX`, `DY`
+    to its end [m], its start `S` along the path and `LENGTH` there [m], `SPAN` [m] its straight
+    length (at least `MIN_SEGMENT_LENGTH`, as `tpp.maps.polyline.segment_projection` takes it),
+    the unit tangent `UX`, `UY` at its start and the change `DUX`, `DUY` to its end. Plain ints, as
+    `_Q`."""
 
-    S = 0
-    LENGTH = 1
-    X = 2
-    DX = 3
-    Y = 4
-    DY = 5
-    UX = 6
-    DUX = 7
+    X = 0
+    Y = 1
+    DX = 2
+    DY = 3
+    S = 4
+    LENGTH = 5
+    SPAN = 6
+    UX = 7
     UY = 8
-    DUY = 9
+    DUX = 9
+    DUY = 10
+    COUNT = 11
 
 
 def route_children(
-    parents: np.ndarray,
+    frame: np.ndarray,
     parent_accel: np.ndarray,
-    path: RoutePath | None,
+    path: RoutePath,
     config: SamplerConfig,
     tables: _Tables,
-) -> _Children:
+    out: np.ndarray,
+) -> np.ndarray:
     """Candidates that drive along the route (`path`), in closed form: from each parent, the
     acceleration moves from the parent's (`parent_accel` `(P,)` [m/s^2]) to each of
     `config.route_accels` at `ROUTE_JERK`; the drive follows the route's centreline at the
     distance that speed covers (forward Euler, as `tpp.dynamics.rollout`), beside it by an
     offset that returns from the parent's to 0 over `ROUTE_RETURN_TIME` along a cubic that starts
     at the parent's heading; the heading is the route's tangent (over `ROUTE_TANGENT_SPAN`) plus
-    the offset's turn. Arrays `(K, P * F)`, parent-major; feasible where the parent is within
-    `MAX_LANE_DISTANCE` of the route heading along it and the drive keeps the limits. None of
-    them without a route."""
+    the offset's turn. `frame` `(6, P)`: each parent's x, y [m], v [m/s], yaw [rad] and the cos
+    and sin of its yaw. Writes the quantities into `out` `(_Q.COUNT, K, P * F)`, parent-major, and returns `(P,)` whether each parent is within
+    `MAX_LANE_DISTANCE` of the route heading along it (its route children are feasible where
+    they also keep the limits, `_keeps_limits`)."""
     targets = tables.route_accel  # (F,)
-    num_parents, num_route = len(parents), len(targets)
-    num, num_t = num_parents * num_route, len(tables.t)
-    if path is None or num_route == 0:
-        return _Children(np.zeros((len(_Q), num_t, num)), np.zeros(num, bool))
+    num_parents, num_route = frame.shape[1], len(targets)
+    num_t = len(tables.t)
     limits, dt = config.limits, tables.dt
-    x0, y0, v0, yaw0 = parents.T
-    s0, offset0 = path.project(parents[:, :2])
-    error0 = wrap_angle(yaw0 - path.pose(s0)[2])
-    is_near = (np.abs(offset0) <= MAX_LANE_DISTANCE) & (np.abs(error0) < np.pi / 2)
-    # per candidate (M = P * F, parent-major): (P, F) tables raveled, or a parent's value repeated
-    gap = (parent_accel[:, None] - targets).ravel()
-    target = np.empty((num_parents, num_route))
-    target[:] = targets
+    v0, yaw0 = frame[_V], frame[_YAW]
+    s0, offset0 = path.project(frame[:2].T)
+    values = out.reshape(_Q.COUNT, num_t, num_parents, num_route)  # (.., K, P, F)
     # the acceleration over each step, moving to its target at ROUTE_JERK from the start's
+    gap = parent_accel[:, None] - targets  # (P, F)
     change = np.maximum(np.abs(gap) - tables.route_accel_change, 0.0)
     accel = np.minimum(
-        np.maximum(target.ravel() + np.sign(gap) * change, -limits.max_decel), limits.max_accel
-    )  # (K - 1, M)
-    values = np.empty((len(_Q), num_t, num))
+        np.maximum(targets + np.sign(gap) * change, -limits.max_decel), limits.max_accel
+    )  # (K - 1, P, F)
     speed = values[_Q.SPEED]
-    speed[0] = v0.repeat(num_route)
-    speed[1:] = np.maximum(speed[0] + (accel * dt).cumsum(axis=0), 0.0)
-    travelled = np.zeros((num_t, num))
-    travelled[1:] = (speed[:-1] * dt).cumsum(axis=0)
-    # the offset's cubic: from (offset0, its rate at the parent's heading) to (0, 0)
-    rate0 = (v0 * np.tan(np.minimum(np.maximum(error0, -1.4), 1.4))).repeat(num_route)
-    start_offset = offset0.repeat(num_route)
-    basis = tables.return_basis  # (2, 2, K, 1)
-    offset = start_offset * basis[0, 0] + rate0 * basis[0, 1]
-    offset_rate = start_offset * basis[1, 0] + rate0 * basis[1, 1]
-    centre_x, centre_y, tangent = path.pose(s0.repeat(num_route) + travelled)
-    start_yaw = yaw0.repeat(num_route)
+    speed[0] = v0[:, None]
+    accel *= dt
+    np.maximum(np.add(np.add.accumulate(accel, out=accel), speed[0], out=accel), 0.0, out=speed[1:])
+    travelled = np.empty(speed.shape)
+    travelled[0] = 0.0
+    np.add.accumulate(np.multiply(speed[:-1], dt, out=travelled[1:]), out=travelled[1:])
+    travelled += s0[:, None]
+    centre, tangent = path.pose(travelled)  # (2, K, P, F), (K, P, F)
+    error0 = _mod_2pi(yaw0 - tangent[0, :, 0] + np.pi) - np.pi  # (wrapped; the pose at s0)
+    is_near = (np.abs(offset0) <= MAX_LANE_DISTANCE) & (np.abs(error0) < np.pi / 2)
+    # the offset's cubic: from (offset0, its rate at the parent's heading) to (0, 0), per parent
+    rate0 = v0 * np.tan(np.minimum(np.maximum(error0, -1.4), 1.4))
+    basis = tables.return_basis[:, :, :, 0]  # (2 [offset, rate], 2, K)
+    offset, offset_rate = (offset0 * basis[:, 0, :, None] + rate0 * basis[:, 1, :, None])[..., None]
+    start_yaw = yaw0[:, None]
     turn = np.arctan2(offset_rate, np.maximum(speed, HEADING_SPEED))
     heading = values[_Q.HEADING]
-    heading[:] = start_yaw + wrap_angle(tangent + turn - start_yaw)
+    turn += tangent
+    turn -= start_yaw
+    turn += np.pi
+    relative = _mod_2pi(turn)  # wrapped as `wrap_angle`: to [-pi, pi) after the next line
+    relative -= np.pi
+    np.add(start_yaw, relative, out=heading)
     heading[0] = start_yaw
-    dx = centre_x + offset * -np.sin(tangent) - x0.repeat(num_route)
-    dy = centre_y + offset * np.cos(tangent) - y0.repeat(num_route)
-    cos0, sin0 = np.cos(start_yaw), np.sin(start_yaw)
-    values[_Q.ALONG] = cos0 * dx + sin0 * dy
-    values[_Q.SIDE] = cos0 * dy - sin0 * dx
+    normal = np.empty(centre.shape)  # the route's left normal [-sin, cos] at the tangent
+    np.negative(np.sin(tangent, out=normal[0]), out=normal[0])
+    np.cos(tangent, out=normal[1])
+    delta = centre + offset * normal - frame[:2, None, :, None]  # [dx, dy] from the parent
+    rotation = frame[4:6, None, :, None]  # [cos, sin] of the parent's heading
+    product = rotation * delta  # [cos dx, sin dy]
+    np.add(product[0], product[1], out=values[_Q.ALONG])
+    np.multiply(rotation, delta[::-1], out=product)  # [cos dy, sin dx]
+    np.subtract(product[0], product[1], out=values[_Q.SIDE])
     # acceleration and yaw rate: the time derivatives of speed and heading, at once
-    derivative = _time_derivative(values[_Q.SPEED : _Q.HEADING + 1].transpose(1, 0, 2), dt)
-    values[_Q.ACCEL : _Q.YAW_RATE + 1] = derivative.transpose(1, 0, 2)
-    yaw_rate = values[_Q.YAW_RATE]
-    lat_accel = np.multiply(speed, yaw_rate, out=values[_Q.LAT_ACCEL])
-    curvature = values[_Q.CURVATURE]
-    curvature[:] = np.where(speed >= CURVATURE_SPEED, yaw_rate / np.maximum(speed, 1e-9), 0.0)
-    fast_curvature = np.where(speed > CURVATURE_CHECK_SPEED, np.abs(curvature), 0.0)
-    is_feasible = (
-        is_near.repeat(num_route)
-        & (_max0(speed) <= limits.max_speed)
-        & (_max0(np.abs(lat_accel)) <= limits.max_lat_accel)
-        & (_max0(np.abs(yaw_rate)) <= limits.max_yaw_rate)
-        & (_max0(np.abs(heading[1:] - heading[:-1]))
-           <= limits.max_yaw_rate * dt + HEADING_TOLERANCE)
-        & (_max0(fast_curvature) <= limits.max_curvature)
-    )  # fmt: skip
-    return _Children(values, is_feasible)
+    _time_derivative(out[_Q.SPEED : _Q.HEADING + 1], dt, out[_Q.ACCEL : _Q.YAW_RATE + 1])
+    speed, yaw_rate = out[_Q.SPEED], out[_Q.YAW_RATE]
+    np.multiply(speed, yaw_rate, out=out[_Q.LAT_ACCEL])
+    curvature = np.divide(yaw_rate, np.maximum(speed, 1e-9), out=out[_Q.CURVATURE])
+    curvature[speed < CURVATURE_SPEED] = 0.0
+    return is_near
 
 
 def _max0(values: np.ndarray) -> np.ndarray:
@@ -714,29 +859,30 @@ def _max0(values: np.ndarray) -> np.ndarray:
     return np.maximum.reduce(values, axis=0)
 
 
-def _time_derivative(values: np.ndarray, dt: float) -> np.ndarray:
-    """Finite-difference derivative along the first (time) axis: central inside, one-sided at
-    the ends."""
-    out = np.empty_like(values)
-    out[1:-1] = (values[2:] - values[:-2]) / (2.0 * dt)
-    out[0] = (values[1] - values[0]) / dt
-    out[-1] = (values[-1] - values[-2]) / dt
+def _time_derivative(values: np.ndarray, dt: float, out: np.ndarray) -> np.ndarray:
+    """`out`: the finite-difference derivative of `values` along axis 1 (time): central inside,
+    one-sided at the ends."""
+    inner = np.subtract(values[:, 2:], values[:, :-2], out=out[:, 1:-1])
+    inner /= 2.0 * dt
+    first = np.subtract(values[:, 1], values[:, 0], out=out[:, 0])
+    first /= dt
+    last = np.subtract(values[:, -1], values[:, -2], out=out[:, -1])
+    last /= dt
     return out
 
 
 def _select_random(
-    is_feasible: np.ndarray, max_children: int, rng: np.random.Generator, is_first: np.ndarray
+    is_feasible: np.ndarray, max_children: int, draws: np.ndarray, is_first: np.ndarray
 ) -> np.ndarray:
     """`(P, C)` mask: the feasible candidates `is_first` `(C,)` marks (the straight ones and the
-    route children) plus feasible others drawn at random."""
-    keys = rng.random(is_feasible.shape)
-    keys[:, is_first] = -1.0
+    route children) plus feasible others drawn at random (`draws` `(P, C)` uniform in [0, 1))."""
+    keys = np.where(is_first, -1.0, draws)
     keys[~is_feasible] = 2.0
     count = min(max_children, keys.shape[1])
     order = np.argpartition(keys, count - 1, axis=1)[:, :count]
-    rows = np.arange(len(keys))[:, None]
+    flat = order + np.arange(0, keys.size, keys.shape[1])[:, None]
     keep = np.zeros(is_feasible.shape, bool)
-    keep[rows, order] = keys[rows, order] < 1.5
+    keep.put(flat, keys.take(flat) < 1.5)
     return keep
 
 
@@ -744,11 +890,11 @@ def _select_spread(
     end: np.ndarray, is_feasible: np.ndarray, max_children: int, is_first: np.ndarray
 ) -> np.ndarray:
     """`(P, C)` mask: the feasible candidates `is_first` `(C,)` marks plus a greedy
-    farthest-point choice of feasible others on terminal `(x, y, v)`; `end`: `(P, C, 3)`
+    farthest-point choice of feasible others on terminal `(x, y, v)`; `end`: `(3, P, C)`
     terminal `[x, y, v]`."""
-    fx, fy = end[..., 0], end[..., 1]
-    fv = SPREAD_SPEED_WEIGHT * end[..., 2]
-    rows = np.arange(len(end))
+    fx, fy = end[0], end[1]
+    fv = SPREAD_SPEED_WEIGHT * end[2]
+    rows = np.arange(len(fx))
 
     def squared_distance(pick: np.ndarray) -> np.ndarray:  # (P,) -> (P, C)
         px, py, pv = fx[rows, pick, None], fy[rows, pick, None], fv[rows, pick, None]
@@ -758,7 +904,7 @@ def _select_spread(
     keep[:, is_first] = is_feasible[:, is_first]
     dist = np.full(is_feasible.shape, np.inf)
     for j in np.flatnonzero(is_first):
-        d = squared_distance(np.full(len(end), j))
+        d = squared_distance(np.full(len(fx), j))
         dist = np.where(keep[:, j, None], np.minimum(dist, d), dist)
     for _ in range(max_children):
         score = np.where(is_feasible & ~keep, dist, -1.0)
