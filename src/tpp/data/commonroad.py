@@ -88,7 +88,7 @@ def load_commonroad(
     """
     path = Path(path)
     scenario, problems = read_scenario(path)
-    lane_map, lanelet_ids = _lane_map(scenario.lanelet_network)
+    lane_map, lanelet_ids = lanelet_lane_map(scenario.lanelet_network)
     if lane_map is not None:
         lane_map = open_map_ends(lane_map)
     planning = planning_problem(problems, problem, path)
@@ -479,8 +479,10 @@ def _extent(shape: object, kind: AgentType) -> tuple[float, float]:
     return size[0], size[1]
 
 
-def _lane_map(network: object) -> tuple[LaneMap | None, tuple[int, ...]]:
-    """The lane map of a lanelet network and the lanelet id of each of its lanes."""
+def lanelet_lane_map(network: object) -> tuple[LaneMap | None, tuple[int, ...]]:
+    """The lane map of a lanelet network, its drivable area the lanelets' alone (the loader then
+    opens the lanes that run off the crop, `tpp.maps.drivable.open_map_ends`), and the lanelet id
+    of each of its lanes."""
     lanelets = [ll for ll in network.lanelets if len(_distinct(ll.center_vertices)) >= 2]
     if not lanelets:
         return None, ()

@@ -7,7 +7,8 @@ For every simulated step of a rollout in a CommonRoad scenario's world frame:
   `ego.collide(agents)`, ours `collision_steps` (separating-axis test on the same boxes);
 - off-road: theirs is the ego box not enclosed by the road, `obb_enclosure_polygons_static` against
   `create_road_polygons(scenario, "whole_polygon")` (the GPC union of the lane sections' hulls);
-  ours is `offroad_steps` (a footprint corner outside the shapely union of the lanelet polygons);
+  ours is `offroad_steps` (a footprint corner outside the shapely union of the lanelet polygons:
+  the scenario's lanelets alone, without the lanes the loader continues past the crop);
 - road edge: theirs is the ego box touching the road-boundary obstacle
   (`create_road_boundary_obstacle(scenario, "obb_rectangles")`, thin boxes along the outline of
   that union, left open at lane ends without successor or predecessor), compared with our off-road
@@ -24,17 +25,18 @@ import contextlib
 import sys
 import types
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import shapely
 
-from tpp.data.commonroad import read_scenario
+from tpp.data.commonroad import lanelet_lane_map, read_scenario
 from tpp.geometry import box_corners
 from tpp.metrics.rollout import collision_steps, offroad_steps
 from tpp.types import Rollout, SceneLog, State
 
-FRAME_TOLERANCE = 1.0  # [m] how far our drivable area's bounds may sit from the scenario's road
+FRAME_TOLERANCE = 1.0  # [m] how far the scenario's road may reach outside our drivable area
 
 _INSTALL_HINT = "the drivability cross-check needs commonroad-dc: pip install 'tpp[commonroad]'"
 
@@ -50,7 +52,7 @@ def crosscheck(rollout: Rollout, scenario_path: str | Path) -> dict:
     or overlapping), for off-road the ego area outside our road and outside theirs [m^2].
     Raises ValueError when the rollout's map is not in the scenario's frame.
     """
-    pycrcc, road_polygons, road_boundary = _their_road(Path(scenario_path))
+    pycrcc, road_polygons, road_boundary, network = _their_road(Path(scenario_path))
     road_shape = _as_shapely(road_polygons)
     frame_offset = _frame_offset(rollout, road_shape)
     if frame_offset > FRAME_TOLERANCE:
@@ -76,7 +78,9 @@ def crosscheck(rollout: Rollout, scenario_path: str | Path) -> dict:
     their_edge = np.array([road_boundary.collide(ego) for ego in ego_boxes], dtype=bool)
 
     our_collision = collision_steps(rollout)
-    our_offroad = offroad_steps(rollout)
+    lanelets, _ = lanelet_lane_map(network)
+    on_lanelets = rollout if lanelets is None else replace(rollout, lane_map=lanelets)
+    our_offroad = offroad_steps(on_lanelets)
     footprints = shapely.polygons(
         box_corners(rollout.ego[:, :2], rollout.ego[:, State.YAW], rollout.ego_extent)
     )
@@ -87,7 +91,7 @@ def crosscheck(rollout: Rollout, scenario_path: str | Path) -> dict:
         str(t): _nearest_gap(rollout, footprints[t], t)
         for t in collision["ours_only_steps"] + collision["theirs_only_steps"]
     }
-    our_road = getattr(rollout.lane_map, "drivable", None)
+    our_road = getattr(on_lanelets.lane_map, "drivable", None)
     for result in (offroad, road_edge):
         result["outside_m2"] = {
             str(t): _outside_areas(footprints[t], our_road, road_shape)
@@ -192,12 +196,14 @@ def _outside_areas(
 
 
 def _frame_offset(rollout: Rollout, road: shapely.Geometry) -> float:
-    """How far [m] the bounds of the rollout's drivable area are from those of their road (0 when
-    the rollout has no map to compare)."""
+    """How far [m] the farthest vertex of their road lies outside the rollout's drivable area (0
+    when the rollout has no map to compare): 0 in the same frame, since our area is the same
+    lanelets' (and lanes that run off the crop go on, `tpp.maps.drivable.open_map_ends`)."""
     ours = getattr(rollout.lane_map, "drivable", None)
     if ours is None:
         return 0.0
-    return float(np.abs(np.asarray(shapely.bounds(ours)) - shapely.bounds(road)).max())
+    vertices = shapely.points(shapely.get_coordinates(road))
+    return float(shapely.distance(ours, vertices).max(initial=0.0))
 
 
 def _as_shapely(road_polygons: object) -> shapely.Geometry:
@@ -209,8 +215,9 @@ def _as_shapely(road_polygons: object) -> shapely.Geometry:
     return shapely.union_all([shapely.make_valid(p) for p in pieces])
 
 
-def _their_road(path: Path) -> tuple[types.ModuleType, object, object]:
-    """`(pycrcc, road polygons, road boundary)` of a CommonRoad scenario, both ShapeGroups."""
+def _their_road(path: Path) -> tuple[types.ModuleType, object, object, object]:
+    """`(pycrcc, road polygons, road boundary, lanelet network)` of a CommonRoad scenario, the
+    polygons and the boundary ShapeGroups."""
 
     try:
         import commonroad_dc.pycrcc as pycrcc
@@ -227,7 +234,7 @@ def _their_road(path: Path) -> tuple[types.ModuleType, object, object]:
     boundary = create_road_boundary_obstacle(
         scenario, method="obb_rectangles", return_scenario_obstacle=False
     )
-    return pycrcc, polygons, boundary
+    return pycrcc, polygons, boundary, scenario.lanelet_network
 
 
 @contextlib.contextmanager
