@@ -1,16 +1,17 @@
 """The contingency table: TPP, NCE, NCR, NCG on every contingency family, paired, and the frontier
 of collisions against progress as the collision weight moves.
 
-    python benchmarks/contingency.py [--count 300] [--cells kinematic:long,reactive:long,kinematic:short]
-        [--sweep-count 100] [--weights 250,500,1000,2000] [--families cut-in,...] [--duration 6]
-        [--workers 2] [--out ../runs/contingency]
+    python benchmarks/contingency.py [--count 300]
+        [--cells kinematic:long,reactive:long:100,kinematic:short:100] [--sweep-count 100]
+        [--weights 250,500,1000,2000] [--families cut-in,...] [--duration 6] [--workers 2]
+        [--out ../runs/contingency]
 
-Every cell `PREDICTOR:HORIZON` runs `--count` scenes of every family (seeds 0..count-1, the same
-scenes and draws for every planner) at the default weights; `long` is the 4 s tree (stages 1, 1,
-2 s; 10, 4, 2 children), `short` the default 2 s tree. The sweep runs the first cell's predictor
-and horizon at every collision weight on `--sweep-count` scenes per family (at the default
-weight the cell's own episodes serve). Every run is a
-resumable `tpp eval` folder under OUT. Writes `OUT/contingency.md` (per family and cell: every
+Every cell `PREDICTOR:HORIZON[:COUNT]` runs COUNT (else `--count`) scenes of every family (seeds
+0..COUNT-1, the same scenes and draws for every planner) at the default weights; `long` is the 4 s
+tree (stages 1, 1, 2 s; 10, 4, 2 children), `short` the default 2 s tree. The sweep runs the first
+cell's predictor and horizon at every collision weight on `--sweep-count` scenes per family (at the
+default weight the cell's own episodes serve). The first cell runs first, then the sweep, then the
+other cells. Every run is a resumable `tpp eval` folder under OUT. Writes `OUT/contingency.md` (per family and cell: every
 planner's share of episodes with a collision, collision and off-road rates, progress and score;
 TPP minus the best baseline in episodes with a collision, paired, with a 95 % interval; and at equal
 progress from the sweep), `OUT/contingency.json` and `OUT/contingency_frontier.png` (one panel per
@@ -223,10 +224,23 @@ def plot_frontier(sweeps: dict[str, dict[float, list[dict]]], path: Path) -> Non
     plt.close(fig)
 
 
+def parse_cell(cell: str, count: int) -> tuple[str, str, int]:
+    """`PREDICTOR:HORIZON[:COUNT]` as (predictor, horizon, count), `count` where none is given."""
+    parts = cell.split(":")
+    if len(parts) not in (2, 3) or parts[1] not in HORIZONS:
+        raise SystemExit(
+            f"--cells: {cell!r} is not PREDICTOR:HORIZON[:COUNT] with a horizon of "
+            f"{', '.join(HORIZONS)}"
+        )
+    if len(parts) == 3 and not (parts[2].isdigit() and int(parts[2]) > 0):
+        raise SystemExit(f"--cells: {cell!r}: COUNT must be a whole number above 0")
+    return parts[0], parts[1], int(parts[2]) if len(parts) == 3 else count
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--count", type=int, default=300)
-    parser.add_argument("--cells", default="kinematic:long,reactive:long,kinematic:short")
+    parser.add_argument("--cells", default="kinematic:long,reactive:long:100,kinematic:short:100")
     parser.add_argument("--sweep-count", type=int, default=100)
     parser.add_argument("--weights", default="250,500,1000,2000")
     parser.add_argument("--families", default=",".join(FAMILIES))
@@ -236,35 +250,29 @@ def main() -> None:
     args = parser.parse_args()
     out = Path(args.out)
     families = args.families.split(",")
-    cells = [tuple(cell.split(":")) for cell in args.cells.split(",")]
-    for _, horizon in cells:
-        if horizon not in HORIZONS:
-            raise SystemExit(
-                f"unknown horizon {horizon!r} in --cells; known: {', '.join(HORIZONS)}"
-            )
+    cells = [parse_cell(cell, args.count) for cell in args.cells.split(",")]
     weights = [float(w) for w in args.weights.split(",")] if args.sweep_count else []
     default_weight = CostWeights().collision
-    table: dict[str, dict] = {}
+    table: dict[str, dict] = {family: {} for family in families}
     sweeps: dict[str, dict[float, list[dict]]] = {}
+
+    def run_table_cell(predictor: str, horizon: str, count: int) -> None:
+        for family in families:
+            folder = out / f"{predictor}_{horizon}" / family
+            records = run_cell(family, predictor, horizon, count, default_weight, args, folder)
+            table[family][f"{predictor}:{horizon}"] = compare(records)
+
+    run_table_cell(*cells[0])
+    predictor, horizon, count = cells[0]
     for family in families:
-        for predictor, horizon in cells:
-            records = run_cell(
-                family,
-                predictor,
-                horizon,
-                args.count,
-                default_weight,
-                args,
-                out / f"{predictor}_{horizon}" / family,
-            )
-            table.setdefault(family, {})[f"{predictor}:{horizon}"] = compare(records)
-        predictor, horizon = cells[0]
         for weight in weights:
             folder = out / "sweep" / f"w{weight:g}" / family
-            if weight == default_weight and args.count >= args.sweep_count:
+            if weight == default_weight and count >= args.sweep_count:
                 folder = out / f"{predictor}_{horizon}" / family  # the cell's run holds these
             records = run_cell(family, predictor, horizon, args.sweep_count, weight, args, folder)
             sweeps.setdefault(family, {})[weight] = records
+    for cell in cells[1:]:
+        run_table_cell(*cell)
     fronts = {family: frontier(sweep) for family, sweep in sweeps.items()}
     text = markdown(table, fronts, args)
     with atomic_path(out / "contingency.md") as tmp:
