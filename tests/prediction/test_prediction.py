@@ -17,7 +17,12 @@ from tpp.prediction import (
     KinematicPredictor,
     ReactivePredictor,
 )
-from tpp.prediction.kinematic import SingleBrakePredictor
+from tpp.prediction.kinematic import (
+    LANE_CHANGE_PROB,
+    LANE_CHANGE_SPEED,
+    LaneChangePredictor,
+    SingleBrakePredictor,
+)
 from tpp.prediction.reactive import Mode
 from tpp.registry import make_predictor
 from tpp.types import Agents, AgentType, EgoState, EgoTree, ScenarioTree, Scene, State
@@ -105,7 +110,9 @@ def lane_map_or_none():
     return LaneMap.from_centerlines(lines, 3.5, speed_limits=15.0)
 
 
-ALL = ["cv", "ctr", "kinematic", "kinematic-single", "reactive", "reactive-brake"]
+ALL = [
+    "cv", "ctr", "kinematic", "kinematic-single", "kinematic-lanes", "reactive", "reactive-brake"
+]
 
 
 def predictors() -> list:
@@ -114,6 +121,7 @@ def predictors() -> list:
         KinematicPredictor(),
         SingleBrakePredictor(),
         SingleBrakePredictor(PredictorConfig(single_brake_agents=1)),
+        LaneChangePredictor(),
         ReactivePredictor(num_modes=1),
         ReactivePredictor(num_modes=2),
         ReactivePredictor(),
@@ -440,6 +448,46 @@ def test_reactive_follows_lane_and_leader():
     assert follower[-1, State.V] < 10.0 - 2.0  # brakes for the stopped leader
     assert abs(follower[-1, State.Y]) < 1.0  # drifts toward the lane centre
     assert follower[-1, State.X] < 60.0 - 4.5
+
+
+def test_lane_change_mode_heads_for_the_neighbour_lane_at_its_sideways_speed():
+    """Three lanes at y = -3.5, 0, 3.5: the car on the left lane can only change right, the one in
+    the middle goes left (no sideways motion), a parked car and one off the lanes keep still or
+    straight; the other modes are "kinematic"'s."""
+    lane_map = lane_map_or_none()
+    if lane_map is None:
+        pytest.skip("tpp.maps not available")
+    agents = np.array(
+        [[-20.0, 3.5, 12.0, 0.0], [10.0, 0.0, 8.0, 0.0], [30.0, -3.5, 0.0, 0.0], [0.0, 20.0, 9.0, 0.0]]
+    )
+    scene = make_scene_(agents, lane_map)
+    ego_tree = random_tree(0, (2, 4))
+    tree = LaneChangePredictor().predict(scene, ego_tree)
+    keep = 0.6
+    np.testing.assert_allclose(
+        tree.stages[0].prob[0],
+        [keep * (1 - LANE_CHANGE_PROB), (1 - keep) * (1 - LANE_CHANGE_PROB), LANE_CHANGE_PROB],
+    )
+    first = tree.stages[0].states[0]  # (3 modes, A, T, 4)
+    plain = KinematicPredictor().predict(scene, ego_tree).stages[0].states[0]
+    np.testing.assert_array_equal(first[:2], plain)
+    sideways = first[2, :, -1, State.Y] - agents[:, State.Y]
+    # turned over 0.3 s, then LANE_CHANGE_SPEED sideways: about 0.85 m after 1 s
+    assert sideways[0] == pytest.approx(-LANE_CHANGE_SPEED * 0.85, abs=0.1)
+    assert sideways[1] == pytest.approx(LANE_CHANGE_SPEED * 0.85, abs=0.1)
+    assert sideways[2] == 0.0 and sideways[3] == 0.0  # parked; off every lane
+    speed = np.hypot(*np.diff(first[2, 0, :, :2], axis=0).T) / DT
+    np.testing.assert_allclose(speed, 12.0, rtol=1e-9)  # at constant speed
+    # changing on in the next stage keeps the heading it turned onto
+    change_change = tree.stages[1].states[0, 8, 0, :, State.YAW]
+    np.testing.assert_allclose(change_change, first[2, 0, -1, State.YAW], atol=1e-9)
+
+
+def test_lane_change_needs_a_map():
+    agent = np.array([[-20.0, 3.5, 12.0, 0.0]])
+    tree = LaneChangePredictor().predict(make_scene_(agent), random_tree(0, (2, 4)))
+    states = tree.stages[0].states[0, :, 0]
+    np.testing.assert_array_equal(states[2], states[0])  # the change mode keeps its lane
 
 
 def test_reactive_deviate_mode_changes_lane():

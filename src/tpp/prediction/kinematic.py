@@ -10,6 +10,9 @@ braking mode cannot hold (the simulator's braking events are each agent's own). 
 it is no better than "kinematic" (README, "Single cars braking").
 `ConstantTurnPredictor` ("ctr"): one mode, everyone keeps speed and its yaw rate now (a
 reference for the learned models: it is what turning cars mostly do over 2 s).
+`LaneChangePredictor` ("kinematic-lanes"): the two modes of "kinematic" and a third in which every
+moving vehicle on a lane with a neighbour lane changes toward it (`lane_change_controls`): a car
+that changes lane or keeps it, which straight lines along the heading cannot hold.
 Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
 rate but for "ctr"; `tpp.dynamics.rollout`, so speed never goes below zero).
 """
@@ -28,7 +31,7 @@ from tpp.prediction.base import (
     stage_start,
     tile_mode_prob,
 )
-from tpp.types import Agents, EgoTree, ScenarioStage, ScenarioTree, Scene, State
+from tpp.types import Agents, AgentType, EgoTree, ScenarioStage, ScenarioTree, Scene, State
 
 
 class _AccelModePredictor:
@@ -47,6 +50,18 @@ class _AccelModePredictor:
         probabilities `(B,)`."""
         raise NotImplementedError
 
+    def turn_sides(self, scene: Scene, agents: Agents) -> np.ndarray | None:
+        """`(A,)` what `mode_yaw_rates` reads of each agent (here nothing: None)."""
+        return None
+
+    def mode_yaw_rates(
+        self, scene: Scene, sides: np.ndarray | None, start: np.ndarray, num_steps: int, dt: float
+    ) -> np.ndarray | None:
+        """`(M, A, num_steps)` [rad/s] each agent's yaw rate over a stage in each scenario node
+        `M` (its joint mode `m % B`) from the stage's start states `start` `(M, A, 4)` and
+        `turn_sides`, or None for `yaw_rates` in every mode (here)."""
+        return None
+
     def predict(
         self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
     ) -> ScenarioTree:
@@ -56,6 +71,7 @@ class _AccelModePredictor:
         if relevant is not None:
             agents, yaw_rates = agents.select(relevant), yaw_rates[relevant]
             accel_table = accel_table[:, relevant]
+        sides = self.turn_sides(scene, agents)
         current = agents.current  # (A, 4)
         num_modes = len(mode_prob)
         stages = []
@@ -66,7 +82,8 @@ class _AccelModePredictor:
             accel = accel_table[np.arange(num_scen) % num_modes]  # (M, A)
             controls = np.zeros((*start.shape[:3], stage.num_steps, 2))
             controls[..., 0] = accel[None, :, :, None]
-            controls[..., 1] = yaw_rates[None, None, :, None]
+            turning = self.mode_yaw_rates(scene, sides, start[0], stage.num_steps, ego_tree.dt)
+            controls[..., 1] = yaw_rates[None, None, :, None] if turning is None else turning
             states = rollout(start, controls, ego_tree.dt)[..., 1:, :]  # (1, M, A, T, 4)
             end = states[..., -1, :]
             prob = tile_mode_prob(mode_prob, num_scen // num_modes)
@@ -109,6 +126,87 @@ class KinematicPredictor(_ConstantAccelPredictor):
             mode_accels=np.array([0.0, -config.brake_decel]),
             mode_prob=np.array([config.keep_prob, 1.0 - config.keep_prob]),
         )
+
+
+LANE_CHANGE_PROB = 0.1  # "kinematic-lanes": probability of the lane-change mode
+LANE_CHANGE_SPEED = 1.0  # [m/s] sideways speed of a lane change
+LANE_CHANGE_TURN = 0.3  # [s] a lane change turns onto its heading over this much of a stage
+LANE_CHANGE_KINDS = (AgentType.VEHICLE, AgentType.CYCLIST)
+ON_LANE_HEADING = np.pi / 4  # [rad] farther from its lane's heading an agent is not on the lane
+SIDE_SPEED = 0.2  # [m/s] sideways speed from which an agent changes toward the side it moves to
+
+
+class LaneChangePredictor(KinematicPredictor):
+    """Three joint modes per stage: keep speed, brake (as "kinematic", together `1 -
+    LANE_CHANGE_PROB` in the ratio `config.keep_prob`), and change lane (`LANE_CHANGE_PROB`): at
+    constant speed every moving vehicle or cyclist on a lane with a neighbour lane heads toward
+    it (`lane_change_controls`); the others keep speed in it. Without a lane map nobody changes
+    lane."""
+
+    name = "kinematic-lanes"
+
+    def __init__(self, config: PredictorConfig | None = None) -> None:
+        super().__init__(config)
+        self.mode_accels = np.append(self.mode_accels, 0.0)
+        self.mode_prob = np.append(self.mode_prob * (1.0 - LANE_CHANGE_PROB), LANE_CHANGE_PROB)
+
+    def turn_sides(self, scene: Scene, agents: Agents) -> np.ndarray | None:
+        return None if scene.lane_map is None else lane_change_sides(scene.lane_map, agents)
+
+    def mode_yaw_rates(
+        self, scene: Scene, sides: np.ndarray | None, start: np.ndarray, num_steps: int, dt: float
+    ) -> np.ndarray | None:
+        num_modes = len(self.mode_prob)
+        rates = np.zeros((*start.shape[:2], num_steps))
+        changing = np.arange(len(start)) % num_modes == num_modes - 1
+        if sides is None or not sides.any():
+            return rates
+        rates[changing] = lane_change_controls(
+            scene.lane_map, start[changing], sides, num_steps, dt
+        )
+        return rates
+
+
+def lane_change_sides(lane_map, agents: Agents) -> np.ndarray:
+    """`(A,)` the side each agent changes lane to in "kinematic-lanes": +1 left, -1 right, 0 none.
+    A moving vehicle or cyclist on a lane (within its width of the centreline and
+    `ON_LANE_HEADING` of its heading) changes toward the side it already moves to (`SIDE_SPEED`
+    or faster) where that side has a neighbour lane, else left where there is one, else right."""
+    current = agents.current
+    proj = lane_map.project(current[:, :2], current[:, State.YAW])
+    left = np.asarray(lane_map.left)[proj.lane] >= 0
+    right = np.asarray(lane_map.right)[proj.lane] >= 0
+    sideways = current[:, State.V] * np.sin(proj.heading_error)  # [m/s] left positive
+    side = np.where(
+        (sideways <= -SIDE_SPEED) & right,
+        -1,
+        np.where(left, 1, np.where(right, -1, 0)),
+    )
+    on_lane = (proj.distance <= np.asarray(lane_map.widths)[proj.lane]) & (
+        np.abs(proj.heading_error) < ON_LANE_HEADING
+    )
+    able = np.isin(agents.kind, LANE_CHANGE_KINDS) & (current[:, State.V] >= MOVING_SPEED)
+    return np.where(on_lane & able, side, 0)
+
+
+def lane_change_controls(
+    lane_map, start: np.ndarray, side: np.ndarray, num_steps: int, dt: float
+) -> np.ndarray:
+    """`(M, A, num_steps)` [rad/s] yaw rates that turn each agent from its start state `(M, A,
+    4)` onto the heading of a lane change to `side` `(A,)` (+1 left, -1 right, 0 none: no turn):
+    its lane's heading there plus the angle of `LANE_CHANGE_SPEED` sideways at its speed, over
+    the first `LANE_CHANGE_TURN` of the stage; a stage that starts on that heading (a change
+    already under way) keeps it."""
+    flat = start.reshape(-1, 4)
+    proj = lane_map.project(flat[:, :2], flat[:, State.YAW])
+    speed = np.maximum(flat[:, State.V], MOVING_SPEED)
+    side_all = np.broadcast_to(side, start.shape[:2]).reshape(-1)
+    target = proj.lane_heading + side_all * np.arctan2(LANE_CHANGE_SPEED, speed)
+    turn = np.where(side_all != 0, wrap_angle(target - flat[:, State.YAW]), 0.0)
+    turn_steps = min(num_steps, max(1, round(LANE_CHANGE_TURN / dt)))
+    rates = np.zeros((len(flat), num_steps))
+    rates[:, :turn_steps] = (turn / (turn_steps * dt))[:, None]
+    return rates.reshape(*start.shape[:2], num_steps)
 
 
 def nearest_moving_ahead(scene: Scene, agents: Agents, count: int) -> np.ndarray:
@@ -172,3 +270,4 @@ PREDICTORS["cv"] = ConstantVelocityPredictor
 PREDICTORS["kinematic"] = KinematicPredictor
 PREDICTORS["ctr"] = ConstantTurnPredictor
 PREDICTORS["kinematic-single"] = SingleBrakePredictor
+PREDICTORS["kinematic-lanes"] = LaneChangePredictor
