@@ -84,6 +84,12 @@ def test_the_script_runs_a_small_table(table_script, tmp_path: Path, monkeypatch
 def test_a_cell_may_carry_its_own_count_and_a_bad_one_is_named(table_script) -> None:
     assert table_script.parse_cell("kinematic:long", 300) == ("kinematic", "long", 300)
     assert table_script.parse_cell("reactive:short:100", 300) == ("reactive", "short", 100)
-    for bad in ("kinematic", "kinematic:medium", "kinematic:long:0", "kinematic:long:x", "a:long:1:2"):
+    for bad in (
+        "kinematic",
+        "kinematic:medium",
+        "kinematic:long:0",
+        "kinematic:long:x",
+        "a:long:1:2",
+    ):
         with pytest.raises(SystemExit, match=bad):
             table_script.parse_cell(bad, 300)

@@ -14,7 +14,13 @@ from tpp.registry import make_predictor
 from tpp.sampler.tree import sample_scene_tree
 from tpp.types import Scene
 
-NUMPY_PREDICTORS = ("kinematic", "kinematic-single", "kinematic-lanes", "reactive", "reactive-brake")
+NUMPY_PREDICTORS = (
+    "kinematic",
+    "kinematic-single",
+    "kinematic-lanes",
+    "reactive",
+    "reactive-brake",
+)
 
 
 def _plans(scene, predictor_name: str, monkeypatch):

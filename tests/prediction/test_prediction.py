@@ -111,7 +111,13 @@ def lane_map_or_none():
 
 
 ALL = [
-    "cv", "ctr", "kinematic", "kinematic-single", "kinematic-lanes", "reactive", "reactive-brake"
+    "cv",
+    "ctr",
+    "kinematic",
+    "kinematic-single",
+    "kinematic-lanes",
+    "reactive",
+    "reactive-brake",
 ]
 
 
@@ -458,7 +464,12 @@ def test_lane_change_mode_heads_for_the_neighbour_lane_at_its_sideways_speed():
     if lane_map is None:
         pytest.skip("tpp.maps not available")
     agents = np.array(
-        [[-20.0, 3.5, 12.0, 0.0], [10.0, 0.0, 8.0, 0.0], [30.0, -3.5, 0.0, 0.0], [0.0, 20.0, 9.0, 0.0]]
+        [
+            [-20.0, 3.5, 12.0, 0.0],
+            [10.0, 0.0, 8.0, 0.0],
+            [30.0, -3.5, 0.0, 0.0],
+            [0.0, 20.0, 9.0, 0.0],
+        ]
     )
     scene = make_scene_(agents, lane_map)
     ego_tree = random_tree(0, (2, 4))
