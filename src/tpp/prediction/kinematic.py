@@ -14,7 +14,8 @@ reference for the learned models: it is what turning cars mostly do over 2 s).
 moving vehicle on a lane with a neighbour lane changes toward it (`lane_change_controls`): a car
 that changes lane or keeps it, which straight lines along the heading cannot hold.
 Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
-rate but for "ctr"; `tpp.dynamics.rollout`, so speed never goes below zero).
+rate but for "ctr" and the lane change of "kinematic-lanes"; `tpp.dynamics.rollout`, so speed
+never goes below zero).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ from tpp.types import Agents, AgentType, EgoTree, ScenarioStage, ScenarioTree, S
 
 class _AccelModePredictor:
     """Joint modes in which each agent holds a longitudinal acceleration of its own (the table of
-    `mode_accel_table`, which a subclass provides), zero yaw rate but where `yaw_rates` says."""
+    `mode_accel_table`, which a subclass provides), zero yaw rate but where `yaw_rates` or
+    `mode_yaw_rates` says."""
 
     name = "accel_modes"
 
