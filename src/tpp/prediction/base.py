@@ -102,6 +102,16 @@ def braking_under_way(agents: Agents, dt: float) -> np.ndarray:
     return np.where(seen & (accel < BRAKING_THRESHOLD), accel, np.inf)
 
 
+def neighbour_side(
+    toward_right: np.ndarray, has_left: np.ndarray, has_right: np.ndarray
+) -> np.ndarray:
+    """`(A,)` the side of a lane change, +1.0 left, -1.0 right, 0.0 none: right where the agent
+    already moves `toward_right` and has a right neighbour lane, else left where it has a left
+    one, else right where it has a right one."""
+    prefer_right = toward_right & has_right
+    return np.where(prefer_right, -1.0, np.where(has_left, 1.0, np.where(has_right, -1.0, 0.0)))
+
+
 def stage_start(
     prev_end: np.ndarray | None,
     current: np.ndarray,

@@ -28,6 +28,7 @@ from tpp.geometry import wrap_angle
 from tpp.prediction.base import (
     PREDICTORS,
     make_tree,
+    neighbour_side,
     present_agents,
     stage_start,
     tile_mode_prob,
@@ -179,16 +180,12 @@ def lane_change_sides(lane_map, agents: Agents) -> np.ndarray:
     left = np.asarray(lane_map.left)[proj.lane] >= 0
     right = np.asarray(lane_map.right)[proj.lane] >= 0
     sideways = current[:, State.V] * np.sin(proj.heading_error)  # [m/s] left positive
-    side = np.where(
-        (sideways <= -SIDE_SPEED) & right,
-        -1,
-        np.where(left, 1, np.where(right, -1, 0)),
-    )
+    side = neighbour_side(sideways <= -SIDE_SPEED, left, right)
     on_lane = (proj.distance <= np.asarray(lane_map.widths)[proj.lane]) & (
         np.abs(proj.heading_error) < ON_LANE_HEADING
     )
     able = np.isin(agents.kind, LANE_CHANGE_KINDS) & (current[:, State.V] >= MOVING_SPEED)
-    return np.where(on_lane & able, side, 0)
+    return np.where(on_lane & able, side, 0.0)
 
 
 def lane_change_controls(
@@ -199,16 +196,17 @@ def lane_change_controls(
     its lane's heading there plus the angle of `LANE_CHANGE_SPEED` sideways at its speed, over
     the first `LANE_CHANGE_TURN` of the stage; a stage that starts on that heading (a change
     already under way) keeps it."""
-    flat = start.reshape(-1, 4)
-    proj = lane_map.project(flat[:, :2], flat[:, State.YAW])
-    speed = np.maximum(flat[:, State.V], MOVING_SPEED)
-    side_all = np.broadcast_to(side, start.shape[:2]).reshape(-1)
-    target = proj.lane_heading + side_all * np.arctan2(LANE_CHANGE_SPEED, speed)
-    turn = np.where(side_all != 0, wrap_angle(target - flat[:, State.YAW]), 0.0)
+    changing = np.broadcast_to(side, start.shape[:2]) != 0  # (M, A)
+    moving = start[changing]  # only these are projected and turned
+    proj = lane_map.project(moving[:, :2], moving[:, State.YAW])
+    speed = np.maximum(moving[:, State.V], MOVING_SPEED)
+    side_of = np.broadcast_to(side, start.shape[:2])[changing]
+    target = proj.lane_heading + side_of * np.arctan2(LANE_CHANGE_SPEED, speed)
     turn_steps = min(num_steps, max(1, round(LANE_CHANGE_TURN / dt)))
-    rates = np.zeros((len(flat), num_steps))
-    rates[:, :turn_steps] = (turn / (turn_steps * dt))[:, None]
-    return rates.reshape(*start.shape[:2], num_steps)
+    rates = np.zeros((*start.shape[:2], num_steps))
+    turn_rate = wrap_angle(target - moving[:, State.YAW]) / (turn_steps * dt)
+    rates[changing, :turn_steps] = turn_rate[:, None]
+    return rates
 
 
 def nearest_moving_ahead(scene: Scene, agents: Agents, count: int) -> np.ndarray:

@@ -52,6 +52,7 @@ from tpp.prediction.base import (
     PREDICTORS,
     braking_under_way,
     make_tree,
+    neighbour_side,
     present_agents,
     stage_start,
     tile_mode_prob,
@@ -324,8 +325,7 @@ def _lane_changes(
         new_lane = np.where(changing, new_lane, proj.lane)
         proj = _replace_rows(proj, rows, moved)
     # toward the motion under way where that side has a neighbour, else left, else right
-    prefer_right = (ahead < -DRIFT_SIDE_TOL) & (right >= 0)
-    side = np.where(prefer_right, -1.0, np.where(left >= 0, 1.0, np.where(right >= 0, -1.0, 0.0)))
+    side = neighbour_side(ahead < -DRIFT_SIDE_TOL, left >= 0, right >= 0)
     target = side * width
     # a lane change under way: DEVIATE turns back to the lane it came from
     back = np.where(new_lane == left, -1.0, 1.0)
