@@ -314,6 +314,7 @@ def _eval(args: argparse.Namespace) -> int:
                 config,
                 workers=args.workers,
                 ray_address=args.ray,
+                batch=args.batch,
                 on_result=lambda record: bar.update(1),
                 on_start=start,
             )
@@ -560,6 +561,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=positive_int, default=1, help="parallel episodes here"
     )
     evaluation.add_argument("--ray", help="run episodes on a Ray cluster ('auto', 'local')")
+    evaluation.add_argument(
+        "--batch",
+        type=positive_int,
+        help="episodes a worker steps side by side, their learned predictions batched "
+        "(default: 8 with a learned predictor, else 1)",
+    )
     add_settings(evaluation, "eval")
     evaluation.set_defaults(run=_eval)
 

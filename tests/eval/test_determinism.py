@@ -1,5 +1,6 @@
-"""Same settings, same seeds, same episode records: run again, or with two workers instead of one,
-`tpp eval` writes the same `episodes.jsonl` but for the wall-clock planning times."""
+"""Same settings, same seeds, same episode records: run again, with two workers instead of one, or
+with the episodes stepped side by side, `tpp eval` writes the same `episodes.jsonl` but for the
+wall-clock planning times."""
 
 import json
 import re
@@ -33,16 +34,22 @@ def records(out) -> dict[str, dict]:
     return found
 
 
-def test_same_seed_same_episode_records_with_one_worker_and_with_two(tmp_path):
+def test_same_seed_same_episode_records_with_one_worker_two_or_a_batch(tmp_path):
     runs = {}
-    for name, workers in (("first", 1), ("again", 1), ("two_workers", 2)):
+    for name, options in (
+        ("first", ["--workers", "1"]),
+        ("again", ["--workers", "1"]),
+        ("two_workers", ["--workers", "2"]),
+        ("batched", ["--batch", "2"]),
+    ):
         out = tmp_path / name
-        assert main([*ARGV, "--workers", str(workers), "--out", str(out)]) == 0
+        assert main([*ARGV, *options, "--out", str(out)]) == 0
         runs[name] = records(out)
     first = runs["first"]
     assert sorted(first) == sorted(f"synthetic:merge?seed=0||tpp|reactive|{s}" for s in (0, 1))
     assert runs["again"] == first
     assert runs["two_workers"] == first
+    assert runs["batched"] == first
     by_seed = sorted(first.values(), key=lambda record: record["seed"])
     differing = {k for k in by_seed[0] if by_seed[0][k] != by_seed[1][k]} - {"key", "seed"}
     assert "progress_m" in differing  # the seeds draw different traffic: a mixed-up seed shows

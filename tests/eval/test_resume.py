@@ -12,6 +12,7 @@ import pytest
 from tpp.cli import main
 from tpp.config import CostWeights, PlannerConfig
 from tpp.eval.runner import EvalConfig, evaluate, read_records, summarize
+from tpp.eval.simulators import BuiltinSimulator
 from tpp.sim.closed_loop import SimConfig
 
 
@@ -120,3 +121,17 @@ def test_eval_killed_midway_resumes_without_losing_or_repeating(tmp_path):
     keys = [r["key"] for r in read_records(episodes)]
     assert len(keys) == len(set(keys)) == 10
     assert summarize(read_records(episodes))["tpp"]["episodes"] == 10
+
+
+def test_a_batch_that_fails_is_run_again_one_episode_at_a_time(tmp_path, monkeypatch):
+    def broken(self, episodes, planners):
+        raise RuntimeError("a batch broke")
+
+    monkeypatch.setattr(BuiltinSimulator, "run_batch", broken)
+    config = EvalConfig(sim=SimConfig(duration=1.0, spawn=0))
+    sources = ["synthetic:highway?seed=1", "synthetic:merge?seed=1"]
+    evaluate(sources, ["tpp", "ncg"], "kinematic", tmp_path, config, batch=3)
+    records = read_records(tmp_path / "episodes.jsonl")
+    assert len(records) == 4 and not any("error" in r for r in records)
+    with pytest.raises(ValueError, match="batch must be at least 1"):
+        evaluate(sources, ["tpp"], "kinematic", tmp_path / "zero", config, batch=0)

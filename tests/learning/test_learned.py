@@ -16,6 +16,7 @@ from tpp.cli import main
 from tpp.config import PlannerConfig, PredictorConfig, SamplerConfig
 from tpp.data.synthetic import make_scene
 from tpp.dynamics import rollout
+from tpp.eval.runner import EvalConfig, default_batch, evaluate, read_records
 from tpp.learning.config import ModelConfig, TrainConfig, WindowConfig
 from tpp.learning.counterfactual import counterfactual_case, counterfactual_windows
 from tpp.learning.dataset import split_windows
@@ -43,6 +44,7 @@ from tpp.learning.training import (
 from tpp.learning.windows import MAX_AGENTS, Windows, stack_windows, window_at
 from tpp.registry import make_planner, make_predictor
 from tpp.sampler.tree import sample_scene_tree
+from tpp.sim.closed_loop import SimConfig
 from tpp.types import Agents, EgoTree
 from trees import make_stage, random_tree, regrown_after
 
@@ -630,3 +632,51 @@ def test_dropout_acts_in_training_only():
     plain = small_model(config=dataclasses.replace(SMALL, dropout=0.0))  # same seed, weights
     with torch.no_grad():
         torch.testing.assert_close(forward_tree(plain, batch).states, first)
+
+
+@pytest.mark.parametrize("latent", ["discrete", "gaussian"])
+def test_a_batch_of_scenes_predicts_what_each_scene_does_alone(latent):
+    """Scenes of different sizes (one beyond `MAX_AGENTS`, one with no agents and no map), each
+    with its own ego tree and relevant agents: the batch gives every scene its own tree."""
+    crowded = make_scene("highway", seed=1, num_agents=30, num_lanes=4, length=900.0)
+    small = make_scene("highway", seed=2, num_agents=3)
+    empty = dataclasses.replace(small, agents=small.agents.select(np.zeros(3, bool)), lane_map=None)
+    scenes = [small, crowded, empty, make_scene("intersection", seed=3)]
+    rng = np.random.default_rng(8)
+    trees = [random_tree(rng, s.ego.array, (3, 7)) for s in scenes]
+    relevant = [None, rng.random(crowded.agents.num_agents) < 0.7, None, None]
+    model = small_model(2)
+    batched = LearnedPredictor(model, latent=latent).predict_batch(scenes, trees, relevant)
+    alone = LearnedPredictor(model, latent=latent)  # the same draws, one scene at a time
+    for scene, ego_tree, mask, tree in zip(scenes, trees, relevant, batched):
+        expected = alone.predict(scene, ego_tree, mask)
+        assert tree.agent_ids == expected.agent_ids
+        for got, want in zip(tree.stages, expected.stages):
+            np.testing.assert_allclose(got.states, want.states, atol=1e-4)
+            np.testing.assert_allclose(got.prob, want.prob, atol=1e-6)
+    with pytest.raises(ValueError, match="2 scenes, 1 ego trees"):
+        alone.predict_batch(scenes[:2], trees[:1])
+
+
+def test_learned_episodes_stepped_in_a_batch_are_the_episodes_run_alone(tmp_path):
+    config = EvalConfig(sim=SimConfig(duration=1.0, spawn=2))
+    sources = ["synthetic:highway?seed=1", "synthetic:merge?seed=2"]
+    runs = {}
+    for batch in (1, 4):
+        out = tmp_path / f"batch{batch}"
+        evaluate(sources, ["tpp", "nce"], "learned", out, config, batch=batch)
+        records = sorted(read_records(out / "episodes.jsonl"), key=lambda r: r["key"])
+        assert len(records) == 4 and not any("error" in r for r in records)
+        runs[batch] = records
+    for alone, batched in zip(runs[1], runs[4]):
+        for key, value in alone.items():
+            if key.startswith("plan_ms"):
+                continue
+            expected = (
+                pytest.approx(value, rel=1e-9, abs=1e-9) if isinstance(value, float) else value
+            )
+            assert batched[key] == expected, key
+    summary = json.loads((tmp_path / "batch4" / "summary.json").read_text())
+    assert summary["throughput"]["batch"] == 4
+    assert default_batch("learned") == 8
+    assert default_batch("kinematic") == default_batch("learned-gaussian") == 1

@@ -15,7 +15,7 @@ from tpp.planner.cost import (
     headway_penalty,
     stage_costs,
 )
-from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice
+from tpp.planner.tpp import PLANNER_NAMES, expected_cost, fixed_path_choice, plan_batch
 from tpp.registry import make_planner, make_predictor
 from tpp.sampler.tree import sample_scene_tree
 from tpp.settings import apply, parse_assignments, read_toml
@@ -326,3 +326,41 @@ def test_cli_plan_with_three_stages_of_different_lengths(tmp_path):
     assert len(data["plan"]["stage_nodes"]) == 3
     assert len(data["scenario_tree"]["stages"]) == 3
     assert out_png.stat().st_size > 10_000
+
+
+class CountingPredictor:
+    """The kinematic predictor behind a `predict_batch` that counts its calls."""
+
+    name = "counting"
+
+    def __init__(self) -> None:
+        self.inner = make_predictor("kinematic")
+        self.batches: list[int] = []
+
+    def predict(self, scene, ego_tree, relevant=None):
+        return self.inner.predict(scene, ego_tree, relevant)
+
+    def predict_batch(self, scenes, ego_trees, relevant):
+        self.batches.append(len(scenes))
+        return [self.inner.predict(*args) for args in zip(scenes, ego_trees, relevant)]
+
+
+def test_planners_sharing_a_batching_predictor_predict_once_and_plan_as_alone():
+    shared = CountingPredictor()
+    scenes = [make_scene(name, seed=2) for name in ("highway", "merge", "intersection")]
+    planners = [make_planner(name, shared) for name in ("tpp", "nce", "ncr")]
+    planners.append(make_planner("pdm", shared))  # not a tree planner: plans alone
+    planners.append(make_planner("ncg", "kinematic"))  # a predictor that does not batch
+    scenes += [make_scene("highway", seed=3), make_scene("merge", seed=4)]
+    plans = plan_batch(planners, scenes)
+    assert shared.batches == [3]
+    for planner, scene, plan in zip(planners, scenes, plans):
+        alone = planner.plan(scene)
+        assert plan.planner == planner.name
+        np.testing.assert_array_equal(plan.trajectory, alone.trajectory)
+        assert plan.value == pytest.approx(alone.value)
+        assert plan.timing_ms["total"] == pytest.approx(
+            sum(v for k, v in plan.timing_ms.items() if k != "total")
+        )
+    with pytest.raises(ValueError, match="2 planners for 1 scenes"):
+        plan_batch(planners[:2], scenes[:1])

@@ -1,5 +1,7 @@
 """Episodes run one after another, in local worker processes, or as Ray tasks; every simulator's
-episodes the same way, each giving its record (`tpp.sim.protocol.episode_record`)."""
+episodes the same way, each giving its record (`tpp.sim.protocol.episode_record`). With `batch`
+above one, each worker takes `batch` episodes at a time and steps them side by side where its
+simulator can (`run_batch`: the built-in one), so that their learned predictions run batched."""
 
 from __future__ import annotations
 
@@ -9,7 +11,12 @@ import socket
 from collections.abc import Callable, Iterator
 from typing import TypeVar
 
-from tpp.eval.simulators import EvalConfig, make_episode_planner, open_simulator
+from tpp.eval.simulators import (
+    EvalConfig,
+    make_episode_planner,
+    make_episode_planners,
+    open_simulator,
+)
 from tpp.sim.protocol import Episode, episode_record
 
 log = logging.getLogger(__name__)
@@ -29,15 +36,40 @@ def run_episode(episode: Episode, config: EvalConfig) -> dict:
         return episode_record(episode, error=error)
 
 
+def run_episode_batch(episodes: list[Episode], config: EvalConfig) -> list[dict]:
+    """The records of `episodes`, stepped side by side where the simulator can (`run_batch`),
+    else one after another. A batch that fails is run again one episode at a time, so each
+    failure is its own episode's record."""
+    simulator = open_simulator(config) if len(episodes) > 1 else None
+    if simulator is None or not hasattr(simulator, "run_batch"):
+        return [run_episode(episode, config) for episode in episodes]
+    try:
+        planners = make_episode_planners(episodes, simulator)
+        results = simulator.run_batch(episodes, planners)
+    except Exception as error:
+        log.warning("a batch of %d episodes failed (%s): running each alone", len(episodes), error)
+        return [run_episode(episode, config) for episode in episodes]
+    return [episode_record(episode, result) for episode, result in zip(episodes, results)]
+
+
 def episode_results(
-    todo: list[Episode], config: EvalConfig, workers: int = 1, ray_address: str | None = None
+    todo: list[Episode],
+    config: EvalConfig,
+    workers: int = 1,
+    ray_address: str | None = None,
+    batch: int = 1,
 ) -> Iterator[dict]:
     """The records of `todo` as they finish: on Ray at `ray_address` when given, else in
-    `workers` local processes (one: in this process, in order)."""
+    `workers` local processes (one: in this process, in order); `batch` episodes at a time
+    (`run_episode_batch`)."""
+    if batch < 1:
+        raise ValueError(f"batch must be at least 1 episode, got {batch}")
+    groups = [todo[i : i + batch] for i in range(0, len(todo), batch)]
     if ray_address:
-        yield from _ray_results(todo, config, ray_address)
+        yield from _ray_results(groups, config, ray_address)
     else:
-        yield from process_map(_run_packed, [(e, config) for e in todo], workers)
+        for records in process_map(_run_packed, [(g, config) for g in groups], workers):
+            yield from records
 
 
 def process_map(
@@ -54,12 +86,13 @@ def process_map(
         yield from results(function, items)
 
 
-def _run_packed(args: tuple[Episode, EvalConfig]) -> dict:
-    return run_episode(*args)
+def _run_packed(args: tuple[list[Episode], EvalConfig]) -> list[dict]:
+    return run_episode_batch(*args)
 
 
-def _ray_results(todo: list[Episode], config: EvalConfig, address: str) -> Iterator[dict]:
-    """Run the episodes as Ray tasks (one CPU each), yielding records as they finish.
+def _ray_results(groups: list[list[Episode]], config: EvalConfig, address: str) -> Iterator[dict]:
+    """Run each group of episodes as a Ray task (one CPU each, `run_episode_batch`), yielding
+    records as they finish.
 
     `address` as `ray.init` takes it: "local" starts a new instance on this machine (even when
     `RAY_ADDRESS` is set or a `ray start` cluster runs here), "auto" joins the cluster `RAY_ADDRESS`
@@ -88,22 +121,22 @@ def _ray_results(todo: list[Episode], config: EvalConfig, address: str) -> Itera
         ray.init(address=address, log_to_driver=False)
     pending: list = []
     try:
-        remote = ray.remote(run_episode)
+        remote = ray.remote(run_episode_batch)
         shared_config = ray.put(config)
-        episode_of = {remote.remote(episode, shared_config): episode for episode in todo}
-        pending = list(episode_of)
+        group_of = {remote.remote(group, shared_config): group for group in groups}
+        pending = list(group_of)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             try:
-                record = ray.get(done[0])
+                records = ray.get(done[0])
             except ray.exceptions.RayError as error:
-                episode = episode_of[done[0]]
-                log.warning("episode %s lost on Ray: %s", episode.key, error)
                 message = str(error).strip().splitlines()
-                record = episode_record(
-                    episode, error=f"{type(error).__name__}: {message[0] if message else ''}"
-                )
-            yield record
+                reason = f"{type(error).__name__}: {message[0] if message else ''}"
+                records = []
+                for episode in group_of[done[0]]:
+                    log.warning("episode %s lost on Ray: %s", episode.key, error)
+                    records.append(episode_record(episode, error=reason))
+            yield from records
     finally:
         for ref in pending:  # left when the caller stops early
             ray.cancel(ref)

@@ -39,6 +39,7 @@ from tpp.eval.resume import (
     read_records,
 )
 from tpp.eval.simulators import OWN_DRIVERS, SIMULATORS, EvalConfig, close_simulators
+from tpp.registry import LEARNED_NAMES, PREDICTOR_NAMES
 from tpp.sim.protocol import Episode
 
 __all__ = [
@@ -91,6 +92,21 @@ def plan_episodes(
     return episodes
 
 
+BATCH = 8  # episodes stepped side by side by default where the predictor batches
+
+
+def default_batch(predictor: str) -> int:
+    """`BATCH` for a deterministic learned predictor (a shipped one, or a checkpoint), whose
+    predictions batch over episodes at no change to any episode (on one CPU core 32 learned
+    contingency episodes ran in 53 s at 4 a batch, 42 s at 8, 44 s at 16); else 1. The Gaussian
+    one draws its samples from one generator per worker in the batch's order, so its episodes
+    run one at a time, each with its own."""
+    is_learned = predictor in LEARNED_NAMES or (
+        predictor not in PREDICTOR_NAMES and Path(predictor).is_file()
+    )
+    return BATCH if is_learned and predictor != "learned-gaussian" else 1
+
+
 def _predictor_of(planner: str, predictor: str, sim: str) -> str:
     return "" if planner in OWN_DRIVERS.get(sim, ()) else predictor
 
@@ -105,13 +121,16 @@ def evaluate(
     ray_address: str | None = None,
     on_result: Callable[[dict], None] | None = None,
     on_start: Callable[[int, int], None] | None = None,
+    batch: int | None = None,
 ) -> dict[str, dict]:
     """Run every episode not yet in `out_dir/episodes.jsonl`, append each as it finishes, then
     write `summary.json`, `summary.md` and a bar chart per metric. Returns the summary.
 
     `sources`: scene sources, or highway-env ids for `config.simulator == "highway"`; `on_start`
     is called with the number of episodes to run and of those already done, `on_result` with every
-    record as it is appended."""
+    record as it is appended. `batch`: episodes each worker steps side by side
+    (`tpp.eval.pool.run_episode_batch`; a learned predictor predicts for them in one batch);
+    None: `default_batch(predictor)`."""
     config = config or EvalConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -127,10 +146,12 @@ def evaluate(
     log.info("%d episodes, %d already done", len(episodes), len(episodes) - len(todo))
     if on_start is not None:
         on_start(len(todo), len(episodes) - len(todo))
+    batch = default_batch(predictor) if batch is None else batch
     start, ran = time.perf_counter(), 0
     try:
         for record in append_records(
-            episodes_path, episode_results(todo, config, workers, ray_address)
+            episodes_path,
+            episode_results(todo, config, workers, ray_address, batch),
         ):
             ran += 1
             if on_result is not None:
@@ -140,13 +161,19 @@ def evaluate(
     wanted = {e.key for e in episodes}
     records = [r for r in latest_records(read_records(episodes_path)) if r["key"] in wanted]
     summary = summarize(records)
-    run = throughput(ran, time.perf_counter() - start, workers)
+    run = throughput(ran, time.perf_counter() - start, workers, batch)
     write_report(out, summary, records, predictor, config.simulator, run)
     return summary
 
 
-def throughput(episodes: int, wall_s: float, workers: int) -> dict:
-    """This run's pace: `{"episodes", "wall_s", "workers", "episodes_per_minute"}` (None when no
-    episode ran)."""
+def throughput(episodes: int, wall_s: float, workers: int, batch: int = 1) -> dict:
+    """This run's pace: `{"episodes", "wall_s", "workers", "batch", "episodes_per_minute"}`
+    (None when no episode ran)."""
     rate = 60.0 * episodes / wall_s if episodes and wall_s > 0 else None
-    return {"episodes": episodes, "wall_s": wall_s, "workers": workers, "episodes_per_minute": rate}
+    return {
+        "episodes": episodes,
+        "wall_s": wall_s,
+        "workers": workers,
+        "batch": batch,
+        "episodes_per_minute": rate,
+    }

@@ -20,8 +20,8 @@ from tpp.integrations.highway_env import HighwayConfig, HighwaySimulator
 from tpp.metrics.rollout import episode_metrics
 from tpp.metrics.score import episode_score
 from tpp.planner.tpp import Planner
-from tpp.registry import make_planner
-from tpp.sim.closed_loop import SimConfig, Simulation, rollout
+from tpp.registry import make_planner, make_predictor
+from tpp.sim.closed_loop import SimConfig, Simulation, rollout_batch
 from tpp.sim.protocol import Episode, Simulator
 from tpp.types import Rollout
 
@@ -44,16 +44,38 @@ class BuiltinSimulator:
     def run(self, episode: Episode, planner: Planner | None) -> dict:
         return self.simulate(episode, planner)[1]
 
+    def run_batch(self, episodes: list[Episode], planners: list[Planner | None]) -> list[dict]:
+        """`run` of every episode, side by side (`tpp.sim.closed_loop.rollout_batch`)."""
+        return [record for _, record in self.simulate_batch(episodes, planners)]
+
     def simulate(
         self, episode: Episode, planner: Planner | None, keep_plans: bool = False
     ) -> tuple[Rollout, dict]:
         """`run`'s episode and its metrics; with `keep_plans` the rollout keeps every replan's
         `Plan` (for `tpp view`; the metrics are the same)."""
-        scene_log = load_episode_log(episode.source, episode.ego)
-        sim = replace(self.sim, seed=episode.seed, keep_plans=keep_plans or self.sim.keep_plans)
-        simulation = Simulation.create(scene_log, sim)
-        result = rollout(simulation, planner)
-        return result, {
+        return self.simulate_batch([episode], [planner], keep_plans)[0]
+
+    def simulate_batch(
+        self, episodes: list[Episode], planners: list[Planner | None], keep_plans: bool = False
+    ) -> list[tuple[Rollout, dict]]:
+        """`simulate` of every episode, stepped side by side."""
+        scene_logs = [load_episode_log(e.source, e.ego) for e in episodes]
+        simulations = [
+            Simulation.create(
+                scene_log,
+                replace(self.sim, seed=e.seed, keep_plans=keep_plans or self.sim.keep_plans),
+            )
+            for e, scene_log in zip(episodes, scene_logs)
+        ]
+        results = rollout_batch(simulations, planners)
+        return [
+            (result, self._record(result, simulation, scene_log))
+            for result, simulation, scene_log in zip(results, simulations, scene_logs)
+        ]
+
+    @staticmethod
+    def _record(result: Rollout, simulation: Simulation, scene_log) -> dict:
+        return {
             **episode_metrics(result),
             **episode_score(result, simulation.log, simulation.start),
             **drawn_intention(scene_log),
@@ -132,6 +154,22 @@ def make_episode_planner(episode: Episode, simulator: Simulator) -> Planner | No
     if episode.planner in OWN_DRIVERS.get(episode.sim, ()):
         return None
     return make_planner(episode.planner, episode.predictor, simulator.planner_config)
+
+
+def make_episode_planners(episodes: list[Episode], simulator: Simulator) -> list[Planner | None]:
+    """`make_episode_planner` of every episode, those of one predictor sharing one instance of it
+    (so that `tpp.planner.tpp.plan_batch` batches their predictions)."""
+    config = simulator.planner_config
+    shared: dict[str, object] = {}
+    planners = []
+    for episode in episodes:
+        if episode.planner in OWN_DRIVERS.get(episode.sim, ()):
+            planners.append(None)
+            continue
+        if episode.predictor not in shared:
+            shared[episode.predictor] = make_predictor(episode.predictor, config.predictor)
+        planners.append(make_planner(episode.planner, shared[episode.predictor], config))
+    return planners
 
 
 _OPEN: dict[str, tuple[EvalConfig, Simulator]] = {}  # this process's simulators, by name

@@ -95,133 +95,140 @@ class LearnedPredictor:
     def predict(
         self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None = None
     ) -> ScenarioTree:
+        return self.predict_batch([scene], [ego_tree], [relevant])[0]
+
+    def predict_batch(
+        self,
+        scenes: list[Scene],
+        ego_trees: list[EgoTree],
+        relevant: list[np.ndarray | None] | None = None,
+    ) -> list[ScenarioTree]:
+        """`predict` of every scene with its ego tree (and `relevant` agents), the model run once
+        per stage for all of them: each tree is the one `predict` gives alone (the Gaussian
+        latents are drawn in the order the scenes are given)."""
+        if relevant is None:
+            relevant = [None] * len(scenes)
+        if not len(scenes) == len(ego_trees) == len(relevant):
+            raise ValueError(
+                f"predict_batch: {len(scenes)} scenes, {len(ego_trees)} ego trees and "
+                f"{len(relevant)} relevant masks; give one of each per scene"
+            )
         previous = torch.get_num_threads()
         if self.num_threads is not None and self.num_threads != previous:
             torch.set_num_threads(self.num_threads)
         try:
             with torch.inference_mode():
-                return self._predict_nearest(scene, ego_tree, relevant)
+                splits = [
+                    split_nearest(scene, ego_tree, mask)
+                    for scene, ego_tree, mask in zip(scenes, ego_trees, relevant)
+                ]
+                trees = iter(self._run([call for split in splits for call in split.calls]))
+                return [split.assemble([next(trees) for _ in split.calls]) for split in splits]
         finally:
             if torch.get_num_threads() != previous:
                 torch.set_num_threads(previous)
 
-    def _predict_nearest(
-        self, scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None
-    ) -> ScenarioTree:
-        """The tree of the `relevant` agents (None: all present ones): the model for the
-        `MAX_AGENTS` agents nearest to the ego (as it was trained), ego conditioned; the agents
-        beyond them in `far_tiles`, each around its own centre. Only the tiles that adopt a
-        relevant agent are run, and only the relevant agents' states are gathered."""
-        agents = present_agents(scene)
-        keep = np.arange(agents.num_agents) if relevant is None else np.flatnonzero(relevant)
-        if agents.num_agents <= MAX_AGENTS:
-            tree = self._predict(scene, ego_tree)
-            return tree if relevant is None else select_agents(tree, keep)
-        distance = np.linalg.norm(agents.current[:, :2] - scene.ego.array[:2], axis=1)
-        is_near = np.zeros(agents.num_agents, dtype=bool)
-        is_near[np.argsort(distance, kind="stable")[:MAX_AGENTS]] = True
-        near = self._predict(dataclasses.replace(scene, agents=agents.select(is_near)), ego_tree)
-        # column of every present agent in the output (-1: not kept) and in the near tree
-        column = np.full(agents.num_agents, -1)
-        column[keep] = np.arange(len(keep))
-        near_rows = np.flatnonzero(is_near)
-        near_kept = column[near_rows] >= 0
-        stages = [
-            np.empty((*stage.states.shape[:2], len(keep), *stage.states.shape[3:]))
-            for stage in near.stages
-        ]
-        for stage, near_stage in zip(stages, near.stages):
-            stage[:, :, column[near_rows[near_kept]]] = near_stage.states[:, :, near_kept]
-        for tile_scene, members, adopt in far_tiles(scene, agents, ~is_near, distance):
-            adopted = np.flatnonzero(adopt)  # in the tile's agents
-            taken = column[np.flatnonzero(members)[adopted]]  # their output columns, -1: dropped
-            if not (taken >= 0).any():
-                continue
-            tile = self._predict(tile_scene, ego_tree, is_conditioned=False)
-            for stage, tile_stage in zip(stages, tile.stages):
-                stage[:, :, taken[taken >= 0]] = tile_stage.states[:, :, adopted[taken >= 0]]
-        return dataclasses.replace(
-            near,
-            stages=tuple(
-                dataclasses.replace(near_stage, states=states)
-                for near_stage, states in zip(near.stages, stages)
-            ),
-            agent_extent=agents.extent[keep],
-            agent_kind=agents.kind[keep],
-            agent_ids=tuple(agents.ids[i] for i in keep),
-        )
-
-    def _predict(
-        self, scene: Scene, ego_tree: EgoTree, is_conditioned: bool | None = None
-    ) -> ScenarioTree:
-        """The model's tree for all of `scene`'s present agents, conditioned on `ego_tree` where
-        `is_conditioned` (None: as the predictor's configuration says)."""
+    def _run(self, calls: list[ModelCall]) -> list[ScenarioTree]:
+        """The model's tree for each call (all of its scene's present agents; conditioned on
+        its ego tree where `is_conditioned`, None: as the predictor's configuration says), one
+        batched model call per stage: every call's scene is one row of the map and context
+        batches, its agents padded to the most any call has."""
         model, config = self.model, self.model.config
-        self._check_tree(ego_tree)
-        agents = present_agents(scene)
-        num_agents = agents.num_agents
-        features = featurize(scene, agents, max(num_agents, 1))  # one padded agent at least
-        origin = features.origin
-        if is_conditioned is None:
-            is_conditioned = self.config.is_ego_conditioned
+        for call in calls:
+            self._check_tree(call.ego_tree)
+        agents = [present_agents(call.scene) for call in calls]
+        width = max([1, *(a.num_agents for a in agents)])  # one padded agent at least
+        features = [featurize(call.scene, a, width) for call, a in zip(calls, agents)]
+        conditioned = [
+            self.config.is_ego_conditioned if call.is_conditioned is None else call.is_conditioned
+            for call in calls
+        ]
         device = self.device
         tensor = functools.partial(torch.as_tensor, dtype=torch.float32, device=device)
         flags = functools.partial(torch.as_tensor, device=device)
-        maps = MapBatch(
-            points=tensor(features.map_points)[None],
-            valid=flags(features.map_valid)[None],
-        )
+
+        def stacked(name: str) -> np.ndarray:
+            return np.stack([getattr(f, name) for f in features])
+
+        maps = MapBatch(points=tensor(stacked("map_points")), valid=flags(stacked("map_valid")))
         map_tokens = model.encode_map(maps)
-        ego_hist = np.zeros((1, NUM_HIST, 4))
-        ego_hist[0, -1] = features.ego_current
-        ego_hist_valid = np.zeros((1, NUM_HIST), dtype=bool)
-        ego_hist_valid[0, -1] = True
+        num_calls = len(calls)
+        ego_hist = np.zeros((num_calls, NUM_HIST, 4))
+        ego_hist[:, -1] = stacked("ego_current")
+        ego_hist_valid = np.zeros((num_calls, NUM_HIST), dtype=bool)
+        ego_hist_valid[:, -1] = True
         ctx = ContextBatch(
-            hist=tensor(features.agent_hist)[None],
-            hist_valid=flags(features.agent_hist_valid)[None],
-            agent_valid=flags(features.agent_valid)[None],
-            extent=tensor(features.agent_extent)[None],
-            kind=flags(features.agent_kind, dtype=torch.long)[None],
+            hist=tensor(stacked("agent_hist")),
+            hist_valid=flags(stacked("agent_hist_valid")),
+            agent_valid=flags(stacked("agent_valid")),
+            extent=tensor(stacked("agent_extent")),
+            kind=flags(stacked("agent_kind"), dtype=torch.long),
             ego_hist=tensor(ego_hist),
             ego_hist_valid=flags(ego_hist_valid),
-            ego_extent=tensor(features.ego_extent)[None],
-            scene=torch.zeros(1, dtype=torch.long, device=device),
+            ego_extent=tensor(stacked("ego_extent")),
+            scene=torch.arange(num_calls, device=device),
             stage=0,
         )
+        num_stages = len(calls[0].ego_tree.stages)
+        # the Gaussian draws as one call at a time makes them: each call's stages in turn
+        latents = [
+            [model.latent(self.latent, 1, self.generator) for _ in range(num_stages)] for _ in calls
+        ]
         num_modes = config.num_modes
-        stages = []
-        pairs = output = None
+        stages: list[list[ScenarioStage]] = [[] for _ in calls]
+        first_context = np.arange(num_calls)  # each call's first row of `ctx`
         num_prev = 1  # M_{k-1}
-        for k, stage in enumerate(ego_tree.stages):
+        pairs = output = None
+        for k in range(num_stages):
             if k:
                 ctx = model.advance(ctx, pairs, output.states, output.features)
-            num_ego = stage.num_nodes if is_conditioned else 1
-            if is_conditioned:
-                parent = stage.parent if k else np.zeros(num_ego, dtype=int)
-                segment = to_frame(stage.states, origin)  # (n_k, T+1, 4)
-            else:
-                parent = np.zeros(1, dtype=int)
-                segment = np.zeros((1, stage.num_steps + 1, 4))
-            # pair (r, m) reads context parent(r) * M_{k-1} + m, row r * M_{k-1} + m
-            context = (parent[:, None] * num_prev + np.arange(num_prev)[None]).reshape(-1)
+            rows, segments, is_conditioned, num_egos = [], [], [], []
+            for call, feature, cond, first in zip(calls, features, conditioned, first_context):
+                stage = call.ego_tree.stages[k]
+                if cond:
+                    parent = stage.parent if k else np.zeros(stage.num_nodes, dtype=int)
+                    segment = to_frame(stage.states, feature.origin)  # (n_k, T+1, 4)
+                else:
+                    parent = np.zeros(1, dtype=int)
+                    segment = np.zeros((1, stage.num_steps + 1, 4))
+                # pair (r, m) reads context parent(r) * M_{k-1} + m, row r * M_{k-1} + m
+                rows.append(first + (parent[:, None] * num_prev + np.arange(num_prev)).ravel())
+                segments.append(np.repeat(segment, num_prev, axis=0))
+                is_conditioned.append(np.full(len(rows[-1]), float(cond)))
+                num_egos.append(len(parent))
+            num_pairs = np.array([len(r) for r in rows])
             pairs = PairBatch(
-                context=flags(context, dtype=torch.long),
-                ego_segment=tensor(np.repeat(segment, num_prev, axis=0)),
-                is_conditioned=torch.full((len(context),), float(is_conditioned), device=device),
+                context=flags(np.concatenate(rows), dtype=torch.long),
+                ego_segment=tensor(np.concatenate(segments)),
+                is_conditioned=tensor(np.concatenate(is_conditioned)),
             )
-            latent = model.latent(self.latent, 1, self.generator)
-            output = model.stage(ctx, pairs, maps, map_tokens, latent)
-            states = output.states[:, :, :num_agents].double().cpu().numpy()  # (n*M, B, A, T, 4)
-            shape = (num_ego, num_prev * num_modes, num_agents, stage.num_steps, 4)
-            states = from_frame(states.reshape(shape), origin)
             if self.latent == "discrete":
-                prob = torch.softmax(output.logits.double(), -1).cpu().numpy()
+                latent = latents[0][k]  # the mode embeddings, the same for every call
             else:
-                prob = np.full((len(context), num_modes), 1.0 / num_modes)
-            prob = prob.reshape(num_ego, num_prev * num_modes)
-            stages.append(ScenarioStage(branching=num_modes, states=states, prob=prob))
+                latent = torch.cat([z[k].expand(n, -1, -1) for z, n in zip(latents, num_pairs)])
+            output = model.stage(ctx, pairs, maps, map_tokens, latent)
+            all_states = output.states.double().cpu().numpy()  # (Q, B, A, T, 4)
+            if self.latent == "discrete":
+                all_prob = torch.softmax(output.logits.double(), -1).cpu().numpy()
+            else:
+                all_prob = np.full((len(all_states), num_modes), 1.0 / num_modes)
+            first_pair = np.concatenate([[0], np.cumsum(num_pairs)])
+            for i, (feature, a, num_ego) in enumerate(zip(features, agents, num_egos)):
+                pair_rows = slice(first_pair[i], first_pair[i + 1])
+                shape = (num_ego, num_prev * num_modes, a.num_agents, all_states.shape[3], 4)
+                states = all_states[pair_rows, :, : a.num_agents].reshape(shape)
+                prob = all_prob[pair_rows].reshape(num_ego, num_prev * num_modes)
+                stages[i].append(
+                    ScenarioStage(
+                        branching=num_modes, states=from_frame(states, feature.origin), prob=prob
+                    )
+                )
+            first_context = first_pair[:-1] * num_modes  # `advance` makes row q * B + b
             num_prev *= num_modes
-        return make_tree(stages, agents, is_ego_conditioned=is_conditioned)
+        return [
+            make_tree(stage_list, a, is_ego_conditioned=cond)
+            for stage_list, a, cond in zip(stages, agents, conditioned)
+        ]
 
     @property
     def stage_steps(self) -> tuple[int, ...]:
@@ -245,6 +252,80 @@ class LearnedPredictor:
                 "'reactive' take any stages (or set sampler.stage_durations to "
                 f"{tuple(round(steps * config.dt, 6) for steps in trained)})"
             )
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelCall:
+    """One run of the model: all of `scene`'s present agents, conditioned on `ego_tree` where
+    `is_conditioned` (None: as the predictor's configuration says)."""
+
+    scene: Scene
+    ego_tree: EgoTree
+    is_conditioned: bool | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class NearestSplit:
+    """How one scene's tree is made (`split_nearest`): the model `calls`, then `assemble` of
+    their trees, in order."""
+
+    calls: list[ModelCall]
+    assemble: Callable[[list[ScenarioTree]], ScenarioTree]
+
+
+def split_nearest(scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None) -> NearestSplit:
+    """The tree of the `relevant` agents (None: all present ones): the model for the
+    `MAX_AGENTS` agents nearest to the ego (as it was trained), ego conditioned; the agents beyond
+    them in `far_tiles`, each around its own centre. Only the tiles that adopt a relevant agent
+    are run, and only the relevant agents' states are gathered."""
+    agents = present_agents(scene)
+    keep = np.arange(agents.num_agents) if relevant is None else np.flatnonzero(relevant)
+    if agents.num_agents <= MAX_AGENTS:
+        if relevant is None:
+            return NearestSplit([ModelCall(scene, ego_tree)], lambda trees: trees[0])
+        return NearestSplit(
+            [ModelCall(scene, ego_tree)], lambda trees: select_agents(trees[0], keep)
+        )
+    distance = np.linalg.norm(agents.current[:, :2] - scene.ego.array[:2], axis=1)
+    is_near = np.zeros(agents.num_agents, dtype=bool)
+    is_near[np.argsort(distance, kind="stable")[:MAX_AGENTS]] = True
+    calls = [ModelCall(dataclasses.replace(scene, agents=agents.select(is_near)), ego_tree)]
+    # column of every present agent in the output (-1: not kept) and in the near tree
+    column = np.full(agents.num_agents, -1)
+    column[keep] = np.arange(len(keep))
+    near_rows = np.flatnonzero(is_near)
+    near_kept = column[near_rows] >= 0
+    tiles = []  # (its agents' columns in the output, -1 dropped; adopted, in the tile's agents)
+    for tile_scene, members, adopt in far_tiles(scene, agents, ~is_near, distance):
+        adopted = np.flatnonzero(adopt)
+        taken = column[np.flatnonzero(members)[adopted]]
+        if (taken >= 0).any():
+            calls.append(ModelCall(tile_scene, ego_tree, is_conditioned=False))
+            tiles.append((taken, adopted))
+
+    def assemble(trees: list[ScenarioTree]) -> ScenarioTree:
+        near = trees[0]
+        stages = [
+            np.empty((*stage.states.shape[:2], len(keep), *stage.states.shape[3:]))
+            for stage in near.stages
+        ]
+        for stage, near_stage in zip(stages, near.stages):
+            stage[:, :, column[near_rows[near_kept]]] = near_stage.states[:, :, near_kept]
+        for tile, (taken, adopted) in zip(trees[1:], tiles):
+            for stage, tile_stage in zip(stages, tile.stages):
+                stage[:, :, taken[taken >= 0]] = tile_stage.states[:, :, adopted[taken >= 0]]
+        return dataclasses.replace(
+            near,
+            stages=tuple(
+                dataclasses.replace(near_stage, states=states)
+                for near_stage, states in zip(near.stages, stages)
+            ),
+            agent_extent=agents.extent[keep],
+            agent_kind=agents.kind[keep],
+            agent_ids=tuple(agents.ids[i] for i in keep),
+        )
+
+    return NearestSplit(calls, assemble)
 
 
 def far_tiles(

@@ -7,6 +7,7 @@ in how the stage costs are solved.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -17,7 +18,7 @@ from tpp.planner.cost import pair_reach, stage_costs
 from tpp.planner.dp import most_likely_child, solve, solve_open_loop
 from tpp.prediction.base import Predictor, present_agents, reachable_agents
 from tpp.sampler.tree import sample_scene_tree
-from tpp.types import EgoTree, Plan, Scene
+from tpp.types import EgoTree, Plan, ScenarioTree, Scene
 
 OPEN_LOOP_MODES = {"nce": "expected", "ncr": "robust", "ncg": "greedy"}
 PLANNER_NAMES = ("tpp", *OPEN_LOOP_MODES)
@@ -42,6 +43,10 @@ class StepTimes:
         self.ms[name] = self.ms.get(name, 0.0) + (now - self._clock) * 1e3
         self._clock = now
 
+    def restart(self) -> None:
+        """The next step's time counts from now."""
+        self._clock = time.perf_counter()
+
 
 @dataclass
 class TreePlanner:
@@ -63,12 +68,25 @@ class TreePlanner:
 
     def plan(self, scene: Scene) -> Plan:
         lap = StepTimes()
-        timing = lap.ms
-        ego_tree = sample_scene_tree(scene, self.config.sampler)  # 1. sample the ego tree
-        lap("sample")
-        relevant = relevant_agents(scene, ego_tree, self.config)  # 2. predict the scenario tree
+        ego_tree, relevant = self.grow(scene, lap)
         scenario_tree = self.predictor.predict(scene, ego_tree, relevant)
         lap("predict")
+        return self.solve(ego_tree, scenario_tree, scene, lap)
+
+    def grow(self, scene: Scene, lap: StepTimes) -> tuple[EgoTree, np.ndarray]:
+        """Steps 1 and the first of 2: the ego tree and the agents that can reach it (timed
+        into `lap` as "sample" and "predict")."""
+        ego_tree = sample_scene_tree(scene, self.config.sampler)
+        lap("sample")
+        relevant = relevant_agents(scene, ego_tree, self.config)
+        lap("predict")
+        return ego_tree, relevant
+
+    def solve(
+        self, ego_tree: EgoTree, scenario_tree: ScenarioTree, scene: Scene, lap: StepTimes
+    ) -> Plan:
+        """Steps 3 to 5 on the predicted `scenario_tree`: the stage costs, the solve, the plan
+        (timed into `lap` as "cost" and "solve"; its "total" is the sum of its steps)."""
         costs = stage_costs(scene, ego_tree, scenario_tree, self.config.cost)  # 3. stage costs
         lap("cost")
         parents = ego_tree.parents
@@ -94,7 +112,8 @@ class TreePlanner:
             for name, term in costs.terms.items()
         }
         trajectory = ego_tree.path_states(stage_nodes)  # 5. extract the plan
-        timing["total"] = sum(timing.values())
+        timing = lap.ms
+        timing["total"] = sum(value for name, value in timing.items() if name != "total")
         return Plan(
             planner=self.name,
             trajectory=trajectory,
@@ -107,6 +126,38 @@ class TreePlanner:
             cost_terms=terms,
             timing_ms=timing,
         )
+
+
+def plan_batch(planners: Sequence[Planner], scenes: Sequence[Scene]) -> list[Plan]:
+    """Each planner's plan of its scene (planner `i` plans `scenes[i]`), the same plans as
+    `planner.plan(scene)` gives. The tree planners that share one predictor with a
+    `predict_batch` (the learned ones) predict in one batch; each of their plans is timed with
+    an equal share of the batch's prediction time. Any other planner plans alone."""
+    if len(planners) != len(scenes):
+        raise ValueError(f"plan_batch: {len(planners)} planners for {len(scenes)} scenes")
+    plans: list[Plan | None] = [None] * len(scenes)
+    batches: dict[int, list[int]] = {}  # id of a shared batching predictor -> planner indices
+    for i, planner in enumerate(planners):
+        predictor = getattr(planner, "predictor", None)
+        if isinstance(planner, TreePlanner) and hasattr(predictor, "predict_batch"):
+            batches.setdefault(id(predictor), []).append(i)
+        else:
+            plans[i] = planner.plan(scenes[i])
+    for members in batches.values():
+        laps = [StepTimes() for _ in members]
+        grown = [planners[i].grow(scenes[i], lap) for i, lap in zip(members, laps)]
+        begin = time.perf_counter()
+        scenario_trees = planners[members[0]].predictor.predict_batch(
+            [scenes[i] for i in members],
+            [ego_tree for ego_tree, _ in grown],
+            [relevant for _, relevant in grown],
+        )
+        share = (time.perf_counter() - begin) * 1e3 / len(members)
+        for i, lap, (ego_tree, _), scenario_tree in zip(members, laps, grown, scenario_trees):
+            lap.ms["predict"] += share
+            lap.restart()
+            plans[i] = planners[i].solve(ego_tree, scenario_tree, scenes[i], lap)
+    return plans
 
 
 def relevant_agents(scene: Scene, ego_tree: EgoTree, config: PlannerConfig) -> np.ndarray:

@@ -29,6 +29,7 @@ from tpp.dynamics import IDMParams, idm_accel
 from tpp.geometry import front_point, wrap_angle
 from tpp.maps.paths import AgentPaths
 from tpp.maps.polyline import project
+from tpp.planner.tpp import plan_batch
 from tpp.sim.agents import PathBoxes, leaders, paths_from_log
 from tpp.sim.spawn import spawn_agents
 from tpp.types import (
@@ -655,50 +656,79 @@ def inattentive_agents(num_agents: int, config: SimConfig) -> np.ndarray:
 
 
 def rollout(simulation: Simulation, planner, progress=None) -> Rollout:
-    """Run one episode: replan on schedule, step, record. `planner.plan(scene) -> Plan`."""
-    state = simulation.reset()
-    ego = [state.ego]
-    agents, valid = [state.agents], [state.agent_valid]
-    accel, yaw_rate, plan_ms, plans = [], [], [], []
-    for _ in range(simulation.num_steps):
-        if simulation.needs_plan(state):
-            plan = planner.plan(simulation.observe(state))
-            plan_ms.append(plan.timing_ms["total"])
+    """Run one episode: replan on schedule, step, record. `planner.plan(scene) -> Plan`;
+    `progress()` is called after every step."""
+    return rollout_batch([simulation], [planner], progress)[0]
+
+
+def rollout_batch(simulations: list[Simulation], planners: list, progress=None) -> list[Rollout]:
+    """Run episodes side by side (planner `i` drives simulation `i`), each step for all of them:
+    the episodes that replan at a step plan together (`tpp.planner.tpp.plan_batch`: the tree
+    planners that share a learned predictor predict in one batch), and each episode is what it
+    is alone. `progress()` is called after every step of every episode."""
+    if len(simulations) != len(planners):
+        raise ValueError(f"rollout_batch: {len(planners)} planners for {len(simulations)} episodes")
+    states = [simulation.reset() for simulation in simulations]
+    records = [_Record(state) for state in states]
+    for step in range(max((s.num_steps for s in simulations), default=0)):
+        running = [i for i, s in enumerate(simulations) if step < s.num_steps]
+        replan = [i for i in running if simulations[i].needs_plan(states[i])]
+        scenes = [simulations[i].observe(states[i]) for i in replan]
+        for i, plan in zip(replan, plan_batch([planners[i] for i in replan], scenes)):
+            simulation = simulations[i]
+            records[i].plan_ms.append(plan.timing_ms["total"])
             if simulation.config.keep_plans:
-                plans.append((state.step - simulation.start, plan))
-            state = simulation.with_plan(state, plan)
-        before = state.ego
-        state = simulation.step(state)
-        accel.append(state.accel)
-        yaw_rate.append(
-            ((state.ego[State.YAW] - before[State.YAW] + np.pi) % (2 * np.pi) - np.pi)
-            / simulation.log.dt
+                records[i].plans.append((states[i].step - simulation.start, plan))
+            states[i] = simulation.with_plan(states[i], plan)
+        for i in running:
+            before = states[i].ego
+            states[i] = simulations[i].step(states[i])
+            records[i].add(states[i], before, simulations[i].log.dt)
+            if progress is not None:
+                progress()
+    return [
+        record.rollout(simulation, getattr(planner, "name", ""))
+        for record, simulation, planner in zip(records, simulations, planners)
+    ]
+
+
+class _Record:
+    """What `rollout_batch` keeps of one episode as it runs, from its first `state`."""
+
+    def __init__(self, state: SimState) -> None:
+        self.ego, self.agents, self.valid = [state.ego], [state.agents], [state.agent_valid]
+        self.accel, self.yaw_rate, self.plan_ms, self.plans = [], [], [], []
+
+    def add(self, state: SimState, ego_before: np.ndarray, dt: float) -> None:
+        """The state after a step from an ego at `ego_before`."""
+        self.accel.append(state.accel)
+        turn = (state.ego[State.YAW] - ego_before[State.YAW] + np.pi) % (2 * np.pi) - np.pi
+        self.yaw_rate.append(turn / dt)
+        self.ego.append(state.ego)
+        self.agents.append(state.agents)
+        self.valid.append(state.agent_valid)
+
+    def rollout(self, simulation: Simulation, planner_name: str) -> Rollout:
+        log, num, num_tracks = simulation.log, len(self.ego), len(simulation.tracks)
+        return Rollout(
+            ego=np.array(self.ego),
+            ego_extent=log.extent[log.ego_index].astype(float),
+            ego_accel=np.array(self.accel),
+            ego_yaw_rate=np.array(self.yaw_rate),
+            agents=np.array(self.agents).reshape(num, num_tracks, 4).transpose(1, 0, 2),
+            agent_valid=np.array(self.valid).reshape(num, num_tracks).T,
+            agent_extent=log.extent[simulation.tracks].astype(float),
+            agent_kind=log.kind[simulation.tracks],
+            dt=log.dt,
+            lane_map=log.lane_map,
+            route=simulation.route,
+            plan_ms=np.array(self.plan_ms),
+            name=log.name,
+            planner=planner_name,
+            plans=tuple(self.plans),
+            traffic_lights=(
+                None
+                if log.traffic_lights is None
+                else log.traffic_lights.steps(simulation.start, num)
+            ),
         )
-        ego.append(state.ego)
-        agents.append(state.agents)
-        valid.append(state.agent_valid)
-        if progress is not None:
-            progress()
-    log = simulation.log
-    return Rollout(
-        ego=np.array(ego),
-        ego_extent=log.extent[log.ego_index].astype(float),
-        ego_accel=np.array(accel),
-        ego_yaw_rate=np.array(yaw_rate),
-        agents=np.array(agents).reshape(len(ego), len(simulation.tracks), 4).transpose(1, 0, 2),
-        agent_valid=np.array(valid).reshape(len(ego), len(simulation.tracks)).T,
-        agent_extent=log.extent[simulation.tracks].astype(float),
-        agent_kind=log.kind[simulation.tracks],
-        dt=log.dt,
-        lane_map=log.lane_map,
-        route=simulation.route,
-        plan_ms=np.array(plan_ms),
-        name=log.name,
-        planner=getattr(planner, "name", ""),
-        plans=tuple(plans),
-        traffic_lights=(
-            None
-            if log.traffic_lights is None
-            else log.traffic_lights.steps(simulation.start, len(ego))
-        ),
-    )
