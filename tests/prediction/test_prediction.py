@@ -641,3 +641,57 @@ def test_reactive_ego_dependence_spreads_to_followers_and_solving_needs_their_le
     assert _with_leaders(leader, dependent).tolist() == [True, True, True, False, False, False]
     assert not _ego_dependent(leader, None).any()
     assert _with_leaders(leader, np.eye(6, dtype=bool)[4]).tolist() == [0, 0, 0, 1, 1, 0]
+
+
+def junction_map():
+    """An approach lane east to x = 0, then straight on, a left turn (a quarter circle of 12 m to
+    the north) and a right turn (to the south)."""
+    from tpp.maps import LaneMap
+
+    approach = np.stack([np.linspace(-80.0, 0.0, 41), np.zeros(41)], 1)
+    straight = np.stack([np.linspace(0.0, 60.0, 31), np.zeros(31)], 1)
+    angle = np.linspace(0.0, np.pi / 2, 13)
+    left = np.stack([12.0 * np.sin(angle), 12.0 * (1 - np.cos(angle))], 1)
+    right = left * [1.0, -1.0]
+    north = np.stack([np.full(21, 12.0), np.linspace(12.0, 60.0, 21)], 1)
+    south = north * [1.0, -1.0]
+    lines = [approach, straight, left, right, north, south]
+    return LaneMap.from_centerlines(lines, 3.5, successors=[[1, 2, 3], [], [4], [5], [], []])
+
+
+def test_at_a_fork_the_third_mode_takes_the_turn_nearest_the_ego_and_follows_it():
+    """A car 10 m before the fork at 10 m/s: in the third mode (3 s) it turns left, toward the ego
+    waiting north of the junction, along the turning lane; a car on the left-turn lane follows it;
+    one far before the fork and a parked one change no heading; the other modes are kinematic's."""
+    agents = np.array(
+        [
+            [-10.0, 0.0, 10.0, 0.0],  # before the fork
+            [12.0 * np.sin(0.3), 12.0 * (1 - np.cos(0.3)), 8.0, 0.3],  # on the left turn
+            [-75.0, 0.0, 5.0, 0.0],  # far before it: the fork is beyond its 20 m reach
+            [-40.0, 0.0, 0.0, 0.0],  # parked
+        ]
+    )
+    scene = Scene(
+        ego=EgoState(x=15.5, y=40.0, speed=5.0, yaw=-np.pi / 2),
+        agents=make_agents(agents),
+        lane_map=junction_map(),
+    )
+    ego_tree = random_tree(0, (2, 4, 4), root=np.array([15.5, 40.0, 5.0, -np.pi / 2]))  # 3 s
+    tree = LaneChangePredictor().predict(scene, ego_tree)
+    path = np.concatenate([stage.states[0, -1] for stage in tree.stages], axis=1)  # (A, T, 4)
+    plain = KinematicPredictor().predict(scene, ego_tree).stages[0].states[0]
+    np.testing.assert_array_equal(tree.stages[0].states[0, :2], plain)
+    # the turners end on the north lane (x = 12), heading north, at their own speed
+    for a, speed in ((0, 10.0), (1, 8.0)):
+        x, y, v, yaw = path[a, -1]
+        assert x == pytest.approx(12.0, abs=0.6) and y > 12.0
+        assert yaw == pytest.approx(np.pi / 2, abs=0.1) and v == speed
+    # along the turning lane: never more than half a metre off the quarter circle or the lanes
+    turn = junction_map().project(path[0, :, :2])
+    assert turn.distance.max() < 0.5
+    for a in (2, 3):  # no turn: straight along the heading
+        np.testing.assert_allclose(path[a, :, State.YAW], 0.0, atol=1e-12)
+    # with the ego south of the junction the turn it takes is the right one
+    south = dataclasses.replace(scene, ego=EgoState(x=15.5, y=-40.0, speed=5.0, yaw=np.pi / 2))
+    end = LaneChangePredictor().predict(south, ego_tree).stages[-1].states[0, -1, 0, -1]
+    assert end[State.YAW] == pytest.approx(-np.pi / 2, abs=0.1)  # it turned right, south

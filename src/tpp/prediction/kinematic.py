@@ -11,20 +11,25 @@ it is no better than "kinematic" (README, "Single cars braking").
 `ConstantTurnPredictor` ("ctr"): one mode, everyone keeps speed and its yaw rate now (a
 reference for the learned models: it is what turning cars mostly do over 2 s).
 `LaneChangePredictor` ("kinematic-lanes"): the two modes of "kinematic" and a third in which every
-moving vehicle on a lane with a neighbour lane changes toward it (`lane_change_controls`): a car
-that changes lane or keeps it, which straight lines along the heading cannot hold.
+moving vehicle at a junction turns (`turning_paths`, `path_following_rates`) and every other one on
+a lane with a neighbour lane changes toward it (`lane_change_controls`): a car that turns or goes
+straight on, changes lane or keeps it, which straight lines along the heading cannot hold.
 Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
-rate but for "ctr" and the lane change of "kinematic-lanes"; `tpp.dynamics.rollout`, so speed
+rate but for "ctr" and the turns and lane changes of "kinematic-lanes"; `tpp.dynamics.rollout`, so speed
 never goes below zero).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from tpp.config import PredictorConfig
 from tpp.dynamics import MOVING_SPEED, rollout
 from tpp.geometry import wrap_angle
+from tpp.maps.paths import AgentPaths
+from tpp.maps.polyline import arc_length, dedupe
 from tpp.prediction.base import (
     PREDICTORS,
     make_tree,
@@ -137,14 +142,19 @@ LANE_CHANGE_TURN = 0.3  # [s] a lane change turns onto its heading over this muc
 LANE_CHANGE_KINDS = (AgentType.VEHICLE, AgentType.CYCLIST)
 ON_LANE_HEADING = np.pi / 4  # [rad] farther from its lane's heading an agent is not on the lane
 SIDE_SPEED = 0.2  # [m/s] sideways speed from which an agent changes toward the side it moves to
+TURN_REACH = 4.0  # [s] at its speed: a fork this near ahead is one an agent may turn at
+TURN_MIN = 0.5  # [rad] a path that turns by less (over the reach) is no turn
+PATH_SPACING = 1.0  # [m] vertex spacing of a turning agent's path
 
 
 class LaneChangePredictor(KinematicPredictor):
     """Three joint modes per stage: keep speed, brake (as "kinematic", together `1 -
-    LANE_CHANGE_PROB` in the ratio `config.keep_prob`), and change lane (`LANE_CHANGE_PROB`): at
-    constant speed every moving vehicle or cyclist on a lane with a neighbour lane heads toward
-    it (`lane_change_controls`); the others keep speed in it. Without a lane map nobody changes
-    lane."""
+    LANE_CHANGE_PROB` in the ratio `config.keep_prob`), and leave the lane (`LANE_CHANGE_PROB`):
+    at constant speed every moving vehicle or cyclist at a junction turns (`turning_paths`: it
+    follows a turning lane it is on, or the turn at a fork ahead that comes nearest to the ego),
+    and every other one on a lane with a neighbour lane heads toward it
+    (`lane_change_controls`); the others keep speed in it. Without a lane map nobody leaves
+    their lane."""
 
     name = "kinematic-lanes"
 
@@ -153,21 +163,141 @@ class LaneChangePredictor(KinematicPredictor):
         self.mode_accels = np.append(self.mode_accels, 0.0)
         self.mode_prob = np.append(self.mode_prob * (1.0 - LANE_CHANGE_PROB), LANE_CHANGE_PROB)
 
-    def turn_sides(self, scene: Scene, agents: Agents) -> np.ndarray | None:
-        return None if scene.lane_map is None else lane_change_sides(scene.lane_map, agents)
+    def turn_sides(self, scene: Scene, agents: Agents) -> Deviations | None:
+        if scene.lane_map is None:
+            return None
+        turning, paths = turning_paths(scene.lane_map, agents, scene.ego.array[:2])
+        side = np.where(turning, 0.0, lane_change_sides(scene.lane_map, agents))
+        return Deviations(side=side, turning=turning, paths=paths)
 
     def mode_yaw_rates(
-        self, scene: Scene, sides: np.ndarray | None, start: np.ndarray, num_steps: int, dt: float
+        self, scene: Scene, sides: Deviations | None, start: np.ndarray, num_steps: int, dt: float
     ) -> np.ndarray | None:
         num_modes = len(self.mode_prob)
         rates = np.zeros((*start.shape[:2], num_steps))
-        changing = np.arange(len(start)) % num_modes == num_modes - 1
-        if sides is None or not sides.any():
+        deviating = np.arange(len(start)) % num_modes == num_modes - 1
+        if sides is None:
             return rates
-        rates[changing] = lane_change_controls(
-            scene.lane_map, start[changing], sides, num_steps, dt
-        )
+        if sides.side.any():
+            rates[deviating] = lane_change_controls(
+                scene.lane_map, start[deviating], sides.side, num_steps, dt
+            )
+        if sides.turning.any():
+            turners = np.ix_(deviating, sides.turning)
+            rates[turners] = path_following_rates(sides.paths, start[turners], num_steps, dt)
         return rates
+
+
+@dataclass(frozen=True)
+class Deviations:
+    """How each agent `(A,)` leaves its lane in the third mode of "kinematic-lanes": `side` of a
+    lane change (+1 left, -1 right, 0 none), whether it is `turning`, and the paths the turning
+    ones follow (`tpp.maps.paths.AgentPaths`, one row per turning agent, in order; None if none)."""
+
+    side: np.ndarray
+    turning: np.ndarray
+    paths: AgentPaths | None
+
+
+def turning_paths(
+    lane_map, agents: Agents, ego_xy: np.ndarray
+) -> tuple[np.ndarray, AgentPaths | None]:
+    """`(A,)` which agents turn in the third mode of "kinematic-lanes", and their paths. A moving
+    vehicle or cyclist on a lane (as `lane_change_sides` reads it) turns where its lane leaves a
+    fork and turns by `TURN_MIN` or more within `TURN_REACH` at its speed (it follows that lane),
+    or where a fork lies within that reach ahead (it takes, of the fork's lanes other than the
+    straightest, the one whose path comes nearest to `ego_xy` `(2,)`); then on along the
+    straightest successors."""
+    current = agents.current
+    proj = lane_map.project(current[:, :2], current[:, State.YAW])
+    on_lane = (proj.distance <= np.asarray(lane_map.widths)[proj.lane]) & (
+        np.abs(proj.heading_error) < ON_LANE_HEADING
+    )
+    able = np.isin(agents.kind, LANE_CHANGE_KINDS) & (current[:, State.V] >= MOVING_SPEED)
+    successors = lane_map.successors_by_turn
+    leaves_fork = np.array(
+        [any(len(successors[p]) > 1 for p in preds) for preds in lane_map.predecessors], bool
+    )
+    candidates = np.flatnonzero(on_lane & able)
+    reach = np.maximum(current[:, State.V] * TURN_REACH, 10.0)  # [m]
+    num_points = int(reach[candidates].max(initial=0.0) / PATH_SPACING) + 2
+    turning = np.zeros(agents.num_agents, dtype=bool)
+    grids = []
+    for a in candidates:
+        lane, s = int(proj.lane[a]), float(proj.s[a])
+        chains = [lane_map.successor_chain(lane, s, reach[a])]  # along the straightest
+        if not leaves_fork[lane]:
+            chains = _fork_turns(lane_map, chains[0], s, reach[a])
+        paths = [_grid(lane_map.path_through(chain, s), num_points) for chain in chains]
+        paths = [p for p in paths if p is not None and _turn_of(p, reach[a]) >= TURN_MIN]
+        if paths:
+            gaps = [np.hypot(*(path - ego_xy).T).min() for path in paths]
+            turning[a] = True
+            grids.append(paths[int(np.argmin(gaps))])
+    paths = AgentPaths.from_vertices(np.stack(grids), PATH_SPACING) if grids else None
+    return turning, paths
+
+
+def _fork_turns(lane_map, chain: list[int], s: float, reach: float) -> list[list[int]]:
+    """The chains that take each lane other than the straightest at the first fork of `chain`
+    (which starts at arc length `s` [m] on its first lane) within `reach` [m], then on along the
+    straightest; none where no fork lies within reach."""
+    successors = lane_map.successors_by_turn
+    covered = lane_map.lengths[chain[0]] - s  # [m] to the end of the chain's lane `i`
+    for i, lane in enumerate(chain):
+        if covered > reach:
+            return []
+        if len(successors[lane]) > 1:
+            return [
+                [*chain[: i + 1], *lane_map.successor_chain(turn, 0.0, reach - covered)]
+                for turn in successors[lane][1:]
+            ]
+        if i + 1 < len(chain):
+            covered += lane_map.lengths[chain[i + 1]]
+    return []
+
+
+def _grid(path: np.ndarray, num_points: int) -> np.ndarray | None:
+    """`(num_points, 2)` vertices `PATH_SPACING` apart along `path` `(P, 2)`, on straight past its
+    end (None for a path of no length)."""
+    path = dedupe(path)
+    if len(path) < 2:
+        return None
+    along = arc_length(path)
+    spots = np.arange(num_points) * PATH_SPACING
+    grid = np.stack([np.interp(spots, along, path[:, k]) for k in range(2)], axis=-1)
+    past = spots > along[-1]
+    direction = (path[-1] - path[-2]) / (along[-1] - along[-2])
+    grid[past] = path[-1] + (spots[past] - along[-1])[:, None] * direction
+    return grid
+
+
+def _turn_of(path: np.ndarray, reach: float) -> float:
+    """[rad] how far the heading of `path` `(P, 2)` (vertices `PATH_SPACING` apart) turns over
+    its first `reach` [m]."""
+    within = path[: max(2, int(reach / PATH_SPACING) + 1)]
+    step = np.diff(within, axis=0)
+    heading = np.unwrap(np.arctan2(step[:, 1], step[:, 0]))
+    return float(np.abs(heading - heading[0]).max())
+
+
+def path_following_rates(
+    paths: AgentPaths, start: np.ndarray, num_steps: int, dt: float
+) -> np.ndarray:
+    """`(M, A, num_steps)` [rad/s] yaw rates that take each agent `a` at constant speed from its
+    start state `start` `(M, A, 4)` along `paths` row `a`: at every step the heading of its path
+    half a step ahead of where it is along it (from its projection on the path)."""
+    num_scen, num_agents = start.shape[:2]
+    points = start[..., :2].reshape(-1, 2)
+    proj = paths.project(points)  # (M * A, A): every point on every path
+    own = np.tile(np.arange(num_agents), num_scen)
+    s0 = proj.s[np.arange(len(points)), own].reshape(num_scen, num_agents)
+    speed = start[..., State.V]
+    steps = np.arange(num_steps + 1)[:, None, None]
+    _, _, heading = paths.pose(s0 + speed * dt * (steps + 0.5))  # (T + 1, M, A)
+    heading = np.moveaxis(heading, 0, -1)  # (M, A, T + 1)
+    previous = np.concatenate([start[..., State.YAW, None], heading[..., 1:-1]], axis=-1)
+    return wrap_angle(heading[..., 1:] - previous) / dt
 
 
 def lane_change_sides(lane_map, agents: Agents) -> np.ndarray:
