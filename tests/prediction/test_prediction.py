@@ -661,8 +661,9 @@ def junction_map():
 
 def test_at_a_fork_the_third_mode_takes_the_turn_nearest_the_ego_and_follows_it():
     """A car 10 m before the fork at 10 m/s: in the third mode (3 s) it turns left, toward the ego
-    waiting north of the junction, along the turning lane; a car on the left-turn lane follows it;
-    one far before the fork and a parked one change no heading; the other modes are kinematic's."""
+    waiting north of the junction, along the turning lane; a car in the left turn follows it in
+    every mode; one far before the fork and a parked one change no heading; but for the car in
+    the turn the other modes are kinematic's."""
     agents = np.array(
         [
             [-10.0, 0.0, 10.0, 0.0],  # before the fork
@@ -680,7 +681,14 @@ def test_at_a_fork_the_third_mode_takes_the_turn_nearest_the_ego_and_follows_it(
     tree = LaneChangePredictor().predict(scene, ego_tree)
     path = np.concatenate([stage.states[0, -1] for stage in tree.stages], axis=1)  # (A, T, 4)
     plain = KinematicPredictor().predict(scene, ego_tree).stages[0].states[0]
-    np.testing.assert_array_equal(tree.stages[0].states[0, :2], plain)
+    others = [0, 2, 3]
+    np.testing.assert_array_equal(tree.stages[0].states[0, :2][:, others], plain[:, others])
+    in_turn = np.concatenate([stage.states[0, 0, 1] for stage in tree.stages])  # keeping speed
+    assert in_turn[-1, State.X] == pytest.approx(12.0, abs=0.6)
+    braking = np.concatenate([tree.stages[0].states[0, 1, 1], tree.stages[1].states[0, 4, 1]])
+    assert (
+        braking[-1, State.YAW] > 1.0 and junction_map().project(braking[:, :2]).distance.max() < 0.5
+    )
     # the turners end on the north lane (x = 12), heading north, at their own speed
     for a, speed in ((0, 10.0), (1, 8.0)):
         x, y, v, yaw = path[a, -1]

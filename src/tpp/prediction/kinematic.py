@@ -144,6 +144,9 @@ ON_LANE_HEADING = np.pi / 4  # [rad] farther from its lane's heading an agent is
 SIDE_SPEED = 0.2  # [m/s] sideways speed from which an agent changes toward the side it moves to
 TURN_REACH = 4.0  # [s] at its speed: a fork this near ahead is one an agent may turn at
 TURN_MIN = 0.5  # [rad] a path that turns by less (over the reach) is no turn
+COMMITTED_TURN = (
+    0.2  # [rad] an agent on a turning lane turned this far from its start is in the turn
+)
 PATH_SPACING = 1.0  # [m] vertex spacing of a turning agent's path
 
 
@@ -153,8 +156,9 @@ class LaneChangePredictor(KinematicPredictor):
     at constant speed every moving vehicle or cyclist at a junction turns (`turning_paths`: it
     follows a turning lane it is on, or the turn at a fork ahead that comes nearest to the ego),
     and every other one on a lane with a neighbour lane heads toward it
-    (`lane_change_controls`); the others keep speed in it. Without a lane map nobody leaves
-    their lane."""
+    (`lane_change_controls`); the others keep speed in it. One in the turn already (its heading
+    `COMMITTED_TURN` from its turning lane's start) follows that lane in every mode. Without a
+    lane map nobody leaves their lane."""
 
     name = "kinematic-lanes"
 
@@ -166,9 +170,9 @@ class LaneChangePredictor(KinematicPredictor):
     def turn_sides(self, scene: Scene, agents: Agents) -> Deviations | None:
         if scene.lane_map is None:
             return None
-        turning, paths = turning_paths(scene.lane_map, agents, scene.ego.array[:2])
+        turning, committed, paths = turning_paths(scene.lane_map, agents, scene.ego.array[:2])
         side = np.where(turning, 0.0, lane_change_sides(scene.lane_map, agents))
-        return Deviations(side=side, turning=turning, paths=paths)
+        return Deviations(side=side, turning=turning, committed=committed, paths=paths)
 
     def mode_yaw_rates(
         self, scene: Scene, sides: Deviations | None, start: np.ndarray, num_steps: int, dt: float
@@ -183,29 +187,40 @@ class LaneChangePredictor(KinematicPredictor):
                 scene.lane_map, start[deviating], sides.side, num_steps, dt
             )
         if sides.turning.any():
-            turners = np.ix_(deviating, sides.turning)
-            rates[turners] = path_following_rates(sides.paths, start[turners], num_steps, dt)
+            # the turners in the third mode, and those in the turn already in every mode
+            follows = deviating[:, None] | sides.committed[sides.turning][None]  # (M, turners)
+            accel = np.broadcast_to(
+                self.mode_accels[np.arange(len(start)) % num_modes, None], follows.shape
+            )
+            turners = start[:, sides.turning]
+            rows, columns = np.nonzero(follows)
+            following = path_following_rates(sides.paths, turners, accel, num_steps, dt)
+            rates[rows, np.flatnonzero(sides.turning)[columns]] = following[rows, columns]
         return rates
 
 
 @dataclass(frozen=True)
 class Deviations:
     """How each agent `(A,)` leaves its lane in the third mode of "kinematic-lanes": `side` of a
-    lane change (+1 left, -1 right, 0 none), whether it is `turning`, and the paths the turning
-    ones follow (`tpp.maps.paths.AgentPaths`, one row per turning agent, in order; None if none)."""
+    lane change (+1 left, -1 right, 0 none), whether it is `turning`, whether it is `committed` to
+    the turn (in every mode), and the paths the turning ones follow (`tpp.maps.paths.AgentPaths`,
+    one row per turning agent, in order; None if none)."""
 
     side: np.ndarray
     turning: np.ndarray
+    committed: np.ndarray
     paths: AgentPaths | None
 
 
 def turning_paths(
     lane_map, agents: Agents, ego_xy: np.ndarray
-) -> tuple[np.ndarray, AgentPaths | None]:
-    """`(A,)` which agents turn in the third mode of "kinematic-lanes", and their paths. A moving
-    vehicle or cyclist on a lane (as `lane_change_sides` reads it) turns where its lane leaves a
-    fork and turns by `TURN_MIN` or more within `TURN_REACH` at its speed (it follows that lane),
-    or where a fork lies within that reach ahead (it takes, of the fork's lanes other than the
+) -> tuple[np.ndarray, np.ndarray, AgentPaths | None]:
+    """`(A,)` which agents turn in the third mode of "kinematic-lanes", `(A,)` which of them are in
+    the turn already, and their paths. A moving vehicle or cyclist on a lane (as
+    `lane_change_sides` reads it) turns where its lane leaves a fork and turns by `TURN_MIN` or
+    more within `TURN_REACH` at its speed (it follows that lane; in the turn already, and so in
+    every mode, once its heading is `COMMITTED_TURN` or more from the lane's start heading), or
+    where a fork lies within that reach ahead (it takes, of the fork's lanes other than the
     straightest, the one whose path comes nearest to `ego_xy` `(2,)`); then on along the
     straightest successors."""
     current = agents.current
@@ -222,6 +237,7 @@ def turning_paths(
     reach = np.maximum(current[:, State.V] * TURN_REACH, 10.0)  # [m]
     num_points = int(reach[candidates].max(initial=0.0) / PATH_SPACING) + 2
     turning = np.zeros(agents.num_agents, dtype=bool)
+    committed = np.zeros(agents.num_agents, dtype=bool)
     grids = []
     for a in candidates:
         lane, s = int(proj.lane[a]), float(proj.s[a])
@@ -234,8 +250,12 @@ def turning_paths(
             gaps = [np.hypot(*(path - ego_xy).T).min() for path in paths]
             turning[a] = True
             grids.append(paths[int(np.argmin(gaps))])
+            if leaves_fork[lane]:
+                first = np.diff(lane_map.centerlines[lane][:2], axis=0)[0]
+                turned = wrap_angle(current[a, State.YAW] - np.arctan2(first[1], first[0]))
+                committed[a] = abs(turned) >= COMMITTED_TURN
     paths = AgentPaths.from_vertices(np.stack(grids), PATH_SPACING) if grids else None
-    return turning, paths
+    return turning, committed, paths
 
 
 def _fork_turns(lane_map, chain: list[int], s: float, reach: float) -> list[list[int]]:
@@ -282,20 +302,22 @@ def _turn_of(path: np.ndarray, reach: float) -> float:
 
 
 def path_following_rates(
-    paths: AgentPaths, start: np.ndarray, num_steps: int, dt: float
+    paths: AgentPaths, start: np.ndarray, accel: np.ndarray, num_steps: int, dt: float
 ) -> np.ndarray:
-    """`(M, A, num_steps)` [rad/s] yaw rates that take each agent `a` at constant speed from its
-    start state `start` `(M, A, 4)` along `paths` row `a`: at every step the heading of its path
-    half a step ahead of where it is along it (from its projection on the path)."""
+    """`(M, A, num_steps)` [rad/s] yaw rates that take each agent `a` from its start state `start`
+    `(M, A, 4)` at acceleration `accel` `(M, A)` [m/s^2] (to a stop, as `tpp.dynamics.rollout`
+    drives) along `paths` row `a`: at every step the heading of its path half a step ahead of
+    where it is along it (from its projection on the path)."""
     num_scen, num_agents = start.shape[:2]
     points = start[..., :2].reshape(-1, 2)
     proj = paths.project(points)  # (M * A, A): every point on every path
     own = np.tile(np.arange(num_agents), num_scen)
     s0 = proj.s[np.arange(len(points)), own].reshape(num_scen, num_agents)
-    speed = start[..., State.V]
-    steps = np.arange(num_steps + 1)[:, None, None]
-    _, _, heading = paths.pose(s0 + speed * dt * (steps + 0.5))  # (T + 1, M, A)
-    heading = np.moveaxis(heading, 0, -1)  # (M, A, T + 1)
+    times = np.arange(num_steps + 1) * dt  # [s] when each move starts (the last: the next stage's)
+    speed = np.maximum(start[..., State.V, None] + accel[..., None] * times, 0.0)  # (M, A, T + 1)
+    middle = s0[..., None] + np.cumsum(speed, axis=-1) * dt - speed * (dt / 2)  # of every move
+    _, _, heading = paths.pose(np.moveaxis(middle, -1, 0))  # (T + 1, M, A)
+    heading = np.moveaxis(heading, 0, -1)  # (M, A, T + 1): the heading each move should have
     previous = np.concatenate([start[..., State.YAW, None], heading[..., 1:-1]], axis=-1)
     return wrap_angle(heading[..., 1:] - previous) / dt
 
