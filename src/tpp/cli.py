@@ -46,6 +46,7 @@ from tpp.registry import (
     PREDICTOR_HELP,
     check_predictor_names,
     make_planner,
+    make_predictor,
 )
 from tpp.settings import (
     Shorthand,
@@ -54,7 +55,7 @@ from tpp.settings import (
     settings_layers,
     to_toml,
 )
-from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout
+from tpp.sim.closed_loop import AGENT_MODELS, SimConfig, Simulation, rollout, rollout_batch
 from tpp.viz.film import save_side_by_side
 from tpp.viz.plot import save_plan_png
 
@@ -426,7 +427,8 @@ progress against a reference driver and comfort are weighted; docs/score.md); co
 off-road % are percent of the simulated steps (10 Hz) on
 which the ego touched another road user or left the drivable area; coverage is the number of 2 m
 cells the ego's positions cover (BITS); progress [m] is the distance along the route; plan p50 and
-p99 [ms] are percentiles of the planning time per replan (every 0.2 s).
+p99 [ms] are percentiles of the planning time per replan (every 0.2 s; the three planners share
+one learned predictor, which predicts for their replans in one batch, each taking a third).
 """
 
 
@@ -448,13 +450,13 @@ def _demo(args: argparse.Namespace) -> int:
     check_device(args.device)
     out = Path(args.out)
     records, results = [], {}
-    for name in ("tpp", "ncr", "ncg"):
-        simulation = Simulation.create(
-            load_episode_log(args.scene),
-            SimConfig(duration=args.duration, keep_plans=True, spawn=0),
-        )
-        config = PlannerConfig(predictor=PredictorConfig(device=args.device))
-        result = rollout(simulation, make_planner(name, args.predictor, config))
+    names = ("tpp", "ncr", "ncg")
+    sim = SimConfig(duration=args.duration, keep_plans=True, spawn=0)
+    simulations = [Simulation.create(load_episode_log(args.scene), sim) for _ in names]
+    config = PlannerConfig(predictor=PredictorConfig(device=args.device))
+    predictor = make_predictor(args.predictor, config.predictor)  # shared: predicts in one batch
+    planners = [make_planner(name, predictor, config) for name in names]
+    for name, simulation, result in zip(names, simulations, rollout_batch(simulations, planners)):
         metrics = {
             **episode_metrics(result),
             **episode_score(result, simulation.log, simulation.start),
