@@ -24,6 +24,8 @@ from tpp.learning.frames import NUM_HIST, from_frame, lane_segments, to_frame
 from tpp.learning.learned import (
     DEFAULT_CHECKPOINT,
     LearnedPredictor,
+    ModelCall,
+    batch_chunks,
     default_predictor,
     far_tiles,
     from_checkpoint,
@@ -656,6 +658,16 @@ def test_a_batch_of_scenes_predicts_what_each_scene_does_alone(latent):
             np.testing.assert_allclose(got.prob, want.prob, atol=1e-6)
     with pytest.raises(ValueError, match="2 scenes, 1 ego trees"):
         alone.predict_batch(scenes[:2], trees[:1])
+
+
+def test_batches_are_cut_where_padding_would_cost_more_than_the_batch_saves():
+    one_car = make_scene("highway", seed=2, num_agents=1)
+    crowded = make_scene("highway", seed=1, num_agents=24, num_lanes=4, length=900.0)
+    tree = random_tree(np.random.default_rng(0), one_car.ego.array, (10, 100))
+    calls = [ModelCall(one_car, tree)] * 8 + [ModelCall(crowded, tree), ModelCall(one_car, tree)]
+    chunks = batch_chunks(calls)
+    assert [len(chunk) for chunk in chunks] == [8, 1, 1]  # 8 x 1 agent x 100 nodes fit together
+    assert [call for chunk in chunks for call in chunk] == calls  # in order
 
 
 def test_learned_episodes_stepped_in_a_batch_are_the_episodes_run_alone(tmp_path):

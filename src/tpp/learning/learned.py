@@ -104,8 +104,8 @@ class LearnedPredictor:
         relevant: list[np.ndarray | None] | None = None,
     ) -> list[ScenarioTree]:
         """`predict` of every scene with its ego tree (and `relevant` agents), the model run once
-        per stage for all of them: each tree is the one `predict` gives alone (the Gaussian
-        latents are drawn in the order the scenes are given)."""
+        per stage for each chunk of them (`batch_chunks`): each tree is the one `predict` gives
+        alone (the Gaussian latents are drawn in the order the scenes are given)."""
         if relevant is None:
             relevant = [None] * len(scenes)
         if not len(scenes) == len(ego_trees) == len(relevant):
@@ -122,7 +122,8 @@ class LearnedPredictor:
                     split_nearest(scene, ego_tree, mask)
                     for scene, ego_tree, mask in zip(scenes, ego_trees, relevant)
                 ]
-                trees = iter(self._run([call for split in splits for call in split.calls]))
+                calls = [call for split in splits for call in split.calls]
+                trees = iter([tree for chunk in batch_chunks(calls) for tree in self._run(chunk)])
                 return [split.assemble([next(trees) for _ in split.calls]) for split in splits]
         finally:
             if torch.get_num_threads() != previous:
@@ -252,6 +253,31 @@ class LearnedPredictor:
                 "'reactive' take any stages (or set sampler.stage_durations to "
                 f"{tuple(round(steps * config.dt, 6) for steps in trained)})"
             )
+
+
+BATCH_WORK = 2400  # agents x last-stage ego nodes a batched model call takes at most
+
+
+def batch_chunks(calls: list[ModelCall]) -> list[list[ModelCall]]:
+    """`calls` cut, in order, into chunks that each run as one batch: a chunk takes the next call
+    while its calls padded to the most agents and ego nodes any of them has stay within
+    `BATCH_WORK`. A batch shares the model's fixed cost per call among small scenes; a scene of 24
+    agents already fills its matrices on a CPU, and padding others to it only costs (one core,
+    `benchmarks/eval_batch.py`: 1.7x the episodes a minute on one-car contingency scenes, 0.93x
+    on NGSIM scenes in batches of eight before this cut)."""
+    chunks: list[list[ModelCall]] = []
+    width = nodes = 0
+    for call in calls:
+        agents = max(present_agents(call.scene).num_agents, 1)
+        stage_nodes = call.ego_tree.stages[-1].num_nodes
+        grown = (max(width, agents), max(nodes, stage_nodes))
+        if chunks and (len(chunks[-1]) + 1) * grown[0] * grown[1] <= BATCH_WORK:
+            chunks[-1].append(call)
+            width, nodes = grown
+        else:
+            chunks.append([call])
+            width, nodes = agents, stage_nodes
+    return chunks
 
 
 @dataclasses.dataclass(frozen=True)
