@@ -15,8 +15,8 @@ moving vehicle at a junction turns (`turning_paths`, `path_following_rates`) and
 a lane with a neighbour lane changes toward it (`lane_change_controls`): a car that turns or goes
 straight on, changes lane or keeps it, which straight lines along the heading cannot hold.
 Each stage continues from its parent scenario node's end state, through the unicycle (zero yaw
-rate but for "ctr" and the turns and lane changes of "kinematic-lanes"; `tpp.dynamics.rollout`, so speed
-never goes below zero).
+rate but for "ctr" and the turns and lane changes of "kinematic-lanes"; `tpp.dynamics.rollout`,
+so speed never goes below zero).
 """
 
 from __future__ import annotations
@@ -144,9 +144,7 @@ ON_LANE_HEADING = np.pi / 4  # [rad] farther from its lane's heading an agent is
 SIDE_SPEED = 0.2  # [m/s] sideways speed from which an agent changes toward the side it moves to
 TURN_REACH = 4.0  # [s] at its speed: a fork this near ahead is one an agent may turn at
 TURN_MIN = 0.5  # [rad] a path that turns by less (over the reach) is no turn
-COMMITTED_TURN = (
-    0.2  # [rad] an agent on a turning lane turned this far from its start is in the turn
-)
+COMMITTED_TURN = 0.2  # [rad] turned this far from its turning lane's start: in the turn
 PATH_SPACING = 1.0  # [m] vertex spacing of a turning agent's path
 
 
@@ -170,8 +168,10 @@ class LaneChangePredictor(KinematicPredictor):
     def turn_sides(self, scene: Scene, agents: Agents) -> Deviations | None:
         if scene.lane_map is None:
             return None
-        turning, committed, paths = turning_paths(scene.lane_map, agents, scene.ego.array[:2])
-        side = np.where(turning, 0.0, lane_change_sides(scene.lane_map, agents))
+        lane_map, current = scene.lane_map, agents.current
+        proj = lane_map.project(current[:, :2], current[:, State.YAW])  # once, for both
+        turning, committed, paths = turning_paths(lane_map, agents, scene.ego.array[:2], proj)
+        side = np.where(turning, 0.0, lane_change_sides(lane_map, agents, proj))
         return Deviations(side=side, turning=turning, committed=committed, paths=paths)
 
     def mode_yaw_rates(
@@ -213,7 +213,7 @@ class Deviations:
 
 
 def turning_paths(
-    lane_map, agents: Agents, ego_xy: np.ndarray
+    lane_map, agents: Agents, ego_xy: np.ndarray, proj=None
 ) -> tuple[np.ndarray, np.ndarray, AgentPaths | None]:
     """`(A,)` which agents turn in the third mode of "kinematic-lanes", `(A,)` which of them are in
     the turn already, and their paths. A moving vehicle or cyclist on a lane (as
@@ -222,17 +222,19 @@ def turning_paths(
     every mode, once its heading is `COMMITTED_TURN` or more from the lane's start heading), or
     where a fork lies within that reach ahead (it takes, of the fork's lanes other than the
     straightest, the one whose path comes nearest to `ego_xy` `(2,)`); then on along the
-    straightest successors."""
+    straightest successors. `proj`: the agents' `lane_map.project` (None: made here)."""
     current = agents.current
-    proj = lane_map.project(current[:, :2], current[:, State.YAW])
+    if proj is None:
+        proj = lane_map.project(current[:, :2], current[:, State.YAW])
     on_lane = (proj.distance <= np.asarray(lane_map.widths)[proj.lane]) & (
         np.abs(proj.heading_error) < ON_LANE_HEADING
     )
     able = np.isin(agents.kind, LANE_CHANGE_KINDS) & (current[:, State.V] >= MOVING_SPEED)
     successors = lane_map.successors_by_turn
-    leaves_fork = np.array(
-        [any(len(successors[p]) > 1 for p in preds) for preds in lane_map.predecessors], bool
-    )
+    leaves_fork = np.zeros(lane_map.num_lanes, dtype=bool)  # a lane that is one way of a fork
+    for nexts in successors:
+        if len(nexts) > 1:
+            leaves_fork[list(nexts)] = True
     candidates = np.flatnonzero(on_lane & able)
     reach = np.maximum(current[:, State.V] * TURN_REACH, 10.0)  # [m]
     num_points = int(reach[candidates].max(initial=0.0) / PATH_SPACING) + 2
@@ -322,13 +324,15 @@ def path_following_rates(
     return wrap_angle(heading[..., 1:] - previous) / dt
 
 
-def lane_change_sides(lane_map, agents: Agents) -> np.ndarray:
+def lane_change_sides(lane_map, agents: Agents, proj=None) -> np.ndarray:
     """`(A,)` the side each agent changes lane to in "kinematic-lanes": +1 left, -1 right, 0 none.
     A moving vehicle or cyclist on a lane (within its width of the centreline and
     `ON_LANE_HEADING` of its heading) changes toward the side it already moves to (`SIDE_SPEED`
-    or faster) where that side has a neighbour lane, else left where there is one, else right."""
+    or faster) where that side has a neighbour lane, else left where there is one, else right.
+    `proj`: the agents' `lane_map.project` (None: made here)."""
     current = agents.current
-    proj = lane_map.project(current[:, :2], current[:, State.YAW])
+    if proj is None:
+        proj = lane_map.project(current[:, :2], current[:, State.YAW])
     left = np.asarray(lane_map.left)[proj.lane] >= 0
     right = np.asarray(lane_map.right)[proj.lane] >= 0
     sideways = current[:, State.V] * np.sin(proj.heading_error)  # [m/s] left positive
