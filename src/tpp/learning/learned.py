@@ -5,7 +5,9 @@ ego's pose now), encodes the lane map once, and then runs one batched model call
 (ego node, parent scenario node) pairs of that stage, encoding each distinct history context once
 (stage 1: the scene; stage `k`: one per stage-`k-1` (ego node, scenario node)). Stage `k` reads
 the ego tree's segments up to stage `k` only, so two ego paths that agree up to stage `k` get the
-same scenario nodes up to stage `k`. In eval mode it is deterministic; the Gaussian-latent variant
+same scenario nodes up to stage `k`. `predict_batch` does the same for several scenes at once
+(closed-loop episodes that replan together), their calls in chunks (`batch_chunks`) that each run
+the model once per stage. In eval mode it is deterministic; the Gaussian-latent variant
 (`latent="gaussian"`) draws new latent samples at every call from a generator seeded with
 `PredictorConfig.seed`, shared by all ego nodes of a stage. With
 `PredictorConfig.is_ego_conditioned=False` the ego's future is masked and every stage is
