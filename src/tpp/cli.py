@@ -315,7 +315,7 @@ def _eval(args: argparse.Namespace) -> int:
                 config,
                 workers=args.workers,
                 ray_address=args.ray,
-                batch=args.batch,
+                batch=getattr(args, "batch", None),
                 on_result=lambda record: bar.update(1),
                 on_start=start,
             )
@@ -566,6 +566,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument(
         "--batch",
         type=positive_int,
+        metavar="N",
+        default=argparse.SUPPRESS,
         help="episodes a worker steps side by side, their learned predictions batched "
         "(default: 8 with a learned predictor, else 1)",
     )
