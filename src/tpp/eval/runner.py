@@ -99,9 +99,8 @@ def default_batch(predictor: str) -> int:
     """`BATCH` for a deterministic learned predictor (a shipped one, or a checkpoint), whose
     predictions batch over episodes at no change to any episode (on one CPU core 32 learned
     contingency episodes ran in 53 s at 4 a batch, 42 s at 8, 44 s at 16; `docs/speed.md`); else
-    1. The Gaussian
-    one draws its samples from one generator per worker in the batch's order, so its episodes
-    run one at a time, each with its own."""
+    1. The Gaussian one would draw its samples from one generator in the batch's order, so its
+    episodes run one at a time, each with its own."""
     is_learned = predictor in LEARNED_NAMES or (
         predictor not in PREDICTOR_NAMES and Path(predictor).is_file()
     )

@@ -20,6 +20,7 @@ from tpp.integrations.highway_env import HighwayConfig, HighwaySimulator
 from tpp.metrics.rollout import episode_metrics
 from tpp.metrics.score import episode_score
 from tpp.planner.tpp import Planner
+from tpp.prediction.base import Predictor
 from tpp.registry import make_planner, make_predictor
 from tpp.sim.closed_loop import SimConfig, Simulation, rollout_batch
 from tpp.sim.protocol import Episode, Simulator
@@ -148,28 +149,26 @@ def simulator_settings(config: EvalConfig) -> dict:
     return {"sim": sim, "planner": asdict(config.planner)}
 
 
-def make_episode_planner(episode: Episode, simulator: Simulator) -> Planner | None:
-    """The planner `episode` names, with the simulator's planner settings (None for a driver
-    of the simulator's own)."""
+def make_episode_planner(
+    episode: Episode, simulator: Simulator, predictor: Predictor | None = None
+) -> Planner | None:
+    """The planner `episode` names, with the simulator's planner settings and `predictor` (None:
+    the one the episode names, made anew); None for a driver of the simulator's own."""
     if episode.planner in OWN_DRIVERS.get(episode.sim, ()):
         return None
-    return make_planner(episode.planner, episode.predictor, simulator.planner_config)
+    predictor = episode.predictor if predictor is None else predictor
+    return make_planner(episode.planner, predictor, simulator.planner_config)
 
 
 def make_episode_planners(episodes: list[Episode], simulator: Simulator) -> list[Planner | None]:
     """`make_episode_planner` of every episode, those of one predictor sharing one instance of it
     (so that `tpp.planner.tpp.plan_batch` batches their predictions)."""
-    config = simulator.planner_config
-    shared: dict[str, object] = {}
-    planners = []
-    for episode in episodes:
-        if episode.planner in OWN_DRIVERS.get(episode.sim, ()):
-            planners.append(None)
-            continue
-        if episode.predictor not in shared:
-            shared[episode.predictor] = make_predictor(episode.predictor, config.predictor)
-        planners.append(make_planner(episode.planner, shared[episode.predictor], config))
-    return planners
+    config = simulator.planner_config.predictor
+    shared = {
+        name: make_predictor(name, config)
+        for name in {e.predictor for e in episodes if e.planner not in OWN_DRIVERS.get(e.sim, ())}
+    }
+    return [make_episode_planner(e, simulator, shared.get(e.predictor)) for e in episodes]
 
 
 _OPEN: dict[str, tuple[EvalConfig, Simulator]] = {}  # this process's simulators, by name

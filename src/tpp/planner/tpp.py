@@ -113,7 +113,7 @@ class TreePlanner:
         }
         trajectory = ego_tree.path_states(stage_nodes)  # 5. extract the plan
         timing = lap.ms
-        timing["total"] = sum(value for name, value in timing.items() if name != "total")
+        timing["total"] = sum(timing.values())
         return Plan(
             planner=self.name,
             trajectory=trajectory,

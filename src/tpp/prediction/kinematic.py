@@ -216,8 +216,7 @@ def turning_paths(
     lane_map, agents: Agents, ego_xy: np.ndarray, proj=None
 ) -> tuple[np.ndarray, np.ndarray, AgentPaths | None]:
     """`(A,)` which agents turn in the third mode of "kinematic-lanes", `(A,)` which of them are in
-    the turn already, and their paths. A moving vehicle or cyclist on a lane (as
-    `lane_change_sides` reads it) turns where its lane leaves a fork and turns by `TURN_MIN` or
+    the turn already, and their paths. An agent that `may_leave_lane` turns where its lane leaves a fork and turns by `TURN_MIN` or
     more within `TURN_REACH` at its speed (it follows that lane; in the turn already, and so in
     every mode, once its heading is `COMMITTED_TURN` or more from the lane's start heading), or
     where a fork lies within that reach ahead (it takes, of the fork's lanes other than the
@@ -226,16 +225,12 @@ def turning_paths(
     current = agents.current
     if proj is None:
         proj = lane_map.project(current[:, :2], current[:, State.YAW])
-    on_lane = (proj.distance <= np.asarray(lane_map.widths)[proj.lane]) & (
-        np.abs(proj.heading_error) < ON_LANE_HEADING
-    )
-    able = np.isin(agents.kind, LANE_CHANGE_KINDS) & (current[:, State.V] >= MOVING_SPEED)
     successors = lane_map.successors_by_turn
     leaves_fork = np.zeros(lane_map.num_lanes, dtype=bool)  # a lane that is one way of a fork
     for nexts in successors:
         if len(nexts) > 1:
             leaves_fork[list(nexts)] = True
-    candidates = np.flatnonzero(on_lane & able)
+    candidates = np.flatnonzero(may_leave_lane(lane_map, agents, proj))
     reach = np.maximum(current[:, State.V] * TURN_REACH, 10.0)  # [m]
     num_points = int(reach[candidates].max(initial=0.0) / PATH_SPACING) + 2
     turning = np.zeros(agents.num_agents, dtype=bool)
@@ -337,11 +332,18 @@ def lane_change_sides(lane_map, agents: Agents, proj=None) -> np.ndarray:
     right = np.asarray(lane_map.right)[proj.lane] >= 0
     sideways = current[:, State.V] * np.sin(proj.heading_error)  # [m/s] left positive
     side = neighbour_side(sideways <= -SIDE_SPEED, left, right)
+    return np.where(may_leave_lane(lane_map, agents, proj), side, 0.0)
+
+
+def may_leave_lane(lane_map, agents: Agents, proj) -> np.ndarray:
+    """`(A,)` the agents that may change lane or turn in "kinematic-lanes": moving vehicles and
+    cyclists on a lane (within its width of the centreline and `ON_LANE_HEADING` of its heading,
+    as `proj`, their `lane_map.project`, reads them)."""
     on_lane = (proj.distance <= np.asarray(lane_map.widths)[proj.lane]) & (
         np.abs(proj.heading_error) < ON_LANE_HEADING
     )
-    able = np.isin(agents.kind, LANE_CHANGE_KINDS) & (current[:, State.V] >= MOVING_SPEED)
-    return np.where(on_lane & able, side, 0.0)
+    moving = agents.current[:, State.V] >= MOVING_SPEED
+    return on_lane & np.isin(agents.kind, LANE_CHANGE_KINDS) & moving
 
 
 def lane_change_controls(

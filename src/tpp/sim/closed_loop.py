@@ -702,8 +702,7 @@ class _Record:
     def add(self, state: SimState, ego_before: np.ndarray, dt: float) -> None:
         """The state after a step from an ego at `ego_before`."""
         self.accel.append(state.accel)
-        turn = (state.ego[State.YAW] - ego_before[State.YAW] + np.pi) % (2 * np.pi) - np.pi
-        self.yaw_rate.append(turn / dt)
+        self.yaw_rate.append(float(wrap_angle(state.ego[State.YAW] - ego_before[State.YAW])) / dt)
         self.ego.append(state.ego)
         self.agents.append(state.agents)
         self.valid.append(state.agent_valid)
