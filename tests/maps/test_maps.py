@@ -251,3 +251,22 @@ def test_drivable_field_is_of_the_area_footprints_are_tested_against():
     lane_map = LaneMap.from_centerlines(lines, 4.0, drivable=road)
     assert not lane_map.is_drivable(np.array([[30.0, 2.0]]))[0]
     assert lane_map.drivable_field.signed_distance(np.array([[30.0, 2.0]]))[0] > 1.0
+
+
+def test_a_point_projected_on_its_own_path_is_where_every_path_projection_puts_it():
+    from tpp.maps.paths import AgentPaths
+
+    rng = np.random.default_rng(3)
+    angle = np.linspace(0.0, 1.5, 30)
+    lines = [
+        np.stack([radius * np.sin(angle), radius * (1 - np.cos(angle))], axis=1) + shift
+        for radius, shift in zip([20.0, 35.0, 50.0], rng.uniform(-10, 10, (3, 2)))
+    ]
+    paths = AgentPaths.padded(lines, 1.0, 10)
+    points = rng.uniform(-10, 40, (4, 3, 2))  # (batch, path, xy)
+    own = paths.project_own(points)
+    every = paths.project(points.reshape(-1, 2))  # (batch * path, path)
+    rows = np.arange(12)
+    for field in ("s", "lateral", "along", "tx", "ty"):
+        expected = getattr(every, field)[rows, rows % 3].reshape(4, 3)
+        np.testing.assert_array_equal(getattr(own, field), expected)

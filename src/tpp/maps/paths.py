@@ -17,7 +17,8 @@ NEWTON_STEPS = 2  # projection refinements along the tangent
 
 @dataclass(frozen=True)
 class PathProjection:
-    """Points against every agent path; all arrays `(N, A)`.
+    """Points against agent paths: `(N, A)` arrays from `AgentPaths.project` (every point on
+    every path), `(..., A)` from `project_own` (each on its own).
 
     `s`: arc length of the path point found [m]; `lateral`: signed offset from it along the left
     normal [m]; `along`: the offset along the tangent that is left (about 0 once converged) [m];
@@ -179,7 +180,21 @@ class AgentPaths:
             score = (cx**2 + cy**2) - 2.0 * (px * cx + py * cy)  # squared distance - |p|^2
             best = score.reshape(len(points), num_agents, -1).argmin(-1)  # (N, A)
             s_init = best * (COARSE_STRIDE * self.spacing)
-        s = s_init
+        return self._refined(px, py, s_init, num_steps)
+
+    def project_own(self, points: np.ndarray, num_steps: int = NEWTON_STEPS) -> PathProjection:
+        """`points` `(..., A, 2)`, point `a` on path `a` alone (what `project` finds for it
+        there): `(..., A)` arrays."""
+        px, py = points[..., 0], points[..., 1]
+        cx, cy = self.x[:, ::COARSE_STRIDE], self.y[:, ::COARSE_STRIDE]  # (A, Pc)
+        score = (cx**2 + cy**2) - 2.0 * (px[..., None] * cx + py[..., None] * cy)
+        s_init = score.argmin(-1) * (COARSE_STRIDE * self.spacing)  # (..., A)
+        return self._refined(px, py, s_init, num_steps)
+
+    def _refined(
+        self, px: np.ndarray, py: np.ndarray, s: np.ndarray, num_steps: int
+    ) -> PathProjection:
+        """Newton steps along the tangent from arc lengths `s` toward the points `px`, `py`."""
         x, y, tx, ty = self.frame(s)
         dx, dy = px - x, py - y
         along = dx * tx + dy * ty

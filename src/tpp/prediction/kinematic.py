@@ -305,11 +305,7 @@ def path_following_rates(
     `(M, A, 4)` at acceleration `accel` `(M, A)` [m/s^2] (to a stop, as `tpp.dynamics.rollout`
     drives) along `paths` row `a`: at every step the heading of its path half a step ahead of
     where it is along it (from its projection on the path)."""
-    num_scen, num_agents = start.shape[:2]
-    points = start[..., :2].reshape(-1, 2)
-    proj = paths.project(points)  # (M * A, A): every point on every path
-    own = np.tile(np.arange(num_agents), num_scen)
-    s0 = proj.s[np.arange(len(points)), own].reshape(num_scen, num_agents)
+    s0 = paths.project_own(start[..., :2]).s  # (M, A)
     times = np.arange(num_steps + 1) * dt  # [s] when each move starts (the last: the next stage's)
     speed = np.maximum(start[..., State.V, None] + accel[..., None] * times, 0.0)  # (M, A, T + 1)
     middle = s0[..., None] + np.cumsum(speed, axis=-1) * dt - speed * (dt / 2)  # of every move
