@@ -13,8 +13,8 @@ cell's predictor and horizon at every collision weight on `--sweep-count` scenes
 default weight the cell's own episodes serve). The first cell runs first, then the sweep, then the
 other cells. Every run is a resumable `tpp eval` folder under OUT. Writes `OUT/contingency.md` (per family and cell: every
 planner's share of episodes with a collision, collision and off-road rates, progress and score;
-TPP minus the best baseline in episodes with a collision, paired, with a 95 % interval; and at equal
-progress from the sweep), `OUT/contingency.json` and `OUT/contingency_frontier.png` (one panel per
+TPP minus the best baseline in episodes with a collision, paired, with a 95 % interval; TPP against
+each baseline in words (`verdict`); and at equal progress from the sweep), `OUT/contingency.json` and `OUT/contingency_frontier.png` (one panel per
 family: episodes with a collision against progress, one curve per planner over the weights).
 """
 
@@ -94,21 +94,50 @@ def planner_row(records: list[dict], planner: str) -> dict:
 
 
 def compare(records: list[dict]) -> dict:
-    """Every planner's row, and TPP minus the baseline with the fewest collision episodes."""
+    """Every planner's row, TPP minus every baseline (paired: collision episodes, progress) and
+    the baseline with the fewest collision episodes."""
     rows = {p: planner_row(records, p) for p in PLANNERS}
     baselines = [p for p in PLANNERS if p != "tpp" and rows[p]["episodes"]]
     best = min(baselines, key=lambda p: (rows[p]["collision_episodes"], -rows[p]["progress_m"]))
     episodes = per_episode(records)
+    minus = {
+        b: {
+            "collision_episodes": paired_difference(episodes, "tpp", b, "collision_episode_rate"),
+            "progress_m": paired_difference(records, "tpp", b, "progress_m"),
+        }
+        for b in baselines
+    }
     return {
         "planners": rows,
         "best_baseline": best,
-        "tpp_minus_best": {
-            "collision_episodes": paired_difference(
-                episodes, "tpp", best, "collision_episode_rate"
-            ),
-            "progress_m": paired_difference(records, "tpp", best, "progress_m"),
-        },
+        "tpp_minus": minus,
+        "tpp_minus_best": minus[best],
     }
+
+
+def verdict(at_default: dict, at_equal: list[dict]) -> str:
+    """TPP against one baseline in words: fewer or more collision episodes at equal progress
+    where an interval of the sweep (`at_equal`: `at_equal_progress` at each weight) bears one
+    out (read only where TPP's progress lies in the baseline's range), else the default weight's
+    paired differences (`at_default`: `compare`'s `tpp_minus[baseline]`): collisions fewer, more,
+    the same (in every pair) or not told apart; progress farther, shorter or as far."""
+    finite = [d for d in at_equal if math.isfinite(d.get("difference", math.nan))]
+    fewer = any(d["high"] < 0 for d in finite)
+    more = any(d["low"] > 0 for d in finite)
+    if fewer or more:
+        which = "fewer and more" if fewer and more else "fewer" if fewer else "more"
+        return f"{which} collisions at equal progress"
+    coll, prog = at_default["collision_episodes"], at_default["progress_m"]
+    if coll["high"] < 0:
+        collisions = "fewer collisions"
+    elif coll["low"] > 0:
+        collisions = "more collisions"
+    elif coll["low"] == coll["high"] == 0:
+        collisions = "the same collision episodes"
+    else:
+        collisions = "collisions not told apart"
+    distance = "farther" if prog["low"] > 0 else "shorter" if prog["high"] < 0 else "as far"
+    return f"{collisions}, {distance}"
 
 
 def frontier(sweep: dict[float, list[dict]]) -> dict:
@@ -164,6 +193,26 @@ def markdown(table: dict, fronts: dict, args) -> str:
                 f"| {family} | {cell} | {result['best_baseline']} "
                 f"| {interval(diff['collision_episodes'])} | {interval(diff['progress_m'])} |"
             )
+    baselines = [p for p in PLANNERS if p != "tpp"]
+    lines += [
+        "",
+        "TPP against each baseline: fewer or more collision episodes at equal progress where "
+        "an interval of the sweep bears it out, else at the default weight (paired 95 % "
+        'intervals; "not told apart": the interval holds zero):',
+        "",
+        "| family | cell | " + " | ".join(b.upper() for b in baselines) + " |",
+        "|---|---|" + "---|" * len(baselines),
+    ]
+    for family, cells in table.items():
+        for cell, result in cells.items():
+            sweep = fronts.get(family, {}) if cell == next(iter(cells)) else {}
+            words = [
+                verdict(result["tpp_minus"][b], [by_weight[b] for by_weight in sweep.values()])
+                if b in result["tpp_minus"]
+                else "n/a"
+                for b in baselines
+            ]
+            lines.append(f"| {family} | {cell} | " + " | ".join(words) + " |")
     if fronts:
         lines += [
             "",

@@ -93,3 +93,20 @@ def test_a_cell_may_carry_its_own_count_and_a_bad_one_is_named(table_script) -> 
     ):
         with pytest.raises(SystemExit, match=bad):
             table_script.parse_cell(bad, 300)
+
+
+def test_the_verdict_reads_equal_progress_first_and_the_default_weight_else(table_script) -> None:
+    def d(difference, low, high):
+        return {"difference": difference, "low": low, "high": high}
+
+    farther = {"collision_episodes": d(1.0, -1.0, 3.0), "progress_m": d(5.0, 4.0, 6.0)}
+    outside = d(float("nan"), -4.0, -1.0)  # the resamples inside do not count
+    assert table_script.verdict(farther, [outside]) == "collisions not told apart, farther"
+    assert table_script.verdict(farther, [outside, d(-2.0, -3.0, -0.5)]) == (
+        "fewer collisions at equal progress"
+    )
+    assert table_script.verdict(farther, [d(2.0, 0.5, 3.0)]) == "more collisions at equal progress"
+    same = {"collision_episodes": d(0.0, 0.0, 0.0), "progress_m": d(-0.4, -0.6, -0.3)}
+    assert table_script.verdict(same, []) == "the same collision episodes, shorter"
+    trades = {"collision_episodes": d(7.0, 4.3, 10.0), "progress_m": d(21.0, 19.0, 23.0)}
+    assert table_script.verdict(trades, []) == "more collisions, farther"
