@@ -2,9 +2,11 @@
 of collisions against progress as the collision weight moves.
 
     python benchmarks/contingency.py [--count 300]
-        [--cells kinematic:long,reactive:long:100,kinematic:short:100] [--sweep-count 100]
-        [--weights 250,500,1000,2000] [--families cut-in,...] [--duration 6] [--workers 2]
-        [--out ../runs/contingency]
+        [--cells kinematic-lanes:long,reactive:long:100,kinematic-lanes:short:100,learned:short:20]
+        [--sweep-count 100] [--weights 125,250,500,2000] [--families cut-in,...] [--duration 6]
+        [--workers 2] [--out ../runs/contingency]
+
+The defaults make the published table (docs/contingency.md, docs/runs/contingency_evidence.json).
 
 Every cell `PREDICTOR:HORIZON[:COUNT]` runs COUNT (else `--count`) scenes of every family (seeds
 0..COUNT-1, the same scenes and draws for every planner) at the default weights; `long` is the 4 s
@@ -289,9 +291,12 @@ def parse_cell(cell: str, count: int) -> tuple[str, str, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--count", type=int, default=300)
-    parser.add_argument("--cells", default="kinematic:long,reactive:long:100,kinematic:short:100")
+    parser.add_argument(
+        "--cells",
+        default="kinematic-lanes:long,reactive:long:100,kinematic-lanes:short:100,learned:short:20",
+    )
     parser.add_argument("--sweep-count", type=int, default=100)
-    parser.add_argument("--weights", default="250,500,1000,2000")
+    parser.add_argument("--weights", default="125,250,500,2000")
     parser.add_argument("--families", default=",".join(FAMILIES))
     parser.add_argument("--duration", type=float, default=6.0)
     parser.add_argument("--workers", type=int, default=2)
