@@ -13,11 +13,12 @@ Every cell `PREDICTOR:HORIZON[:COUNT]` runs COUNT (else `--count`) scenes of eve
 tree (stages 1, 1, 2 s; 10, 4, 2 children), `short` the default 2 s tree. The sweep runs the first
 cell's predictor and horizon at every collision weight on `--sweep-count` scenes per family (at the
 default weight the cell's own episodes serve). The first cell runs first, then the sweep, then the
-other cells. Every run is a resumable `tpp eval` folder under OUT. Writes `OUT/contingency.md` (per family and cell: every
-planner's share of episodes with a collision, collision and off-road rates, progress and score;
-TPP minus the best baseline in episodes with a collision, paired, with a 95 % interval; TPP against
-each baseline in words (`verdict`); and at equal progress from the sweep), `OUT/contingency.json` and `OUT/contingency_frontier.png` (one panel per
-family: episodes with a collision against progress, one curve per planner over the weights).
+other cells. Every run is a resumable `tpp eval` folder under OUT. Writes `OUT/contingency.md`
+(per family and cell: every planner's share of episodes with a collision, collision and off-road
+rates, progress and score; TPP minus the best baseline in episodes with a collision, paired, with a
+95 % interval; TPP against each baseline in words (`verdict`); and at equal progress from the
+sweep), `OUT/contingency.json` and `OUT/contingency_frontier.png` (one panel per family: episodes
+with a collision against progress, one curve per planner over the weights).
 """
 
 from __future__ import annotations

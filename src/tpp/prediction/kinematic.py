@@ -216,12 +216,13 @@ def turning_paths(
     lane_map, agents: Agents, ego_xy: np.ndarray, proj=None
 ) -> tuple[np.ndarray, np.ndarray, AgentPaths | None]:
     """`(A,)` which agents turn in the third mode of "kinematic-lanes", `(A,)` which of them are in
-    the turn already, and their paths. An agent that `may_leave_lane` turns where its lane leaves a fork and turns by `TURN_MIN` or
-    more within `TURN_REACH` at its speed (it follows that lane; in the turn already, and so in
-    every mode, once its heading is `COMMITTED_TURN` or more from the lane's start heading), or
-    where a fork lies within that reach ahead (it takes, of the fork's lanes other than the
-    straightest, the one whose path comes nearest to `ego_xy` `(2,)`); then on along the
-    straightest successors. `proj`: the agents' `lane_map.project` (None: made here)."""
+    the turn already, and their paths. An agent that `may_leave_lane` turns where its lane leaves
+    a fork and turns by `TURN_MIN` or more within `TURN_REACH` at its speed (it follows that lane;
+    in the turn already, and so in every mode, once its heading is `COMMITTED_TURN` or more from
+    the lane's start heading), or where a fork lies within that reach ahead (it takes, of the
+    fork's lanes other than the straightest, the one whose path comes nearest to `ego_xy` `(2,)`);
+    then on along the straightest successors. `proj`: the agents' `lane_map.project` (None: made
+    here)."""
     current = agents.current
     if proj is None:
         proj = lane_map.project(current[:, :2], current[:, State.YAW])
