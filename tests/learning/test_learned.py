@@ -582,6 +582,30 @@ def test_agents_beyond_the_nearest_max_agents_are_predicted_by_the_model_in_tile
     assert np.abs(first - scene.agents.current[None, :, :2]).max() < 5.0
 
 
+@pytest.mark.parametrize("num_agents", [12, 40])
+def test_a_tree_of_some_agents_is_theirs_in_the_tree_of_all(num_agents):
+    """The agents a plan reads (`relevant`), near the ego or in far tiles, get the motion they
+    get among all, though only their last stage is decoded."""
+    scene = make_scene("highway", seed=1, num_agents=num_agents, num_lanes=4, length=900.0)
+    tree = sample_scene_tree(scene, PlannerConfig().sampler)
+    predictor = default_predictor()
+    relevant = np.random.default_rng(0).random(scene.agents.num_agents) < 0.4
+    some, whole = predictor.predict(scene, tree, relevant), predictor.predict(scene, tree)
+    assert list(some.agent_ids) == [whole.agent_ids[i] for i in np.flatnonzero(relevant)]
+    for got, want in zip(some.stages, whole.stages):
+        np.testing.assert_allclose(got.states, want.states[:, :, relevant], atol=1e-4)
+        np.testing.assert_array_equal(got.prob, want.prob)
+
+
+def test_far_tiles_run_in_one_batch():
+    crowded = make_scene("highway", seed=1, num_agents=24, num_lanes=4, length=900.0)
+    tree = random_tree(np.random.default_rng(0), crowded.ego.array, (10, 100))
+    near, tiles = ModelCall(crowded, tree), [ModelCall(crowded, tree, is_conditioned=False)] * 3
+    assert [len(chunk) for chunk in batch_chunks([near, *tiles])] == [1, 3]
+    # unconditioned by the predictor's setting, the near call reads one ego node too
+    assert [len(chunk) for chunk in batch_chunks([near, *tiles], False)] == [4]
+
+
 def test_integrate_gradients_match_the_step_by_step_unicycle():
     def step_by_step(start, controls):
         x, y, v, yaw = start.unbind(-1)

@@ -41,7 +41,7 @@ from tpp.learning.frames import NUM_HIST, NUM_STAGES, featurize, from_frame, to_
 from tpp.learning.model import ContextBatch, MapBatch, PairBatch, StageModel
 from tpp.learning.raster_models import make_model
 from tpp.learning.windows import MAX_AGENTS
-from tpp.prediction.base import make_tree, present_agents, select_agents
+from tpp.prediction.base import make_tree, present_agents
 from tpp.types import Agents, EgoState, EgoTree, ScenarioStage, ScenarioTree, Scene
 
 MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
@@ -125,7 +125,8 @@ class LearnedPredictor:
                     for scene, ego_tree, mask in zip(scenes, ego_trees, relevant)
                 ]
                 calls = [call for split in splits for call in split.calls]
-                trees = iter([tree for chunk in batch_chunks(calls) for tree in self._run(chunk)])
+                chunks = batch_chunks(calls, self.config.is_ego_conditioned)
+                trees = iter([tree for chunk in chunks for tree in self._run(chunk)])
                 return [split.assemble([next(trees) for _ in split.calls]) for split in splits]
         finally:
             if torch.get_num_threads() != previous:
@@ -141,6 +142,7 @@ class LearnedPredictor:
             self._check_tree(call.ego_tree)
         agents = [present_agents(call.scene) for call in calls]
         width = max([1, *(a.num_agents for a in agents)])  # one padded agent at least
+        columns = [call.output_columns(a.num_agents) for call, a in zip(calls, agents)]
         features = [featurize(call.scene, a, width) for call, a in zip(calls, agents)]
         conditioned = [
             self.config.is_ego_conditioned if call.is_conditioned is None else call.is_conditioned
@@ -209,17 +211,24 @@ class LearnedPredictor:
                 latent = latents[0][k]  # the mode embeddings, the same for every call
             else:
                 latent = torch.cat([z[k].expand(n, -1, -1) for z, n in zip(latents, num_pairs)])
-            output = model.stage(ctx, pairs, maps, map_tokens, latent)
+            is_last = k == num_stages - 1
+            outputs = None
+            if is_last and any(call.outputs is not None for call in calls):
+                outputs = flags(output_rows(columns, num_pairs), dtype=torch.long)
+            output = model.stage(ctx, pairs, maps, map_tokens, latent, outputs)
             all_states = output.states.double().cpu().numpy()  # (Q, B, A, T, 4)
             if self.latent == "discrete":
                 all_prob = torch.softmax(output.logits.double(), -1).cpu().numpy()
             else:
                 all_prob = np.full((len(all_states), num_modes), 1.0 / num_modes)
             first_pair = np.concatenate([[0], np.cumsum(num_pairs)])
-            for i, (feature, a, num_ego) in enumerate(zip(features, agents, num_egos)):
+            for i, (feature, kept, num_ego) in enumerate(zip(features, columns, num_egos)):
                 pair_rows = slice(first_pair[i], first_pair[i + 1])
-                shape = (num_ego, num_prev * num_modes, a.num_agents, all_states.shape[3], 4)
-                states = all_states[pair_rows, :, : a.num_agents].reshape(shape)
+                shape = (num_ego, num_prev * num_modes, len(kept), all_states.shape[3], 4)
+                if outputs is None and calls[i].outputs is not None:  # decoded, not kept
+                    states = all_states[pair_rows][:, :, kept].reshape(shape)
+                else:
+                    states = all_states[pair_rows, :, : len(kept)].reshape(shape)
                 prob = all_prob[pair_rows].reshape(num_ego, num_prev * num_modes)
                 stages[i].append(
                     ScenarioStage(
@@ -229,8 +238,8 @@ class LearnedPredictor:
             first_context = first_pair[:-1] * num_modes  # `advance` makes row q * B + b
             num_prev *= num_modes
         return [
-            make_tree(stage_list, a, is_ego_conditioned=cond)
-            for stage_list, a, cond in zip(stages, agents, conditioned)
+            make_tree(stage_list, kept_agents(a, call), is_ego_conditioned=cond)
+            for stage_list, a, call, cond in zip(stages, agents, calls, conditioned)
         ]
 
     @property
@@ -257,21 +266,44 @@ class LearnedPredictor:
             )
 
 
+def output_rows(columns: list[np.ndarray], num_pairs: np.ndarray) -> np.ndarray:
+    """`(Q, A')` the agent columns each pair decodes: call `i`'s `columns[i]` on each of its
+    `num_pairs[i]` rows, padded with column 0 to the most any call keeps."""
+    width = max([1, *(len(kept) for kept in columns)])
+    rows = np.zeros((int(num_pairs.sum()), width), dtype=int)
+    first = np.concatenate([[0], np.cumsum(num_pairs)])
+    for kept, begin, end in zip(columns, first[:-1], first[1:]):
+        rows[begin:end, : len(kept)] = kept
+    return rows
+
+
+def kept_agents(agents: Agents, call: ModelCall) -> Agents:
+    """The present `agents` of `call`'s scene that its tree holds (`ModelCall.outputs`)."""
+    if call.outputs is None:
+        return agents
+    mask = np.zeros(agents.num_agents, dtype=bool)
+    mask[call.outputs] = True
+    return agents.select(mask)
+
+
 BATCH_WORK = 2400  # agents x last-stage ego nodes a batched model call takes at most
 
 
-def batch_chunks(calls: list[ModelCall]) -> list[list[ModelCall]]:
+def batch_chunks(calls: list[ModelCall], is_ego_conditioned: bool = True) -> list[list[ModelCall]]:
     """`calls` cut, in order, into chunks that each run as one batch: a chunk takes the next call
     while its calls padded to the most agents and ego nodes any of them has stay within
-    `BATCH_WORK`. A batch shares the model's fixed cost per call among small scenes; a scene of 24
-    agents already fills its matrices on a CPU, and padding others to it only costs (one core,
+    `BATCH_WORK` (an unconditioned call reads one ego node: `is_ego_conditioned` is the
+    predictor's setting, which a call's own `is_conditioned` overrides). A batch shares the
+    model's fixed cost per call among small scenes and far tiles; a scene of 24 agents already
+    fills its matrices on a CPU, and padding others to it only costs (one core,
     `benchmarks/eval_batch.py`: 1.7x the episodes a minute on one-car contingency scenes, 0.93x
     on NGSIM scenes in batches of eight before this cut)."""
     chunks: list[list[ModelCall]] = []
     width = nodes = 0
     for call in calls:
         agents = max(present_agents(call.scene).num_agents, 1)
-        stage_nodes = call.ego_tree.stages[-1].num_nodes
+        conditioned = is_ego_conditioned if call.is_conditioned is None else call.is_conditioned
+        stage_nodes = call.ego_tree.stages[-1].num_nodes if conditioned else 1
         grown = (max(width, agents), max(nodes, stage_nodes))
         if chunks and (len(chunks[-1]) + 1) * grown[0] * grown[1] <= BATCH_WORK:
             chunks[-1].append(call)
@@ -285,11 +317,17 @@ def batch_chunks(calls: list[ModelCall]) -> list[list[ModelCall]]:
 @dataclasses.dataclass(frozen=True)
 class ModelCall:
     """One run of the model: all of `scene`'s present agents, conditioned on `ego_tree` where
-    `is_conditioned` (None: as the predictor's configuration says)."""
+    `is_conditioned` (None: as the predictor's configuration says); its tree holds the agents
+    `outputs` (sorted indices into the present agents; None: all), whose last stage alone is
+    decoded."""
 
     scene: Scene
     ego_tree: EgoTree
     is_conditioned: bool | None = None
+    outputs: np.ndarray | None = dataclasses.field(default=None, compare=False)
+
+    def output_columns(self, num_agents: int) -> np.ndarray:
+        return np.arange(num_agents) if self.outputs is None else np.asarray(self.outputs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -309,27 +347,26 @@ def split_nearest(scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None) 
     agents = present_agents(scene)
     keep = np.arange(agents.num_agents) if relevant is None else np.flatnonzero(relevant)
     if agents.num_agents <= MAX_AGENTS:
-        if relevant is None:
-            return NearestSplit([ModelCall(scene, ego_tree)], lambda trees: trees[0])
-        return NearestSplit(
-            [ModelCall(scene, ego_tree)], lambda trees: select_agents(trees[0], keep)
-        )
+        outputs = None if relevant is None else keep
+        return NearestSplit([ModelCall(scene, ego_tree, outputs=outputs)], lambda trees: trees[0])
     distance = np.linalg.norm(agents.current[:, :2] - scene.ego.array[:2], axis=1)
     is_near = np.zeros(agents.num_agents, dtype=bool)
     is_near[np.argsort(distance, kind="stable")[:MAX_AGENTS]] = True
-    calls = [ModelCall(dataclasses.replace(scene, agents=agents.select(is_near)), ego_tree)]
     # column of every present agent in the output (-1: not kept) and in the near tree
     column = np.full(agents.num_agents, -1)
     column[keep] = np.arange(len(keep))
     near_rows = np.flatnonzero(is_near)
-    near_kept = column[near_rows] >= 0
-    tiles = []  # (its agents' columns in the output, -1 dropped; adopted, in the tile's agents)
+    near_kept = np.flatnonzero(column[near_rows] >= 0)
+    near_scene = dataclasses.replace(scene, agents=agents.select(is_near))
+    calls = [ModelCall(near_scene, ego_tree, outputs=near_kept)]
+    tiles = []  # the output columns of each run tile's decoded agents
     for tile_scene, members, adopt in far_tiles(scene, agents, ~is_near, distance):
         adopted = np.flatnonzero(adopt)
         taken = column[np.flatnonzero(members)[adopted]]
         if (taken >= 0).any():
-            calls.append(ModelCall(tile_scene, ego_tree, is_conditioned=False))
-            tiles.append((taken, adopted))
+            outputs = adopted[taken >= 0]
+            calls.append(ModelCall(tile_scene, ego_tree, is_conditioned=False, outputs=outputs))
+            tiles.append(taken[taken >= 0])
 
     def assemble(trees: list[ScenarioTree]) -> ScenarioTree:
         near = trees[0]
@@ -338,10 +375,10 @@ def split_nearest(scene: Scene, ego_tree: EgoTree, relevant: np.ndarray | None) 
             for stage in near.stages
         ]
         for stage, near_stage in zip(stages, near.stages):
-            stage[:, :, column[near_rows[near_kept]]] = near_stage.states[:, :, near_kept]
-        for tile, (taken, adopted) in zip(trees[1:], tiles):
+            stage[:, :, column[near_rows[near_kept]]] = near_stage.states
+        for tile, taken in zip(trees[1:], tiles):
             for stage, tile_stage in zip(stages, tile.stages):
-                stage[:, :, taken[taken >= 0]] = tile_stage.states[:, :, adopted[taken >= 0]]
+                stage[:, :, taken] = tile_stage.states
         return dataclasses.replace(
             near,
             stages=tuple(

@@ -160,11 +160,8 @@ def current_yaw_rate(hist: Tensor, hist_valid: Tensor, dt: float) -> Tensor:
 
 def bound_controls(raw: Tensor) -> Tensor:
     """Raw decoder outputs `(..., 2)` to bounded (accel, yaw rate), slope 1 at 0."""
-    accel = torch.where(
-        raw[..., 0] >= 0,
-        MAX_ACCEL * torch.tanh(raw[..., 0] / MAX_ACCEL),
-        MAX_DECEL * torch.tanh(raw[..., 0] / MAX_DECEL),
-    )
+    scale = torch.where(raw[..., 0] >= 0, MAX_ACCEL, MAX_DECEL)
+    accel = scale * torch.tanh(raw[..., 0] / scale)
     yaw_rate = MAX_YAW_RATE * torch.tanh(raw[..., 1] / MAX_YAW_RATE)
     return torch.stack([accel, yaw_rate], -1)
 
@@ -333,10 +330,18 @@ class StageModel(nn.Module):
         raise ValueError(f"latent must be 'discrete' or 'gaussian', got {kind!r}")
 
     def decode(
-        self, tokens: Tensor, ctx: ContextBatch, pairs: PairBatch, latent: Tensor
+        self,
+        tokens: Tensor,
+        ctx: ContextBatch,
+        pairs: PairBatch,
+        latent: Tensor,
+        outputs: Tensor | None = None,
     ) -> StageOutput:
         """One stage for every pair: `tokens` `(C, A + 1, d)` from `encode_context`, `latent`
-        `(Q or 1, B, d)` from `latent`."""
+        `(Q or 1, B, d)` from `latent`. `outputs` `(Q, A')` (None: all `A`): the agents, by
+        column, whose motion is decoded; every agent still shapes the modes' probabilities, and
+        each agent's motion is the one decoding all of them gives it (a last stage, whose
+        motion no later context reads, needs only the agents its reader keeps)."""
         config = self.config
         index = pairs.context
         agent_tokens = tokens[index, :-1]  # (Q, A, d)
@@ -363,40 +368,45 @@ class StageModel(nn.Module):
         peak = x.masked_fill(~valid.unsqueeze(-1), NEG).amax(1).clamp(min=-10.0)
         pooled = torch.cat([mean, peak, self.ego_global(ego_own), ego_token], -1)
         logits = self.mode_head(pooled)  # (Q, B)
-        hidden = F.relu(self.decoder_in(x).unsqueeze(1) + latent.unsqueeze(2))  # (Q, B, A, d)
+        yaw_rate = current_yaw_rate(ctx.hist, ctx.hist_valid, config.dt)[index]  # (Q, A)
+        is_static = ctx.kind[index] == STATIC_KIND  # (Q, A)
+        if outputs is not None:  # the decoded agents only, from here on
+            rows = torch.arange(len(index), device=index.device).unsqueeze(1)
+            x, start = x[rows, outputs], start[rows, outputs]
+            yaw_rate, is_static = yaw_rate[rows, outputs], is_static[rows, outputs]
+        num_agents = x.shape[1]
+        hidden = F.relu(self.decoder_in(x).unsqueeze(1) + latent.unsqueeze(2))  # (Q, B, A', d)
         raw = self.decoder(hidden).view(*hidden.shape[:3], config.stage_steps, 2)
-        is_static = (ctx.kind[index] == STATIC_KIND).view(-1, 1, valid.shape[1], 1, 1)
+        is_static = is_static.view(-1, 1, num_agents, 1, 1)
         begin = torch.where(
-            is_static.view(-1, valid.shape[1], 1),
+            is_static.view(-1, num_agents, 1),
             start * start.new_tensor([1.0, 1.0, 0.0, 1.0]),
             start,
-        )  # (Q, A, 4)
+        )  # (Q, A', 4)
         base = None
         if config.base_head:  # the modes are offsets of one base motion per agent
             base_raw = self.base_decoder(x).view(*x.shape[:2], config.stage_steps, 2)
             if config.turn_prior:
-                base_raw = base_raw + self.turn_shift(x, ctx, index)
+                base_raw = base_raw + self.turn_shift(x, yaw_rate, start[..., 2])
             raw = raw + base_raw.unsqueeze(1)
             base_controls = bound_controls(base_raw).masked_fill(is_static[:, 0], 0.0)
-            base = integrate(begin, base_controls, config.dt)  # (Q, A, T, 4)
+            base = integrate(begin, base_controls, config.dt)  # (Q, A', T, 4)
         elif config.turn_prior:
-            raw = raw + self.turn_shift(x, ctx, index).unsqueeze(1)
+            raw = raw + self.turn_shift(x, yaw_rate, start[..., 2]).unsqueeze(1)
         controls = bound_controls(raw).masked_fill(is_static, 0.0)
         begin = begin.unsqueeze(1).expand(-1, latent.shape[1], -1, -1)
-        states = integrate(begin, controls, config.dt)  # (Q, B, A, T, 4)
+        states = integrate(begin, controls, config.dt)  # (Q, B, A', T, 4)
         return StageOutput(
             states=states, logits=logits, controls=controls, context=pooled, base=base
         )
 
-    def turn_shift(self, x: Tensor, ctx: ContextBatch, index: Tensor) -> Tensor:
+    def turn_shift(self, x: Tensor, yaw_rate: Tensor, speed: Tensor) -> Tensor:
         """`(Q, A, 1, 2)` raw controls to add at every step: zero acceleration and a share in
-        (0, 1) of each agent's yaw rate now (`current_yaw_rate`), the share read by a small head
-        from its fused token `x` `(Q, A, d)`, its yaw rate and lateral acceleration. Share 0 is
-        constant velocity, 1 a constant turn: turning cars in town keep turning, where on a
-        highway the yaw rate of a smoothed track is mostly noise."""
-        hist, valid = ctx.hist[index], ctx.hist_valid[index]
-        yaw_rate = current_yaw_rate(hist, valid, self.config.dt)  # (Q, A)
-        speed = hist[..., -1, 2]
+        (0, 1) of each agent's yaw rate now (`yaw_rate` `(Q, A)`, `current_yaw_rate`), the share
+        read by a small head from its fused token `x` `(Q, A, d)`, its yaw rate and lateral
+        acceleration (`speed` `(Q, A)` now). Share 0 is constant velocity, 1 a constant turn:
+        turning cars in town keep turning, where on a highway the yaw rate of a smoothed track
+        is mostly noise."""
         cues = torch.stack([yaw_rate / MAX_YAW_RATE, yaw_rate * speed / LATERAL_SCALE], -1)
         share = torch.sigmoid(self.turn_gate(torch.cat([x, cues], -1)))  # (Q, A, 1)
         shift = torch.cat([torch.zeros_like(share), share * yaw_rate.unsqueeze(-1)], -1)
@@ -449,10 +459,12 @@ class StageModel(nn.Module):
         maps: MapBatch,
         map_tokens: Tensor,
         latent: Tensor,
+        outputs: Tensor | None = None,
     ) -> StageOutput:
-        """One stage: `encode` (the subclass's encoder), then `decode`."""
+        """One stage: `encode` (the subclass's encoder), then `decode` (of the `outputs` agents;
+        None: all)."""
         tokens, features = self.encode(ctx, maps, map_tokens)
-        output = self.decode(tokens, ctx, pairs, latent)
+        output = self.decode(tokens, ctx, pairs, latent, outputs)
         return dataclasses.replace(output, features=features)
 
     def encode(
