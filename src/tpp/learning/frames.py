@@ -42,16 +42,15 @@ def to_frame(states: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 def from_frame(states: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """The inverse of `to_frame`."""
-    states = np.asarray(states, dtype=float)
+    """The inverse of `to_frame`, in float64 for finite `states` of any float type: one
+    product with the `(4, 4)` rotation, the fastest way through a stage's millions of numbers."""
     cos, sin = np.cos(origin[2]), np.sin(origin[2])
-    x, y = states[..., State.X], states[..., State.Y]
-    out = np.empty(states.shape)
-    out[..., State.X] = origin[0] + cos * x - sin * y
-    out[..., State.Y] = origin[1] + sin * x + cos * y
-    out[..., State.V] = states[..., State.V]
-    out[..., State.YAW] = states[..., State.YAW] + origin[2]
-    return out
+    rotation = np.array(
+        [[cos, sin, 0.0, 0.0], [-sin, cos, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+    )
+    out = np.asarray(states).reshape(-1, 4) @ rotation
+    out += [origin[0], origin[1], 0.0, origin[2]]
+    return out.reshape(np.shape(states))
 
 
 def points_to_frame(points: np.ndarray, origin: np.ndarray) -> np.ndarray:

@@ -216,7 +216,7 @@ class LearnedPredictor:
             if is_last and any(call.outputs is not None for call in calls):
                 outputs = flags(output_rows(columns, num_pairs), dtype=torch.long)
             output = model.stage(ctx, pairs, maps, map_tokens, latent, outputs)
-            all_states = output.states.double().cpu().numpy()  # (Q, B, A, T, 4)
+            all_states = output.states.cpu().numpy()  # (Q, B, A, T, 4) float32
             if self.latent == "discrete":
                 all_prob = torch.softmax(output.logits.double(), -1).cpu().numpy()
             else:

@@ -124,6 +124,16 @@ class StageOutput:
     base: Tensor | None = None
 
 
+def stack_last(tensors: list[Tensor]) -> Tensor:
+    """`torch.stack(tensors, -1)`, the same numbers, written one slice at a time into a fresh
+    tensor: on a CPU about four times as fast for the large tensors of a stage."""
+    first = tensors[0]
+    out = first.new_empty((*first.shape, len(tensors)))
+    for i, tensor in enumerate(tensors):
+        out[..., i] = tensor
+    return out
+
+
 def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
     """The unicycle as in `tpp.dynamics.rollout`, differentiable: `start` `(..., 4)`, `controls`
     `(..., T, 2)` -> states `(..., T, 4)` after each step (speed clipped at 0).
@@ -134,14 +144,16 @@ def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
     x0, y0, v0, yaw0 = start.unbind(-1)
     accel, yaw_rate = controls.unbind(-1)
     unclipped = v0.unsqueeze(-1) + torch.cumsum(accel * dt, -1)  # (..., T)
-    speed = unclipped - torch.cummin(unclipped, -1).values.clamp(max=0.0)
+    speed = unclipped
+    if bool((unclipped < 0).any()):  # else every clip is 0
+        speed = unclipped - torch.cummin(unclipped, -1).values.clamp(max=0.0)
     yaw = yaw0.unsqueeze(-1) + torch.cumsum(yaw_rate * dt, -1)
     speed_before = torch.cat([v0.unsqueeze(-1), speed[..., :-1]], -1)
     yaw_before = torch.cat([yaw0.unsqueeze(-1), yaw[..., :-1]], -1)
     step = speed_before * dt
     x = x0.unsqueeze(-1) + torch.cumsum(step * torch.cos(yaw_before), -1)
     y = y0.unsqueeze(-1) + torch.cumsum(step * torch.sin(yaw_before), -1)
-    return torch.stack([x, y, speed, yaw], -1)
+    return stack_last([x, y, speed, yaw])
 
 
 LATERAL_SCALE = 3.0  # [m/s^2]
@@ -163,7 +175,7 @@ def bound_controls(raw: Tensor) -> Tensor:
     scale = torch.where(raw[..., 0] >= 0, MAX_ACCEL, MAX_DECEL)
     accel = scale * torch.tanh(raw[..., 0] / scale)
     yaw_rate = MAX_YAW_RATE * torch.tanh(raw[..., 1] / MAX_YAW_RATE)
-    return torch.stack([accel, yaw_rate], -1)
+    return stack_last([accel, yaw_rate])
 
 
 def relative_pose(states: Tensor, origin: Tensor) -> Tensor:
@@ -174,15 +186,14 @@ def relative_pose(states: Tensor, origin: Tensor) -> Tensor:
     dx = states[..., 0] - origin[..., 0]
     dy = states[..., 1] - origin[..., 1]
     dyaw = states[..., 3] - origin[..., 3]
-    return torch.stack(
+    return stack_last(
         [
             (cos * dx + sin * dy) / POS_SCALE,
             (-sin * dx + cos * dy) / POS_SCALE,
             torch.cos(dyaw),
             torch.sin(dyaw),
             states[..., 2] / SPEED_SCALE,
-        ],
-        -1,
+        ]
     )
 
 
@@ -657,7 +668,7 @@ def map_relative(points: Tensor, pose: Tensor) -> Tensor:
     sin = torch.sin(pose[..., 3])[:, :, None, None]
     dx = points[..., 0] - pose[:, :, None, None, 0]
     dy = points[..., 1] - pose[:, :, None, None, 1]
-    local = torch.stack([cos * dx + sin * dy, -sin * dx + cos * dy], -1)  # (C, N, K, P, 2)
+    local = stack_last([cos * dx + sin * dy, -sin * dx + cos * dy])  # (C, N, K, P, 2)
     num_points = points.shape[-2]
     picked = local[..., [0, num_points // 2, num_points - 1], :].flatten(-2) / POS_SCALE
     first = local[..., 1, :] - local[..., 0, :]
