@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tpp.dynamics import controls_from_states, rollout
-from tpp.geometry import box_corners, box_gap, boxes_overlap, circle_gaps, wrap_angle
+from tpp.geometry import box_corners, box_gap, boxes_overlap, circle_gap, wrap_angle
 
 coordinate = st.floats(-8, 8)
 angle = st.floats(-4, 4)
@@ -32,7 +32,7 @@ def test_overlap_matches_shapely_and_clearance_is_conservative(
         assert not overlap
     elif _polygon(*a).intersection(_polygon(*b)).area > 1e-6:
         assert overlap
-    clearance = float(circle_gaps(*args).min())  # the covering circles' smallest gap
+    clearance = float(circle_gap(*args))  # the covering circles' smallest gap
     assert clearance <= true_distance + 1e-9
     if clearance > 0:
         assert not overlap

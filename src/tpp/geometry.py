@@ -92,7 +92,7 @@ def covering_circles(length: np.ndarray, width: np.ndarray, num_circles: int = 3
     return offsets, radius
 
 
-def circle_gaps(
+def circle_gap(
     center_a: np.ndarray,
     yaw_a: np.ndarray,
     extent_a: np.ndarray,
@@ -101,24 +101,25 @@ def circle_gaps(
     extent_b: np.ndarray,
     num_circles: int = 3,
 ) -> np.ndarray:
-    """Gaps between the covering circles of two boxes [m], negative where circles overlap.
+    """The smallest gap between the covering circles of two boxes [m], negative where circles
+    overlap.
 
     Each box is covered by `num_circles` circles along its length. Elementwise over broadcast
-    `...`; returns `(..., num_circles, num_circles)`.
-    """
+    `...` (centres `(..., 2)`, yaws `(...)`, extents `(..., 2)`); returns `(...)`. Coordinates
+    are kept apart, and the root taken once, of the smallest squared distance."""
     extent_a, extent_b = np.asarray(extent_a), np.asarray(extent_b)
     offsets_a, radius_a = covering_circles(extent_a[..., 0], extent_a[..., 1], num_circles)
     offsets_b, radius_b = covering_circles(extent_b[..., 0], extent_b[..., 1], num_circles)
-    heading_a = np.stack([np.cos(yaw_a), np.sin(yaw_a)], axis=-1)
-    heading_b = np.stack([np.cos(yaw_b), np.sin(yaw_b)], axis=-1)
-    circles_a = (
-        np.asarray(center_a)[..., None, :] + offsets_a[..., :, None] * heading_a[..., None, :]
-    )
-    circles_b = (
-        np.asarray(center_b)[..., None, :] + offsets_b[..., :, None] * heading_b[..., None, :]
-    )
-    distance = np.linalg.norm(circles_a[..., :, None, :] - circles_b[..., None, :, :], axis=-1)
-    return distance - (radius_a + radius_b)[..., None, None]
+    center_a, center_b = np.asarray(center_a), np.asarray(center_b)
+    along_a = [np.cos(yaw_a)[..., None], np.sin(yaw_a)[..., None]]
+    along_b = [np.cos(yaw_b)[..., None], np.sin(yaw_b)[..., None]]
+    squared = 0.0
+    for axis in (0, 1):  # (..., circles of a, circles of b)
+        a = center_a[..., axis, None] + offsets_a * along_a[axis]
+        b = center_b[..., axis, None] + offsets_b * along_b[axis]
+        delta = a[..., :, None] - b[..., None, :]
+        squared = squared + delta * delta
+    return np.sqrt(squared.min((-1, -2))) - (radius_a + radius_b)
 
 
 def box_gap(

@@ -379,8 +379,9 @@ class LaneMap:
 
         With `headings (N,)` [rad] the lane minimising `distance + 2.0 * |heading_error|` is chosen
         (an ego on a two-way road picks its own direction), else the closest. Candidates are the
-        segments with the `num_candidates` nearest midpoints; a point whose candidates cannot
-        prove the optimum is retried with 4x as many (at last all segments), so the answer is exact.
+        segments of the point's grid cell (`_CandidateGrid`), then those with the
+        `num_candidates` nearest midpoints; a point whose candidates cannot prove the optimum is
+        retried with 4x as many (at last all segments), so the answer is exact.
         """
         points = np.asarray(points, dtype=float).reshape(-1, 2)
         num_points = len(points)
@@ -401,7 +402,7 @@ class LaneMap:
             rows = np.flatnonzero(best_cost + self._half_seg_max + grid.half_diagonal >= radius)
             if not len(rows):
                 return self._projection_on(points, headings, best_seg)
-            k *= 4
+            # the rest from the tree, at the same count first: most of them need no more
         else:
             rows = np.arange(num_points)
             best_seg = np.zeros(num_points, dtype=int)

@@ -14,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 
 from tpp.config import CostWeights
-from tpp.geometry import box_corners_xy, circle_gaps, circle_reach, front_point, wrap_angle
+from tpp.geometry import box_corners_xy, circle_gap, circle_reach, front_point, wrap_angle
 from tpp.maps.lanes import LaneProjection
 from tpp.maps.polyline import arc_length, project, stretch_near
 from tpp.types import (
@@ -381,7 +381,7 @@ def _collision(ego, ego_extent, agents, agent_extent, margin, offset, distance) 
     node, mode, agent, step = np.unravel_index(flat, offset.shape)
     ego_state = ego[node, step]
     agent_state = agents[node if agents.shape[0] > 1 else 0, mode, agent, step]
-    gaps = circle_gaps(
+    gap = circle_gap(
         ego_state[:, :2],
         ego_state[:, State.YAW],
         ego_extent,
@@ -390,7 +390,7 @@ def _collision(ego, ego_extent, agents, agent_extent, margin, offset, distance) 
         agent_extent[agent],
     )
     margin = max(margin, 1e-6)
-    penalty = np.square(np.maximum(0.0, 1.0 - gaps.min((-1, -2)) / margin))
+    penalty = np.square(np.maximum(0.0, 1.0 - gap / margin))
     return _sum_over_agents(offset.shape, flat, penalty)
 
 
