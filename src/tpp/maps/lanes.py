@@ -601,7 +601,8 @@ class LaneMap:
         successors = self.successors_by_turn if by_turn else self.successors
         lane = int(lane)
         chain = [lane]
-        covered = self._lengths[lane] - float(np.clip(s, 0.0, self._lengths[lane]))
+        first = float(self._lengths[lane])
+        covered = first - min(max(float(s), 0.0), first)  # np.clip, without its cost per call
         for _ in range(1000):
             if covered >= length or not successors[lane]:
                 break

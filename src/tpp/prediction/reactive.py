@@ -39,6 +39,7 @@ computed from the ancestors.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, fields
 from enum import IntEnum
 
@@ -46,6 +47,7 @@ import numpy as np
 
 from tpp.config import PredictorConfig
 from tpp.dynamics import IDMParams, idm_accel
+from tpp.maps.lanes import MAX_KEPT_PATHS
 from tpp.maps.paths import AgentPaths
 from tpp.prediction.base import (
     BRAKING_CARRY,
@@ -215,33 +217,46 @@ def _integrated_agents(
     return np.flatnonzero(_with_leaders(ctx.leader, needed))
 
 
-def _polyline_to_grid(
-    poly: np.ndarray,
-    s_start: np.ndarray,
-    start: np.ndarray,
-    num_points: int,
-    spacing: float,
-    blend: np.ndarray,
-) -> np.ndarray:
-    """`(N, num_points, 2)` uniform resamplings of one `poly` `(M, 2)` with some length, for `N`
-    agents on it: from each one's arc length `s_start` `(N,)` [m] on, extended straight past the
-    polyline's end, shifted so it starts at `start` `(N, 2)` with the shift fading out (raised
-    cosine) over `blend` `(N,)` [m]."""
+_ROUTE_LINES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _route_line(lane_map, chain: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The centreline through the lanes `chain` from the first one's start, without its
+    zero-length pieces: `(points (M, 2), arc length (M,), unit direction of the last piece
+    (2,))`, None where it has no length; kept per map like `LaneMap.path_through`."""
+    lines = _ROUTE_LINES.setdefault(lane_map, {})
+    key = tuple(chain)
+    if key in lines:
+        return lines[key]
+    poly = lane_map.path_through(chain, 0.0)
     seg = np.diff(poly, axis=0)
     seg_len = np.hypot(seg[:, 0], seg[:, 1])
-    keep = np.concatenate([[True], seg_len > 1e-9])
-    poly = poly[keep]
-    seg, seg_len = seg[keep[1:]], seg_len[keep[1:]]
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    line = None
+    if (seg_len > 1e-9).any():
+        keep = np.concatenate([[True], seg_len > 1e-9])
+        seg, seg_len = seg[keep[1:]], seg_len[keep[1:]]
+        cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        line = (poly[keep], cum, seg[-1] / seg_len[-1])
+    if len(lines) < MAX_KEPT_PATHS:
+        lines[key] = line
+    return line
+
+
+def _line_to_grid(
+    line: tuple[np.ndarray, np.ndarray, np.ndarray],
+    s_start: np.ndarray,
+    num_points: int,
+    spacing: float,
+) -> np.ndarray:
+    """`(N, num_points, 2)` uniform resamplings of one `_route_line` for `N` agents on it: from
+    each one's arc length `s_start` `(N,)` [m] on, extended straight past the line's end."""
+    poly, cum, direction = line
     need = float(np.max(s_start)) + (num_points - 1) * spacing
     far = max(need - cum[-1], 0.0) + spacing
-    poly = np.vstack([poly, poly[-1] + seg[-1] / seg_len[-1] * far])
+    poly = np.vstack([poly, poly[-1] + direction * far])
     cum = np.append(cum, cum[-1] + far)
-    grid = np.arange(num_points) * spacing
-    at = s_start[:, None] + grid  # (N, P)
-    xy = np.stack([np.interp(at, cum, poly[:, 0]), np.interp(at, cum, poly[:, 1])], axis=-1)
-    weight = 0.5 * (1.0 + np.cos(np.pi * np.clip(grid / blend[:, None], 0.0, 1.0)))
-    return xy + (start - xy[:, 0])[:, None] * weight[..., None]
+    at = s_start[:, None] + np.arange(num_points) * spacing  # (N, P)
+    return np.stack([np.interp(at, cum, poly[:, 0]), np.interp(at, cum, poly[:, 1])], axis=-1)
 
 
 def _route_grids(
@@ -256,15 +271,14 @@ def _route_grids(
 ) -> np.ndarray:
     """`(NUM_ROUTES, A, num_points, 2)` every agent's routes resampled every `PATH_SPACING`:
     along its lane `lane` `(A,)` from arc length `s_start` through successors (route `r` takes
-    the `r`-th straightest at every fork), blended in from its position `xy` over
-    `max(15 m, 3 s x speed)`; a straight line along its heading `yaw` where it has no lane
-    (-1) or the lane path has no length. `reach` `(A,)` [m]: how far each agent's path must
-    reach."""
+    the `r`-th straightest at every fork), extended straight past the end and blended in from
+    its position `xy` over `max(15 m, 3 s x speed)` (the shift fading out as a raised cosine);
+    a straight line along its heading `yaw` where it has no lane (-1) or the lane path has no
+    length. `reach` `(A,)` [m]: how far each agent's path must reach."""
     direction = np.stack([np.cos(yaw), np.sin(yaw)], -1)
     grid = np.arange(num_points) * PATH_SPACING
     straight = xy[:, None] + direction[:, None] * grid[:, None]  # (A, P, 2)
     out = np.repeat(straight[None], NUM_ROUTES, axis=0)
-    blend = np.maximum(15.0, 3.0 * speed)
     for lane_index in np.unique(lane[lane >= 0]):
         users = np.flatnonzero(lane == lane_index)
         length = float((s_start[users] + reach[users]).max())
@@ -276,13 +290,13 @@ def _route_grids(
             if route and chain == chains[0]:  # no fork within reach: the same path
                 out[route, users] = out[0, users]
                 continue
-            poly = lane_map.path_through(chain, 0.0)
-            seg_len = np.hypot(*np.diff(poly, axis=0).T)
-            if (seg_len > 1e-9).any():
-                out[route, users] = _polyline_to_grid(
-                    poly, s_start[users], xy[users], num_points, PATH_SPACING, blend[users]
-                )
-    return out
+            line = _route_line(lane_map, chain)
+            if line is not None:
+                out[route, users] = _line_to_grid(line, s_start[users], num_points, PATH_SPACING)
+    # a straight line starts where the agent is: its shift is 0
+    blend = np.maximum(15.0, 3.0 * speed)
+    weight = 0.5 * (1.0 + np.cos(np.pi * np.clip(grid / blend[:, None], 0.0, 1.0)))  # (A, P)
+    return out + (xy - out[:, :, 0])[:, :, None] * weight[..., None]
 
 
 def _lane_changes(
