@@ -624,10 +624,10 @@ class ReactivePredictor:
                 times,
                 dt,
             )  # (T, J, K, C), (T, J, K)
-            written = group[keep]
-            job_states, job_end = self._states(sub, carry, yaw_offset), carry[-1]
-            if not written.all():
-                job_states, job_end = job_states[:, written], job_end[:, written]
+            written = np.flatnonzero(group[keep])  # the leaders only carried the others
+            if len(written) < len(keep):
+                carry, yaw_offset = carry[:, :, written], yaw_offset[:, :, written]
+            job_states, job_end = self._states(sub, carry, yaw_offset, written), carry[-1]
             if group.all():
                 return job_states[inverse], job_end[inverse]
             columns = keep[written]
@@ -750,11 +750,13 @@ class ReactivePredictor:
         yaw_offset = d_step / np.maximum(step, 1e-6)  # atan(x) ~ x for these small slopes
         return carry, yaw_offset
 
-    def _states(self, ctx: _Context, carry: np.ndarray, yaw_offset: np.ndarray) -> np.ndarray:
-        """Packed agent states `(J, A, T, 4)` from the carry `(T, J, A, C)` and the heading
-        offset `(T, J, A)`."""
-        num_agents = carry.shape[2]
-        rows = carry[..., Carry.ROUTE].astype(np.intp) * num_agents + np.arange(num_agents)
+    def _states(
+        self, ctx: _Context, carry: np.ndarray, yaw_offset: np.ndarray, agents: np.ndarray
+    ) -> np.ndarray:
+        """Packed agent states `(J, K, T, 4)` from the carry `(T, J, K, C)` and the heading
+        offset `(T, J, K)` of `ctx`'s agents `agents` `(K,)`."""
+        num_agents = len(ctx.leader)
+        rows = carry[..., Carry.ROUTE].astype(np.intp) * num_agents + agents
         paths = ctx.route_paths
         i, f = paths.locate(carry[..., Carry.S], rows)
         g = np.minimum(f, 1.0)
@@ -762,7 +764,7 @@ class ReactivePredictor:
         tx, ty = paths.lerp(paths.tx, i, g), paths.lerp(paths.ty, i, g)
         heading = paths.lerp(paths.heading, i, g)
         d = carry[..., Carry.D]
-        states = np.empty((*carry.shape[:-1], len(State)))  # (T, J, A, 4)
+        states = np.empty((*carry.shape[:-1], len(State)))  # (T, J, K, 4)
         states[..., State.X] = x - d * ty
         states[..., State.Y] = y + d * tx
         states[..., State.V] = carry[..., Carry.V]
