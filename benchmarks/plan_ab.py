@@ -101,7 +101,16 @@ def main() -> None:
                     check=False,
                     capture_output=True,
                 )
-    print(f"plan p50 [ms], {args.before} -> {args.after}, {args.rounds} rounds alternated")
+    commits = [
+        subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short", ref],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        for ref in (args.before, args.after)
+    ]
+    print(f"plan p50 [ms], {commits[0]} -> {commits[1]}, alternated rounds: {args.rounds}")
     print("| scene | " + " | ".join(predictors) + " |\n|---|" + "---|" * len(predictors))
     for source in sources:
         cells = []
