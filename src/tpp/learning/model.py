@@ -145,7 +145,9 @@ def integrate(start: Tensor, controls: Tensor, dt: float) -> Tensor:
     accel, yaw_rate = controls.unbind(-1)
     unclipped = v0.unsqueeze(-1) + torch.cumsum(accel * dt, -1)  # (..., T)
     speed = unclipped
-    if bool((unclipped < 0).any()):  # else every clip is 0
+    # every clip is 0 where no speed goes below 0: a CPU skips it then (elsewhere the test
+    # would wait for the device)
+    if unclipped.device.type != "cpu" or bool((unclipped < 0).any()):
         speed = unclipped - torch.cummin(unclipped, -1).values.clamp(max=0.0)
     yaw = yaw0.unsqueeze(-1) + torch.cumsum(yaw_rate * dt, -1)
     speed_before = torch.cat([v0.unsqueeze(-1), speed[..., :-1]], -1)
