@@ -104,22 +104,40 @@ def circle_gap(
     """The smallest gap between the covering circles of two boxes [m], negative where circles
     overlap.
 
-    Each box is covered by `num_circles` circles along its length. Elementwise over broadcast
-    `...` (centres `(..., 2)`, yaws `(...)`, extents `(..., 2)`); returns `(...)`. Coordinates
-    are kept apart, and the root taken once, of the smallest squared distance."""
-    extent_a, extent_b = np.asarray(extent_a), np.asarray(extent_b)
-    offsets_a, radius_a = covering_circles(extent_a[..., 0], extent_a[..., 1], num_circles)
-    offsets_b, radius_b = covering_circles(extent_b[..., 0], extent_b[..., 1], num_circles)
+    Each box is covered by `num_circles` circles along its length (`covering_circles`).
+    Elementwise over broadcast `...` (centres `(..., 2)`, yaws `(...)`, extents `(..., 2)`);
+    returns `(...)`. The circles lead the arrays, so every operation runs along the long
+    broadcast axes, and the root is taken once, of the smallest squared distance."""
+    extent_a, extent_b = np.asarray(extent_a, dtype=float), np.asarray(extent_b, dtype=float)
     center_a, center_b = np.asarray(center_a), np.asarray(center_b)
-    along_a = [np.cos(yaw_a)[..., None], np.sin(yaw_a)[..., None]]
-    along_b = [np.cos(yaw_b)[..., None], np.sin(yaw_b)[..., None]]
+    batch = np.broadcast_shapes(
+        *(x.shape[:-1] for x in (center_a, extent_a, center_b, extent_b)),
+        np.shape(yaw_a),
+        np.shape(yaw_b),
+    )
+    fractions = (np.arange(num_circles) + 0.5) / num_circles - 0.5
+    fractions = fractions.reshape((-1,) + (1,) * len(batch))
+
+    def circle_centres(center, yaw, length):  # (C, ...) per axis, as `covering_circles` puts them
+        offsets = fractions * length
+        return [center[..., axis] + offsets * along for axis, along in enumerate(_unit(yaw))]
+
+    a = circle_centres(center_a, yaw_a, extent_a[..., 0])
+    b = circle_centres(center_b, yaw_b, extent_b[..., 0])
     squared = 0.0
-    for axis in (0, 1):  # (..., circles of a, circles of b)
-        a = center_a[..., axis, None] + offsets_a * along_a[axis]
-        b = center_b[..., axis, None] + offsets_b * along_b[axis]
-        delta = a[..., :, None] - b[..., None, :]
+    for a_axis, b_axis in zip(a, b):  # (circles of a, circles of b, ...)
+        delta = a_axis[:, None] - b_axis[None, :]
         squared = squared + delta * delta
-    return np.sqrt(squared.min((-1, -2))) - (radius_a + radius_b)
+    radius_a = np.hypot(extent_a[..., 0] / num_circles / 2, extent_a[..., 1] / 2)  # as there
+    radius_b = np.hypot(extent_b[..., 0] / num_circles / 2, extent_b[..., 1] / 2)
+    smallest = squared.reshape(num_circles * num_circles, *squared.shape[2:]).min(0)
+    return np.sqrt(smallest) - (radius_a + radius_b)
+
+
+def _unit(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`cos`, `sin` of `yaw`."""
+    yaw = np.asarray(yaw)
+    return np.cos(yaw), np.sin(yaw)
 
 
 def box_gap(
