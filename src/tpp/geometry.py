@@ -80,14 +80,14 @@ def _corners_overlap(
 def covering_circles(length: np.ndarray, width: np.ndarray, num_circles: int = 3):
     """Circles along a box's long axis that together cover it.
 
-    Returns `(offsets (..., num_circles), radius (...))`: centre offsets along the heading [m] and
-    the common radius [m].
+    Returns `(offsets (num_circles, ...), radius (...))`: centre offsets along the heading [m],
+    the circles first, and the common radius [m].
     """
     length = np.asarray(length, dtype=float)
     width = np.asarray(width, dtype=float)
     piece = length / num_circles
     fractions = (np.arange(num_circles) + 0.5) / num_circles - 0.5
-    offsets = length[..., None] * fractions
+    offsets = fractions.reshape((-1,) + (1,) * length.ndim) * length
     radius = np.hypot(piece / 2, width / 2)
     return offsets, radius
 
@@ -110,34 +110,30 @@ def circle_gap(
     broadcast axes, and the root is taken once, of the smallest squared distance."""
     extent_a, extent_b = np.asarray(extent_a, dtype=float), np.asarray(extent_b, dtype=float)
     center_a, center_b = np.asarray(center_a), np.asarray(center_b)
-    batch = np.broadcast_shapes(
-        *(x.shape[:-1] for x in (center_a, extent_a, center_b, extent_b)),
-        np.shape(yaw_a),
-        np.shape(yaw_b),
+    num_batch = len(
+        np.broadcast_shapes(
+            *(x.shape[:-1] for x in (center_a, extent_a, center_b, extent_b)),
+            np.shape(yaw_a),
+            np.shape(yaw_b),
+        )
     )
-    fractions = (np.arange(num_circles) + 0.5) / num_circles - 0.5
-    fractions = fractions.reshape((-1,) + (1,) * len(batch))
 
-    def circle_centres(center, yaw, length):  # (C, ...) per axis, as `covering_circles` puts them
-        offsets = fractions * length
-        return [center[..., axis] + offsets * along for axis, along in enumerate(_unit(yaw))]
+    def circles(center, yaw, extent):  # centres (C, ...) per axis, and the radius (...)
+        offsets, radius = covering_circles(extent[..., 0], extent[..., 1], num_circles)
+        offsets = offsets.reshape(
+            (num_circles,) + (1,) * (num_batch + 1 - offsets.ndim) + offsets.shape[1:]
+        )
+        along = (np.cos(yaw), np.sin(yaw))
+        return [center[..., axis] + offsets * along[axis] for axis in (0, 1)], radius
 
-    a = circle_centres(center_a, yaw_a, extent_a[..., 0])
-    b = circle_centres(center_b, yaw_b, extent_b[..., 0])
+    a, radius_a = circles(center_a, yaw_a, extent_a)
+    b, radius_b = circles(center_b, yaw_b, extent_b)
     squared = 0.0
     for a_axis, b_axis in zip(a, b):  # (circles of a, circles of b, ...)
         delta = a_axis[:, None] - b_axis[None, :]
         squared = squared + delta * delta
-    radius_a = np.hypot(extent_a[..., 0] / num_circles / 2, extent_a[..., 1] / 2)  # as there
-    radius_b = np.hypot(extent_b[..., 0] / num_circles / 2, extent_b[..., 1] / 2)
     smallest = squared.reshape(num_circles * num_circles, *squared.shape[2:]).min(0)
     return np.sqrt(smallest) - (radius_a + radius_b)
-
-
-def _unit(yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`cos`, `sin` of `yaw`."""
-    yaw = np.asarray(yaw)
-    return np.cos(yaw), np.sin(yaw)
 
 
 def box_gap(
@@ -183,4 +179,4 @@ def circle_reach(extent: np.ndarray, num_circles: int = 3) -> np.ndarray:
     """How far from a box's centre its covering circles reach [m]: `(..., 2)` -> `(...)`."""
     extent = np.asarray(extent)
     offsets, radius = covering_circles(extent[..., 0], extent[..., 1], num_circles)
-    return np.abs(offsets).max(-1) + radius
+    return np.abs(offsets).max(0) + radius
