@@ -28,6 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def time_plans(predictor: str, sources: list[str], plans: int) -> dict[str, float]:
     """`{source: median plan time [ms]}` with the `tpp` this process imports."""
+    from tpp.bench import plan_step_ms
     from tpp.config import PlannerConfig
     from tpp.data.sources import load_scene
     from tpp.planner.tpp import TreePlanner
@@ -40,9 +41,7 @@ def time_plans(predictor: str, sources: list[str], plans: int) -> dict[str, floa
         scene = load_scene(source)
         if scene.lane_map is not None:
             scene.lane_map.prepare()
-        planner.plan(scene)
-        totals = [planner.plan(scene).timing_ms["total"] for _ in range(plans)]
-        medians[source] = float(np.median(totals))
+        medians[source] = float(np.median(plan_step_ms(planner, scene, plans)["total"]))
     return medians
 
 
