@@ -513,6 +513,8 @@ class ReactivePredictor:
         ]
         keep = _integrated_agents(ctx, egos, relevant, num_agents)
         sub = ctx if ctx is None or len(keep) == num_agents else _context_of(ctx, keep)
+        # the integrated agents whose states the tree holds (the others only lead them)
+        outputs = np.arange(len(keep)) if relevant is None else np.flatnonzero(np.asarray(relevant)[keep])
         initial = np.zeros((num_agents, len(Carry)))
         initial[:, Carry.V] = agents.current[:, State.V]
         stages = []
@@ -563,11 +565,9 @@ class ReactivePredictor:
                 sub_ego,
                 stage.times[1:],
                 dt,
+                outputs,
             )
-            shape = (num_ego, num_scen, len(keep), stage.num_steps, len(State))
-            states = states.reshape(shape)
-            if relevant is not None:
-                states = states[:, :, np.asarray(relevant)[keep]]
+            states = states.reshape(num_ego, num_scen, len(outputs), stage.num_steps, len(State))
             stages.append(ScenarioStage(num_modes, states, prob))
             end = start.copy()  # agents not integrated keep their start (never read again)
             end[:, :, keep] = sub_end.reshape(num_ego, num_scen, len(keep), len(Carry))
@@ -584,10 +584,12 @@ class ReactivePredictor:
         ego: _EgoOnPaths | None,
         times: np.ndarray,
         dt: float,
+        outputs: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """States `(R, A, T, 4)` and end carry `(R, A, C)` of `R` rows (ego node, scenario node)
-        from their start carry `(R, A, C)`, `flags` `(R, 3)` (hurry, brake, keeps braking) and
-        `ego_index` `(R,)` (the ego node a row reacts to, -1 for none).
+        """States `(R, K, T, 4)` of the agents `outputs` `(K,)` (indices, in order) and end carry
+        `(R, A, C)` of all agents, for `R` rows (ego node, scenario node) from their start carry
+        `(R, A, C)`, `flags` `(R, 3)` (hurry, brake, keeps braking) and `ego_index` `(R,)` (the
+        ego node a row reacts to, -1 for none).
 
         One job per distinct row, in two groups of agents: those whose motion cannot depend
         on the ego (`_ego_dependent`) are integrated without it, keyed by their own start states
@@ -596,8 +598,10 @@ class ReactivePredictor:
         than `SPLIT_MIN_SAVED` agents, all agents are one group (in small scenes the
         per-call cost of a second integration outweighs the saving)."""
         num_rows, num_agents = start.shape[:2]
-        states = np.empty((num_rows, num_agents, len(times), len(State)))
+        states = np.empty((num_rows, len(outputs), len(times), len(State)))
         end = np.empty((num_rows, num_agents, len(Carry)))
+        column = np.full(num_agents, -1)  # where an agent's states go, -1 for nowhere
+        column[outputs] = np.arange(len(outputs))
         reacts = ego is not None and bool((ego_index >= 0).any())
         dependent = _ego_dependent(ctx.leader, ego if reacts else None)
         with_leaders = _with_leaders(ctx.leader, dependent)
@@ -625,14 +629,16 @@ class ReactivePredictor:
                 dt,
             )  # (T, J, K, C), (T, J, K)
             written = np.flatnonzero(group[keep])  # the leaders only carried the others
-            if len(written) < len(keep):
-                carry, yaw_offset = carry[:, :, written], yaw_offset[:, :, written]
-            job_states, job_end = self._states(sub, carry, yaw_offset, written), carry[-1]
+            drawn = written[column[keep[written]] >= 0]
+            if len(drawn) < len(keep):
+                carry_drawn, yaw_drawn = carry[:, :, drawn], yaw_offset[:, :, drawn]
+            else:
+                carry_drawn, yaw_drawn = carry, yaw_offset
+            job_states = self._states(sub, carry_drawn, yaw_drawn, drawn)
             if group.all():
-                return job_states[inverse], job_end[inverse]
-            columns = keep[written]
-            states[:, columns] = job_states[inverse]
-            end[:, columns] = job_end[inverse]
+                return job_states[inverse], carry[-1][inverse]
+            states[:, column[keep[drawn]]] = job_states[inverse]
+            end[:, keep[written]] = carry[-1][:, written][inverse]
         return states, end
 
     def _mode_prob(self, p_yield: np.ndarray) -> np.ndarray:
