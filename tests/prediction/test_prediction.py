@@ -628,6 +628,37 @@ def test_reactive_agents_the_ego_cannot_affect_solved_apart_give_the_same_tree(
         np.testing.assert_array_equal(a.prob, b.prob)
 
 
+@pytest.mark.parametrize("name", ["reactive", "reactive-brake"])
+def test_reactive_tree_of_some_agents_is_theirs_in_the_tree_of_all(name):
+    from tpp.config import PlannerConfig
+    from tpp.data.synthetic import parse_source
+    from tpp.sampler.tree import sample_scene_tree
+
+    scene = parse_source("synthetic:highway?seed=3&num_agents=40")
+    ego_tree = sample_scene_tree(scene, PlannerConfig().sampler)
+    relevant = np.zeros(scene.agents.num_agents, dtype=bool)
+    relevant[::3] = True  # their leaders are integrated too, but not drawn
+    predictor = make_predictor(name)
+    some, whole = predictor.predict(scene, ego_tree, relevant), predictor.predict(scene, ego_tree)
+    assert list(some.agent_ids) == [whole.agent_ids[i] for i in np.flatnonzero(relevant)]
+    for a, b in zip(some.stages, whole.stages):
+        np.testing.assert_array_equal(a.states, b.states[:, :, relevant])
+        np.testing.assert_array_equal(a.prob, b.prob)
+
+
+def test_unique_rows_groups_equal_rows_even_where_distinct_rows_project_alike(monkeypatch):
+    from tpp.prediction import reactive
+
+    rng = np.random.default_rng(1)
+    distinct = rng.normal(size=(5, 7))
+    key = distinct[[3, 0, 3, 1, 4, 4, 2, 0]]
+    for projection in (reactive._projection, lambda width: np.zeros(width)):
+        monkeypatch.setattr(reactive, "_projection", projection)  # zeros: every row alike
+        first, inverse = reactive._unique_rows(key)
+        assert len(first) == 5
+        np.testing.assert_array_equal(key[first][inverse], key)
+
+
 def test_reactive_ego_dependence_spreads_to_followers_and_solving_needs_their_leaders():
     from types import SimpleNamespace
 

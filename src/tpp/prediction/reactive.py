@@ -39,6 +39,7 @@ computed from the ancestors.
 
 from __future__ import annotations
 
+import functools
 import weakref
 from dataclasses import dataclass, fields
 from enum import IntEnum
@@ -145,6 +146,19 @@ class _EgoOnPaths:
     is_entering: np.ndarray
     s: np.ndarray
     v: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Motion:
+    """Some agents' motion over one stage of `J` jobs: arc length `s` [m], speed `v` [m/s],
+    lateral offset `d` [m] and the heading offset of the lateral motion `yaw_offset` [rad], all
+    `(T, J, D)` at the end of each step; `route` `(J, D)` the route each follows."""
+
+    s: np.ndarray
+    v: np.ndarray
+    d: np.ndarray
+    yaw_offset: np.ndarray
+    route: np.ndarray
 
 
 def _context_of(ctx: _Context, keep: np.ndarray) -> _Context:
@@ -471,11 +485,25 @@ def _ego_on_paths(ctx: _Context, ego_states: np.ndarray) -> _EgoOnPaths:
 
 
 def _unique_rows(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First index of each distinct row of `key` `(N, K)` and every row's distinct-row index."""
+    """First index of each distinct row of `key` `(N, K)` and every row's distinct-row index.
+
+    Rows are told apart by one random projection each (equal rows project equally) and the
+    grouping checked against the rows themselves; only where two distinct rows project alike
+    are the rows sorted as bytes."""
     key = np.ascontiguousarray(key, dtype=float)
-    rows = key.view(np.dtype((np.void, key.itemsize * key.shape[1]))).ravel()
-    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    _, first, inverse = np.unique(
+        np.einsum("ij,j->i", key, _projection(key.shape[1])), return_index=True, return_inverse=True
+    )
+    if not np.array_equal(key[first][inverse], key):  # two rows projected alike: sort them
+        rows = key.view(np.dtype((np.void, key.itemsize * key.shape[1]))).ravel()
+        _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
     return first, inverse.reshape(-1)
+
+
+@functools.lru_cache(maxsize=8)
+def _projection(width: int) -> np.ndarray:
+    """A fixed random direction `(width,)` that `_unique_rows` projects rows onto."""
+    return np.random.default_rng(0).standard_normal(width)
 
 
 class ReactivePredictor:
@@ -514,7 +542,9 @@ class ReactivePredictor:
         keep = _integrated_agents(ctx, egos, relevant, num_agents)
         sub = ctx if ctx is None or len(keep) == num_agents else _context_of(ctx, keep)
         # the integrated agents whose states the tree holds (the others only lead them)
-        outputs = np.arange(len(keep)) if relevant is None else np.flatnonzero(np.asarray(relevant)[keep])
+        outputs = (
+            np.arange(len(keep)) if relevant is None else np.flatnonzero(np.asarray(relevant)[keep])
+        )
         initial = np.zeros((num_agents, len(Carry)))
         initial[:, Carry.V] = agents.current[:, State.V]
         stages = []
@@ -619,7 +649,9 @@ class ReactivePredictor:
                 sub_ego = _ego_of(ego, keep) if with_ego else None
             key = np.concatenate([part.reshape(num_rows, -1), flags, index[:, None]], axis=1)
             job, inverse = _unique_rows(key)
-            carry, yaw_offset = self._integrate(
+            written = np.flatnonzero(group[keep])  # the leaders only carried the others
+            drawn = written[column[keep[written]] >= 0]
+            job_end, motion = self._integrate(
                 sub,
                 part[job],
                 *(flags[job, c] for c in range(3)),
@@ -627,18 +659,13 @@ class ReactivePredictor:
                 sub_ego,
                 times,
                 dt,
-            )  # (T, J, K, C), (T, J, K)
-            written = np.flatnonzero(group[keep])  # the leaders only carried the others
-            drawn = written[column[keep[written]] >= 0]
-            if len(drawn) < len(keep):
-                carry_drawn, yaw_drawn = carry[:, :, drawn], yaw_offset[:, :, drawn]
-            else:
-                carry_drawn, yaw_drawn = carry, yaw_offset
-            job_states = self._states(sub, carry_drawn, yaw_drawn, drawn)
+                drawn,
+            )  # (J, K, C), the drawn agents' (T, J, D)
+            job_states = self._states(sub, motion, drawn)
             if group.all():
-                return job_states[inverse], carry[-1][inverse]
+                return job_states[inverse], job_end[inverse]
             states[:, column[keep[drawn]]] = job_states[inverse]
-            end[:, keep[written]] = carry[-1][:, written][inverse]
+            end[:, keep[written]] = job_end[:, written][inverse]
         return states, end
 
     def _mode_prob(self, p_yield: np.ndarray) -> np.ndarray:
@@ -685,15 +712,17 @@ class ReactivePredictor:
         ego: _EgoOnPaths | None,
         times: np.ndarray,
         dt: float,
-    ) -> tuple[np.ndarray, np.ndarray]:
+        drawn: np.ndarray,
+    ) -> tuple[np.ndarray, _Motion]:
         """IDM along the path and lateral drift over one stage for `J` jobs.
 
         `start`: `(J, A, C)` carry (`Carry`) at the stage start; `is_hurry`: `(J,)` the `HURRY`
         parameters; `is_brake`: `(J,)` every agent brakes (`BRAKE`); `keeps_braking`: `(J,)`
         braking under way is carried on (`YIELD`);
         `ego_index`: `(J,)` the ego node a job reacts to, -1 for none; `times`:
-        `(T,)` seconds from the prediction time at the end of each step. Returns the
-        carry `(T, J, A, C)` (time first) and the heading offset `(T, J, A)` of the lateral motion.
+        `(T,)` seconds from the prediction time at the end of each step; `drawn`: `(D,)` the
+        agents whose motion over the stage is returned (indices). Returns the carry at the
+        stage's end `(J, A, C)` and the drawn agents' motion.
         """
         idm = self.idm
         num_steps = len(times)
@@ -715,7 +744,7 @@ class ReactivePredictor:
             ego_s = np.moveaxis(ego.s[rows], -1, 0).copy()
             ego_v = np.moveaxis(ego.v[rows], -1, 0).copy()
             ego_length = ctx.ego_length
-        carry = np.empty((num_steps, *s.shape, len(Carry)))
+        path_s, speed = np.empty((2, num_steps, *s.shape))  # (T, J, A)
         for t in range(num_steps):
             gap = leader_offset + s.take(leader, axis=1) - s
             lead_v = v.take(leader, axis=1) * ctx.leader_cos
@@ -741,40 +770,41 @@ class ReactivePredictor:
             np.maximum(v_next, 0.0, out=v_next)
             s = s + (v + v_next) * (0.5 * dt)
             v = v_next
-            carry[t, ..., Carry.S] = s
-            carry[t, ..., Carry.V] = v
+            path_s[t], speed[t] = s, v
         # lateral drift toward the target: at most `LATERAL_SLOPE` metres per metre travelled
         # and `MAX_LATERAL_SPEED` at the stage's start speed, so a stopped agent stays put
-        slope = np.minimum(LATERAL_SLOPE, MAX_LATERAL_SPEED / np.maximum(v0, 0.1))
-        reach = slope * (carry[..., Carry.S] - s0)  # (T, J, A)
+        slope = np.minimum(LATERAL_SLOPE, MAX_LATERAL_SPEED / np.maximum(v0, 0.1))  # (J, A)
+        end = start.copy()
+        end[..., Carry.S], end[..., Carry.V] = s, v
+        reach = slope * (s - s0)
+        end[..., Carry.D] = d0 + np.clip(d_target - d0, -reach, reach)
+        if len(drawn) < s.shape[1]:
+            path_s, speed = path_s[..., drawn], speed[..., drawn]
+            s0, d0, d_target, slope = (x[:, drawn] for x in (s0, d0, d_target, slope))
+        reach = slope * (path_s - s0)  # (T, J, D)
         d = d0 + np.clip(d_target - d0, -reach, reach)
-        carry[..., Carry.D] = d
-        carry[..., Carry.D_TARGET] = d_target
-        carry[..., Carry.ROUTE] = start[..., Carry.ROUTE]
-        step = np.diff(carry[..., Carry.S], axis=0, prepend=s0[None])
+        step = np.diff(path_s, axis=0, prepend=s0[None])
         d_step = np.diff(d, axis=0, prepend=d0[None])
         yaw_offset = d_step / np.maximum(step, 1e-6)  # atan(x) ~ x for these small slopes
-        return carry, yaw_offset
+        route = start[:, drawn, Carry.ROUTE].astype(np.intp)
+        return end, _Motion(path_s, speed, d, yaw_offset, route)
 
-    def _states(
-        self, ctx: _Context, carry: np.ndarray, yaw_offset: np.ndarray, agents: np.ndarray
-    ) -> np.ndarray:
-        """Packed agent states `(J, K, T, 4)` from the carry `(T, J, K, C)` and the heading
-        offset `(T, J, K)` of `ctx`'s agents `agents` `(K,)`."""
+    def _states(self, ctx: _Context, motion: _Motion, agents: np.ndarray) -> np.ndarray:
+        """Packed agent states `(J, D, T, 4)` of `ctx`'s agents `agents` `(D,)` from their motion
+        over the stage."""
         num_agents = len(ctx.leader)
-        rows = carry[..., Carry.ROUTE].astype(np.intp) * num_agents + agents
         paths = ctx.route_paths
-        i, f = paths.locate(carry[..., Carry.S], rows)
+        i, f = paths.locate(motion.s, motion.route * num_agents + agents)
         g = np.minimum(f, 1.0)
         x, y = paths.lerp(paths.x, i, f), paths.lerp(paths.y, i, f)
         tx, ty = paths.lerp(paths.tx, i, g), paths.lerp(paths.ty, i, g)
         heading = paths.lerp(paths.heading, i, g)
-        d = carry[..., Carry.D]
-        states = np.empty((*carry.shape[:-1], len(State)))  # (T, J, K, 4)
+        d = motion.d
+        states = np.empty((*motion.s.shape, len(State)))  # (T, J, D, 4)
         states[..., State.X] = x - d * ty
         states[..., State.Y] = y + d * tx
-        states[..., State.V] = carry[..., Carry.V]
-        states[..., State.YAW] = heading + yaw_offset
+        states[..., State.V] = motion.v
+        states[..., State.YAW] = heading + motion.yaw_offset
         return np.ascontiguousarray(states.transpose(1, 2, 0, 3))
 
 
