@@ -549,7 +549,7 @@ class ReactivePredictor:
         initial[:, Carry.V] = agents.current[:, State.V]
         stages = []
         end = None
-        for stage, ego in zip(ego_tree.stages, egos):
+        for k, (stage, ego) in enumerate(zip(ego_tree.stages, egos)):
             num_ego = stage.num_nodes if is_conditioned else 1
             start = stage_start(end, initial, stage.parent, num_modes, num_ego)  # (E, M, A, 4)
             num_scen = start.shape[1]
@@ -596,11 +596,13 @@ class ReactivePredictor:
                 stage.times[1:],
                 dt,
                 outputs,
+                with_end=k + 1 < ego_tree.num_stages,  # the last stage's end is never read
             )
             states = states.reshape(num_ego, num_scen, len(outputs), stage.num_steps, len(State))
             stages.append(ScenarioStage(num_modes, states, prob))
-            end = start.copy()  # agents not integrated keep their start (never read again)
-            end[:, :, keep] = sub_end.reshape(num_ego, num_scen, len(keep), len(Carry))
+            if sub_end is not None:
+                end = start.copy()  # agents not integrated keep their start (never read again)
+                end[:, :, keep] = sub_end.reshape(num_ego, num_scen, len(keep), len(Carry))
         if relevant is not None:
             agents = agents.select(relevant)
         return make_tree(stages, agents, is_ego_conditioned=is_conditioned)
@@ -615,9 +617,10 @@ class ReactivePredictor:
         times: np.ndarray,
         dt: float,
         outputs: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray]:
+        with_end: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """States `(R, K, T, 4)` of the agents `outputs` `(K,)` (indices, in order) and end carry
-        `(R, A, C)` of all agents, for `R` rows (ego node, scenario node) from their start carry
+        `(R, A, C)` of all agents (None unless `with_end`), for `R` rows (ego node, scenario node) from their start carry
         `(R, A, C)`, `flags` `(R, 3)` (hurry, brake, keeps braking) and `ego_index` `(R,)` (the
         ego node a row reacts to, -1 for none).
 
@@ -629,7 +632,7 @@ class ReactivePredictor:
         per-call cost of a second integration outweighs the saving)."""
         num_rows, num_agents = start.shape[:2]
         states = np.empty((num_rows, len(outputs), len(times), len(State)))
-        end = np.empty((num_rows, num_agents, len(Carry)))
+        end = np.empty((num_rows, num_agents, len(Carry))) if with_end else None
         column = np.full(num_agents, -1)  # where an agent's states go, -1 for nowhere
         column[outputs] = np.arange(len(outputs))
         reacts = ego is not None and bool((ego_index >= 0).any())
@@ -663,9 +666,10 @@ class ReactivePredictor:
             )  # (J, K, C), the drawn agents' (T, J, D)
             job_states = self._states(sub, motion, drawn)
             if group.all():
-                return job_states[inverse], job_end[inverse]
+                return job_states[inverse], job_end[inverse] if with_end else None
             states[:, column[keep[drawn]]] = job_states[inverse]
-            end[:, keep[written]] = job_end[:, written][inverse]
+            if with_end:
+                end[:, keep[written]] = job_end[:, written][inverse]
         return states, end
 
     def _mode_prob(self, p_yield: np.ndarray) -> np.ndarray:
