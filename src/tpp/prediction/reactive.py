@@ -49,7 +49,7 @@ import numpy as np
 from tpp.config import PredictorConfig
 from tpp.dynamics import IDMParams, idm_accel
 from tpp.maps.lanes import MAX_KEPT_PATHS
-from tpp.maps.paths import AgentPaths
+from tpp.maps.paths import AgentPaths, PathProjection
 from tpp.prediction.base import (
     BRAKING_CARRY,
     PREDICTORS,
@@ -453,7 +453,10 @@ def _ego_on_paths(ctx: _Context, ego_states: np.ndarray) -> _EgoOnPaths:
     """The ego nodes' stage states `(num_ego, T + 1, 4)` against every agent path."""
     num_ego, num_rows = ego_states.shape[:2]
     xy = ego_states[..., :2]
-    first = ctx.paths.project(xy[:, 0])  # (E, A)
+    # the nodes of a parent all start where it ends: each start projected once
+    distinct, start = _unique_rows(xy[:, 0])
+    first = ctx.paths.project(xy[distinct, 0])
+    first = PathProjection(**{f.name: getattr(first, f.name)[start] for f in fields(first)})
     # warm start: the row-0 solution moved by the ego's displacement along the tangent there
     shift = xy - xy[:, :1]  # (E, T+1, 2)
     s_init = first.s[:, None] + shift[..., 0, None] * first.tx[:, None]
@@ -693,13 +696,17 @@ class ReactivePredictor:
         if ego is None or ctx is None:
             p_yield = np.full(parent_start.shape[:2], 0.5)
         else:
-            s0, v0 = parent_start[..., Carry.S, None], parent_start[..., Carry.V, None]
+            # only agents that move and have some ego node on their path can yield
+            near = np.flatnonzero(ego.is_on_path.any(axis=(0, 2)) & (ctx.max_accel > 0))
+            s0, v0 = (parent_start[:, :, near, c, None] for c in (Carry.S, Carry.V))
             times = np.arange(ego.row_s.shape[-1]) * dt  # (T+1,)
-            ego_s = ego.row_s[:, None]  # (E, 1, A, T+1)
-            is_ahead = ego.is_on_path[:, None] & (ego_s > s0) & (ctx.max_accel[:, None] > 0)
+            ego_s = ego.row_s[:, None, near]  # (E, 1, N, T+1)
+            is_ahead = ego.is_on_path[:, None, near] & (ego_s > s0)
             # the gap at each ego row if the agent kept its speed, in seconds at that speed
-            gap = np.maximum(ego_s - s0 - v0 * times - ctx.ego_length[:, None], 0.0)
-            tau = np.where(is_ahead, gap / np.maximum(v0, 1.0), np.inf).min(axis=(-2, -1))
+            gap = np.maximum(ego_s - s0 - v0 * times - ctx.ego_length[near, None], 0.0)
+            tau = np.where(is_ahead, gap / np.maximum(v0, 1.0), np.inf).min(
+                (-2, -1), initial=np.inf
+            )
             p_yield = np.where(
                 np.isfinite(tau), 0.5 + 0.45 * np.exp(-np.minimum(tau, 1e6) / YIELD_TAU_SCALE), 0.5
             )
