@@ -674,6 +674,23 @@ def test_reactive_ego_dependence_spreads_to_followers_and_solving_needs_their_le
     assert _with_leaders(leader, np.eye(6, dtype=bool)[4]).tolist() == [0, 0, 0, 1, 1, 0]
 
 
+def test_reactive_integrates_per_stage_the_relevant_agents_their_leaders_and_later_yielders():
+    from types import SimpleNamespace
+
+    from tpp.prediction.reactive import _integrated_agents
+
+    leader = np.array([-1, 0, -1, 2, -1, -1])  # chains 0 <- 1 and 2 <- 3
+    ctx = SimpleNamespace(leader=leader, max_accel=np.array([1.0, 1, 1, 1, 1, 0]))
+    on_path = np.zeros((2, 6, 3), dtype=bool)
+    on_path[0, [3, 5], 1] = True  # stage 2's ego meets agents 3 and 5 (which does not move)
+    egos = [None, SimpleNamespace(is_on_path=on_path)]
+    relevant = np.array([False, True, False, False, True, False])
+    first, second = _integrated_agents(ctx, egos, relevant, 6)
+    assert second.tolist() == [0, 1, 4]  # the relevant and their leaders
+    assert first.tolist() == [0, 1, 2, 3, 4]  # and whom stage 2's yield reads, with its leader
+    assert [a.tolist() for a in _integrated_agents(ctx, egos, None, 6)] == [list(range(6))] * 2
+
+
 def junction_map():
     """An approach lane east to x = 0, then straight on, a left turn (a quarter circle of 12 m to
     the north) and a right turn (to the south)."""

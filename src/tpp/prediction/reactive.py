@@ -217,18 +217,20 @@ def _integrated_agents(
     egos: list[_EgoOnPaths | None],
     relevant: np.ndarray | None,
     num_agents: int,
-) -> np.ndarray:
-    """Indices of the agents `predict` integrates so that every `relevant` one (bool `(A,)`,
-    None: all) moves as it does among all: those, the agents whose end state a later stage's
-    yield probability reads (the ego is on their path then), and the agents ahead of any of
-    them along leader chains."""
+) -> list[np.ndarray]:
+    """Per stage, indices of the agents `predict` integrates so that every `relevant` one (bool
+    `(A,)`, None: all) moves as it does among all: those, the agents whose end state a later
+    stage's yield probability reads (the ego is on their path then), and the agents ahead of any
+    of them along leader chains. A stage's agents are among the stage before's."""
     if relevant is None or ctx is None:
-        return np.arange(num_agents)
+        return [np.arange(num_agents)] * len(egos)
     needed = np.asarray(relevant, dtype=bool).copy()
-    for ego in egos[1:]:
-        if ego is not None:
-            needed |= ego.is_on_path.any(axis=(0, 2)) & (ctx.max_accel > 0)
-    return np.flatnonzero(_with_leaders(ctx.leader, needed))
+    per_stage = []
+    for ego in egos[::-1]:
+        per_stage.append(np.flatnonzero(_with_leaders(ctx.leader, needed)))
+        if ego is not None:  # the stage before must carry the agents this one's yield reads
+            needed = needed | (ego.is_on_path.any(axis=(0, 2)) & (ctx.max_accel > 0))
+    return per_stage[::-1]
 
 
 _ROUTE_LINES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -542,17 +544,20 @@ class ReactivePredictor:
             _ego_on_paths(ctx, stage.states) if is_conditioned and ctx is not None else None
             for stage in ego_tree.stages
         ]
-        keep = _integrated_agents(ctx, egos, relevant, num_agents)
-        sub = ctx if ctx is None or len(keep) == num_agents else _context_of(ctx, keep)
-        # the integrated agents whose states the tree holds (the others only lead them)
-        outputs = (
-            np.arange(len(keep)) if relevant is None else np.flatnonzero(np.asarray(relevant)[keep])
-        )
+        per_stage = _integrated_agents(ctx, egos, relevant, num_agents)
+        keep, sub = None, ctx
         initial = np.zeros((num_agents, len(Carry)))
         initial[:, Carry.V] = agents.current[:, State.V]
         stages = []
         end = None
         for k, (stage, ego) in enumerate(zip(ego_tree.stages, egos)):
+            if keep is None or len(per_stage[k]) < len(keep):
+                keep = per_stage[k]
+                sub = ctx if ctx is None or len(keep) == num_agents else _context_of(ctx, keep)
+                # the integrated agents whose states the tree holds (the others lead them)
+                outputs = np.arange(len(keep))
+                if relevant is not None:
+                    outputs = np.flatnonzero(np.asarray(relevant)[keep])
             num_ego = stage.num_nodes if is_conditioned else 1
             start = stage_start(end, initial, stage.parent, num_modes, num_ego)  # (E, M, A, 4)
             num_scen = start.shape[1]
