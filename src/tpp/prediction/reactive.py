@@ -456,9 +456,9 @@ def _ego_on_paths(ctx: _Context, ego_states: np.ndarray) -> _EgoOnPaths:
     num_ego, num_rows = ego_states.shape[:2]
     xy = ego_states[..., :2]
     # the nodes of a parent all start where it ends: each start projected once
-    distinct, start = _unique_rows(xy[:, 0])
+    distinct, index = _unique_rows(xy[:, 0])
     first = ctx.paths.project(xy[distinct, 0])
-    first = PathProjection(**{f.name: getattr(first, f.name)[start] for f in fields(first)})
+    first = PathProjection(**{f.name: getattr(first, f.name)[index] for f in fields(first)})
     # warm start: the row-0 solution moved by the ego's displacement along the tangent there
     shift = xy - xy[:, :1]  # (E, T+1, 2)
     s_init = first.s[:, None] + shift[..., 0, None] * first.tx[:, None]
@@ -628,9 +628,9 @@ class ReactivePredictor:
         with_end: bool = True,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """States `(R, K, T, 4)` of the agents `outputs` `(K,)` (indices, in order) and end carry
-        `(R, A, C)` of all agents (None unless `with_end`), for `R` rows (ego node, scenario node) from their start carry
-        `(R, A, C)`, `flags` `(R, 3)` (hurry, brake, keeps braking) and `ego_index` `(R,)` (the
-        ego node a row reacts to, -1 for none).
+        `(R, A, C)` of all agents (None unless `with_end`), for `R` rows (ego node, scenario
+        node) from their start carry `(R, A, C)`, `flags` `(R, 3)` (hurry, brake, keeps braking)
+        and `ego_index` `(R,)` (the ego node a row reacts to, -1 for none).
 
         One job per distinct row, in two groups of agents: those whose motion cannot depend
         on the ego (`_ego_dependent`) are integrated without it, keyed by their own start states
