@@ -7,9 +7,9 @@ between runs; compare only within one).
 
 Each commit is checked out in a temporary git worktree (removed afterwards) and imported from it;
 each round runs one process per commit and predictor over every scene: `--plans` timed plans per
-scene after one to warm caches, the scene loaded and its map prepared first (`tpp plan`'s replan,
-1 s into the log). Prints, per scene and predictor, each round's median plan time [ms], before
--> after, and the median over rounds of their ratio.
+scene after one to warm caches, at the replan `tpp bench --scenes` times (`tpp plan`'s, 1 s into
+the log). Prints, per scene and predictor, each round's median plan time [ms], before -> after,
+and the median over rounds of their ratio.
 """
 
 from __future__ import annotations
@@ -27,22 +27,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def time_plans(predictor: str, sources: list[str], plans: int) -> dict[str, float]:
-    """`{source: median plan time [ms]}` with the `tpp` this process imports."""
-    from tpp.bench import plan_step_ms
-    from tpp.config import PlannerConfig
-    from tpp.data.sources import load_scene
-    from tpp.planner.tpp import TreePlanner
-    from tpp.registry import make_predictor
+    """`{source: median plan time [ms]}` with the `tpp` this process imports
+    (`tpp.bench.scene_benchmark`)."""
+    from tpp.bench import scene_benchmark
 
-    config = PlannerConfig()
-    planner = TreePlanner("tpp", make_predictor(predictor, config.predictor), config)
-    medians = {}
-    for source in sources:
-        scene = load_scene(source)
-        if scene.lane_map is not None:
-            scene.lane_map.prepare()
-        medians[source] = float(np.median(plan_step_ms(planner, scene, plans)["total"]))
-    return medians
+    return {
+        source: scene_benchmark(source, (predictor,), plans)["plan_ms_p50"][predictor]
+        for source in sources
+    }
 
 
 def run_child(tree: Path, predictor: str, sources: list[str], plans: int) -> dict[str, float]:
